@@ -1,0 +1,146 @@
+"""The one typed config tree: sections sim, graph, model, server, eval.
+
+Sources, highest priority first: keyword arguments, `GPC_` environment variables (nested with
+`__`, e.g. `GPC_SIM__AGENTS=8`, `GPC_GRAPH__PRIOR_SIGMA_XY_M=0.05`), an optional YAML file
+(`GPC_CONFIG=path.yaml` or `load_config(yaml_path=...)`), then the defaults below.
+`gpc config dump` prints the effective tree; every result folder carries a copy.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+from pydantic_settings import (
+    BaseSettings,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    YamlConfigSettingsSource,
+)
+
+from api.errors import InputError
+from frontend_model.config import ModelConfig
+from graph.config import GraphConfig
+
+WorldKind = Literal["indoor", "outdoor", "mixed"]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class SimConfig(_Section):
+    """The fleet simulator (a dataset named `sim`). Default noise levels follow real hardware.
+
+    - 2D lidar range sigma 0.025 m: Hokuyo UTM-30LX datasheet, +-30 mm at 0.1-10 m; SICK LMS1xx
+      +-30 mm typical.
+    - Wheel odometry 3 % of the commanded speed (1 sigma) per step: differential-drive odometry
+      drifts a few percent of distance travelled (Borenstein & Feng, UMBmark, 1996).
+    - UWB range sigma 0.133 m: measured on the MURP UWB log in the data directory
+      (`murp_uwb/SOURCE.md`), in line with the 0.10-0.14 m of Decawave DW1000 modules.
+    - Radio: log-distance path loss, exponent 2.0 with 3.4 dB per wall (Seidel & Rappaport 1992,
+      plasterboard) and 4 dB log-normal shadowing.
+    """
+
+    world: WorldKind = "indoor"
+    agents: int = Field(6, gt=0, le=1000)
+    steps: int = Field(500, gt=0)
+    dt_s: float = Field(0.1, gt=0)
+    seed: int = 0
+    sensor: Literal["lidar2d", "lidar3d", "radio"] = "lidar2d"
+    scan_every: int = Field(1, gt=0, description="a scan in every n-th packet")
+    scan_dtype: Literal["float32", "float16"] = "float32"
+    known_start: Literal["all", "first", "none"] = Field(
+        "all", description="which agents register their start pose (eq. 4 assumes all)"
+    )
+    speed_mps: float = Field(0.5, gt=0)
+    max_turn_rate_radps: float = Field(0.8, gt=0)
+    odom_v_frac: float = 0.03
+    odom_omega_frac: float = 0.03
+    odom_v_floor_mps: float = 0.005
+    odom_omega_floor_radps: float = 0.005
+    lidar2d_beams: int = 360
+    lidar2d_range_max_m: float = 30.0
+    lidar2d_sigma_m: float = 0.025
+    lidar_dropout_prob: float = Field(0.01, ge=0, le=1)
+    lidar3d_rows: int = 16
+    lidar3d_cols: int = 1024
+    radio_beacons: int = 12
+    range_sigma_m: float = 0.133
+    comm_range_m: float = 20.0
+    threads: int = Field(0, ge=0, description="ray-casting threads, 0 = all cores")
+
+
+class EvalConfig(_Section):
+    """Metrics. `alignment` is the default APE policy; both are always reported."""
+
+    alignment: Literal["fleet", "per_agent"] = "fleet"
+    rpe_delta_m: float = Field(1.0, gt=0)
+
+
+class ServerConfig(_Section):
+    host: str = "127.0.0.1"
+    port: int = Field(8000, gt=0, lt=65536)
+    store_dir: Path = Path("gpc-store")
+
+
+def _default_data_dir() -> Path:
+    return Path("../shared/data")
+
+
+class GPCConfig(BaseSettings):
+    """Root of the config tree."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="GPC_", env_nested_delimiter="__", extra="forbid", yaml_file=None
+    )
+
+    data_dir: Path = Field(default_factory=_default_data_dir)
+    sim: SimConfig = SimConfig()
+    graph: GraphConfig = GraphConfig()
+    model: ModelConfig = ModelConfig()
+    server: ServerConfig = ServerConfig()
+    eval: EvalConfig = EvalConfig()
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
+        yaml_path = os.environ.get("GPC_CONFIG")
+        if yaml_path:
+            sources.append(YamlConfigSettingsSource(settings_cls, yaml_file=yaml_path))
+        return tuple(sources)
+
+
+def load_config(yaml_path: str | Path | None = None, **overrides: Any) -> GPCConfig:
+    """Build the effective config: overrides > `GPC_` env > YAML file > defaults."""
+    if yaml_path is None:
+        return GPCConfig(**overrides)
+    path = Path(yaml_path)
+    if not path.is_file():
+        raise InputError(f"config file {path} does not exist: pass the path of a YAML file")
+    if not isinstance(yaml.safe_load(path.read_text()) or {}, dict):
+        raise InputError(f"{path}: a config file must be a YAML mapping of sections")
+    old = os.environ.get("GPC_CONFIG")
+    os.environ["GPC_CONFIG"] = str(path)
+    try:
+        return GPCConfig(**overrides)
+    finally:
+        if old is None:
+            del os.environ["GPC_CONFIG"]
+        else:
+            os.environ["GPC_CONFIG"] = old
+
+
+def dump_config(cfg: GPCConfig) -> str:
+    """The effective config as YAML (what `gpc config dump` prints and result folders keep)."""
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
