@@ -71,7 +71,7 @@ def test_to_evo_carries_positions_stamps_and_yaw(noisy_circle: Trajectory) -> No
 
 def test_arrays_are_copied_read_only_and_angles_wrapped() -> None:
     xyt = np.array([[0.0, 0.0, 3 * np.pi], [1.0, 0.0, -np.pi]])
-    traj = Trajectory(stamps_s=[0.0, 1.0], xyt=xyt)
+    traj = Trajectory(stamps_s=np.array([0.0, 1.0]), xyt=xyt)
     np.testing.assert_allclose(traj.xyt[:, 2], [np.pi, np.pi])
     assert xyt[0, 2] == 3 * np.pi  # the caller's array is untouched
     with pytest.raises(ValueError):
