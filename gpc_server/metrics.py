@@ -71,7 +71,11 @@ class MatchedPoses:
 def match_poses(
     est: Fleet, gt: Fleet, *, max_diff_s: float = MAX_STAMP_DIFF_S
 ) -> dict[str, MatchedPoses]:
-    """Pair each estimated pose with the nearest ground-truth stamp within `max_diff_s`."""
+    """Pair each estimated pose with the nearest ground-truth stamp within `max_diff_s`.
+
+    Every estimated agent needs ground truth; ground-truth agents without an estimate are
+    not scored.
+    """
     missing = sorted(set(est) - set(gt))
     if missing:
         raise InputError(f"no ground truth for agents {missing}; pass a gt trajectory for each")
@@ -311,8 +315,10 @@ class FleetMetrics:
     def to_json(self) -> dict[str, Any]:
         """Keys: rmse_m, nees_mean, nees_dof, nees_note, anees_bounds_95 ([lo, hi]),
         inside_7815_frac, n_poses, n_poses_nees, n_poses_own_frame, n_poses_unmatched,
-        ape {default, fleet, per_agent}, rpe {delta_m, rmse_m, ...}, per_agent {id: same keys
-        and frame}. Plain floats and ints; None where undefined (e.g. no covariance)."""
+        ape {default, fleet, per_agent} with {rmse_m, mean_m, median_m, max_m, n} each, rpe
+        {delta_m, rmse_m, mean_m, median_m, max_m, n}, ape_T_world_est_xyt {policy: {id: [x, y,
+        theta] or None}}, per_agent {id: the same keys but ape_T_world_est_xyt, plus frame}.
+        Plain floats and ints; None where undefined (no covariance, own frame, no pairs)."""
         out = self._summary(
             self.rmse.rmse_m,
             self.rmse.n_poses,
@@ -368,20 +374,14 @@ class FleetMetrics:
                 "default": self.alignment,
                 **{p: _stats_json(s) for p, s in ape_by_policy.items()},
             },
-            "rpe": {"delta_m": self.rpe.delta_m, **(_stats_json(rpe) or {"rmse_m": None})},
+            "rpe": {"delta_m": self.rpe.delta_m, **_stats_json(rpe)},
         }
 
 
-def _stats_json(stats: ErrorStats | None) -> dict[str, Any] | None:
-    if stats is None:
-        return None
-    return {
-        "rmse_m": stats.rmse_m,
-        "mean_m": stats.mean_m,
-        "median_m": stats.median_m,
-        "max_m": stats.max_m,
-        "n": stats.n,
-    }
+def _stats_json(stats: ErrorStats | None) -> dict[str, Any]:
+    """The same keys whether or not the statistic is defined (None values when not)."""
+    names = ("rmse_m", "mean_m", "median_m", "max_m", "n")
+    return {name: None if stats is None else getattr(stats, name) for name in names}
 
 
 def _floats(values: np.ndarray | None) -> list[float] | None:

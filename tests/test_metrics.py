@@ -187,7 +187,7 @@ def test_own_frame_agents_are_left_out_of_rmse_and_nees_but_scored_per_agent(
     assert out["n_poses"] == 80 and out["n_poses_own_frame"] == 80
     assert out["rmse_m"] == pytest.approx(0.0, abs=1e-12)
     assert out["per_agent"]["a1"]["rmse_m"] is None and out["per_agent"]["a1"]["frame"] == "a1/odom"
-    assert out["per_agent"]["a1"]["ape"]["fleet"] is None
+    assert out["per_agent"]["a1"]["ape"]["fleet"]["rmse_m"] is None
     assert out["per_agent"]["a1"]["ape"]["per_agent"]["max_m"] < 1e-9
     assert out["ape"]["fleet"]["n"] == 80 and out["ape"]["per_agent"]["n"] == 160
 
