@@ -1,0 +1,326 @@
+"""The gestalt calibrator, eq. (14): x_ab = argmax_x g(Z_a, Z_b o x), searched coarse to fine.
+
+The operator `Z_b o x`, undefined in the paper, is made exact: a hypothesis x = (u, yaw) with
+yaw = n + k * A / M polar bins (0 <= n < A / M) means "move scan b by u in its own frame, then
+rotate it by yaw". Then
+
+    Z_b o x = roll_k( encode( roll_n( transform(scan_b, u) ) ) )
+
+which is exactly `encode(transform(scan_b, x))` (the ring encoder turns k whole sectors into a
+cyclic shift of the latents, `model.py`). One encoding per (u, n) serves all M sector rotations,
+so the M-fold yaw search is free. The resulting relative pose is T_a_b = (R(yaw) u, yaw).
+
+Search: level 0 is a translation grid of step `search_step_m` over +-`search_radius_m` times the
+M sector rotations; each finer level halves the step, cuts the yaw step by three, and looks at
+the 3 x 3 x 3 neighbours of the best `search_top_k` hypotheses. Variants (config.variant):
+- gpc: hypotheses kept by the Gumbel-top-k trick, the answer a straight-through hard Gumbel-
+  softmax sample at the end temperature, deterministic for the calibrator's seed;
+- no_gumbel: greedy, top-1 at every level and argmax at the end;
+- no_gestalt: a random hypothesis of the coarse grid ("random matching"), no refinement.
+
+Covariance: the spread of the candidate distribution softmax(s * g) around the answer, plus a
+floor of the final grid resolution. Confidence: g(Z_a, Z_b o x_hat) in [0, 1].
+ICP refinement lives elsewhere: pass `refine` to `Calibrator.calibrate`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from api.errors import InputError
+from api.schemas import Lidar2DParams, Lidar3DParams, RadioParams
+from frontend_model import scans
+from frontend_model.model import GPCModel, gumbel_softmax, roll_latents
+from frontend_model.types import RelativePose
+
+SensorParams = Lidar2DParams | Lidar3DParams | RadioParams
+# (points_a (P, 3), points_b (Q, 3), T_init (3,)) -> (T_a_b (3,), cov_xyt (3, 3)) or None (fail)
+RefineFn = Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray] | None]
+
+
+def wrap_angle(theta: np.ndarray | float) -> np.ndarray:
+    return (np.asarray(theta) + np.pi) % (2 * np.pi) - np.pi
+
+
+@dataclass(frozen=True)
+class Observation:
+    """A scan prepared for the model: a polar grid (lidar) or RSSI with beacons (radio)."""
+
+    kind: str
+    polar: np.ndarray | None = None  # (rows, A)
+    elevations_rad: np.ndarray | None = None  # (rows,)
+    rssi_dbm: np.ndarray | None = None  # (K,)
+    beacon_xy_m: np.ndarray | None = None  # (K, 2)
+    radio: RadioParams | None = None
+
+
+def observe(scan: np.ndarray, sensor: SensorParams, *, bins: int) -> Observation:
+    """A wire scan (ranges or RSSI, api.schemas.Scan.values()) -> Observation."""
+    if isinstance(sensor, Lidar2DParams):
+        return Observation("lidar2d", polar=scans.polar_from_lidar2d(scan, sensor, bins))
+    if isinstance(sensor, Lidar3DParams):
+        polar = scans.polar_from_lidar3d(scan, sensor, bins)
+        return Observation(
+            "lidar3d", polar=polar, elevations_rad=scans.lidar3d_elevations_rad(sensor)
+        )
+    if isinstance(sensor, RadioParams):
+        rssi, xy = scans.radio_features(scan, sensor)
+        return Observation("radio", rssi_dbm=rssi, beacon_xy_m=xy, radio=sensor)
+    raise InputError(f"unknown sensor {type(sensor).__name__}")
+
+
+def hypothesis_poses(hyps: np.ndarray, bins: int) -> np.ndarray:
+    """(C, 3) hypotheses (u_x, u_y, yaw_bins) -> (C, 3) T_a_b = (R(yaw) u, yaw)."""
+    yaw = wrap_angle(hyps[:, 2] * (2 * np.pi / bins))
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * hyps[:, 0] - s * hyps[:, 1], s * hyps[:, 0] + c * hyps[:, 1], yaw], 1)
+
+
+def encode_hypotheses(model: GPCModel, obs: Observation, hyps: np.ndarray) -> torch.Tensor:
+    """Z_b o x for each hypothesis (u_x, u_y, yaw_bins), (C, 3) -> (C, M, E); differentiable.
+
+    One encoding per distinct (u, yaw mod A/M); the whole sectors are a roll of the latents.
+    """
+    assert obs.polar is not None
+    bins, per = model.config.polar_bins, model.config.bins_per_sector
+    yaw = np.asarray(hyps[:, 2], dtype=np.int64) % bins
+    n, k = yaw % per, yaw // per
+    keys = np.stack([hyps[:, 0], hyps[:, 1], n], axis=1)
+    uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
+    moved = scans.transform_polar(
+        obs.polar, np.stack([uniq[:, 0], uniq[:, 1], np.zeros(len(uniq))], 1), obs.elevations_rad
+    )  # (U, rows, A)
+    moved = np.stack(
+        [scans.rotate_polar_bins(g, int(s)) for g, s in zip(moved, uniq[:, 2], strict=True)]
+    )
+    z = model.encode_lidar(torch.from_numpy(moved), obs.kind)  # (U, M, E)
+    return roll_latents(z[torch.from_numpy(inverse.reshape(-1))], torch.from_numpy(k))
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    T_a_b: np.ndarray  # (3,)
+    cov_xyt: np.ndarray  # (3, 3)
+    confidence: float
+    poses: np.ndarray  # (C, 3) every evaluated candidate
+    logits: np.ndarray  # (C,)
+
+
+class Calibrator:
+    """Inference on scan pairs with a (trained) GPCModel: encode, describe, calibrate.
+
+    Example:
+        cal = Calibrator(model=load_model(path))
+        rel = cal.calibrate(ranges_a, ranges_b, Lidar2DParams(), agent_a="a1", agent_b="a2")
+        rel.T_a_b, rel.cov_xyt, rel.confidence
+    """
+
+    def __init__(self, *, model: GPCModel, seed: int = 0) -> None:
+        self.model = model.eval()
+        self.config = model.config
+        self.generator = torch.Generator().manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+
+    # --- encoder and place recognition
+    @torch.no_grad()
+    def encode(self, obs: Observation) -> torch.Tensor:
+        """Observation -> (M, E) latents Z*."""
+        if obs.kind == "radio":
+            rssi = torch.from_numpy(obs.rssi_dbm[None])
+            return self.model.encode_radio(rssi, torch.from_numpy(obs.beacon_xy_m))[0]
+        return self.model.encode_lidar(torch.from_numpy(obs.polar[None]), obs.kind)[0]
+
+    @torch.no_grad()
+    def descriptors(self, observations: list[Observation]) -> np.ndarray:
+        """(N, descriptor_dim) unit-norm place descriptors."""
+        z = torch.stack([self.encode(o) for o in observations])  # (N, M, E)
+        return self.model.descriptor(z).numpy()
+
+    def candidate_pairs(self, observations: list[Observation]) -> list[tuple[int, int, float]]:
+        """Place recognition: (i, j, cosine) for i < j whose descriptor cosine passes
+        `place_threshold`, best first: the pairs that deserve a pose search."""
+        d = self.descriptors(observations)
+        cos = d @ d.T
+        i, j = np.triu_indices(len(d), k=1)
+        score = cos[i, j]
+        order = [o for o in np.argsort(-score) if score[o] >= self.config.place_threshold]
+        return [(int(i[o]), int(j[o]), float(score[o])) for o in order]
+
+    # --- eq. (14)
+    def _select(self, logits: torch.Tensor, count: int) -> np.ndarray:
+        """Indices of the `count` hypotheses kept: Gumbel-top-k (gpc) or greedy top-1."""
+        if self.config.variant == "no_gumbel":
+            count = 1
+            noisy = logits
+        else:
+            u = torch.rand(logits.shape, generator=self.generator).clamp(1e-10, 1 - 1e-7)
+            noisy = logits - torch.log(-torch.log(u))
+        return torch.topk(noisy, min(count, len(logits))).indices.numpy()
+
+    @torch.no_grad()
+    def search(self, za: torch.Tensor, obs_b: Observation) -> SearchResult:
+        """Eq. (14) on a lidar pair: (M, E) latents of a, observation of b -> SearchResult."""
+        cfg = self.config
+        per, bins = cfg.bins_per_sector, cfg.polar_bins
+        step = cfg.search_step_m
+        axis = np.arange(-cfg.search_radius_m, cfg.search_radius_m + 1e-9, step)
+        ux, uy, k = np.meshgrid(axis, axis, np.arange(cfg.num_latents) * per, indexing="ij")
+        hyps = np.stack([ux.ravel(), uy.ravel(), k.ravel()], axis=1)  # (C0, 3)
+        seen: list[np.ndarray] = []
+        all_logits: list[torch.Tensor] = []
+        levels = 1 if cfg.variant == "no_gestalt" else cfg.search_levels
+        yaw_step = per
+        for level in range(levels):
+            if level:
+                step, yaw_step = step / 2, max(1, round(yaw_step / 3))
+                best = seen[-1][self._select(all_logits[-1], cfg.search_top_k)]
+                d = np.array([-1.0, 0.0, 1.0])
+                dx, dy, dk = np.meshgrid(d * step, d * step, d * yaw_step, indexing="ij")
+                offs = np.stack([dx.ravel(), dy.ravel(), dk.ravel()], axis=1)  # (27, 3)
+                hyps = np.unique((best[:, None, :] + offs[None]).reshape(-1, 3), axis=0)
+            zc = encode_hypotheses(self.model, obs_b, hyps)  # (C, M, E)
+            all_logits.append(self.model.candidate_logits(za[None], zc[None])[0])
+            seen.append(hyps)
+        hyps_all, logits = np.concatenate(seen), torch.cat(all_logits)
+        if cfg.variant == "no_gestalt":
+            pick = int(self.rng.integers(len(hyps_all)))
+        elif cfg.variant == "no_gumbel":
+            pick = int(logits.argmax())
+        else:
+            one_hot = gumbel_softmax(
+                logits, tau=cfg.gumbel_tau_end, hard=True, generator=self.generator
+            )
+            pick = int(one_hot.argmax())
+        poses = hypothesis_poses(hyps_all, bins)
+        floor_xy = max(cfg.min_sigma_xy_m, step / math.sqrt(12))
+        floor_rad = max(cfg.min_sigma_rad, yaw_step * 2 * math.pi / bins / math.sqrt(12))
+        cov = spread_covariance(poses, logits.numpy(), poses[pick], floor_xy, floor_rad)
+        z_best = encode_hypotheses(self.model, obs_b, hyps_all[pick : pick + 1])[0]
+        confidence = float(self.model.similarity(za, z_best))
+        return SearchResult(poses[pick], cov, confidence, poses, logits.numpy())
+
+    @torch.no_grad()
+    def locate_radio(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, float]:
+        """Eq. (14) for radio, where the operator re-synthesises the scan at a moved receiver.
+
+        Radio has no bearing and no points to move, so the hypothesis is the receiver position
+        in the beacon frame: x -> encode(rssi of the log-distance model at x), scored by g
+        against the real scan, coarse (4 x radio_grid_step_m) then fine. Returns the position
+        (2,), its 2x2 covariance and g.
+        """
+        assert obs.radio is not None and obs.beacon_xy_m is not None
+        cfg, radio = self.config, obs.radio
+        beacons = obs.beacon_xy_m.astype(np.float64)
+        za = self.encode(obs)
+        lo, hi = beacons.min(0) - 2.0, beacons.max(0) + 2.0
+        step = 4 * cfg.radio_grid_step_m
+        gx, gy = np.meshgrid(*(np.arange(lo[i], hi[i] + 1e-9, step) for i in range(2)))
+        cands = np.stack([gx.ravel(), gy.ravel()], 1)  # (C, 2)
+        seen, all_logits = [], []
+        for level in range(2):
+            if level:
+                best = cands[self._select(all_logits[-1], cfg.search_top_k)]
+                d = np.arange(-2, 3) * cfg.radio_grid_step_m
+                ox, oy = np.meshgrid(d, d)
+                offs = np.stack([ox.ravel(), oy.ravel()], 1)
+                cands = np.unique((best[:, None] + offs[None]).reshape(-1, 2), axis=0)
+                step = cfg.radio_grid_step_m
+            dist = np.linalg.norm(cands[:, None] - beacons[None], axis=-1).clip(min=0.1)
+            rssi = radio.p0_dbm - 10 * radio.path_loss_exponent * np.log10(dist)  # (C, K)
+            rssi = np.maximum(rssi, radio.floor_dbm).astype(np.float32)
+            zc = self.model.encode_radio(torch.from_numpy(rssi), torch.from_numpy(obs.beacon_xy_m))
+            all_logits.append(self.model.candidate_logits(za[None], zc[None])[0])
+            seen.append(cands)
+        cands, logits = np.concatenate(seen), torch.cat(all_logits)
+        pick = (
+            int(logits.argmax())
+            if cfg.variant == "no_gumbel"
+            else int(
+                gumbel_softmax(
+                    logits, tau=cfg.gumbel_tau_end, hard=True, generator=self.generator
+                ).argmax()
+            )
+        )
+        poses = np.concatenate([cands, np.zeros((len(cands), 1))], 1)
+        floor = max(cfg.min_sigma_xy_m, step / math.sqrt(12))
+        cov = spread_covariance(poses, logits.numpy(), poses[pick], floor, 1.0)[:2, :2]
+        return cands[pick], cov, float(logits[pick] / self.model.log_score_scale.exp())
+
+    def calibrate(
+        self,
+        scan_a: np.ndarray,
+        scan_b: np.ndarray,
+        sensor: SensorParams,
+        *,
+        agent_a: str = "a",
+        agent_b: str = "b",
+        stamp_a_s: float = 0.0,
+        stamp_b_s: float = 0.0,
+        refine: RefineFn | None = None,
+    ) -> RelativePose:
+        """Relative pose of scan b in scan a's frame (eq. 14), from two wire scans.
+
+        Lidar: T_a_b with the search covariance; `refine` (ICP, done elsewhere) gets the two
+        point sets and the estimate, and its result replaces it when it succeeds. Radio: the
+        difference of the two receiver fixes in the beacon frame, theta = 0 with sigma
+        `radio_yaw_sigma_rad`, provenance "gpc:radio:world_xy" (translation-only information).
+        """
+        bins = self.config.polar_bins
+        obs_a = observe(scan_a, sensor, bins=bins)
+        obs_b = observe(scan_b, sensor, bins=bins)
+        meta = dict(agent_a=agent_a, agent_b=agent_b, stamp_a_s=stamp_a_s, stamp_b_s=stamp_b_s)
+        if obs_a.kind == "radio":
+            pa, cov_a, ga = self.locate_radio(obs_a)
+            pb, cov_b, gb = self.locate_radio(obs_b)
+            cov = np.zeros((3, 3))
+            cov[:2, :2] = cov_a + cov_b
+            cov[2, 2] = self.config.radio_yaw_sigma_rad**2
+            T = np.array([pb[0] - pa[0], pb[1] - pa[1], 0.0])
+            return RelativePose(
+                **meta,
+                T_a_b=T,
+                cov_xyt=cov,
+                confidence=min(ga, gb),
+                provenance="gpc:radio:world_xy",
+            )
+        result = self.search(self.encode(obs_a), obs_b)
+        T, cov, provenance = result.T_a_b, result.cov_xyt, f"gpc:{obs_a.kind}"
+        if refine is not None:
+            elev = np.zeros(1) if obs_a.elevations_rad is None else obs_a.elevations_rad
+            refined = refine(
+                scans.points_from_polar(obs_a.polar, elev),
+                scans.points_from_polar(obs_b.polar, elev),
+                T,
+            )
+            if refined is not None:
+                T, cov = refined
+                provenance += "+icp"
+        return RelativePose(
+            **meta,
+            T_a_b=np.asarray(T, float),
+            cov_xyt=np.asarray(cov, float),
+            confidence=result.confidence,
+            provenance=provenance,
+            extras={"search_candidates": float(len(result.poses))},
+        )
+
+
+def spread_covariance(
+    poses: np.ndarray, logits: np.ndarray, center: np.ndarray, floor_xy_m: float, floor_rad: float
+) -> np.ndarray:
+    """Covariance of the candidate distribution softmax(logits) around `center`, (3, 3).
+
+    The yaw residual is wrapped; the floor (the grid's resolution) keeps it positive definite
+    when the distribution collapses on one candidate.
+    """
+    p = np.exp(logits - logits.max())
+    p /= p.sum()
+    d = poses - center
+    d[:, 2] = wrap_angle(d[:, 2])
+    cov = (p[:, None, None] * d[:, :, None] * d[:, None, :]).sum(0)
+    return cov + np.diag([floor_xy_m**2, floor_xy_m**2, floor_rad**2])
