@@ -1,11 +1,16 @@
 """Configuration of the back-end (`graph` section of the one config tree in gpc_server/config.py).
 
-Kept here, as plain pydantic, so that `graph/` needs nothing above it.
+Kept here, as plain pydantic, so that `graph/` needs nothing above it. Every field carries its
+unit in its name; every default is one the tests run with.
 """
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field
+
+RobustKernel = Literal["none", "huber", "cauchy"]
 
 
 class GraphConfig(BaseModel):
@@ -13,5 +18,70 @@ class GraphConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    prior_sigma_xy_m: float = Field(0.01, gt=0)
-    prior_sigma_theta_rad: float = Field(0.01, gt=0)
+    # --- priors: an anchored agent's start pose, and the gauge of an unmerged agent's own frame
+    prior_sigma_xy_m: float = Field(default=0.01, gt=0)
+    prior_sigma_theta_rad: float = Field(default=0.01, gt=0)
+    gauge_sigma_xy_m: float = Field(
+        default=1e-3, gt=0, description="pins an unmerged frame's origin"
+    )
+    gauge_sigma_theta_rad: float = Field(default=1e-3, gt=0)
+
+    # --- keyframing: a new pose after moving or turning more than this, or after max_interval
+    keyframe_distance_m: float = Field(default=0.5, ge=0)
+    keyframe_angle_rad: float = Field(default=0.25, ge=0)
+    keyframe_max_interval_s: float | None = Field(
+        default=None, gt=0, description="None: no time limit"
+    )
+    odometry_history_s: float = Field(
+        default=60.0, gt=0, description="how far back a late relative pose can still be attached"
+    )
+
+    # --- ranges, eq. (3): a range forces a keyframe on both agents; thin them to bound cost
+    range_min_interval_s: float = Field(
+        default=0.5, ge=0, description="per pair; closer ranges are skipped and counted as thinned"
+    )
+    range_sigma_m: float = Field(
+        default=0.1, gt=0, description="used when a range comes without sigma"
+    )
+
+    # --- robustness of inter-agent and loop-closure factors
+    robust_kernel: RobustKernel = "cauchy"
+    robust_kernel_width: float = Field(default=2.0, gt=0, description="in whitened units (sigmas)")
+    gate_probability: float = Field(
+        default=0.99, gt=0, lt=1, description="chi-square gate on the innovation against marginals"
+    )
+    min_relative_pose_confidence: float = Field(default=0.0, ge=0, le=1)
+
+    # --- merging unmerged agents into the anchored component
+    merge_min_consistent: int = Field(
+        default=2,
+        ge=1,
+        description="pairwise-consistent relative poses needed before a merge (PCM)",
+    )
+    range_merge_min_count: int = Field(
+        default=12,
+        ge=4,
+        description="buffered ranges between two frames before an alignment is tried",
+    )
+    range_merge_max_rms: float = Field(
+        default=2.0,
+        gt=0,
+        description="largest whitened RMS residual of an accepted range alignment",
+    )
+    range_merge_max_sigma_m: float = Field(default=0.5, gt=0)
+    range_merge_max_sigma_rad: float = Field(default=0.1, gt=0)
+
+    # --- iSAM2 and bounded cost
+    relinearize_threshold: float = Field(default=0.01, gt=0)
+    relinearize_skip: int = Field(default=1, ge=1)
+    extra_iterations: int = Field(
+        default=0, ge=0, description="extra iSAM2 update() calls per step (0: one update per step)"
+    )
+    marginalize_after_s: float | None = Field(
+        default=None,
+        gt=0,
+        description=(
+            "None (default): full smoothing with keyframing only; a number: keyframes older "
+            "than this are marginalised out of iSAM2 (fixed lag)"
+        ),
+    )

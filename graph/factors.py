@@ -1,0 +1,117 @@
+"""Factor builders of the MAP estimator (paper section 4.3), one small named function each.
+
+eq. (16) prior/motion term -> `odometry_factor`; eq. (17) likelihood: communication term ->
+`range_factor`, measurement term h_i(x, M) -> `absolute_pose_factor` (scan-to-map) and
+`rssi_factor` (radio beacons); eq. (18)-(19) relative-pose constraints -> `relative_pose_factor`.
+
+Paper note: eq. (18) writes the relative pose as a Dirac delta enforced with Lagrange multipliers
+(19). A hard constraint would let one wrong front-end output break the whole estimate, so it is
+implemented as a soft Gaussian factor with the front-end's covariance under a robust kernel: the
+delta is the limit of that factor as the covariance goes to zero.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+
+from graph import noise
+from graph.lie import pose2
+
+_TEN_OVER_LN10 = 10.0 / math.log(10.0)
+
+
+def prior_factor(
+    key: int, T_world_body_xyt: np.ndarray, *, sigma_xy_m: float, sigma_theta_rad: float
+) -> gtsam.PriorFactorPose2:
+    """Known start pose x_i^0 of eq. (4) (or the gauge of an unmerged agent's own frame)."""
+    model = noise.pose_sigmas(sigma_xy_m=sigma_xy_m, sigma_theta_rad=sigma_theta_rad)
+    return gtsam.PriorFactorPose2(key, pose2(T_world_body_xyt), model)
+
+
+def odometry_factor(
+    key_from: int, key_to: int, delta_xyt: np.ndarray, cov_xyt: np.ndarray
+) -> gtsam.BetweenFactorPose2:
+    """eq. (1)/(16) motion term N(x^t; f(x^{t-1}, u^t), Q): f is composition with the body delta."""
+    return gtsam.BetweenFactorPose2(
+        key_from, key_to, pose2(delta_xyt), noise.pose_covariance(cov_xyt)
+    )
+
+
+def range_factor(
+    key_a: int, key_b: int, range_m: float, *, sigma_m: float
+) -> gtsam.RangeFactorPose2:
+    """eq. (3)/(17) communication term N(d_ij; ||x_j - x_i||, S_ij), S_ij = sigma_m^2."""
+    return gtsam.RangeFactorPose2(key_a, key_b, float(range_m), noise.scalar_sigma(sigma=sigma_m))
+
+
+def relative_pose_factor(
+    key_a: int,
+    key_b: int,
+    T_a_b_xyt: np.ndarray,
+    cov_xyt: np.ndarray,
+    *,
+    kernel: noise.RobustKernel = "none",
+    width: float = 1.0,
+) -> gtsam.BetweenFactorPose2:
+    """eq. (18) relative pose x_ij^* as a soft, robust factor (see the module note)."""
+    model = noise.robust(noise.pose_covariance(cov_xyt), kernel=kernel, width=width)
+    return gtsam.BetweenFactorPose2(key_a, key_b, pose2(T_a_b_xyt), model)
+
+
+def absolute_pose_factor(
+    key: int, T_world_body_xyt: np.ndarray, cov_xyt: np.ndarray
+) -> gtsam.PriorFactorPose2:
+    """eq. (17) measurement term N(z; h(x, M), R) when scan-to-map alignment returns a pose."""
+    return gtsam.PriorFactorPose2(key, pose2(T_world_body_xyt), noise.pose_covariance(cov_xyt))
+
+
+def rssi_prediction(
+    T_world_body: gtsam.Pose2,
+    beacon_xy_m: np.ndarray,
+    *,
+    tx_power_dbm: float,
+    path_loss_exponent: float,
+) -> tuple[float, np.ndarray]:
+    """Log-distance path loss h(x) = P0 - 10 n log10(d / 1 m) and its 1x3 Jacobian.
+
+    The Jacobian is with respect to a right perturbation (dx, dy, dtheta) of the pose: the body
+    translation moves by R(theta) (dx, dy) in the world, and the antenna sits at the body origin,
+    so theta does not enter. d is clamped at 0.1 m to keep h finite on top of a beacon.
+    """
+    offset = np.array([T_world_body.x(), T_world_body.y()]) - np.asarray(beacon_xy_m, dtype=float)
+    distance_m = max(float(np.hypot(*offset)), 0.1)
+    predicted_dbm = tx_power_dbm - path_loss_exponent * _TEN_OVER_LN10 * math.log(distance_m)
+    d_h_d_distance = -path_loss_exponent * _TEN_OVER_LN10 / distance_m
+    d_distance_d_xy = offset / distance_m @ T_world_body.rotation().matrix()
+    jacobian = np.zeros((1, 3))
+    jacobian[0, :2] = d_h_d_distance * d_distance_d_xy
+    return predicted_dbm, jacobian
+
+
+def rssi_factor(
+    key: int,
+    beacon_xy_m: np.ndarray,
+    rssi_dbm: float,
+    *,
+    sigma_db: float,
+    tx_power_dbm: float,
+    path_loss_exponent: float,
+) -> gtsam.CustomFactor:
+    """eq. (17) measurement term for a radio: RSSI of a beacon at a known position of the map M."""
+    beacon = np.asarray(beacon_xy_m, dtype=float).copy()
+
+    def error(
+        this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[np.ndarray] | None
+    ) -> np.ndarray:
+        pose = values.atPose2(this.keys()[0])
+        predicted, jacobian = rssi_prediction(
+            pose, beacon, tx_power_dbm=tx_power_dbm, path_loss_exponent=path_loss_exponent
+        )
+        if jacobians is not None:
+            jacobians[0] = jacobian
+        return np.array([predicted - rssi_dbm])
+
+    return gtsam.CustomFactor(noise.scalar_sigma(sigma=sigma_db), [key], error)

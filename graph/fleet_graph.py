@@ -1,0 +1,619 @@
+"""The online multi-agent MAP estimator on iSAM2 (paper section 4.3, eq. (16)-(19)).
+
+One Pose2 variable per agent per keyframe. Measurements arrive per agent and stamp: call
+`add_odometry` for every agent at a stamp first, then `add_range` / `add_relative_pose` for that
+stamp, then `update()` once. A range needs a variable for both agents at its stamp, so it forces
+a keyframe on both (ranges of a pair closer than `range_min_interval_s` are thinned); a relative
+pose at an older stamp is attached to the keyframe before it through the odometry composed since.
+
+Agents without a start pose live in their own frame, pinned by a gauge prior on their first
+pose, until inter-agent factors connect them to another component: then the absorbed component is
+moved into the other's frame, its gauge prior dropped, and iSAM2 rebuilt once from the stored
+factors (merges are rare; the rebuild keeps every linearisation point sane).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter, OrderedDict
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from api.errors import GraphError, InputError
+from graph import factors, gating
+from graph.batch import BatchProblem
+from graph.config import GraphConfig
+from graph.keys import key_label, pose_key
+from graph.lie import as_xyt, compose_with_cov, pose2, symmetric
+from graph.types import (
+    WORLD_FRAME,
+    MergeInfo,
+    MergeState,
+    PoseEstimate,
+    Rejection,
+    RelativePoseMeasurement,
+    Trajectory,
+    own_frame,
+)
+
+_log = logging.getLogger(__name__)
+_ZERO_COV = np.zeros((3, 3))
+_INLIER_KINDS = frozenset({"prior", "gauge", "odometry", "range"})
+
+
+def _stamp_us(stamp_s: float) -> int:
+    """Stamps are matched to the microsecond: agents send the same float stamps."""
+    return round(stamp_s * 1e6)
+
+
+@dataclass
+class _Record:
+    """A committed factor; `gaussian` is the same factor without robust kernel (for GNC)."""
+
+    factor: gtsam.NonlinearFactor
+    kind: str
+    gaussian: gtsam.NonlinearFactor | None = None
+    gauge_of: str | None = None
+    removed: bool = False
+
+
+@dataclass
+class _Agent:
+    agent_id: str
+    index: int
+    frame: str
+    keyframe_stamps_us: list[int]
+    last_stamp_us: int
+    pending_delta: gtsam.Pose2 = field(default_factory=gtsam.Pose2)
+    pending_cov: np.ndarray = field(default_factory=lambda: _ZERO_COV.copy())
+    history: OrderedDict[int, tuple[int, gtsam.Pose2, np.ndarray]] = field(
+        default_factory=OrderedDict
+    )  # stamp_us -> (keyframe index, delta since that keyframe, its covariance)
+    keyframe_by_stamp: dict[int, int] = field(default_factory=dict)
+    merged_by: list[str] = field(default_factory=list)
+
+    @property
+    def latest_key(self) -> int:
+        return pose_key(self.index, len(self.keyframe_stamps_us) - 1)
+
+
+@dataclass
+class _Candidate:
+    """A cross-frame relative pose waiting for a merge: between keyframes, offsets folded in."""
+
+    agent_a: str
+    agent_b: str
+    key_a: int
+    key_b: int
+    T_a_b: gtsam.Pose2
+    cov_xyt: np.ndarray
+    kind: str
+    label: str
+    measurement: RelativePoseMeasurement
+
+
+@dataclass
+class _PendingRange:
+    agent_a: str
+    agent_b: str
+    key_a: int
+    key_b: int
+    range_m: float
+    sigma_m: float
+
+
+class FleetGraph:
+    """iSAM2 over all agents of a fleet; see the module docstring for the calling order."""
+
+    def __init__(self, config: GraphConfig | None = None) -> None:
+        self.config = config or GraphConfig()
+        self._isam = self._new_isam()
+        self._agents: dict[str, _Agent] = {}
+        self._records: list[_Record] = []
+        self._new_records: list[_Record] = []
+        self._new_values = gtsam.Values()
+        self._rejections: list[Rejection] = []
+        self._counts: Counter[str] = Counter()
+        self._candidates: list[_Candidate] = []
+        self._pending_ranges: list[_PendingRange] = []
+        self._last_range_us: dict[frozenset[str], int] = {}
+
+    # --- agents and odometry -----------------------------------------------------------------
+
+    def add_agent(
+        self,
+        agent_id: str,
+        start_xyt: np.ndarray | None = None,
+        *,
+        stamp_s: float = 0.0,
+        start_cov_xyt: np.ndarray | None = None,
+    ) -> None:
+        """Register an agent: anchored in the world with `start_xyt`, else in its own frame."""
+        if agent_id in self._agents:
+            raise InputError(f"agent {agent_id!r} is already registered: register each id once")
+        anchored = start_xyt is not None
+        agent = _Agent(
+            agent_id=agent_id,
+            index=len(self._agents),
+            frame=WORLD_FRAME if anchored else own_frame(agent_id),
+            keyframe_stamps_us=[_stamp_us(stamp_s)],
+            last_stamp_us=_stamp_us(stamp_s),
+        )
+        agent.keyframe_by_stamp[agent.last_stamp_us] = 0
+        agent.history[agent.last_stamp_us] = (0, gtsam.Pose2(), _ZERO_COV)
+        self._agents[agent_id] = agent
+        key = agent.latest_key
+        start = np.asarray(start_xyt, dtype=float) if anchored else np.zeros(3)
+        self._new_values.insert(key, pose2(start))
+        if anchored and start_cov_xyt is not None:
+            self._commit(factors.absolute_pose_factor(key, start, start_cov_xyt), "prior")
+        elif anchored:
+            prior = factors.prior_factor(
+                key,
+                start,
+                sigma_xy_m=self.config.prior_sigma_xy_m,
+                sigma_theta_rad=self.config.prior_sigma_theta_rad,
+            )
+            self._commit(prior, "prior")
+        else:
+            gauge = factors.prior_factor(
+                key,
+                start,
+                sigma_xy_m=self.config.gauge_sigma_xy_m,
+                sigma_theta_rad=self.config.gauge_sigma_theta_rad,
+            )
+            self._commit(gauge, "gauge", gauge_of=agent_id)
+
+    def add_odometry(
+        self, agent_id: str, stamp_s: float, delta_xyt: np.ndarray, cov_xyt: np.ndarray
+    ) -> None:
+        """Body-frame motion since the agent's previous packet, eq. (1), with covariance Q."""
+        agent = self._agent(agent_id)
+        stamp_us = _stamp_us(stamp_s)
+        if stamp_us <= agent.last_stamp_us:
+            raise InputError(
+                f"odometry of {agent_id!r} at {stamp_s} s is not after its previous stamp "
+                f"{agent.last_stamp_us * 1e-6} s: send packets in stamp order"
+            )
+        agent.pending_delta, agent.pending_cov = compose_with_cov(
+            agent.pending_delta, agent.pending_cov, pose2(delta_xyt), np.asarray(cov_xyt)
+        )
+        agent.last_stamp_us = stamp_us
+        agent.history[stamp_us] = (
+            len(agent.keyframe_stamps_us) - 1,
+            agent.pending_delta,
+            agent.pending_cov,
+        )
+        self._prune_history(agent)
+        if self._is_keyframe_due(agent):
+            self._add_keyframe(agent)
+
+    def _is_keyframe_due(self, agent: _Agent) -> bool:
+        cfg = self.config
+        moved_m = float(np.hypot(agent.pending_delta.x(), agent.pending_delta.y()))
+        turned_rad = abs(agent.pending_delta.theta())
+        waited_s = (agent.last_stamp_us - agent.keyframe_stamps_us[-1]) * 1e-6
+        too_long = (
+            cfg.keyframe_max_interval_s is not None and waited_s >= cfg.keyframe_max_interval_s
+        )
+        return moved_m > cfg.keyframe_distance_m or turned_rad > cfg.keyframe_angle_rad or too_long
+
+    def _add_keyframe(self, agent: _Agent) -> int:
+        """Close the pending odometry into a between factor to a new keyframe at the last stamp."""
+        key_prev = agent.latest_key
+        guess = self._current_guess(key_prev).compose(agent.pending_delta)
+        agent.keyframe_stamps_us.append(agent.last_stamp_us)
+        agent.keyframe_by_stamp[agent.last_stamp_us] = len(agent.keyframe_stamps_us) - 1
+        key = agent.latest_key
+        self._new_values.insert(key, guess)
+        delta, cov = as_xyt(agent.pending_delta), symmetric(agent.pending_cov)
+        self._commit(factors.odometry_factor(key_prev, key, delta, cov), "odometry")
+        agent.pending_delta, agent.pending_cov = gtsam.Pose2(), _ZERO_COV.copy()
+        agent.history[agent.last_stamp_us] = (
+            len(agent.keyframe_stamps_us) - 1,
+            agent.pending_delta,
+            _ZERO_COV,
+        )
+        return key
+
+    def _prune_history(self, agent: _Agent) -> None:
+        horizon_us = agent.last_stamp_us - _stamp_us(self.config.odometry_history_s)
+        while agent.history and next(iter(agent.history)) < horizon_us:
+            agent.history.popitem(last=False)
+
+    def _key_at(self, agent: _Agent, stamp_us: int) -> int | None:
+        """Keyframe key at exactly this stamp, making one at the agent's latest stamp if needed."""
+        if stamp_us in agent.keyframe_by_stamp:
+            return pose_key(agent.index, agent.keyframe_by_stamp[stamp_us])
+        if stamp_us == agent.last_stamp_us:
+            return self._add_keyframe(agent)
+        return None
+
+    def _attach(self, agent: _Agent, stamp_us: int) -> tuple[int, gtsam.Pose2, np.ndarray] | None:
+        """(keyframe key, T_keyframe_stamp, its covariance) for a stamp in the odometry history."""
+        key = self._key_at(agent, stamp_us)
+        if key is not None:
+            return key, gtsam.Pose2(), _ZERO_COV
+        if stamp_us not in agent.history:
+            return None
+        keyframe_index, delta, cov = agent.history[stamp_us]
+        return pose_key(agent.index, keyframe_index), delta, cov
+
+    # --- ranges, eq. (3) / (17) ----------------------------------------------------------------
+
+    def add_range(
+        self,
+        agent_a: str,
+        agent_b: str,
+        stamp_s: float,
+        range_m: float,
+        sigma_m: float | None = None,
+    ) -> str:
+        """Range d_ab at a stamp both agents have reached; returns committed/buffered/thinned."""
+        if agent_a == agent_b:
+            raise InputError(f"range from {agent_a!r} to itself: ranges are between two agents")
+        a, b = self._agent(agent_a), self._agent(agent_b)
+        stamp_us, pair = _stamp_us(stamp_s), frozenset((agent_a, agent_b))
+        last_us = self._last_range_us.get(pair)
+        if last_us is not None and stamp_us - last_us < _stamp_us(self.config.range_min_interval_s):
+            self._counts["ranges_thinned"] += 1
+            return "thinned"
+        key_a, key_b = self._key_at(a, stamp_us), self._key_at(b, stamp_us)
+        if key_a is None or key_b is None:
+            raise InputError(
+                f"range {agent_a!r}-{agent_b!r} at {stamp_s} s: both agents need odometry up to "
+                "that stamp first (add_odometry for every agent, then the ranges)"
+            )
+        self._last_range_us[pair] = stamp_us
+        sigma = sigma_m if sigma_m is not None else self.config.range_sigma_m
+        pending = _PendingRange(agent_a, agent_b, key_a, key_b, range_m, sigma)
+        if a.frame == b.frame:
+            self._commit_range(pending)
+            return "committed"
+        self._pending_ranges.append(pending)
+        self._counts["ranges_buffered"] += 1
+        self._try_range_merge(a.frame, b.frame)
+        return "committed" if a.frame == b.frame else "buffered"
+
+    # --- relative poses, eq. (18) --------------------------------------------------------------
+
+    def add_relative_pose(self, measurement: RelativePoseMeasurement) -> str:
+        """Gate and commit a relative pose (front-end or scan matching); returns its outcome.
+
+        Outcomes: `committed`, `rejected` (see `rejections`), `pending` (waits for a consistent
+        partner before merging two frames) or `merged`.
+        """
+        m = measurement
+        kind = "loop" if m.agent_a == m.agent_b else "relative_pose"
+        a, b = self._agent(m.agent_a), self._agent(m.agent_b)
+        if m.confidence < self.config.min_relative_pose_confidence:
+            return self._reject(kind, m, f"confidence {m.confidence:.2f} below the minimum")
+        at_a, at_b = (
+            self._attach(a, _stamp_us(m.stamp_a_s)),
+            self._attach(b, _stamp_us(m.stamp_b_s)),
+        )
+        if at_a is None or at_b is None:
+            return self._reject(kind, m, "stamp not in the odometry history of the agent")
+        (key_a, off_a, cov_off_a), (key_b, off_b, cov_off_b) = at_a, at_b
+        if key_a == key_b:
+            return self._reject(kind, m, "both ends on the same keyframe")
+        # T_ka_kb = off_a * T_a_b * off_b^-1, covariance to first order (offsets independent)
+        T_a_b = pose2(m.T_a_b_xyt)
+        T_kf = off_a.compose(T_a_b).compose(off_b.inverse())
+        ad_a = T_a_b.compose(off_b.inverse()).inverse().AdjointMap()
+        ad_b = off_b.AdjointMap()
+        cov = ad_a @ cov_off_a @ ad_a.T + ad_b @ (np.asarray(m.cov_xyt) + cov_off_b) @ ad_b.T
+        label = f"{kind} {key_label(key_a)}->{key_label(key_b)} ({m.provenance})"
+        candidate = _Candidate(
+            m.agent_a, m.agent_b, key_a, key_b, T_kf, symmetric(cov), kind, label, m
+        )
+        if a.frame == b.frame:
+            return self._gate_and_commit(candidate)
+        self._candidates.append(candidate)
+        return self._try_pose_merge(candidate)
+
+    def _gate_and_commit(self, c: _Candidate) -> str:
+        """Chi-square gate of the innovation against the current joint marginal of both ends."""
+        self.update()
+        T_w_a = self._isam.calculateEstimatePose2(c.key_a)
+        T_w_b = self._isam.calculateEstimatePose2(c.key_b)
+        joint = self._isam.jointMarginalCovariance(gtsam.KeyVector([c.key_a, c.key_b]))
+        joint_cov = np.block(
+            [
+                [joint.at(c.key_a, c.key_a), joint.at(c.key_a, c.key_b)],
+                [joint.at(c.key_b, c.key_a), joint.at(c.key_b, c.key_b)],
+            ]
+        )
+        d2 = gating.relative_pose_innovation_sq(T_w_a, T_w_b, joint_cov, c.T_a_b, c.cov_xyt)
+        threshold = gating.chi2_threshold(self.config.gate_probability, 3)
+        if d2 > threshold:
+            return self._reject(c.kind, c.measurement, "chi-square gate", d2, threshold)
+        self._commit_relative(c)
+        return "committed"
+
+    def _commit_relative(self, c: _Candidate) -> None:
+        robust = factors.relative_pose_factor(
+            c.key_a,
+            c.key_b,
+            as_xyt(c.T_a_b),
+            c.cov_xyt,
+            kernel=self.config.robust_kernel,
+            width=self.config.robust_kernel_width,
+        )
+        plain = factors.relative_pose_factor(c.key_a, c.key_b, as_xyt(c.T_a_b), c.cov_xyt)
+        self._commit(robust, c.kind, gaussian=plain)
+        self._counts[c.kind] += 1
+
+    # --- merging frames --------------------------------------------------------------------------
+
+    def _try_pose_merge(self, new: _Candidate) -> str:
+        """PCM-style: merge two frames once enough pairwise-consistent relative poses agree."""
+        self.update()
+        frame_a = self._agents[new.agent_a].frame
+        frame_b = self._agents[new.agent_b].frame
+        pair = self._frames_of(new)
+        same_pair = [c for c in self._candidates if self._frames_of(c) == pair]
+        implied = {id(c): self._implied_transform(c, frame_a) for c in same_pair}
+        threshold = gating.chi2_threshold(self.config.gate_probability, 3)
+
+        def consistent(c1: _Candidate, c2: _Candidate) -> bool:
+            (T1, S1), (T2, S2) = implied[id(c1)], implied[id(c2)]
+            return gating.frame_transforms_distance_sq(T1, S1, T2, S2) <= threshold
+
+        clique = [new]
+        for c in same_pair:
+            if c is not new and all(consistent(c, member) for member in clique):
+                clique.append(c)
+        if len(clique) < self.config.merge_min_consistent:
+            self._counts["merge_candidates"] += 1
+            return "pending"
+        T_A_B, _ = implied[id(new)]
+        for c in clique:
+            self._candidates.remove(c)
+        self._merge(frame_a, frame_b, T_A_B, f"{len(clique)} consistent relative poses")
+        for c in clique:
+            self._commit_relative(c)
+        self._settle_after_merge()
+        return "merged"
+
+    def _frames_of(self, c: _Candidate) -> tuple[str, str]:
+        frames = (self._agents[c.agent_a].frame, self._agents[c.agent_b].frame)
+        return frames if frames[0] <= frames[1] else (frames[1], frames[0])
+
+    def _implied_transform(self, c: _Candidate, frame_a: str) -> tuple[gtsam.Pose2, np.ndarray]:
+        """T_A_B between the frames of c's agents, oriented so that A is `frame_a`."""
+        T, cov = gating.implied_frame_transform(
+            self._isam.calculateEstimatePose2(c.key_a),
+            self._isam.marginalCovariance(c.key_a),
+            self._isam.calculateEstimatePose2(c.key_b),
+            self._isam.marginalCovariance(c.key_b),
+            c.T_a_b,
+            c.cov_xyt,
+        )
+        if self._agents[c.agent_a].frame == frame_a:
+            return T, cov
+        ad = T.AdjointMap()
+        return T.inverse(), symmetric(ad @ cov @ ad.T)
+
+    def _try_range_merge(self, frame_a: str, frame_b: str) -> None:
+        """Align two frames from buffered ranges once there are enough, and merge if unambiguous."""
+        cfg = self.config
+        ranges = [
+            r
+            for r in self._pending_ranges
+            if {self._agents[r.agent_a].frame, self._agents[r.agent_b].frame} == {frame_a, frame_b}
+        ]
+        excess = len(ranges) - cfg.range_merge_min_count
+        if excess < 0 or excess % 4:
+            return
+        self.update()
+        p_a, p_b = np.zeros((len(ranges), 2)), np.zeros((len(ranges), 2))
+        for k, r in enumerate(ranges):
+            in_a = self._agents[r.agent_a].frame == frame_a
+            key_in_a, key_in_b = (r.key_a, r.key_b) if in_a else (r.key_b, r.key_a)
+            p_a[k] = self._isam.calculateEstimatePose2(key_in_a).translation()
+            p_b[k] = self._isam.calculateEstimatePose2(key_in_b).translation()
+        fit = gating.align_frames_from_ranges(
+            p_a, p_b, np.array([r.range_m for r in ranges]), np.array([r.sigma_m for r in ranges])
+        )
+        sigmas = np.sqrt(np.diag(fit.cov_xyt))
+        ok = (
+            fit.rms_whitened <= cfg.range_merge_max_rms
+            and max(sigmas[:2]) <= cfg.range_merge_max_sigma_m
+            and sigmas[2] <= cfg.range_merge_max_sigma_rad
+            and fit.runner_up_gap >= gating.chi2_threshold(cfg.gate_probability, 3)
+        )
+        _log.debug("range alignment %s-%s: %s accepted=%s", frame_a, frame_b, fit, ok)
+        if not ok:
+            self._counts["range_alignments_refused"] += 1
+            return
+        for r in ranges:
+            self._pending_ranges.remove(r)
+        self._merge(frame_a, frame_b, fit.T_A_B, f"{len(ranges)} ranges")
+        for r in ranges:
+            self._commit_range(r)
+        self._settle_after_merge()
+
+    def _commit_range(self, r: _PendingRange) -> None:
+        self._commit(factors.range_factor(r.key_a, r.key_b, r.range_m, sigma_m=r.sigma_m), "range")
+        self._counts["ranges"] += 1
+
+    def _settle_after_merge(self) -> None:
+        """Buffered ranges and relative poses whose ends now share a frame go the normal way."""
+        for r in [r for r in self._pending_ranges if self._same_frame(r.agent_a, r.agent_b)]:
+            self._pending_ranges.remove(r)
+            self._commit_range(r)
+        for c in [c for c in self._candidates if self._same_frame(c.agent_a, c.agent_b)]:
+            self._candidates.remove(c)
+            self._gate_and_commit(c)
+
+    def _same_frame(self, agent_a: str, agent_b: str) -> bool:
+        return self._agents[agent_a].frame == self._agents[agent_b].frame
+
+    def _merge(self, frame_a: str, frame_b: str, T_A_B: gtsam.Pose2, reason: str) -> None:
+        """Move every agent of frame B into frame A (or A into B if B is the world) and rebuild."""
+        if frame_b == WORLD_FRAME:
+            frame_a, frame_b, T_A_B = frame_b, frame_a, T_A_B.inverse()
+        self.update()
+        values = self._isam.calculateEstimate()
+        moved = [agent for agent in self._agents.values() if agent.frame == frame_b]
+        for agent in moved:
+            for k in range(len(agent.keyframe_stamps_us)):
+                key = pose_key(agent.index, k)
+                values.update(key, T_A_B.compose(values.atPose2(key)))
+            agent.frame = frame_a
+            agent.merged_by.append(reason)
+        moved_ids = {agent.agent_id for agent in moved}
+        for record in self._records:
+            if record.gauge_of in moved_ids:
+                record.removed = True
+        self._isam = self._new_isam()
+        graph = gtsam.NonlinearFactorGraph()
+        for record in self._records:
+            if not record.removed:
+                graph.add(record.factor)
+        self._isam.update(graph, values)
+        self._counts["merges"] += 1
+        _log.info("merged %s into %s via %s", sorted(moved_ids), frame_a, reason)
+
+    # --- solving and reading out -----------------------------------------------------------------
+
+    def update(self) -> None:
+        """Push the factors and values added since the last call into iSAM2 (one step)."""
+        if not self._new_records and self._new_values.size() == 0:
+            return
+        graph = gtsam.NonlinearFactorGraph()
+        for record in self._new_records:
+            graph.add(record.factor)
+        self._isam.update(graph, self._new_values)
+        for _ in range(self.config.extra_iterations):
+            self._isam.update()
+        self._records.extend(self._new_records)
+        self._new_records, self._new_values = [], gtsam.Values()
+
+    def latest_estimates(self) -> dict[str, PoseEstimate]:
+        """Latest pose of every agent with its marginal covariance (one joint marginal call)."""
+        self.update()
+        agents = list(self._agents.values())
+        if not agents:
+            return {}
+        joint = self._isam.jointMarginalCovariance(gtsam.KeyVector([a.latest_key for a in agents]))
+        estimates = {}
+        for agent in agents:
+            key = agent.latest_key
+            T, cov = compose_with_cov(
+                self._isam.calculateEstimatePose2(key),
+                joint.at(key, key),
+                agent.pending_delta,
+                agent.pending_cov,
+            )
+            estimates[agent.agent_id] = PoseEstimate(
+                agent_id=agent.agent_id,
+                stamp_s=agent.last_stamp_us * 1e-6,
+                xyt=as_xyt(T),
+                cov_xyt=symmetric(cov),
+                frame=agent.frame,
+                merge_state="merged" if agent.frame == WORLD_FRAME else "unmerged",
+            )
+        return estimates
+
+    def trajectory(self, agent_id: str) -> Trajectory:
+        """Smoothed keyframe poses of one agent (per-key reads, never the whole estimate)."""
+        agent = self._agent(agent_id)
+        self.update()
+        xyt = np.array(
+            [
+                as_xyt(self._isam.calculateEstimatePose2(pose_key(agent.index, k)))
+                for k in range(len(agent.keyframe_stamps_us))
+            ]
+        )
+        stamps = np.array(agent.keyframe_stamps_us) * 1e-6
+        return Trajectory(agent_id=agent_id, stamps_s=stamps, xyt=xyt, frame=agent.frame)
+
+    def merge_info(self, agent_id: str) -> MergeInfo:
+        agent = self._agent(agent_id)
+        state: MergeState = "merged" if agent.frame == WORLD_FRAME else "unmerged"
+        return MergeInfo(state=state, frame=agent.frame, merged_by=list(agent.merged_by))
+
+    @property
+    def rejections(self) -> list[Rejection]:
+        return list(self._rejections)
+
+    def counts(self) -> dict[str, int]:
+        """Committed, buffered, thinned, rejected (by reason) and merge counts."""
+        counts = dict(self._counts)
+        counts["keyframes"] = sum(len(a.keyframe_stamps_us) for a in self._agents.values())
+        counts["factors"] = sum(not r.removed for r in self._records) + len(self._new_records)
+        return counts
+
+    def batch_problem(self) -> BatchProblem:
+        """The committed factors (robust kernels stripped for GNC) and the current estimate."""
+        self.update()
+        graph, gaussian, inliers = gtsam.NonlinearFactorGraph(), gtsam.NonlinearFactorGraph(), []
+        for record in (r for r in self._records if not r.removed):
+            if record.kind in _INLIER_KINDS:
+                inliers.append(graph.size())
+            graph.add(record.factor)
+            gaussian.add(record.gaussian if record.gaussian is not None else record.factor)
+        return BatchProblem(
+            graph=graph,
+            gaussian_graph=gaussian,
+            initial=self._isam.calculateEstimate(),
+            known_inliers=inliers,
+        )
+
+    # --- helpers ---------------------------------------------------------------------------------
+
+    def _new_isam(self) -> gtsam.ISAM2:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.config.relinearize_threshold)
+        params.relinearizeSkip = self.config.relinearize_skip
+        return gtsam.ISAM2(params)
+
+    def _agent(self, agent_id: str) -> _Agent:
+        try:
+            return self._agents[agent_id]
+        except KeyError:
+            raise GraphError(f"unknown agent {agent_id!r}: call add_agent first") from None
+
+    def _current_guess(self, key: int) -> gtsam.Pose2:
+        if self._new_values.exists(key):
+            return self._new_values.atPose2(key)
+        return self._isam.calculateEstimatePose2(key)
+
+    def _commit(
+        self,
+        factor: gtsam.NonlinearFactor,
+        kind: str,
+        *,
+        gaussian: gtsam.NonlinearFactor | None = None,
+        gauge_of: str | None = None,
+    ) -> None:
+        self._new_records.append(_Record(factor, kind, gaussian=gaussian, gauge_of=gauge_of))
+
+    def _reject(
+        self,
+        kind: str,
+        m: RelativePoseMeasurement,
+        reason: str,
+        mahalanobis_sq: float | None = None,
+        threshold: float | None = None,
+    ) -> str:
+        rejection = Rejection(
+            kind=kind,
+            agent_a=m.agent_a,
+            agent_b=m.agent_b,
+            stamp_a_s=m.stamp_a_s,
+            stamp_b_s=m.stamp_b_s,
+            reason=reason,
+            mahalanobis_sq=mahalanobis_sq,
+            threshold=threshold,
+            provenance=m.provenance,
+        )
+        self._rejections.append(rejection)
+        self._counts[f"rejected:{reason}"] += 1
+        self._counts["rejected"] += 1
+        _log.debug("rejected %s: %s", kind, rejection)
+        return "rejected"

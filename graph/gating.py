@@ -1,0 +1,119 @@
+"""Consistency checks run before an inter-agent factor is committed.
+
+Two checks, both chi-square tests on a Mahalanobis distance:
+- within one component, the innovation of a relative pose against the current iSAM2 marginals;
+- across two components (a merge), pairwise consistency of the frame transforms implied by two
+  relative poses, in the style of PCM (Mangelson et al. 2018), and, for ranges, a multi-start
+  least-squares alignment of the two frames that must be well conditioned and unambiguous.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import gtsam
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.stats import chi2
+
+from graph.lie import between_jacobians, symmetric
+
+
+@lru_cache(maxsize=64)
+def chi2_threshold(probability: float, dof: int) -> float:
+    return float(chi2.ppf(probability, dof))
+
+
+def relative_pose_innovation_sq(
+    T_w_a: gtsam.Pose2,
+    T_w_b: gtsam.Pose2,
+    joint_cov: np.ndarray,
+    T_a_b_measured: gtsam.Pose2,
+    cov_measured: np.ndarray,
+) -> float:
+    """e^T S^-1 e, e = Log(h^-1 z), h = T_w_a^-1 T_w_b, S = H P H^T + R; joint_cov 6x6 (a, b)."""
+    predicted = T_w_a.between(T_w_b)
+    innovation = gtsam.Pose2.Logmap(predicted.between(T_a_b_measured))
+    jac_a, jac_b = between_jacobians(T_w_a, T_w_b)
+    jac = np.hstack([jac_a, jac_b])  # 3x6
+    cov = symmetric(jac @ joint_cov @ jac.T + cov_measured)
+    return float(innovation @ np.linalg.solve(cov, innovation))
+
+
+def implied_frame_transform(
+    T_A_a: gtsam.Pose2,
+    cov_a: np.ndarray,
+    T_B_b: gtsam.Pose2,
+    cov_b: np.ndarray,
+    T_a_b: gtsam.Pose2,
+    cov_a_b: np.ndarray,
+) -> tuple[gtsam.Pose2, np.ndarray]:
+    """T_A_B = T_A_a T_a_b T_B_b^-1 and its first-order covariance (poses of independent frames)."""
+    T_A_B = T_A_a.compose(T_a_b).compose(T_B_b.inverse())
+    ad_a = T_a_b.compose(T_B_b.inverse()).inverse().AdjointMap()
+    ad_b = T_B_b.AdjointMap()
+    cov = ad_a @ cov_a @ ad_a.T + ad_b @ (cov_a_b + cov_b) @ ad_b.T
+    return T_A_B, symmetric(cov)
+
+
+def frame_transforms_distance_sq(
+    T_1: gtsam.Pose2, cov_1: np.ndarray, T_2: gtsam.Pose2, cov_2: np.ndarray
+) -> float:
+    """Mahalanobis distance of two estimates of one frame transform (PCM pairwise check)."""
+    error = gtsam.Pose2.Logmap(T_1.between(T_2))
+    ad = T_1.between(T_2).inverse().AdjointMap()
+    cov = symmetric(ad @ cov_1 @ ad.T + cov_2)
+    return float(error @ np.linalg.solve(cov, error))
+
+
+@dataclass(frozen=True)
+class RangeAlignment:
+    """T_A_B from ranges between two frames, its covariance, and the fit quality."""
+
+    T_A_B: gtsam.Pose2
+    cov_xyt: np.ndarray
+    rms_whitened: float
+    runner_up_gap: float  # chi-square gap from the best to the best distinct other minimum
+
+
+def _range_residuals(
+    params: np.ndarray, p_a: np.ndarray, p_b: np.ndarray, ranges_m: np.ndarray, sigmas_m: np.ndarray
+) -> np.ndarray:
+    c, s = np.cos(params[2]), np.sin(params[2])
+    p_b_in_a = p_b @ np.array([[c, s], [-s, c]]) + params[:2]  # (n, 2): R p + t, row-wise
+    return (np.linalg.norm(p_a - p_b_in_a, axis=1) - ranges_m) / sigmas_m
+
+
+def align_frames_from_ranges(
+    p_a: np.ndarray, p_b: np.ndarray, ranges_m: np.ndarray, sigmas_m: np.ndarray, starts: int = 12
+) -> RangeAlignment:
+    """Least-squares T_A_B with ||p_a_k - T_A_B p_b_k|| = d_k, eq. (3), from `starts` headings.
+
+    p_a, p_b: (n, 2) positions of the two agents in their own frames at the ranging stamps.
+    """
+    solutions = []
+    for theta0 in np.linspace(-np.pi, np.pi, starts, endpoint=False):
+        c, s = np.cos(theta0), np.sin(theta0)
+        t0 = p_a.mean(axis=0) - np.array([[c, -s], [s, c]]) @ p_b.mean(axis=0)
+        fit = least_squares(
+            _range_residuals, np.array([t0[0], t0[1], theta0]), args=(p_a, p_b, ranges_m, sigmas_m)
+        )
+        solutions.append(fit)
+    solutions.sort(key=lambda fit: fit.cost)
+    best = solutions[0]
+    information = best.jac.T @ best.jac
+    cov_t_theta = np.linalg.pinv(information)  # covariance of (tx, ty, theta), world-side
+    T = gtsam.Pose2(best.x[0], best.x[1], best.x[2])
+    # express in GTSAM's right-perturbation tangent: d(t) = R dxy  =>  dxy = R^T d(t)
+    rot = np.eye(3)
+    rot[:2, :2] = T.rotation().matrix().T
+    cov = symmetric(rot @ cov_t_theta @ rot.T)
+    runner_up_gap = np.inf
+    for other in solutions[1:]:
+        delta = gtsam.Pose2.Logmap(T.between(gtsam.Pose2(*other.x)))
+        if float(delta @ np.linalg.solve(cov + 1e-9 * np.eye(3), delta)) > 9.0:
+            runner_up_gap = 2.0 * (other.cost - best.cost)
+            break
+    rms = float(np.sqrt(2.0 * best.cost / len(ranges_m)))
+    return RangeAlignment(T_A_B=T, cov_xyt=cov, rms_whitened=rms, runner_up_gap=runner_up_gap)

@@ -1,0 +1,38 @@
+"""Named builders of GTSAM noise models; every sigma is written out at the call site."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from graph.config import RobustKernel
+
+
+def pose_sigmas(*, sigma_xy_m: float, sigma_theta_rad: float) -> gtsam.noiseModel.Base:
+    """Diagonal Pose2 noise, ordering (x, y, theta) as GTSAM's Pose2 tangent."""
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_xy_m, sigma_xy_m, sigma_theta_rad]))
+
+
+def pose_covariance(cov_xyt: np.ndarray) -> gtsam.noiseModel.Base:
+    """Full 3x3 Pose2 noise from a body-frame (tangent) covariance, ordering (x, y, theta)."""
+    cov = np.asarray(cov_xyt, dtype=float).reshape(3, 3)
+    return gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T))
+
+
+def scalar_sigma(*, sigma: float) -> gtsam.noiseModel.Base:
+    """One-dimensional noise (a range in metres, an RSSI in dB)."""
+    return gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+
+
+def robust(
+    base: gtsam.noiseModel.Base, *, kernel: RobustKernel, width: float
+) -> gtsam.noiseModel.Base:
+    """Wrap `base` in a Huber or Cauchy M-estimator of `width` whitened sigmas ('none': as is)."""
+    if kernel == "none":
+        return base
+    estimator: gtsam.noiseModel.mEstimator.Base = (
+        gtsam.noiseModel.mEstimator.Huber.Create(width)
+        if kernel == "huber"
+        else gtsam.noiseModel.mEstimator.Cauchy.Create(width)
+    )
+    return gtsam.noiseModel.Robust.Create(estimator, base)

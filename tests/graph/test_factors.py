@@ -1,0 +1,66 @@
+import gtsam
+import numpy as np
+import pytest
+
+from graph import factors
+from graph.lie import compose_with_cov
+
+
+def _numerical_jacobian(factor: gtsam.NonlinearFactor, key: int, pose: gtsam.Pose2) -> np.ndarray:
+    """Central differences of the unwhitened error under right perturbations of the pose."""
+    step, columns = 1e-6, []
+    for axis in range(3):
+        xi = np.zeros(3)
+        xi[axis] = step
+        plus, minus = gtsam.Values(), gtsam.Values()
+        plus.insert(key, pose.retract(xi))
+        minus.insert(key, pose.retract(-xi))
+        columns.append((factor.unwhitenedError(plus) - factor.unwhitenedError(minus)) / (2 * step))
+    return np.stack(columns, axis=1)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_rssi_factor_jacobian_matches_finite_differences(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    pose = gtsam.Pose2(*rng.uniform(-5, 5, 2), rng.uniform(-np.pi, np.pi))
+    beacon = rng.uniform(-5, 5, 2)
+    factor = factors.rssi_factor(
+        7, beacon, -60.0, sigma_db=2.0, tx_power_dbm=-40.0, path_loss_exponent=2.2
+    )
+    values = gtsam.Values()
+    values.insert(7, pose)
+    analytic = factor.linearize(values).jacobian()[0] * 2.0  # whitened by sigma_db = 2
+    np.testing.assert_allclose(analytic, _numerical_jacobian(factor, 7, pose), atol=1e-6)
+
+
+def test_rssi_factor_error_is_the_log_distance_model() -> None:
+    factor = factors.rssi_factor(
+        1, np.array([3.0, 4.0]), -60.0, sigma_db=1.0, tx_power_dbm=-40.0, path_loss_exponent=2.0
+    )
+    values = gtsam.Values()
+    values.insert(1, gtsam.Pose2(0.0, 0.0, 1.0))
+    expected_dbm = -40.0 - 20.0 * np.log10(5.0)
+    np.testing.assert_allclose(factor.unwhitenedError(values), [expected_dbm + 60.0])
+
+
+def test_range_factor_error_is_eq3() -> None:
+    factor = factors.range_factor(1, 2, 4.0, sigma_m=0.5)
+    values = gtsam.Values()
+    values.insert(1, gtsam.Pose2(1.0, 1.0, 0.3))
+    values.insert(2, gtsam.Pose2(4.0, 5.0, -2.0))
+    np.testing.assert_allclose(factor.unwhitenedError(values), [1.0])
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_composed_covariance_matches_monte_carlo(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    T_ab, T_bc = gtsam.Pose2(1.0, 0.2, 0.4), gtsam.Pose2(0.8, -0.1, -0.3)
+    cov_ab, cov_bc = np.diag([0.01, 0.004, 0.002]), np.diag([0.003, 0.006, 0.004])
+    _, cov = compose_with_cov(T_ab, cov_ab, T_bc, cov_bc)
+    T_ac = T_ab.compose(T_bc)
+    samples = []
+    for _ in range(4000):
+        a = T_ab.retract(rng.multivariate_normal(np.zeros(3), cov_ab))
+        b = T_bc.retract(rng.multivariate_normal(np.zeros(3), cov_bc))
+        samples.append(T_ac.localCoordinates(a.compose(b)))
+    np.testing.assert_allclose(np.cov(np.array(samples).T), cov, atol=1.5e-3)
