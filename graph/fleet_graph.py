@@ -372,9 +372,8 @@ class FleetGraph:
         T_A_B, _ = implied[id(new)]
         for c in clique:
             self._candidates.remove(c)
-        self._merge(frame_a, frame_b, T_A_B, f"{len(clique)} consistent relative poses")
-        for c in clique:
             self._commit_relative(c)
+        self._merge(frame_a, frame_b, T_A_B, f"{len(clique)} consistent relative poses")
         self._settle_after_merge()
         return "merged"
 
@@ -431,9 +430,8 @@ class FleetGraph:
             return
         for r in ranges:
             self._pending_ranges.remove(r)
-        self._merge(frame_a, frame_b, fit.T_A_B, f"{len(ranges)} ranges")
-        for r in ranges:
             self._commit_range(r)
+        self._merge(frame_a, frame_b, fit.T_A_B, f"{len(ranges)} ranges")
         self._settle_after_merge()
 
     def _commit_range(self, r: _PendingRange) -> None:
@@ -453,11 +451,15 @@ class FleetGraph:
         return self._agents[agent_a].frame == self._agents[agent_b].frame
 
     def _merge(self, frame_a: str, frame_b: str, T_A_B: gtsam.Pose2, reason: str) -> None:
-        """Move every agent of frame B into frame A (or A into B if B is the world) and rebuild."""
+        """Move every agent of frame B into frame A (or A into B if B is the world), rebuild.
+
+        Call it after committing the factors that justify the merge: the rebuilt iSAM2 holds
+        every stored factor, those included, and none of the absorbed frame's gauge priors.
+        """
         if frame_b == WORLD_FRAME:
             frame_a, frame_b, T_A_B = frame_b, frame_a, T_A_B.inverse()
-        self.update()
         values = self._isam.calculateEstimate()
+        values.insert(self._new_values)
         moved = [agent for agent in self._agents.values() if agent.frame == frame_b]
         for agent in moved:
             for k in range(len(agent.keyframe_stamps_us)):
@@ -466,14 +468,14 @@ class FleetGraph:
             agent.frame = frame_a
             agent.merged_by.append(reason)
         moved_ids = {agent.agent_id for agent in moved}
-        for record in self._records:
-            if record.gauge_of in moved_ids:
-                record.removed = True
-        self._isam = self._new_isam()
+        self._records.extend(self._new_records)
+        self._new_records, self._new_values = [], gtsam.Values()
         graph = gtsam.NonlinearFactorGraph()
         for record in self._records:
+            record.removed = record.removed or record.gauge_of in moved_ids
             if not record.removed:
                 graph.add(record.factor)
+        self._isam = self._new_isam()
         self._isam.update(graph, values)
         self._counts["merges"] += 1
         _log.info("merged %s into %s via %s", sorted(moved_ids), frame_a, reason)

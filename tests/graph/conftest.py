@@ -65,6 +65,14 @@ def two_agent_square() -> Scenario:
     return make_scenario(starts, {"a": ccw, "b": cw})
 
 
+@pytest.fixture
+def square_and_arc() -> Scenario:
+    """Agent a drives a square, agent b an arc: no mirror symmetry, so ranges fix b's frame."""
+    starts = {"a": np.array([0.0, 0.0, 0.0]), "b": np.array([0.5, 3.0, 0.3])}
+    square = square_controls()
+    return make_scenario(starts, {"a": square, "b": [(0.8, 0.35)] * len(square)})
+
+
 def feed(
     graph: FleetGraph,
     scenario: Scenario,

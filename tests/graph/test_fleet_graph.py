@@ -1,0 +1,176 @@
+import gtsam
+import numpy as np
+import pytest
+from conftest import Scenario, feed
+from scipy.stats import chi2
+
+from api.errors import GraphError, InputError
+from graph.config import GraphConfig
+from graph.fleet_graph import FleetGraph
+from graph.types import WORLD_FRAME, RelativePoseMeasurement
+
+TINY_COV = np.diag([1e-6, 1e-6, 1e-6])
+
+
+def assert_poses_close(actual: np.ndarray, desired: np.ndarray, atol: float) -> None:
+    """Pose arrays (..., 3) agree on the manifold (angles compared modulo 2 pi)."""
+    for p, q in zip(np.reshape(actual, (-1, 3)), np.reshape(desired, (-1, 3)), strict=True):
+        np.testing.assert_allclose(gtsam.Pose2(*p).localCoordinates(gtsam.Pose2(*q)), 0, atol=atol)
+
+
+def _relative(
+    scenario: Scenario, a: str, b: str, t: int, offset=(0.0, 0.0, 0.0)
+) -> RelativePoseMeasurement:
+    T_a_b = gtsam.Pose2(*scenario.truth[a][t]).between(gtsam.Pose2(*scenario.truth[b][t]))
+    T_a_b = T_a_b.compose(gtsam.Pose2(*offset))
+    return RelativePoseMeasurement(
+        agent_a=a,
+        agent_b=b,
+        stamp_a_s=float(scenario.stamps_s[t]),
+        stamp_b_s=float(scenario.stamps_s[t]),
+        T_a_b_xyt=np.array([T_a_b.x(), T_a_b.y(), T_a_b.theta()]),
+        cov_xyt=np.diag([0.01, 0.01, 0.003]),
+        provenance="test",
+    )
+
+
+def test_covariance_of_a_prior_only_pose_equals_the_prior() -> None:
+    config = GraphConfig(prior_sigma_xy_m=0.2, prior_sigma_theta_rad=0.05)
+    graph = FleetGraph(config)
+    graph.add_agent("a", np.array([1.0, 2.0, 0.5]))
+    estimate = graph.latest_estimates()["a"]
+    np.testing.assert_allclose(estimate.xyt, [1.0, 2.0, 0.5])
+    np.testing.assert_allclose(estimate.cov_xyt, np.diag([0.04, 0.04, 0.0025]), atol=1e-12)
+    assert estimate.frame == WORLD_FRAME and estimate.merge_state == "merged"
+
+
+def test_noiseless_two_agent_square_converges_to_truth(two_agent_square: Scenario) -> None:
+    graph = FleetGraph()
+    for agent_id, truth in two_agent_square.truth.items():
+        graph.add_agent(agent_id, truth[0])
+    feed(graph, two_agent_square, odom_sigmas=np.array([0.01, 0.01, 0.01]), range_sigma_m=0.05)
+    for agent_id, truth in two_agent_square.truth.items():
+        trajectory = graph.trajectory(agent_id)
+        index = np.round(trajectory.stamps_s / 0.1).astype(int)
+        assert_poses_close(trajectory.xyt, truth[index], atol=1e-6)
+        assert_poses_close(graph.latest_estimates()[agent_id].xyt, truth[-1], atol=1e-6)
+    counts = graph.counts()
+    assert counts["ranges"] > 0 and counts["ranges_thinned"] > 0
+    assert counts["keyframes"] < 0.4 * 2 * len(two_agent_square.stamps_s)  # keyframing works
+
+
+def test_anees_of_noisy_odometry_and_ranges_is_chi_square(
+    two_agent_square: Scenario, noisy_odometry: np.ndarray
+) -> None:
+    """3-DoF NEES of the final poses over seeded Monte-Carlo runs lies in the 99 % bounds."""
+    runs, nees = 40, []
+    for seed in range(runs):
+        rng = np.random.default_rng(seed)
+        graph = FleetGraph()
+        graph.add_agent("a", two_agent_square.truth["a"][0])
+        graph.add_agent("b", two_agent_square.truth["b"][0])
+        # priors are exact: the truth starts where the prior says, so nothing is double counted
+        feed(graph, two_agent_square, odom_sigmas=noisy_odometry, range_sigma_m=0.1, rng=rng)
+        for agent_id, estimate in graph.latest_estimates().items():
+            error = gtsam.Pose2(*estimate.xyt).localCoordinates(
+                gtsam.Pose2(*two_agent_square.truth[agent_id][-1])
+            )
+            nees.append(float(error @ np.linalg.solve(estimate.cov_xyt, error)))
+    n = len(nees)
+    anees = float(np.mean(nees))
+    low, high = chi2.ppf([0.005, 0.995], 3 * n) / n
+    assert low <= anees <= high, (anees, low, high)
+
+
+def test_wrong_relative_pose_is_rejected_by_the_gate_and_counted(
+    two_agent_square: Scenario, noisy_odometry: np.ndarray
+) -> None:
+    graph = FleetGraph()
+    for agent_id, truth in two_agent_square.truth.items():
+        graph.add_agent(agent_id, truth[0])
+    feed(graph, two_agent_square, odom_sigmas=noisy_odometry, range_sigma_m=None, steps=60)
+    assert graph.add_relative_pose(_relative(two_agent_square, "a", "b", 60)) == "committed"
+    wrong = _relative(two_agent_square, "a", "b", 60, offset=(1.5, -1.0, 0.8))
+    assert graph.add_relative_pose(wrong) == "rejected"
+    counts = graph.counts()
+    assert counts["rejected"] == 1 and counts["relative_pose"] == 1
+    assert graph.rejections[0].reason == "chi-square gate"
+    assert graph.rejections[0].mahalanobis_sq > graph.rejections[0].threshold
+
+
+def test_late_relative_pose_attaches_between_keyframes(two_agent_square: Scenario) -> None:
+    graph = FleetGraph()
+    for agent_id, truth in two_agent_square.truth.items():
+        graph.add_agent(agent_id, truth[0])
+    feed(graph, two_agent_square, odom_sigmas=np.array([0.01, 0.01, 0.01]), range_sigma_m=None)
+    late = _relative(two_agent_square, "b", "a", 23)  # stamp 2.3 s is no keyframe
+    assert graph.add_relative_pose(late) == "committed"
+    np.testing.assert_allclose(
+        graph.latest_estimates()["a"].xyt, two_agent_square.truth["a"][-1], atol=1e-6
+    )
+
+
+def test_unmerged_agent_merges_after_consistent_relative_poses(
+    two_agent_square: Scenario,
+) -> None:
+    graph = FleetGraph(GraphConfig(merge_min_consistent=2))
+    graph.add_agent("a", two_agent_square.truth["a"][0])
+    graph.add_agent("b")
+    feed(
+        graph,
+        two_agent_square,
+        odom_sigmas=np.array([0.01, 0.01, 0.01]),
+        range_sigma_m=None,
+        steps=40,
+    )
+    before = graph.latest_estimates()["b"]
+    assert before.merge_state == "unmerged" and before.frame == "start:b"
+    T_b0, T_b40 = (gtsam.Pose2(*two_agent_square.truth["b"][t]) for t in (0, 40))
+    T_start_b = T_b0.between(T_b40)  # b's own frame is its start pose
+    assert_poses_close(before.xyt, [T_start_b.x(), T_start_b.y(), T_start_b.theta()], atol=1e-6)
+    assert graph.add_relative_pose(_relative(two_agent_square, "a", "b", 20)) == "pending"
+    assert graph.add_relative_pose(_relative(two_agent_square, "a", "b", 40)) == "merged"
+    info = graph.merge_info("b")
+    assert info.state == "merged" and info.frame == WORLD_FRAME
+    assert info.merged_by == ["2 consistent relative poses"]
+    after = graph.latest_estimates()["b"]
+    assert_poses_close(after.xyt, two_agent_square.truth["b"][40], atol=1e-4)
+    assert np.all(np.linalg.eigvalsh(after.cov_xyt) > 0)
+
+
+def test_unmerged_agent_merges_after_ranges(square_and_arc: Scenario) -> None:
+    graph = FleetGraph(GraphConfig(range_min_interval_s=0.3))
+    graph.add_agent("a", square_and_arc.truth["a"][0])
+    graph.add_agent("b")
+    feed(graph, square_and_arc, odom_sigmas=np.array([0.01, 0.01, 0.01]), range_sigma_m=0.02)
+    info = graph.merge_info("b")
+    assert info.state == "merged" and info.merged_by == ["16 ranges"]
+    estimate = graph.latest_estimates()["b"]
+    assert_poses_close(estimate.xyt, square_and_arc.truth["b"][-1], atol=1e-3)
+    assert estimate.frame == WORLD_FRAME
+
+
+def test_ambiguous_range_alignment_is_refused(two_agent_square: Scenario) -> None:
+    """Mirror-symmetric squares give two exact range alignments: b must stay unmerged."""
+    graph = FleetGraph(GraphConfig(range_min_interval_s=0.3))
+    graph.add_agent("a", two_agent_square.truth["a"][0])
+    graph.add_agent("b")
+    feed(graph, two_agent_square, odom_sigmas=np.array([0.01, 0.01, 0.01]), range_sigma_m=0.02)
+    assert graph.merge_info("b").state == "unmerged"
+    assert graph.counts()["range_alignments_refused"] > 0
+    assert graph.latest_estimates()["b"].frame == "start:b"
+
+
+def test_input_errors_say_how_to_fix_them(two_agent_square: Scenario) -> None:
+    graph = FleetGraph()
+    graph.add_agent("a", np.zeros(3))
+    graph.add_agent("b", np.ones(3))
+    with pytest.raises(InputError, match="already registered"):
+        graph.add_agent("a")
+    with pytest.raises(GraphError, match="add_agent"):
+        graph.add_odometry("zz", 0.1, np.zeros(3), TINY_COV)
+    graph.add_odometry("a", 0.1, np.zeros(3), TINY_COV)
+    with pytest.raises(InputError, match="stamp order"):
+        graph.add_odometry("a", 0.1, np.zeros(3), TINY_COV)
+    with pytest.raises(InputError, match="odometry up to"):
+        graph.add_range("a", "b", 0.1, 1.0, 0.1)
