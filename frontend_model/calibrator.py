@@ -81,25 +81,36 @@ def hypothesis_poses(hyps: np.ndarray, bins: int) -> np.ndarray:
     return np.stack([c * hyps[:, 0] - s * hyps[:, 1], s * hyps[:, 0] + c * hyps[:, 1], yaw], 1)
 
 
+def prepare_hypotheses(
+    obs: Observation, hyps: np.ndarray, *, bins: int, per_sector: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The scan side of `Z_b o x`: hypotheses (u_x, u_y, yaw_bins), (C, 3) ->
+    (U, rows, A) moved grids, one per distinct (u, yaw mod A/M); (C,) index into them; (C,) the
+    whole sectors k left to roll the latents by."""
+    assert obs.polar is not None
+    yaw = np.rint(hyps[:, 2]).astype(np.int64) % bins
+    n, k = yaw % per_sector, yaw // per_sector
+    keys = np.stack([hyps[:, 0], hyps[:, 1], n], axis=1)
+    uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
+    moves = np.stack([uniq[:, 0], uniq[:, 1], np.zeros(len(uniq))], 1)
+    moved = scans.transform_polar(obs.polar, moves, obs.elevations_rad)  # (U, rows, A)
+    moved = np.stack(
+        [scans.rotate_polar_bins(g, int(s)) for g, s in zip(moved, uniq[:, 2], strict=True)]
+    )
+    return moved, inverse.reshape(-1), k
+
+
 def encode_hypotheses(model: GPCModel, obs: Observation, hyps: np.ndarray) -> torch.Tensor:
     """Z_b o x for each hypothesis (u_x, u_y, yaw_bins), (C, 3) -> (C, M, E); differentiable.
 
     One encoding per distinct (u, yaw mod A/M); the whole sectors are a roll of the latents.
     """
-    assert obs.polar is not None
-    bins, per = model.config.polar_bins, model.config.bins_per_sector
-    yaw = np.asarray(hyps[:, 2], dtype=np.int64) % bins
-    n, k = yaw % per, yaw // per
-    keys = np.stack([hyps[:, 0], hyps[:, 1], n], axis=1)
-    uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
-    moved = scans.transform_polar(
-        obs.polar, np.stack([uniq[:, 0], uniq[:, 1], np.zeros(len(uniq))], 1), obs.elevations_rad
-    )  # (U, rows, A)
-    moved = np.stack(
-        [scans.rotate_polar_bins(g, int(s)) for g, s in zip(moved, uniq[:, 2], strict=True)]
+    cfg = model.config
+    moved, inverse, k = prepare_hypotheses(
+        obs, hyps, bins=cfg.polar_bins, per_sector=cfg.bins_per_sector
     )
     z = model.encode_lidar(torch.from_numpy(moved), obs.kind)  # (U, M, E)
-    return roll_latents(z[torch.from_numpy(inverse.reshape(-1))], torch.from_numpy(k))
+    return roll_latents(z[torch.from_numpy(inverse)], torch.from_numpy(k))
 
 
 @dataclass(frozen=True)
@@ -159,7 +170,7 @@ class Calibrator:
             noisy = logits
         else:
             u = torch.rand(logits.shape, generator=self.generator).clamp(1e-10, 1 - 1e-7)
-            noisy = logits - torch.log(-torch.log(u))
+            noisy = logits / self.config.gumbel_tau_end - torch.log(-torch.log(u))
         return torch.topk(noisy, min(count, len(logits))).indices.numpy()
 
     @torch.no_grad()
@@ -192,8 +203,10 @@ class Calibrator:
         elif cfg.variant == "no_gumbel":
             pick = int(logits.argmax())
         else:
+            # a hard sample of the candidate distribution at the end temperature of training,
+            # softmax(s g / tau_end); the straight-through form is the one training used
             one_hot = gumbel_softmax(
-                logits, tau=cfg.gumbel_tau_end, hard=True, generator=self.generator
+                logits / cfg.gumbel_tau_end, tau=1.0, hard=True, generator=self.generator
             )
             pick = int(one_hot.argmax())
         poses = hypothesis_poses(hyps_all, bins)
@@ -242,7 +255,7 @@ class Calibrator:
             if cfg.variant == "no_gumbel"
             else int(
                 gumbel_softmax(
-                    logits, tau=cfg.gumbel_tau_end, hard=True, generator=self.generator
+                    logits / cfg.gumbel_tau_end, tau=1.0, hard=True, generator=self.generator
                 ).argmax()
             )
         )
