@@ -13,6 +13,22 @@ from pydantic import BaseModel, ConfigDict, Field
 RobustKernel = Literal["none", "huber", "cauchy"]
 
 
+class ScanMatchConfig(BaseModel):
+    """2D point-to-plane ICP (open3d), coarse to fine over voxel sizes."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    voxel_sizes_m: tuple[float, ...] = (0.2, 0.1, 0.05)
+    max_correspondence_voxels: float = Field(
+        default=3.0, gt=0, description="correspondence radius per level, in voxel sizes"
+    )
+    max_iterations_per_level: int = Field(default=30, ge=1)
+    normal_neighbours: int = Field(default=8, ge=3)
+    min_fitness: float = Field(
+        default=0.5, ge=0, le=1, description="matched fraction of source points to accept"
+    )
+
+
 class GraphConfig(BaseModel):
     """iSAM2 back-end settings. Sigmas are 1-sigma, in metres and radians."""
 
@@ -70,6 +86,8 @@ class GraphConfig(BaseModel):
     )
     range_merge_max_sigma_m: float = Field(default=0.5, gt=0)
     range_merge_max_sigma_rad: float = Field(default=0.1, gt=0)
+
+    scan_matching: ScanMatchConfig = Field(default_factory=ScanMatchConfig)
 
     # --- iSAM2 and bounded cost
     relinearize_threshold: float = Field(default=0.01, gt=0)
