@@ -150,10 +150,10 @@ class OdometryNoise(_Model):
     sigma_v = v_frac * |v| + v_floor_mps, sigma_omega = omega_frac * |omega| + omega_floor_radps.
     """
 
-    v_frac: float = Field(0.03, ge=0)
-    omega_frac: float = Field(0.03, ge=0)
-    v_floor_mps: float = Field(0.005, ge=0)
-    omega_floor_radps: float = Field(0.005, ge=0)
+    v_frac: float = Field(0.05, ge=0)
+    omega_frac: float = Field(0.05, ge=0)
+    v_floor_mps: float = Field(0.01, ge=0)
+    omega_floor_radps: float = Field(0.02, ge=0)
 
 
 class AgentSpec(_Model):
@@ -215,16 +215,6 @@ class Odometry(_Model):
     def is_twist(self) -> bool:
         return self.v_mps is not None
 
-    def delta_xyt(self) -> np.ndarray:
-        """Body-frame increment (dx, dy, dtheta): exact unicycle integration of eq. (1)."""
-        if not self.is_twist:
-            return np.array([self.dx_m, self.dy_m, self.dtheta_rad], dtype=float)
-        v, w, dt = float(self.v_mps), float(self.omega_radps), float(self.dt_s)  # type: ignore[arg-type]
-        th = w * dt
-        if abs(th) < 1e-9:
-            return np.array([v * dt, 0.5 * v * dt * th, th])
-        return np.array([v / w * np.sin(th), v / w * (1.0 - np.cos(th)), th])
-
 
 class Scan(_Model):
     """One scan in the agent's body frame; geometry (beam angles, beacons) is in its AgentSpec.
@@ -259,6 +249,20 @@ class Scan(_Model):
         if self.rssi_dbm is not None and self.rssi_dbm.ndim != 1:
             raise ValueError("rssi_dbm must be a flat array, one value per beacon")
         return self
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Scan) or other.kind != self.kind:
+            return False
+        return all(
+            (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
+            for a, b in (
+                (self.ranges_m, other.ranges_m),
+                (self.points_xyz_m, other.points_xyz_m),
+                (self.rssi_dbm, other.rssi_dbm),
+            )
+        )
+
+    __hash__ = None  # type: ignore[assignment]  # arrays are not hashable
 
     def values(self) -> np.ndarray:
         for name in ("ranges_m", "points_xyz_m", "rssi_dbm"):

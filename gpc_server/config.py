@@ -22,6 +22,7 @@ from pydantic_settings import (
 )
 
 from api.errors import InputError
+from api.schemas import Lidar2DParams, Lidar3DParams, OdometryNoise
 from frontend_model.config import ModelConfig
 from graph.config import GraphConfig
 
@@ -35,14 +36,17 @@ class _Section(BaseModel):
 class SimConfig(_Section):
     """The fleet simulator (a dataset named `sim`). Default noise levels follow real hardware.
 
-    - 2D lidar range sigma 0.025 m: Hokuyo UTM-30LX datasheet, +-30 mm at 0.1-10 m; SICK LMS1xx
-      +-30 mm typical.
-    - Wheel odometry 3 % of the commanded speed (1 sigma) per step: differential-drive odometry
-      drifts a few percent of distance travelled (Borenstein & Feng, UMBmark, 1996).
-    - UWB range sigma 0.133 m: measured on the MURP UWB log in the data directory
-      (`murp_uwb/SOURCE.md`), in line with the 0.10-0.14 m of Decawave DW1000 modules.
-    - Radio: log-distance path loss, exponent 2.0 with 3.4 dB per wall (Seidel & Rappaport 1992,
-      plasterboard) and 4 dB log-normal shadowing.
+    - 2D lidar range sigma 0.025 m (`lidar2d.range_sigma_m`): Hokuyo UTM-30LX datasheet, +-30 mm
+      at 0.1-10 m; SICK LMS1xx +-30 mm typical. 1 % dropouts.
+    - 3D lidar range sigma 0.03 m: Velodyne VLP-16 datasheet, +-3 cm typical.
+    - Wheel odometry (`odometry_noise`): 5 % of speed and turn rate plus a 0.02 rad/s turn-rate
+      floor per 0.1 s step; heading drift dominates and dead reckoning ends a few percent of the
+      distance travelled off, as differential-drive odometry does (Borenstein & Feng, UMBmark,
+      1996). `gpc replay RUN --method dead-reckoning --json` measures it on any run.
+    - UWB range sigma 0.133 m (`range_sigma_m`): the std measured on the MURP UWB log in the
+      data directory (`murp_uwb/SOURCE.md`), in line with 0.10-0.14 m for DW1000 modules.
+    - Radio RSSI: log-distance path loss at -40 dBm at 1 m, exponent 2.0, 3.4 dB per wall
+      (Seidel & Rappaport 1992, plasterboard), 4 dB log-normal shadowing, -100 dBm floor.
     """
 
     world: WorldKind = "indoor"
@@ -58,19 +62,17 @@ class SimConfig(_Section):
     )
     speed_mps: float = Field(0.5, gt=0)
     max_turn_rate_radps: float = Field(0.8, gt=0)
-    odom_v_frac: float = 0.03
-    odom_omega_frac: float = 0.03
-    odom_v_floor_mps: float = 0.005
-    odom_omega_floor_radps: float = 0.005
-    lidar2d_beams: int = 360
-    lidar2d_range_max_m: float = 30.0
-    lidar2d_sigma_m: float = 0.025
+    odometry_noise: OdometryNoise = OdometryNoise()
+    lidar2d: Lidar2DParams = Lidar2DParams()
+    lidar3d: Lidar3DParams = Lidar3DParams()
     lidar_dropout_prob: float = Field(0.01, ge=0, le=1)
-    lidar3d_rows: int = 16
-    lidar3d_cols: int = 1024
-    radio_beacons: int = 12
-    range_sigma_m: float = 0.133
-    comm_range_m: float = 20.0
+    radio_beacons: int = Field(12, gt=0)
+    radio_p0_dbm: float = -40.0
+    radio_path_loss_exponent: float = 2.0
+    radio_wall_attenuation_db: float = 3.4
+    radio_shadowing_sigma_db: float = 4.0
+    range_sigma_m: float = Field(0.133, gt=0)
+    comm_range_m: float = Field(20.0, gt=0)
     threads: int = Field(0, ge=0, description="ray-casting threads, 0 = all cores")
 
 

@@ -1,0 +1,213 @@
+"""The `gpc` command line: a thin typer shell that loads, calls and saves.
+
+Heavy imports (open3d, gtsam, torch) happen inside the commands, so `gpc --help` is instant.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+
+from api.errors import GPCError
+
+if TYPE_CHECKING:
+    from gpc_server.config import GPCConfig
+
+app = typer.Typer(
+    name="gpc",
+    no_args_is_help=True,
+    add_completion=False,
+    help="""GPC: localize fleets of robots together.
+
+    \b
+    Examples:
+      gpc sim --world indoor --agents 6 --steps 500 --sensor lidar2d --seed 1 --out run.gpclog
+      gpc replay run.gpclog --method dead-reckoning --json
+      gpc replay --dataset sim:world=outdoor,seed=3 --method dead-reckoning --out results/
+      gpc demo
+      gpc config dump
+    """,
+)
+config_app = typer.Typer(help="Inspect the effective configuration.", no_args_is_help=True)
+app.add_typer(config_app, name="config")
+
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", "-c", help="YAML config file (GPC_ env variables still override)"),
+]
+
+
+def _load(config: Path | None, **overrides: Any) -> GPCConfig:
+    from gpc_server.config import load_config
+
+    return load_config(config, **overrides)
+
+
+def _fail(exc: Exception) -> None:
+    typer.secho(f"error: {exc}", err=True, fg="red")
+    raise typer.Exit(code=2)
+
+
+@app.command()
+def sim(
+    out: Annotated[Path, typer.Option(help="run log to write (.gpclog)")],
+    world: Annotated[str, typer.Option(help="indoor, outdoor or mixed")] = "indoor",
+    agents: Annotated[int, typer.Option(help="number of agents")] = 6,
+    steps: Annotated[int, typer.Option(help="time steps of dt_s (default 0.1 s)")] = 500,
+    sensor: Annotated[str, typer.Option(help="lidar2d, lidar3d or radio")] = "lidar2d",
+    seed: Annotated[int, typer.Option(help="random seed; same arguments, same bytes")] = 0,
+    known_start: Annotated[str, typer.Option(help="all, first or none")] = "all",
+    scan_every: Annotated[int, typer.Option(help="a scan in every n-th packet")] = 1,
+    config: ConfigOpt = None,
+) -> None:
+    """Simulate a fleet and write its run log.
+
+    \b
+    Example:
+      gpc sim --world indoor --agents 6 --steps 500 --sensor lidar2d --seed 1 --out run.gpclog
+    """
+    from gpc_server.runlog import write_run_log
+    from gpc_server.sim import simulate
+
+    try:
+        cfg = _load(config)
+        sim_cfg = cfg.sim.model_validate(
+            {
+                **cfg.sim.model_dump(),
+                "world": world,
+                "agents": agents,
+                "steps": steps,
+                "sensor": sensor,
+                "seed": seed,
+                "known_start": known_start,
+                "scan_every": scan_every,
+            }
+        )
+        run = simulate(sim_cfg)
+        write_run_log(out, run, scan_dtype=sim_cfg.scan_dtype)
+    except (GPCError, ValueError) as exc:
+        _fail(exc)
+    typer.echo(f"wrote {out}: {len(run.packets)} packets from {agents} agents")
+
+
+@app.command()
+def replay(
+    run: Annotated[Path | None, typer.Argument(help="run log (.gpclog); or use --dataset")] = None,
+    dataset: Annotated[
+        str | None, typer.Option(help="a registry name instead of a file, e.g. sim:seed=3")
+    ] = None,
+    method: Annotated[str, typer.Option(help="a name from the method registry")] = "dead-reckoning",
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    out: Annotated[Path | None, typer.Option(help="write TUM files, metrics.json, config")] = None,
+    config: ConfigOpt = None,
+) -> None:
+    """Replay a run log through a method and print its metrics.
+
+    NEES is eq. (21) of the paper, not divided by the dimension: a consistent 3-DoF estimator
+    scores 3.
+
+    \b
+    Examples:
+      gpc replay run.gpclog --method dead-reckoning --json
+      gpc replay --dataset sim:world=mixed,agents=4 --method dead-reckoning --out results/
+    """
+    from gpc_server.datasets import load_dataset
+    from gpc_server.replay import replay as do_replay
+    from gpc_server.replay import save_replay
+
+    if (run is None) == (dataset is None):
+        _fail(ValueError("give either a run log path or --dataset NAME, not both or neither"))
+    try:
+        cfg = _load(config)
+        log = load_dataset(dataset if dataset is not None else f"gpclog:{run}", cfg)
+        res = do_replay(log, method, cfg)
+        if out is not None:
+            save_replay(res, out, cfg)
+    except GPCError as exc:
+        _fail(exc)
+    if as_json:
+        typer.echo(json.dumps(res.to_json()))
+    else:
+        _print_metrics(res.to_json())
+
+
+@app.command()
+def demo(
+    agents: Annotated[int, typer.Option(help="fleet size")] = 6,
+    steps: Annotated[int, typer.Option(help="time steps of 0.1 s")] = 500,
+    seed: Annotated[int, typer.Option(help="random seed")] = 1,
+    config: ConfigOpt = None,
+) -> None:
+    """Simulate a fleet and print per-agent metrics (the main job of `make demo`).
+
+    \b
+    Example:
+      gpc demo --agents 6 --steps 500
+    """
+    from gpc_server.datasets import load_dataset
+    from gpc_server.replay import replay as do_replay
+
+    cfg = _load(config)
+    typer.echo(f"simulating {agents} agents for {steps} steps (indoor, lidar2d, seed {seed}) ...")
+    log = load_dataset(f"sim:agents={agents},steps={steps},seed={seed}", cfg)
+    res = do_replay(log, "dead-reckoning", cfg)
+    _print_metrics(res.to_json())
+
+
+def _print_metrics(m: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    def f(x: float | None, nd: int = 3) -> str:
+        return "-" if x is None else f"{x:.{nd}f}"
+
+    table = Table(title=f"method {m['method']}  (NEES: eq. 21, consistent 3-DoF scores 3)")
+    for col in ("agent", "poses", "RMSE m", "NEES", "inside 7.815"):
+        table.add_column(col, justify="right")
+    for agent, a in sorted(m["per_agent"].items()):
+        table.add_row(
+            agent,
+            str(a["n_poses"]),
+            f(a["rmse_m"]),
+            f(a["nees_mean"], 2),
+            f(a["inside_7815_frac"], 2),
+        )
+    table.add_row(
+        "fleet",
+        str(m["n_poses"]),
+        f(m["rmse_m"]),
+        f(m["nees_mean"], 2),
+        f(m["inside_7815_frac"], 2),
+        style="bold",
+    )
+    console = Console(file=sys.stdout, width=100)
+    console.print(table)
+    bounds = m.get("anees_bounds_95")
+    if bounds:
+        console.print(
+            f"ANEES 95 % bounds [{bounds[0]:.2f}, {bounds[1]:.2f}]; wall time {m['wall_s']:.3f} s"
+        )
+
+
+@config_app.command("dump")
+def config_dump(config: ConfigOpt = None) -> None:
+    """Print the effective configuration as YAML (defaults < file < GPC_ env).
+
+    \b
+    Example:
+      GPC_SIM__AGENTS=8 gpc config dump
+    """
+    from gpc_server.config import dump_config
+
+    try:
+        typer.echo(dump_config(_load(config)), nl=False)
+    except (GPCError, ValueError) as exc:
+        _fail(exc)
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,54 @@
+"""The config tree: defaults, YAML file, GPC_ environment overrides, validation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+from pydantic import ValidationError
+
+from api.errors import InputError
+from gpc_server.config import GPCConfig, dump_config, load_config
+
+
+def test_defaults_have_every_section() -> None:
+    cfg = GPCConfig()
+    assert {"sim", "graph", "model", "server", "eval", "data_dir"} <= set(cfg.model_dump())
+    assert cfg.data_dir == Path("../shared/data")
+
+
+def test_env_overrides_nested_fields(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("GPC_SIM__AGENTS", "9")
+    monkeypatch.setenv("GPC_DATA_DIR", "/tmp/data")
+    cfg = load_config()
+    assert cfg.sim.agents == 9
+    assert cfg.data_dir == Path("/tmp/data")
+
+
+def test_yaml_file_is_read_and_env_beats_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    f = tmp_path / "c.yaml"
+    f.write_text(yaml.safe_dump({"sim": {"agents": 4, "world": "outdoor"}}))
+    assert load_config(f).sim.agents == 4
+    monkeypatch.setenv("GPC_SIM__AGENTS", "5")
+    cfg = load_config(f)
+    assert cfg.sim.agents == 5
+    assert cfg.sim.world == "outdoor"
+
+
+def test_dump_is_loadable_yaml_of_the_same_config(tmp_path: Path) -> None:
+    cfg = load_config(sim={"agents": 3})
+    f = tmp_path / "dump.yaml"
+    f.write_text(dump_config(cfg))
+    assert load_config(f) == cfg
+
+
+def test_unknown_key_and_bad_value_are_refused(tmp_path: Path) -> None:
+    with pytest.raises(ValidationError, match="agnets"):
+        GPCConfig(sim={"agnets": 3})
+    with pytest.raises(ValidationError, match="world"):
+        GPCConfig(sim={"world": "moon"})
+    with pytest.raises(InputError, match="does not exist"):
+        load_config(tmp_path / "missing.yaml")
