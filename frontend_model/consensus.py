@@ -44,18 +44,22 @@ def _edges(pairs: list[RelativePose]) -> dict[str, list[tuple[str, np.ndarray, f
 
 
 def _spanning_tree_init(edges: dict, anchor: str) -> dict[str, np.ndarray]:
+    """Step 1: chain the most confident pairs outward from the anchor (Prim's algorithm)."""
     poses = {anchor: np.zeros(3)}
-    heap: list[tuple[float, str, str, tuple[float, ...]]] = []
-    for j, T, w in edges.get(anchor, []):
-        heapq.heappush(heap, (-w, j, anchor, tuple(T)))
+    heap: list[tuple[float, str, str, tuple[float, ...]]] = []  # (-w, new agent, from, T_from_new)
+
+    def push(src: str) -> None:
+        for dst, T_dst_src, w in edges.get(src, []):
+            if dst not in poses:
+                heapq.heappush(heap, (-w, dst, src, tuple(inverse(T_dst_src))))
+
+    push(anchor)
     while heap:
-        _, i, j, T_j_i = heapq.heappop(heap)
-        if i in poses:
+        _, new, src, T_src_new = heapq.heappop(heap)
+        if new in poses:
             continue
-        poses[i] = compose(poses[j], np.asarray(T_j_i))
-        for k, T, w in edges.get(i, []):
-            if k not in poses:
-                heapq.heappush(heap, (-w, k, i, tuple(inverse(T))))
+        poses[new] = compose(poses[src], np.asarray(T_src_new))
+        push(new)
     return poses
 
 
