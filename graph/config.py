@@ -89,17 +89,9 @@ class GraphConfig(BaseModel):
 
     scan_matching: ScanMatchConfig = Field(default_factory=ScanMatchConfig)
 
-    # --- iSAM2 and bounded cost
+    # --- iSAM2 (bounded cost comes from keyframing and range thinning; no fixed lag yet)
     relinearize_threshold: float = Field(default=0.01, gt=0)
     relinearize_skip: int = Field(default=1, ge=1)
     extra_iterations: int = Field(
         default=0, ge=0, description="extra iSAM2 update() calls per step (0: one update per step)"
-    )
-    marginalize_after_s: float | None = Field(
-        default=None,
-        gt=0,
-        description=(
-            "None (default): full smoothing with keyframing only; a number: keyframes older "
-            "than this are marginalised out of iSAM2 (fixed lag)"
-        ),
     )

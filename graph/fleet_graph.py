@@ -40,7 +40,7 @@ from graph.types import (
 
 _log = logging.getLogger(__name__)
 _ZERO_COV = np.zeros((3, 3))
-_INLIER_KINDS = frozenset({"prior", "gauge", "odometry", "range"})
+_INLIER_KINDS = frozenset({"prior", "gauge", "odometry", "range", "rssi"})
 
 
 def _stamp_us(stamp_s: float) -> int:
@@ -345,6 +345,78 @@ class FleetGraph:
         plain = factors.relative_pose_factor(c.key_a, c.key_b, as_xyt(c.T_a_b), c.cov_xyt)
         self._commit(robust, c.kind, gaussian=plain)
         self._counts[c.kind] += 1
+
+    # --- map measurements, eq. (17) h_i(x, M) ---------------------------------------------------
+
+    def add_absolute_pose(
+        self, agent_id: str, stamp_s: float, T_world_body_xyt: np.ndarray, cov_xyt: np.ndarray
+    ) -> str:
+        """Scan-to-map pose in the world frame; gated like a relative pose, merges if unmerged."""
+        agent = self._agent(agent_id)
+        key = self._key_at(agent, _stamp_us(stamp_s))
+        if key is None:
+            raise InputError(
+                f"absolute pose of {agent_id!r} at {stamp_s} s: send its odometry up to that "
+                "stamp first"
+            )
+        z, cov = pose2(T_world_body_xyt), symmetric(np.asarray(cov_xyt, dtype=float))
+        factor = factors.absolute_pose_factor(key, as_xyt(z), cov)
+        if agent.frame != WORLD_FRAME:
+            self.update()
+            T_W_A = z.compose(self._isam.calculateEstimatePose2(key).inverse())
+            self._commit(factor, "absolute_pose")
+            self._merge(WORLD_FRAME, agent.frame, T_W_A, "absolute pose")
+            self._settle_after_merge()
+            return "merged"
+        self.update()
+        estimate = self._isam.calculateEstimatePose2(key)
+        innovation = gtsam.Pose2.Logmap(estimate.between(z))
+        d2 = float(
+            innovation @ np.linalg.solve(self._isam.marginalCovariance(key) + cov, innovation)
+        )
+        threshold = gating.chi2_threshold(self.config.gate_probability, 3)
+        if d2 > threshold:
+            stamp_s = agent.last_stamp_us * 1e-6
+            m = RelativePoseMeasurement(
+                agent_id, agent_id, stamp_s, stamp_s, as_xyt(z), cov, provenance="scan-to-map"
+            )
+            return self._reject("absolute_pose", m, "chi-square gate", d2, threshold)
+        self._commit(factor, "absolute_pose")
+        self._counts["absolute_pose"] += 1
+        return "committed"
+
+    def add_rssi(
+        self,
+        agent_id: str,
+        stamp_s: float,
+        beacon_xy_m: np.ndarray,
+        rssi_dbm: float,
+        *,
+        sigma_db: float,
+        tx_power_dbm: float,
+        path_loss_exponent: float,
+    ) -> str:
+        """RSSI of a beacon at a known world position (radio agents); needs a merged agent."""
+        agent = self._agent(agent_id)
+        if agent.frame != WORLD_FRAME:
+            self._counts["rssi_skipped_unmerged"] += 1
+            return "skipped"
+        key = self._key_at(agent, _stamp_us(stamp_s))
+        if key is None:
+            raise InputError(
+                f"rssi of {agent_id!r} at {stamp_s} s: send its odometry up to that stamp first"
+            )
+        factor = factors.rssi_factor(
+            key,
+            beacon_xy_m,
+            rssi_dbm,
+            sigma_db=sigma_db,
+            tx_power_dbm=tx_power_dbm,
+            path_loss_exponent=path_loss_exponent,
+        )
+        self._commit(factor, "rssi")
+        self._counts["rssi"] += 1
+        return "committed"
 
     # --- merging frames --------------------------------------------------------------------------
 

@@ -19,15 +19,16 @@ def assert_poses_close(actual: np.ndarray, desired: np.ndarray, atol: float) -> 
 
 
 def _relative(
-    scenario: Scenario, a: str, b: str, t: int, offset=(0.0, 0.0, 0.0)
+    scenario: Scenario, a: str, b: str, t: int, t_b: int | None = None, offset=(0.0, 0.0, 0.0)
 ) -> RelativePoseMeasurement:
-    T_a_b = gtsam.Pose2(*scenario.truth[a][t]).between(gtsam.Pose2(*scenario.truth[b][t]))
+    t_b = t if t_b is None else t_b
+    T_a_b = gtsam.Pose2(*scenario.truth[a][t]).between(gtsam.Pose2(*scenario.truth[b][t_b]))
     T_a_b = T_a_b.compose(gtsam.Pose2(*offset))
     return RelativePoseMeasurement(
         agent_a=a,
         agent_b=b,
         stamp_a_s=float(scenario.stamps_s[t]),
-        stamp_b_s=float(scenario.stamps_s[t]),
+        stamp_b_s=float(scenario.stamps_s[t_b]),
         T_a_b_xyt=np.array([T_a_b.x(), T_a_b.y(), T_a_b.theta()]),
         cov_xyt=np.diag([0.01, 0.01, 0.003]),
         provenance="test",
@@ -82,19 +83,24 @@ def test_anees_of_noisy_odometry_and_ranges_is_chi_square(
     assert low <= anees <= high, (anees, low, high)
 
 
+@pytest.mark.parametrize("agent_b, t_a, t_b", [("b", 60, 60), ("a", 12, 60)])
 def test_wrong_relative_pose_is_rejected_by_the_gate_and_counted(
-    two_agent_square: Scenario, noisy_odometry: np.ndarray
+    two_agent_square: Scenario, noisy_odometry: np.ndarray, agent_b: str, t_a: int, t_b: int
 ) -> None:
+    """Inter-agent ("b") and intra-agent loop closure ("a"): true one committed, false rejected."""
     graph = FleetGraph()
     for agent_id, truth in two_agent_square.truth.items():
         graph.add_agent(agent_id, truth[0])
     feed(graph, two_agent_square, odom_sigmas=noisy_odometry, range_sigma_m=None, steps=60)
-    assert graph.add_relative_pose(_relative(two_agent_square, "a", "b", 60)) == "committed"
-    wrong = _relative(two_agent_square, "a", "b", 60, offset=(1.5, -1.0, 0.8))
+    assert (
+        graph.add_relative_pose(_relative(two_agent_square, "a", agent_b, t_a, t_b)) == "committed"
+    )
+    wrong = _relative(two_agent_square, "a", agent_b, t_a, t_b, offset=(1.5, -1.0, 0.8))
     assert graph.add_relative_pose(wrong) == "rejected"
+    kind = "relative_pose" if agent_b == "b" else "loop"
     counts = graph.counts()
-    assert counts["rejected"] == 1 and counts["relative_pose"] == 1
-    assert graph.rejections[0].reason == "chi-square gate"
+    assert counts["rejected"] == 1 and counts[kind] == 1
+    assert graph.rejections[0].reason == "chi-square gate" and graph.rejections[0].kind == kind
     assert graph.rejections[0].mahalanobis_sq > graph.rejections[0].threshold
 
 
