@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -286,7 +287,9 @@ class Calibrator:
         bins = self.config.polar_bins
         obs_a = observe(scan_a, sensor, bins=bins)
         obs_b = observe(scan_b, sensor, bins=bins)
-        meta = dict(agent_a=agent_a, agent_b=agent_b, stamp_a_s=stamp_a_s, stamp_b_s=stamp_b_s)
+        meta: dict[str, Any] = dict(
+            agent_a=agent_a, agent_b=agent_b, stamp_a_s=stamp_a_s, stamp_b_s=stamp_b_s
+        )
         if obs_a.kind == "radio":
             pa, cov_a, ga = self.locate_radio(obs_a)
             pb, cov_b, gb = self.locate_radio(obs_b)
