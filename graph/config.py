@@ -84,6 +84,11 @@ class GraphConfig(BaseModel):
         gt=0,
         description="largest whitened RMS residual of an accepted range alignment",
     )
+    merge_buffer_size: int = Field(
+        default=64,
+        ge=4,
+        description="cross-frame ranges and relative poses kept while waiting for a merge",
+    )
     range_merge_max_sigma_m: float = Field(default=0.5, gt=0)
     range_merge_max_sigma_rad: float = Field(default=0.1, gt=0)
 

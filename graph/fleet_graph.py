@@ -274,6 +274,9 @@ class FleetGraph:
             return "committed"
         self._pending_ranges.append(pending)
         self._counts["ranges_buffered"] += 1
+        if len(self._pending_ranges) > self.config.merge_buffer_size:
+            self._pending_ranges.pop(0)  # oldest first: bounded cost of the alignment
+            self._counts["ranges_dropped_unmerged"] += 1
         self._try_range_merge(a.frame, b.frame)
         return "committed" if a.frame == b.frame else "buffered"
 
@@ -312,6 +315,9 @@ class FleetGraph:
         if a.frame == b.frame:
             return self._gate_and_commit(candidate)
         self._candidates.append(candidate)
+        if len(self._candidates) > self.config.merge_buffer_size:
+            oldest = self._candidates.pop(0)
+            self._reject(oldest.kind, oldest.measurement, "merge candidate expired")
         return self._try_pose_merge(candidate)
 
     def _gate_and_commit(self, c: _Candidate) -> str:
