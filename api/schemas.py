@@ -280,6 +280,27 @@ class RangeMeasurement(_Model):
     sigma_m: float | None = Field(None, gt=0)
 
 
+class RangeBearing(_Model):
+    """Range and bearing (body frame, counter-clockwise from x) to another agent or a landmark.
+
+    Exactly one of `to_agent` (an inter-agent measurement, e.g. MRCLAM robot barcodes) or
+    `landmark_id` (a landmark of the known map M, `RunMeta.landmarks_xy_m`).
+    """
+
+    to_agent: str | None = Field(None, min_length=1, max_length=64)
+    landmark_id: str | None = Field(None, min_length=1, max_length=64)
+    range_m: float = Field(ge=0)
+    bearing_rad: float
+    sigma_range_m: float | None = Field(None, gt=0)
+    sigma_bearing_rad: float | None = Field(None, gt=0)
+
+    @model_validator(mode="after")
+    def _one_target(self) -> RangeBearing:
+        if (self.to_agent is None) == (self.landmark_id is None):
+            raise ValueError("a range-bearing names exactly one of to_agent or landmark_id")
+        return self
+
+
 class MeasurementPacket(_Model):
     """What one agent sends for one time step. `seq` increases by one per packet per agent."""
 
@@ -289,6 +310,7 @@ class MeasurementPacket(_Model):
     odometry: Odometry | None = None
     scan: Scan | None = None
     ranges: list[RangeMeasurement] = Field(default_factory=list)
+    range_bearings: list[RangeBearing] = Field(default_factory=list)
 
 
 class GroundTruth(_Model):

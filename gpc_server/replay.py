@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from gpc_server.config import GPCConfig, dump_config
-from gpc_server.methods import MethodResult, get_method
+from gpc_server.methods import MethodResult, run_method
 from gpc_server.metrics import FleetMetrics, evaluate
 from gpc_server.runlog import RunLog
 from gpc_server.trajectory import Trajectory, write_tum
@@ -46,9 +46,8 @@ class ReplayResult:
 
 def replay(run: RunLog, method: str, cfg: GPCConfig) -> ReplayResult:
     """Run `method` on `run` (packets in arrival order) and score it against the ground truth."""
-    fn = get_method(method)
     t0 = time.perf_counter()
-    result = fn(run, cfg)
+    result = run_method(method, run, cfg)
     wall_s = time.perf_counter() - t0
     truth = run.truth_trajectories()
     metrics = (

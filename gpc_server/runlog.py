@@ -44,6 +44,7 @@ class RunMeta(BaseModel):
     dt_s: float | None = None
     config: dict[str, Any] = Field(default_factory=dict)
     map_walls_xy_m: list[list[float]] | None = None  # known map M, (W, 4) wall segments
+    landmarks_xy_m: dict[str, tuple[float, float]] | None = None  # known landmarks of M
 
 
 class RunHeader(BaseModel):

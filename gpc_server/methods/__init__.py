@@ -1,26 +1,49 @@
 """The method registry: every way GPC can localize a fleet, by name.
 
 An explicit dict, not discovery: `gpc replay --method NAME` and the service look names up here.
+Each entry builds an online `Estimator` (see `base.py`).
 """
 
 from __future__ import annotations
 
 from api.errors import InputError
-from gpc_server.methods.base import Method, MethodResult
-from gpc_server.methods.dead_reckoning import dead_reckoning
+from gpc_server.config import GPCConfig
+from gpc_server.methods.base import (
+    AgentEstimate,
+    Estimator,
+    EstimatorFactory,
+    MethodResult,
+    run_estimator,
+)
+from gpc_server.methods.dead_reckoning import DeadReckoning
+from gpc_server.runlog import RunLog, RunMeta
 
-METHODS: dict[str, Method] = {
-    "dead-reckoning": dead_reckoning,
+METHODS: dict[str, EstimatorFactory] = {
+    "dead-reckoning": DeadReckoning,
 }
 
 
-def get_method(name: str) -> Method:
+def make_estimator(name: str, meta: RunMeta, cfg: GPCConfig) -> Estimator:
+    """A fresh estimator of the named method."""
     try:
-        return METHODS[name]
+        factory = METHODS[name]
     except KeyError:
         raise InputError(
             f"unknown method {name!r}: choose one of {', '.join(sorted(METHODS))}"
         ) from None
+    return factory(meta, cfg)
 
 
-__all__ = ["METHODS", "Method", "MethodResult", "get_method"]
+def run_method(name: str, run: RunLog, cfg: GPCConfig) -> MethodResult:
+    """Replay a whole run through the named method."""
+    return run_estimator(make_estimator(name, run.header.meta, cfg), run)
+
+
+__all__ = [
+    "METHODS",
+    "AgentEstimate",
+    "Estimator",
+    "MethodResult",
+    "make_estimator",
+    "run_method",
+]

@@ -1,0 +1,58 @@
+"""The `gpc` command line: a thin typer shell that loads, calls and saves.
+
+One module per command group (`sim`, `replay`, `config`, `bench`, ...); each registers its
+commands on `app` (or a sub-app) when imported below.
+
+Heavy imports (open3d, gtsam, torch) happen inside the commands, so `gpc --help` is instant.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn
+
+import typer
+
+if TYPE_CHECKING:
+    from gpc_server.config import GPCConfig
+
+app = typer.Typer(
+    name="gpc",
+    no_args_is_help=True,
+    add_completion=False,
+    help="""GPC: localize fleets of robots together.
+
+    \b
+    Examples:
+      gpc sim --world indoor --agents 6 --steps 500 --sensor lidar2d --seed 1 --out run.gpclog
+      gpc replay run.gpclog --method dead-reckoning --json
+      gpc replay --dataset sim:world=outdoor,seed=3 --method dead-reckoning --out results/
+      gpc demo
+      gpc config dump
+    """,
+)
+
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", "-c", help="YAML config file (GPC_ env variables still override)"),
+]
+
+
+def load(config: Path | None, **overrides: Any) -> GPCConfig:
+    from gpc_server.config import load_config
+
+    return load_config(config, **overrides)
+
+
+def fail(exc: Exception) -> NoReturn:
+    typer.secho(f"error: {exc}", err=True, fg="red")
+    raise typer.Exit(code=2)
+
+
+def main() -> None:
+    app()
+
+
+# command modules register themselves on import (kept last: they import `app` from here)
+from gpc_server.cli import config as config_cmd  # noqa: E402, F401
+from gpc_server.cli import replay, sim  # noqa: E402, F401

@@ -1,0 +1,3 @@
+from gpc_server.cli import main
+
+main()

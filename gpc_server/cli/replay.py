@@ -1,0 +1,112 @@
+"""`gpc replay` and `gpc demo`: run a method over a run and print its metrics."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from api.errors import GPCError
+from gpc_server.cli import ConfigOpt, app, fail, load
+
+
+@app.command()
+def replay(
+    run: Annotated[Path | None, typer.Argument(help="run log (.gpclog); or use --dataset")] = None,
+    dataset: Annotated[
+        str | None, typer.Option(help="a registry name instead of a file, e.g. sim:seed=3")
+    ] = None,
+    method: Annotated[str, typer.Option(help="a name from the method registry")] = "dead-reckoning",
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    out: Annotated[Path | None, typer.Option(help="write TUM files, metrics.json, config")] = None,
+    config: ConfigOpt = None,
+) -> None:
+    """Replay a run log through a method and print its metrics.
+
+    NEES is eq. (21) of the paper, not divided by the dimension: a consistent 3-DoF estimator
+    scores 3.
+
+    \b
+    Examples:
+      gpc replay run.gpclog --method dead-reckoning --json
+      gpc replay --dataset sim:world=mixed,agents=4 --method dead-reckoning --out results/
+    """
+    from gpc_server.datasets import load_dataset
+    from gpc_server.replay import replay as do_replay
+    from gpc_server.replay import save_replay
+
+    if (run is None) == (dataset is None):
+        fail(ValueError("give either a run log path or --dataset NAME, not both or neither"))
+    try:
+        cfg = load(config)
+        log = load_dataset(dataset if dataset is not None else f"gpclog:{run}", cfg)
+        res = do_replay(log, method, cfg)
+        if out is not None:
+            save_replay(res, out, cfg)
+    except GPCError as exc:
+        fail(exc)
+    if as_json:
+        typer.echo(json.dumps(res.to_json()))
+    else:
+        print_metrics(res.to_json())
+
+
+@app.command()
+def demo(
+    agents: Annotated[int, typer.Option(help="fleet size")] = 6,
+    steps: Annotated[int, typer.Option(help="time steps of 0.1 s")] = 500,
+    seed: Annotated[int, typer.Option(help="random seed")] = 1,
+    config: ConfigOpt = None,
+) -> None:
+    """Simulate a fleet and print per-agent metrics (the main job of `make demo`).
+
+    \b
+    Example:
+      gpc demo --agents 6 --steps 500
+    """
+    from gpc_server.datasets import load_dataset
+    from gpc_server.replay import replay as do_replay
+
+    cfg = load(config)
+    typer.echo(f"simulating {agents} agents for {steps} steps (indoor, lidar2d, seed {seed}) ...")
+    log = load_dataset(f"sim:agents={agents},steps={steps},seed={seed}", cfg)
+    res = do_replay(log, "dead-reckoning", cfg)
+    print_metrics(res.to_json())
+
+
+def print_metrics(m: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    def f(x: float | None, nd: int = 3) -> str:
+        return "-" if x is None else f"{x:.{nd}f}"
+
+    table = Table(title=f"method {m['method']}  (NEES: eq. 21, consistent 3-DoF scores 3)")
+    for col in ("agent", "poses", "RMSE m", "NEES", "inside 7.815"):
+        table.add_column(col, justify="right")
+    for agent, a in sorted(m["per_agent"].items()):
+        table.add_row(
+            agent,
+            str(a["n_poses"]),
+            f(a["rmse_m"]),
+            f(a["nees_mean"], 2),
+            f(a["inside_7815_frac"], 2),
+        )
+    table.add_row(
+        "fleet",
+        str(m["n_poses"]),
+        f(m["rmse_m"]),
+        f(m["nees_mean"], 2),
+        f(m["inside_7815_frac"], 2),
+        style="bold",
+    )
+    console = Console(file=sys.stdout, width=100)
+    console.print(table)
+    bounds = m.get("anees_bounds_95")
+    if bounds:
+        console.print(
+            f"ANEES 95 % bounds [{bounds[0]:.2f}, {bounds[1]:.2f}]; wall time {m['wall_s']:.3f} s"
+        )
