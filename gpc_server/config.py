@@ -76,6 +76,25 @@ class SimConfig(_Section):
     threads: int = Field(0, ge=0, description="ray-casting threads, 0 = all cores")
 
 
+class FusionConfig(_Section):
+    """How packets become factors in the graph methods (`gpc_server/methods/graph_method.py`)."""
+
+    sync_window_s: float = Field(
+        1.0, gt=0, description="apply a stamp once the newest stamp is this much later"
+    )
+    batch: Literal["none", "lm", "gnc"] = Field(
+        "none", description="final estimate: iSAM2 (none), or a batch LM / GNC solve"
+    )
+    icp_keyframe_distance_m: float = Field(1.0, gt=0)
+    icp_radius_m: float = Field(4.0, gt=0, description="match scans stored this close")
+    icp_loop_min_age_s: float = Field(20.0, ge=0, description="intra-agent loops: older scans")
+    icp_max_matches_per_scan: int = Field(2, ge=0)
+    false_factor_fraction: float = Field(0.0, ge=0, lt=1, description="robustness tests only")
+    false_factor_seed: int = 0
+    range_bearing_sigma_range_m: float = Field(0.1, gt=0)
+    range_bearing_sigma_bearing_rad: float = Field(0.05, gt=0)
+
+
 class EvalConfig(_Section):
     """Metrics. `alignment` is the default APE policy; both are always reported."""
 
@@ -84,9 +103,28 @@ class EvalConfig(_Section):
 
 
 class ServerConfig(_Section):
+    """The HTTP service (`gpc serve`, docs/service.md): one process, one uvicorn worker.
+
+    `method` picks the estimator of new fleets; left unset, the first registered name of
+    `method_preference` (the full GPC pipeline first). A fleet keeps the method it was created
+    with across restarts.
+    """
+
     host: str = "127.0.0.1"
     port: int = Field(8000, gt=0, lt=65536)
-    store_dir: Path = Path("gpc-store")
+    store_dir: Path = Field(Path("gpc-store"), description="SQLite store (`gpc serve --data-dir`)")
+    method: str | None = None
+    method_preference: list[str] = ["gpc", "odom-range-icp", "odom-range", "dead-reckoning"]
+    queue_max_packets: int = Field(4096, gt=0, description="per fleet; 429 beyond")
+    retry_after_s: int = Field(1, gt=0, description="Retry-After of a 429")
+    max_body_bytes: int = Field(4 << 20, gt=0, description="measurement requests; 413 beyond")
+    max_batch_bytes: int = Field(256 << 20, gt=0, description="uploaded run logs; 413 beyond")
+    max_packets_per_request: int = Field(2000, gt=0)
+    reorder_window: int = Field(8, ge=1, description="packets of one agent held for a gap")
+    snapshot_every: int = Field(500, gt=0, description="applied packets between snapshots")
+    sqlite_synchronous: Literal["FULL", "NORMAL"] = Field(
+        "FULL", description="FULL survives power loss; NORMAL only process crashes"
+    )
 
 
 def _default_data_dir() -> Path:
@@ -104,6 +142,7 @@ class GPCConfig(BaseSettings):
     sim: SimConfig = SimConfig()
     graph: GraphConfig = GraphConfig()
     model: ModelConfig = ModelConfig()
+    fusion: FusionConfig = FusionConfig()
     server: ServerConfig = ServerConfig()
     eval: EvalConfig = EvalConfig()
 

@@ -612,6 +612,22 @@ class FleetGraph:
         stamps = np.array(agent.keyframe_stamps_us) * 1e-6
         return Trajectory(agent_id=agent_id, stamps_s=stamps, xyt=xyt, frame=agent.frame)
 
+    def keyframe_keys(self, agent_id: str) -> list[int]:
+        """GTSAM keys of one agent's keyframes, oldest first (to read batch solutions)."""
+        agent = self._agent(agent_id)
+        return [pose_key(agent.index, k) for k in range(len(agent.keyframe_stamps_us))]
+
+    def keyframe_covariances(self, agent_id: str) -> np.ndarray:
+        """(K, 3, 3) smoothed marginal covariance of every keyframe of one agent (iSAM2)."""
+        agent = self._agent(agent_id)
+        self.update()
+        return np.array(
+            [
+                symmetric(self._isam.marginalCovariance(pose_key(agent.index, k)))
+                for k in range(len(agent.keyframe_stamps_us))
+            ]
+        )
+
     def merge_info(self, agent_id: str) -> MergeInfo:
         agent = self._agent(agent_id)
         state: MergeState = "merged" if agent.frame == WORLD_FRAME else "unmerged"

@@ -22,6 +22,12 @@ def replay(
     method: Annotated[str, typer.Option(help="a name from the method registry")] = "dead-reckoning",
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
     out: Annotated[Path | None, typer.Option(help="write TUM files, metrics.json, config")] = None,
+    batch: Annotated[bool, typer.Option(help="final solve with batch LM instead of iSAM2")] = False,
+    inject_false_factors: Annotated[
+        float, typer.Option(help="fraction of false inter-agent relative poses to add")
+    ] = 0.0,
+    seed: Annotated[int, typer.Option(help="seed of the injected false factors")] = 0,
+    g2o: Annotated[Path | None, typer.Option(help="solve a g2o pose graph instead")] = None,
     config: ConfigOpt = None,
 ) -> None:
     """Replay a run log through a method and print its metrics.
@@ -33,15 +39,30 @@ def replay(
     Examples:
       gpc replay run.gpclog --method dead-reckoning --json
       gpc replay --dataset sim:world=mixed,agents=4 --method dead-reckoning --out results/
+      gpc replay run.gpclog --method odom-range-icp --inject-false-factors 0.3 --seed 1 --json
+      gpc replay run.gpclog --method odom-range --batch --json
+      gpc replay --g2o ../shared/data/pose_graphs/M3500.g2o.gz --json
     """
     from gpc_server.datasets import load_dataset
     from gpc_server.replay import replay as do_replay
     from gpc_server.replay import save_replay
 
+    if g2o is not None:
+        _solve_g2o(g2o)
+        return
     if (run is None) == (dataset is None):
         fail(ValueError("give either a run log path or --dataset NAME, not both or neither"))
     try:
-        cfg = load(config)
+        fusion: dict[str, Any] = {
+            "false_factor_fraction": inject_false_factors,
+            "false_factor_seed": seed,
+        }
+        if batch:
+            fusion["batch"] = "lm"
+        base = load(config)
+        cfg = base.model_copy(
+            update={"fusion": base.fusion.model_validate({**base.fusion.model_dump(), **fusion})}
+        )
         log = load_dataset(dataset if dataset is not None else f"gpclog:{run}", cfg)
         res = do_replay(log, method, cfg)
         if out is not None:
@@ -52,6 +73,31 @@ def replay(
         typer.echo(json.dumps(res.to_json()))
     else:
         print_metrics(res.to_json())
+
+
+def _solve_g2o(path: Path) -> None:
+    """Batch LM on a g2o pose graph; prints `chi2`, `iterations`, `wall_s` as JSON."""
+    from graph.batch import solve_lm
+    from graph.g2o import is_3d_g2o, load_g2o
+
+    if not path.is_file():
+        fail(FileNotFoundError(f"g2o file {path} does not exist"))
+    try:
+        problem = load_g2o(path, is_3d=is_3d_g2o(path))
+    except (GPCError, RuntimeError) as exc:
+        fail(exc)
+    res = solve_lm(problem)
+    typer.echo(
+        json.dumps(
+            {
+                "file": str(path),
+                "initial_chi2": res.initial_chi2,
+                "chi2": res.chi2,
+                "iterations": res.iterations,
+                "wall_s": round(res.wall_s, 6),
+            }
+        )
+    )
 
 
 @app.command()

@@ -6,6 +6,8 @@ Each entry builds an online `Estimator` (see `base.py`).
 
 from __future__ import annotations
 
+from functools import partial
+
 from api.errors import InputError
 from gpc_server.config import GPCConfig
 from gpc_server.methods.base import (
@@ -16,10 +18,13 @@ from gpc_server.methods.base import (
     run_estimator,
 )
 from gpc_server.methods.dead_reckoning import DeadReckoning
+from gpc_server.methods.graph_method import GraphEstimator
 from gpc_server.runlog import RunLog, RunMeta
 
 METHODS: dict[str, EstimatorFactory] = {
     "dead-reckoning": DeadReckoning,
+    "odom-range": partial(GraphEstimator, use_ranges=True),
+    "odom-range-icp": partial(GraphEstimator, use_ranges=True, use_icp=True),
 }
 
 

@@ -1,0 +1,365 @@
+"""Graph methods: packets -> factors of the iSAM2 fleet graph (eq. (16)-(19)).
+
+`GraphEstimator` is the online estimator behind `odom-range`, `odom-range-icp` and `gpc`:
+- eq. (1)/(16) odometry between factors with Q from `odometry_increment`;
+- eq. (3)/(17) inter-agent ranges;
+- range-bearing to agents and to known landmarks (the measurement model h_i against a known map);
+- optional 2D ICP relative poses (intra-agent loops and inter-agent), and an optional front-end
+  whose relative poses are eq. (18)'s x_ij^*;
+- optional injection of false inter-agent relative poses, to measure robustness.
+
+Packets from different agents arrive interleaved; the graph needs every agent's odometry up to a
+stamp before the ranges of that stamp. Packets are therefore buffered by stamp and a stamp is
+applied once every agent has reached it, or once the newest stamp seen is `sync_window_s` later
+(a silent agent does not stall the fleet). `trajectories()` applies what is left.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from api.errors import InputError
+from api.schemas import AgentSpec, Lidar2DParams, MeasurementPacket, Scan
+from gpc_server import se2
+from gpc_server.config import GPCConfig
+from gpc_server.methods.base import AgentEstimate
+from gpc_server.odometry import odometry_increment
+from gpc_server.runlog import RunMeta
+from gpc_server.trajectory import Trajectory
+from graph.batch import solve_gnc, solve_lm
+from graph.fleet_graph import FleetGraph
+from graph.lie import as_xyt
+from graph.scan_matching import match_scans, ranges_to_points
+from graph.types import RelativePoseMeasurement
+
+_log = logging.getLogger(__name__)
+
+
+class FrontEnd(Protocol):
+    """A source of relative poses from scans (the learned GPC front-end plugs in here)."""
+
+    def observe(
+        self, agent_id: str, stamp_s: float, scan: Scan, spec: AgentSpec
+    ) -> list[RelativePoseMeasurement]: ...
+
+
+def _stamp_us(stamp_s: float) -> int:
+    return round(stamp_s * 1e6)
+
+
+@dataclass
+class _ScanKeyframe:
+    agent_id: str
+    stamp_s: float
+    points_xy: np.ndarray
+    xyt_at_store: np.ndarray  # estimate when stored: the ICP initial guess later
+
+
+@dataclass
+class _AgentLog:
+    spec: AgentSpec
+    started: bool = False
+    last_applied_us: int = -1
+    # per applied packet: stamp, body increment since the previous packet, its covariance
+    stamps_s: list[float] = field(default_factory=list)
+    deltas: list[np.ndarray] = field(default_factory=list)
+    covs: list[np.ndarray] = field(default_factory=list)
+    last_scan_xyt: np.ndarray | None = None
+
+
+class GraphEstimator:
+    """Online fleet estimator over `graph.fleet_graph.FleetGraph`."""
+
+    def __init__(
+        self,
+        meta: RunMeta,
+        cfg: GPCConfig,
+        *,
+        use_ranges: bool = True,
+        use_icp: bool = False,
+        frontend: FrontEnd | None = None,
+    ) -> None:
+        self._cfg, self._fusion = cfg, cfg.fusion
+        self._meta = meta
+        self._graph = FleetGraph(cfg.graph)
+        self._use_ranges, self._use_icp, self._frontend = use_ranges, use_icp, frontend
+        self._agents: dict[str, _AgentLog] = {}
+        self._pending: dict[int, dict[str, MeasurementPacket]] = defaultdict(dict)
+        self._newest_us = -1
+        self._scans: list[_ScanKeyframe] = []
+        self._counts: dict[str, int] = defaultdict(int)
+        self._rng = np.random.default_rng(self._fusion.false_factor_seed)
+        self._landmarks = meta.landmarks_xy_m or {}
+
+    # --- Estimator protocol ------------------------------------------------------------------
+
+    def add_agent(self, spec: AgentSpec) -> None:
+        if spec.agent_id in self._agents:
+            raise InputError(f"agent {spec.agent_id!r} is already registered")
+        self._agents[spec.agent_id] = _AgentLog(spec)
+
+    def ingest(self, packet: MeasurementPacket) -> None:
+        log = self._agents.get(packet.agent_id)
+        if log is None:
+            raise InputError(f"agent {packet.agent_id!r} is not registered: register it first")
+        stamp_us = _stamp_us(packet.stamp_s)
+        if stamp_us <= log.last_applied_us:
+            raise InputError(
+                f"packet of {packet.agent_id!r} at {packet.stamp_s} s is older than its last "
+                "applied stamp: send each agent's packets in stamp order"
+            )
+        self._pending[stamp_us][packet.agent_id] = packet
+        self._newest_us = max(self._newest_us, stamp_us)
+        self._apply_ready()
+
+    def latest(self) -> dict[str, AgentEstimate]:
+        return {
+            a: AgentEstimate(a, e.stamp_s, e.xyt, e.cov_xyt, e.frame, e.merge_state)
+            for a, e in self._graph.latest_estimates().items()
+        }
+
+    def trajectories(self) -> dict[str, Trajectory]:
+        self._apply_ready(flush=True)
+        solved = self._batch_solution() if self._fusion.batch != "none" else None
+        return {a: self._trajectory(a, solved) for a, log in self._agents.items() if log.started}
+
+    def stats(self) -> dict[str, Any]:
+        counts = {**self._graph.counts(), **self._counts}
+        merges = {a: self._graph.merge_info(a).state for a, g in self._agents.items() if g.started}
+        return {"counts": counts, "merge_state": merges}
+
+    # --- applying stamps ---------------------------------------------------------------------
+
+    def _apply_ready(self, flush: bool = False) -> None:
+        window_us = _stamp_us(self._fusion.sync_window_s)
+        while self._pending:
+            stamp_us = min(self._pending)
+            reached = all(
+                log.last_applied_us >= stamp_us or self._has_packet_at_or_after(a, stamp_us)
+                for a, log in self._agents.items()
+            )
+            if not (flush or reached or self._newest_us - stamp_us >= window_us):
+                return
+            self._apply_stamp(stamp_us, self._pending.pop(stamp_us))
+
+    def _has_packet_at_or_after(self, agent_id: str, stamp_us: int) -> bool:
+        return any(agent_id in pk for s, pk in self._pending.items() if s >= stamp_us)
+
+    def _apply_stamp(self, stamp_us: int, packets: dict[str, MeasurementPacket]) -> None:
+        ordered = [packets[a] for a in self._agents if a in packets]
+        stamp_s = ordered[0].stamp_s  # the sender's float stamp, not a rounded copy
+        for p in ordered:
+            self._apply_motion(p, stamp_s)
+        here = {p.agent_id for p in ordered}
+        for p in ordered:
+            self._apply_inter_agent(p, stamp_s, here)
+        self._graph.update()
+        if self._use_icp or self._frontend is not None:
+            estimates = self._graph.latest_estimates()
+            for p in ordered:
+                if p.scan is not None:
+                    self._apply_scan(p, stamp_s, estimates)
+            self._graph.update()
+
+    def _apply_motion(self, p: MeasurementPacket, stamp_s: float) -> None:
+        log = self._agents[p.agent_id]
+        if not log.started:
+            sp = log.spec.start_pose
+            start = None if sp is None else np.array([sp.x, sp.y, sp.theta])
+            self._graph.add_agent(p.agent_id, start, stamp_s=stamp_s)
+            log.started = True
+            delta, cov = np.zeros(3), np.zeros((3, 3))
+        elif p.odometry is None:
+            self._counts["packets_without_odometry"] += 1
+            return
+        else:
+            delta, cov = odometry_increment(p.odometry, log.spec.odometry_noise)
+            self._graph.add_odometry(p.agent_id, stamp_s, delta, cov)
+        log.last_applied_us = _stamp_us(stamp_s)
+        log.stamps_s.append(stamp_s)
+        log.deltas.append(delta)
+        log.covs.append(cov)
+
+    def _apply_inter_agent(self, p: MeasurementPacket, stamp_s: float, here: set[str]) -> None:
+        if self._use_ranges:
+            for r in p.ranges:
+                if r.to_agent not in here or r.to_agent not in self._agents:
+                    self._counts["ranges_unsynchronised"] += 1
+                    continue
+                sigma = r.sigma_m or self._agents[p.agent_id].spec.range_sigma_m
+                outcome = self._graph.add_range(p.agent_id, r.to_agent, stamp_s, r.range_m, sigma)
+                if outcome != "thinned":
+                    self._inject_false_factors(stamp_s, here)
+        for rb in p.range_bearings:
+            self._apply_range_bearing(p.agent_id, stamp_s, rb, here)
+
+    def _apply_range_bearing(self, agent_id: str, stamp_s: float, rb: Any, here: set[str]) -> None:
+        sig_r = rb.sigma_range_m or self._fusion.range_bearing_sigma_range_m
+        sig_b = rb.sigma_bearing_rad or self._fusion.range_bearing_sigma_bearing_rad
+        if rb.landmark_id is not None:
+            add_lm = getattr(self._graph, "add_landmark_range_bearing", None)
+            if add_lm is None or rb.landmark_id not in self._landmarks:
+                self._counts["range_bearings_unused"] += 1
+                return
+            add_lm(
+                agent_id,
+                stamp_s,
+                np.asarray(self._landmarks[rb.landmark_id]),
+                rb.range_m,
+                rb.bearing_rad,
+                sigma_range_m=sig_r,
+                sigma_bearing_rad=sig_b,
+            )
+            return
+        add_rb = getattr(self._graph, "add_range_bearing", None)
+        if add_rb is None or rb.to_agent not in here:
+            self._counts["range_bearings_unused"] += 1
+            return
+        add_rb(
+            agent_id,
+            rb.to_agent,
+            stamp_s,
+            rb.range_m,
+            rb.bearing_rad,
+            sigma_range_m=sig_r,
+            sigma_bearing_rad=sig_b,
+        )
+
+    # --- scans: ICP and the front-end ----------------------------------------------------------
+
+    def _apply_scan(self, p: MeasurementPacket, stamp_s: float, estimates: dict[str, Any]) -> None:
+        assert p.scan is not None
+        log = self._agents[p.agent_id]
+        if self._frontend is not None:
+            for m in self._frontend.observe(p.agent_id, stamp_s, p.scan, log.spec):
+                self._add_relative_pose(m)
+        if not self._use_icp or not isinstance(log.spec.sensor, Lidar2DParams):
+            return
+        est = estimates[p.agent_id]
+        moved = log.last_scan_xyt is None or (
+            np.hypot(*(est.xyt[:2] - log.last_scan_xyt[:2])) > self._fusion.icp_keyframe_distance_m
+        )
+        if not moved:
+            return
+        log.last_scan_xyt = est.xyt
+        sensor = log.spec.sensor
+        points = ranges_to_points(
+            p.scan.values(),
+            sensor.beam_angles_rad(),
+            range_min_m=sensor.range_min_m,
+            range_max_m=sensor.range_max_m,
+        )
+        new = _ScanKeyframe(p.agent_id, stamp_s, points, est.xyt)
+        for old in self._icp_candidates(new, estimates):
+            self._match(old, new)
+        self._scans.append(new)
+
+    def _icp_candidates(self, new: _ScanKeyframe, estimates: dict[str, Any]) -> list[_ScanKeyframe]:
+        frame = estimates[new.agent_id].frame
+        fz = self._fusion
+        picked = []
+        for old in reversed(self._scans):
+            if estimates[old.agent_id].frame != frame:
+                continue
+            same = old.agent_id == new.agent_id
+            if same and new.stamp_s - old.stamp_s < fz.icp_loop_min_age_s:
+                continue
+            if np.hypot(*(old.xyt_at_store[:2] - new.xyt_at_store[:2])) < fz.icp_radius_m:
+                picked.append(old)
+            if len(picked) >= fz.icp_max_matches_per_scan:
+                break
+        return picked
+
+    def _match(self, old: _ScanKeyframe, new: _ScanKeyframe) -> None:
+        guess = se2.between(old.xyt_at_store, new.xyt_at_store)  # T_old_new
+        res = match_scans(
+            new.points_xy, old.points_xy, initial_xyt=guess, config=self._cfg.graph.scan_matching
+        )
+        self._counts["icp_matches"] += 1
+        if not res.accepted:
+            self._counts["icp_failed"] += 1
+            return
+        self._add_relative_pose(
+            RelativePoseMeasurement(
+                agent_a=old.agent_id,
+                agent_b=new.agent_id,
+                stamp_a_s=old.stamp_s,
+                stamp_b_s=new.stamp_s,
+                T_a_b_xyt=res.T_target_source_xyt,
+                cov_xyt=res.cov_xyt,
+                confidence=float(res.fitness),
+                provenance="icp",
+            )
+        )
+
+    def _add_relative_pose(self, m: RelativePoseMeasurement) -> None:
+        outcome = self._graph.add_relative_pose(m)
+        self._counts[f"relative_pose_{outcome}"] += 1
+        if m.agent_a != m.agent_b:
+            here = {a for a, log in self._agents.items() if log.started}
+            self._inject_false_factors(m.stamp_b_s, here)
+
+    def _inject_false_factors(self, stamp_s: float, here: set[str]) -> None:
+        """False inter-agent relative poses, so that `false_factor_fraction` of all are false.
+
+        Each is a random pose (+-10 m, any heading) claiming 5 cm / 0.02 rad precision.
+        """
+        frac = self._fusion.false_factor_fraction
+        if frac <= 0 or len(here) < 2:
+            return
+        expected = frac / (1.0 - frac)
+        n = int(expected) + int(self._rng.random() < expected - int(expected))
+        agents = sorted(here)
+        for _ in range(n):
+            a, b = self._rng.choice(agents, size=2, replace=False)
+            wrong = np.array([*self._rng.uniform(-10, 10, 2), self._rng.uniform(-np.pi, np.pi)])
+            m = RelativePoseMeasurement(
+                agent_a=str(a),
+                agent_b=str(b),
+                stamp_a_s=stamp_s,
+                stamp_b_s=stamp_s,
+                T_a_b_xyt=wrong,
+                cov_xyt=np.diag([0.05**2, 0.05**2, 0.02**2]),
+                confidence=1.0,
+                provenance="injected-false",
+            )
+            self._counts["false_factors_injected"] += 1
+            self._counts[f"false_factor_{self._graph.add_relative_pose(m)}"] += 1
+
+    # --- read-out -----------------------------------------------------------------------------
+
+    def _batch_solution(self) -> dict[str, np.ndarray]:
+        """Keyframe poses of the batch solve (LM, or GNC with known inliers) of all factors."""
+        problem = self._graph.batch_problem()
+        result = solve_gnc(problem) if self._fusion.batch == "gnc" else solve_lm(problem)
+        self._counts["batch_iterations"] = int(result.iterations or 0)
+        return {
+            a: np.array([as_xyt(result.values.atPose2(k)) for k in self._graph.keyframe_keys(a)])
+            for a, log in self._agents.items()
+            if log.started
+        }
+
+    def _trajectory(self, agent_id: str, solved: dict[str, np.ndarray] | None) -> Trajectory:
+        """Per-packet poses: smoothed keyframes composed with the odometry since each."""
+        log = self._agents[agent_id]
+        kf = self._graph.trajectory(agent_id)
+        kf_xyt = solved[agent_id] if solved is not None else kf.xyt
+        kf_cov = self._graph.keyframe_covariances(agent_id)
+        kf_us = {_stamp_us(s): i for i, s in enumerate(kf.stamps_s)}
+        xyt = np.zeros((len(log.stamps_s), 3))
+        cov = np.zeros((len(log.stamps_s), 3, 3))
+        pose, p = kf_xyt[0], kf_cov[0]
+        for i, (s, d, q) in enumerate(zip(log.stamps_s, log.deltas, log.covs, strict=True)):
+            k = kf_us.get(_stamp_us(s))
+            if k is not None:
+                pose, p = kf_xyt[k], kf_cov[k]
+            else:
+                ad = se2.adjoint(se2.inverse(d))
+                pose, p = se2.compose(pose, d), ad @ p @ ad.T + q
+            xyt[i], cov[i] = pose, p
+        return Trajectory(stamps_s=np.array(log.stamps_s), xyt=xyt, cov_xyt=cov, frame=kf.frame)

@@ -1,0 +1,91 @@
+"""Graph methods end to end on simulated fleets: accuracy, robustness, order, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gpc_server.config import GPCConfig, SimConfig
+from gpc_server.metrics import rmse_m
+from gpc_server.methods import make_estimator, run_method
+from gpc_server.runlog import RunLog
+from gpc_server.sim import simulate
+
+
+@pytest.fixture(scope="module")
+def six_agent_run() -> RunLog:
+    return simulate(SimConfig(agents=6, steps=300, seed=3, threads=1))
+
+
+def _rmse(run: RunLog, method: str, cfg: GPCConfig | None = None) -> float:
+    est = run_method(method, run, cfg or GPCConfig()).estimates
+    return rmse_m(est, run.truth_trajectories()).rmse_m
+
+
+def _with_fusion(**fusion: object) -> GPCConfig:
+    return GPCConfig(fusion=fusion)
+
+
+def test_ranges_bring_rmse_far_below_dead_reckoning(six_agent_run: RunLog) -> None:
+    dr = _rmse(six_agent_run, "dead-reckoning")
+    fused = _rmse(six_agent_run, "odom-range")
+    assert fused < 0.5 * dr
+
+
+def test_icp_improves_on_ranges(six_agent_run: RunLog) -> None:
+    assert _rmse(six_agent_run, "odom-range-icp") < _rmse(six_agent_run, "odom-range")
+
+
+@pytest.mark.parametrize("fraction", [0.3, 0.5])
+def test_false_inter_agent_factors_barely_move_the_estimate(
+    six_agent_run: RunLog, fraction: float
+) -> None:
+    clean = _rmse(six_agent_run, "odom-range")
+    cfg = _with_fusion(false_factor_fraction=fraction, false_factor_seed=4)
+    res = run_method("odom-range", six_agent_run, cfg)
+    dirty = rmse_m(res.estimates, six_agent_run.truth_trajectories()).rmse_m
+    assert res.stats["counts"]["false_factors_injected"] > 50
+    assert dirty <= 1.10 * clean
+
+
+def test_batch_lm_agrees_with_isam2(six_agent_run: RunLog) -> None:
+    online = run_method("odom-range", six_agent_run, GPCConfig()).estimates
+    batch = run_method("odom-range", six_agent_run, _with_fusion(batch="lm")).estimates
+    for agent in online:
+        np.testing.assert_allclose(batch[agent].xyt[:, :2], online[agent].xyt[:, :2], atol=0.02)
+
+
+def test_replay_is_deterministic(six_agent_run: RunLog) -> None:
+    a = run_method("odom-range", six_agent_run, GPCConfig()).estimates
+    b = run_method("odom-range", six_agent_run, GPCConfig()).estimates
+    for agent in a:
+        np.testing.assert_array_equal(a[agent].xyt, b[agent].xyt)
+        np.testing.assert_array_equal(a[agent].cov_xyt, b[agent].cov_xyt)
+
+
+def test_interleaved_arrival_gives_the_same_estimates(six_agent_run: RunLog) -> None:
+    """Agents' packets arrive out of step (one agent lags 5 stamps): the stamp buffer reorders."""
+    in_order = run_method("odom-range", six_agent_run, GPCConfig()).estimates
+    lagging = [p for p in six_agent_run.packets if p.agent_id == "a2"]
+    others = [p for p in six_agent_run.packets if p.agent_id != "a2"]
+    est = make_estimator("odom-range", six_agent_run.header.meta, GPCConfig())
+    for spec in six_agent_run.header.agents:
+        est.add_agent(spec)
+    per_stamp = 5
+    for i, p in enumerate(others):
+        est.ingest(p)
+        if i % per_stamp == per_stamp - 1 and i // per_stamp >= 5 and lagging:
+            est.ingest(lagging.pop(0))
+    for p in lagging:
+        est.ingest(p)
+    out = est.trajectories()
+    for agent in in_order:
+        np.testing.assert_allclose(out[agent].xyt, in_order[agent].xyt, atol=1e-9)
+
+
+def test_every_packet_stamp_has_a_pose_and_a_covariance(six_agent_run: RunLog) -> None:
+    est = run_method("odom-range", six_agent_run, GPCConfig()).estimates
+    for agent, gt in six_agent_run.truth_trajectories().items():
+        np.testing.assert_array_equal(est[agent].stamps_s, gt.stamps_s)
+        assert est[agent].cov_xyt is not None
+        assert np.all(np.linalg.eigvalsh(est[agent].cov_xyt) > 0)
