@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from gpc_server.config import GPCConfig, SimConfig
-from gpc_server.metrics import rmse_m
 from gpc_server.methods import make_estimator, run_method
+from gpc_server.metrics import rmse_m
 from gpc_server.runlog import RunLog
 from gpc_server.sim import simulate
 
