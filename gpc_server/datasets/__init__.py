@@ -15,6 +15,7 @@ from pathlib import Path
 
 from api.errors import DatasetError
 from gpc_server.config import GPCConfig
+from gpc_server.datasets.mrclam import load_mrclam
 from gpc_server.runlog import RunLog, read_run_log
 
 Loader = Callable[[str, GPCConfig], RunLog]
@@ -46,6 +47,7 @@ def load_gpclog(arg: str, cfg: GPCConfig) -> RunLog:
 DATASETS: dict[str, Loader] = {
     "sim": load_sim,
     "gpclog": load_gpclog,
+    "mrclam": load_mrclam,
 }
 
 

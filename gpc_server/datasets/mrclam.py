@@ -1,0 +1,245 @@
+"""UTIAS MRCLAM (Leung et al., IJRR 2011) as a run log: `mrclam:N[,key=value...]`.
+
+Five iRobot Create robots (`robot1` .. `robot5`), 15 barcoded landmarks (`L6` .. `L20`, the
+subject numbers of `Barcodes.dat`, as in CORA's pyfg versions), files under
+`<data_dir>/mrclam/MRCLAM_DatasetN/` (see its `SOURCE.md`).
+
+- Odometry (v, omega) at about 67 Hz per robot is integrated exactly (each sample held until the
+  next) and resampled onto one fleet clock of `dt` s ticks; each tick's increment is sent as the
+  twist whose unicycle arc reproduces it (`common.tick_twists`), so every robot has a packet at
+  every tick and the noise model sees the true dt.
+- Range-bearing measurements go to the nearest tick, moved into the body frame of that tick with
+  the observer's own odometry (the target's motion in <= dt/2 is ignored: <= 1.3 cm at 0.26 m/s).
+  Robot barcodes become `RangeBearing(to_agent=...)`, landmark barcodes
+  `RangeBearing(landmark_id=...)`, with positions in `RunMeta.landmarks_xy_m`. Unknown barcodes
+  are dropped and counted.
+- Vicon ground truth (Dataset 6 only here) is interpolated at the ticks, never across gaps.
+
+Options: `dt=0.1` (tick, s), `start=all|first|none` (which robots register their start pose,
+from the truth at tick 0), `landmarks=1`, `robots=1` (keep landmark / robot-to-robot
+measurements), `begin=0` and `duration=0` (a slice in seconds; 0: to the end).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from typing import Any
+
+import numpy as np
+
+from api.errors import DatasetError
+from api.schemas import (
+    AgentSpec,
+    GroundTruth,
+    Lidar2DParams,
+    MeasurementPacket,
+    Odometry,
+    OdometryNoise,
+    Pose2D,
+    RangeBearing,
+)
+from gpc_server import se2
+from gpc_server.config import GPCConfig
+from gpc_server.datasets.common import (
+    TwistTrack,
+    data_path,
+    fleet_ticks,
+    interpolate_poses,
+    load_table,
+    parse_options,
+    tick_twists,
+)
+from gpc_server.runlog import RunHeader, RunLog, RunMeta
+
+_log = logging.getLogger(__name__)
+
+N_ROBOTS = 5
+DEFAULTS: dict[str, Any] = {
+    "dt": 0.1,
+    "start": "all",
+    "landmarks": True,
+    "robots": True,
+    "begin": 0.0,
+    "duration": 0.0,
+}
+# Measurement noise, 1 sigma, measured on Dataset 6 against Vicon at the ticks (robust std,
+# 1.4826 MAD; docs/real-data.md gives the script): the range error grows with the range, about
+# 0.06 m at 1 m, 0.12 m at 3 m and 0.19 m at 5.5 m, for robots and landmarks alike, so
+# sigma = 0.02 m + 3.5 % of the range; bearing 0.008-0.012 rad, rounded up to 0.015 rad. Tails
+# are heavy (2 % of landmark ranges are off by more than 0.5 m): the back-end's robust kernel
+# takes them. Leung et al. 2011 give no sensor sigmas.
+SIGMA_RANGE_FLOOR_M = 0.02
+SIGMA_RANGE_FRAC = 0.035
+SIGMA_BEARING_RAD = 0.015
+# Odometry noise of the robots' (v, omega), as `OdometryNoise` per tick: fitted on Dataset 6
+# against Vicon over 1 s windows, assuming white noise per tick (std of the 1 s error: 0.012 m
+# at 0.07 m/s, 0.014 rad standing, 0.068 rad at 0.2 rad/s). The logged velocities lag the real
+# motion in turns, hence the large omega fraction.
+ODOMETRY_NOISE = OdometryNoise(v_frac=0.2, omega_frac=0.7, v_floor_mps=0.02, omega_floor_radps=0.05)
+VICON_MAX_GAP_S = 0.1
+# No scans in MRCLAM (its camera gives only the range-bearing list); AgentSpec needs a sensor.
+_NO_SCANS = Lidar2DParams()
+
+
+def robot_id(subject: int) -> str:
+    return f"robot{subject}"
+
+
+def landmark_id(subject: int) -> str:
+    return f"L{subject}"
+
+
+def load_mrclam(arg: str, cfg: GPCConfig) -> RunLog:
+    """The run log of MRCLAM Dataset N (see the module docstring for the options)."""
+    number, opt = parse_options(arg, DEFAULTS, dataset="mrclam")
+    if not number.isdigit():
+        raise DatasetError(f"mrclam needs a dataset number, e.g. mrclam:6 (got {arg!r})")
+    if opt["start"] not in {"all", "first", "none"}:
+        raise DatasetError(f"mrclam option start={opt['start']!r}: use all, first or none")
+    folder = data_path(cfg, "mrclam", f"MRCLAM_Dataset{number}")
+    barcodes = load_table(folder / "Barcodes.dat", 2).astype(int)
+    subject_of = {int(b): int(s) for s, b in barcodes}
+    marks = load_table(folder / "Landmark_Groundtruth.dat", 5)
+    landmarks = {landmark_id(int(r[0])): (float(r[1]), float(r[2])) for r in marks}
+
+    odometry = [load_table(folder / f"Robot{i}_Odometry.dat.gz", 3) for i in range(1, 6)]
+    t0 = min(float(o[0, 0]) for o in odometry) + opt["begin"]
+    t_end = min(float(o[-1, 0]) for o in odometry)
+    if opt["duration"] > 0:
+        t_end = min(t_end, t0 + opt["duration"])
+    ticks = fleet_ticks(t0, t_end, opt["dt"])
+    counts: Counter[str] = Counter()
+
+    tracks, truth, rbs = [], [], []
+    for i, odo_table in enumerate(odometry, start=1):
+        track = TwistTrack(odo_table[:, 0], odo_table[:, 1], odo_table[:, 2])
+        tracks.append(track.poses_at(t0 + ticks))
+        gt_file = folder / f"Robot{i}_Groundtruth.dat.gz"
+        truth.append(_truth(gt_file, t0, ticks) if gt_file.exists() else None)
+        meas = load_table(folder / f"Robot{i}_Measurement.dat.gz", 4)
+        rbs.append(_range_bearings(meas, track, t0, ticks, subject_of, opt, counts))
+
+    agents = [_agent(i, truth[i - 1], opt["start"]) for i in range(1, 6)]
+    run = RunLog(
+        header=RunHeader(
+            meta=RunMeta(
+                dataset=f"mrclam:{arg}",
+                description=f"UTIAS MRCLAM Dataset {number}: 5 robots, 15 landmarks, "
+                f"{len(ticks)} ticks of {opt['dt']} s",
+                dt_s=opt["dt"],
+                landmarks_xy_m=landmarks,
+                config={
+                    "t0_unix_s": t0,
+                    "options": opt,
+                    "sigma_range_m": f"{SIGMA_RANGE_FLOOR_M} + {SIGMA_RANGE_FRAC} * range_m",
+                    "sigma_bearing_rad": SIGMA_BEARING_RAD,
+                    "dropped": dict(counts),
+                },
+            ),
+            agents=agents,
+        )
+    )
+    twists = [tick_twists(poses, opt["dt"]) for poses in tracks]
+    for k, stamp_s in enumerate(ticks):
+        for i in range(N_ROBOTS):
+            gt = truth[i]
+            if gt is not None and gt[1][k]:
+                xyt = gt[0][k]
+                pose = Pose2D(x=xyt[0], y=xyt[1], theta=xyt[2])
+                run.truth.append(GroundTruth(agent_id=robot_id(i + 1), stamp_s=stamp_s, pose=pose))
+            odo = None
+            if k > 0:
+                v, w = twists[i][0][k - 1], twists[i][1][k - 1]
+                odo = Odometry(v_mps=float(v), omega_radps=float(w), dt_s=opt["dt"])
+            run.packets.append(
+                MeasurementPacket(
+                    agent_id=robot_id(i + 1),
+                    seq=k,
+                    stamp_s=float(stamp_s),
+                    odometry=odo,
+                    range_bearings=rbs[i].get(k, []),
+                )
+            )
+    _log.info(
+        "mrclam:%s: %d packets, %d truth, dropped %s",
+        arg,
+        len(run.packets),
+        len(run.truth),
+        dict(counts),
+    )
+    return run
+
+
+def _truth(path: Any, t0: float, ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    gt = load_table(path, 4)
+    return interpolate_poses(gt[:, 0] - t0, gt[:, 1:], ticks, max_gap_s=VICON_MAX_GAP_S)
+
+
+def _agent(i: int, truth: tuple[np.ndarray, np.ndarray] | None, start: str) -> AgentSpec:
+    known = start == "all" or (start == "first" and i == 1)
+    pose = None
+    if known and truth is not None and truth[1][0]:
+        x, y, theta = truth[0][0]
+        pose = Pose2D(x=float(x), y=float(y), theta=float(theta))
+    elif known:
+        _log.warning("robot%d has no ground truth at the first tick: its start is unknown", i)
+    return AgentSpec(
+        agent_id=robot_id(i),
+        sensor=_NO_SCANS,
+        odometry_noise=ODOMETRY_NOISE,
+        range_sigma_m=SIGMA_RANGE_FLOOR_M + SIGMA_RANGE_FRAC * 3.0,
+        start_pose=pose,
+    )
+
+
+def _range_bearings(
+    meas: np.ndarray,
+    track: TwistTrack,
+    t0: float,
+    ticks: np.ndarray,
+    subject_of: dict[int, int],
+    opt: dict[str, Any],
+    counts: Counter[str],
+) -> dict[int, list[RangeBearing]]:
+    """Measurements per tick index, moved to the tick's body frame; the nearest one per target."""
+    t_rel = meas[:, 0] - t0
+    dt = opt["dt"]
+    k = np.rint(t_rel / dt).astype(int)
+    inside = (k >= 0) & (k < len(ticks))
+    counts["outside_slice"] += int(np.sum(~inside))
+    meas, t_rel, k = meas[inside], t_rel[inside], k[inside]
+    # body frame at the measurement -> body frame at the tick, from the observer's odometry
+    T_tick_meas = se2.between(track.poses_at(t0 + ticks[k]), track.poses_at(t0 + t_rel))
+    r, b = meas[:, 2], meas[:, 3]
+    p = se2.compose(T_tick_meas, np.column_stack([r * np.cos(b), r * np.sin(b), np.zeros_like(r)]))
+    best: dict[tuple[int, int], tuple[float, RangeBearing]] = {}
+    for row, kk, px, py, t in zip(meas, k, p[:, 0], p[:, 1], t_rel, strict=True):
+        subject = subject_of.get(int(row[1]))
+        if subject is None:
+            counts["unknown_barcode"] += 1
+            continue
+        is_robot = subject <= N_ROBOTS
+        if (is_robot and not opt["robots"]) or (not is_robot and not opt["landmarks"]):
+            counts["filtered_by_option"] += 1
+            continue
+        range_m = float(np.hypot(px, py))
+        rb = RangeBearing(
+            to_agent=robot_id(subject) if is_robot else None,
+            landmark_id=None if is_robot else landmark_id(subject),
+            range_m=range_m,
+            bearing_rad=float(np.arctan2(py, px)),
+            sigma_range_m=SIGMA_RANGE_FLOOR_M + SIGMA_RANGE_FRAC * range_m,
+            sigma_bearing_rad=SIGMA_BEARING_RAD,
+        )
+        off_s = abs(t - ticks[kk])
+        key = (int(kk), subject)
+        if key in best:
+            counts["same_tick_duplicate"] += 1
+            if best[key][0] <= off_s:
+                continue
+        best[key] = (off_s, rb)
+    out: dict[int, list[RangeBearing]] = {}
+    for (kk, _), (_, rb) in sorted(best.items()):
+        out.setdefault(kk, []).append(rb)
+    return out

@@ -1,0 +1,113 @@
+"""`mrclam:N`: counts, units, time order, truth, measurement sigmas, and a dead-reckoning replay."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from api.errors import DatasetError
+from gpc_server import se2
+from gpc_server.config import GPCConfig
+from gpc_server.datasets import load_dataset
+from gpc_server.datasets.mrclam import SIGMA_BEARING_RAD
+from gpc_server.replay import replay
+from gpc_server.runlog import RunLog
+
+ROBOTS = [f"robot{i}" for i in range(1, 6)]
+
+
+@pytest.fixture(scope="module")
+def mrclam6_slice(data_cfg: GPCConfig) -> RunLog:
+    """Dataset 6, the first 120 s on the 10 Hz fleet clock."""
+    return load_dataset("mrclam:6,duration=120", data_cfg)
+
+
+def test_every_robot_has_a_packet_at_every_tick(mrclam6_slice: RunLog) -> None:
+    run = mrclam6_slice
+    assert [a.agent_id for a in run.header.agents] == ROBOTS
+    assert len(run.packets) == 5 * 1201
+    stamps = np.array([p.stamp_s for p in run.packets])
+    assert np.all(np.diff(stamps) >= 0)
+    for agent in ROBOTS:
+        own = [p for p in run.packets if p.agent_id == agent]
+        assert [p.seq for p in own] == list(range(1201))
+        assert own[0].odometry is None
+        assert all(p.odometry is not None and p.odometry.dt_s == 0.1 for p in own[1:])
+        speeds = np.array([p.odometry.v_mps for p in own[1:]])  # type: ignore[union-attr]
+        assert np.max(np.abs(speeds)) < 0.5  # iRobot Create: m/s, not mm/s
+
+
+def test_landmarks_and_robot_measurements(mrclam6_slice: RunLog) -> None:
+    meta = mrclam6_slice.header.meta
+    assert meta.landmarks_xy_m is not None and len(meta.landmarks_xy_m) == 15
+    assert meta.landmarks_xy_m["L6"] == pytest.approx((0.58831396, -4.28264845))
+    rbs = [rb for p in mrclam6_slice.packets for rb in p.range_bearings]
+    to_robots = [rb for rb in rbs if rb.to_agent is not None]
+    to_marks = [rb for rb in rbs if rb.landmark_id is not None]
+    assert len(to_robots) > 100 and len(to_marks) > 500
+    assert {rb.to_agent for rb in to_robots} <= set(ROBOTS)
+    assert {rb.landmark_id for rb in to_marks} <= set(meta.landmarks_xy_m)
+    ranges = np.array([rb.range_m for rb in rbs])
+    assert 0.0 < np.median(ranges) < 8.0  # metres in a 6 m x 8 m room
+    assert all(abs(rb.bearing_rad) <= np.pi for rb in rbs)
+
+
+def test_truth_starts_at_the_registered_start_pose(mrclam6_slice: RunLog) -> None:
+    truth = mrclam6_slice.truth_trajectories()
+    assert set(truth) == set(ROBOTS)
+    for spec in mrclam6_slice.header.agents:
+        assert spec.start_pose is not None
+        first = truth[spec.agent_id]
+        assert first.stamps_s[0] == 0.0
+        start = np.array([spec.start_pose.x, spec.start_pose.y, spec.start_pose.theta])
+        np.testing.assert_allclose(first.xyt[0], start, atol=1e-9)
+
+
+def test_measurement_sigmas_match_the_vicon_residuals(mrclam6_slice: RunLog) -> None:
+    """Robust std of the bearing residual against Vicon is within the sigma the loader writes."""
+    truth = {
+        a: dict(zip(t.stamps_s.round(6), t.xyt, strict=True))
+        for a, t in mrclam6_slice.truth_trajectories().items()
+    }
+    marks = mrclam6_slice.header.meta.landmarks_xy_m
+    assert marks is not None
+    errors, normalised = [], []
+    for p in mrclam6_slice.packets:
+        pose = truth[p.agent_id].get(round(p.stamp_s, 6))
+        for rb in p.range_bearings:
+            if rb.landmark_id is None or pose is None:
+                continue
+            d = np.asarray(marks[rb.landmark_id]) - pose[:2]
+            errors.append(se2.wrap_angle(rb.bearing_rad - np.arctan2(d[1], d[0]) + pose[2]))
+            normalised.append((rb.range_m - np.hypot(*d)) / rb.sigma_range_m)
+    mad = 1.4826 * np.median(np.abs(errors))
+    assert 0.3 * SIGMA_BEARING_RAD < mad < SIGMA_BEARING_RAD
+    assert 0.5 < 1.4826 * np.median(np.abs(normalised)) < 1.5
+
+
+def test_options_slice_and_filter(data_cfg: GPCConfig) -> None:
+    run = load_dataset("mrclam:6,duration=10,landmarks=0,start=first", data_cfg)
+    assert len(run.packets) == 5 * 101
+    assert all(rb.to_agent is not None for p in run.packets for rb in p.range_bearings)
+    starts = [a.start_pose is not None for a in run.header.agents]
+    assert starts == [True, False, False, False, False]
+    with pytest.raises(DatasetError, match="KEY=VALUE"):
+        load_dataset("mrclam:6,bogus=1", data_cfg)
+    with pytest.raises(DatasetError, match="dataset number"):
+        load_dataset("mrclam:six", data_cfg)
+
+
+def test_dataset_1_loads_without_truth(data_cfg: GPCConfig) -> None:
+    run = load_dataset("mrclam:1,duration=30", data_cfg)
+    assert run.truth == []
+    assert all(a.start_pose is None for a in run.header.agents)
+    assert len(run.packets) == 5 * 301
+    result = replay(run, "dead-reckoning", data_cfg)
+    assert result.metrics is None and set(result.result.estimates) == set(ROBOTS)
+
+
+def test_dead_reckoning_replay_on_a_slice(mrclam6_slice: RunLog, data_cfg: GPCConfig) -> None:
+    res = replay(mrclam6_slice, "dead-reckoning", data_cfg).to_json()
+    assert res["n_poses"] > 5 * 1100
+    assert 0.01 < res["rmse_m"] < 1.5  # 2 minutes of wheel odometry drift
+    assert res["nees_mean"] < 30.0
