@@ -280,6 +280,15 @@ class RangeMeasurement(_Model):
     sigma_m: float | None = Field(None, gt=0)
 
 
+class LandmarkRange(_Model):
+    """A range from this agent to a fixed landmark of the known map M (e.g. a UWB anchor), eq. (3)
+    with one end known: the landmark's position is `RunMeta.landmarks_xy_m[landmark_id]`."""
+
+    landmark_id: str = Field(min_length=1, max_length=64)
+    range_m: float = Field(ge=0)
+    sigma_m: float | None = Field(None, gt=0)
+
+
 class RangeBearing(_Model):
     """Range and bearing (body frame, counter-clockwise from x) to another agent or a landmark.
 
@@ -311,6 +320,7 @@ class MeasurementPacket(_Model):
     scan: Scan | None = None
     ranges: list[RangeMeasurement] = Field(default_factory=list)
     range_bearings: list[RangeBearing] = Field(default_factory=list)
+    landmark_ranges: list[LandmarkRange] = Field(default_factory=list)
 
 
 class GroundTruth(_Model):

@@ -15,7 +15,9 @@ from pathlib import Path
 
 from api.errors import DatasetError
 from gpc_server.config import GPCConfig
+from gpc_server.datasets.cora import load_cora
 from gpc_server.datasets.mrclam import load_mrclam
+from gpc_server.datasets.murp import load_murp
 from gpc_server.runlog import RunLog, read_run_log
 
 Loader = Callable[[str, GPCConfig], RunLog]
@@ -48,6 +50,8 @@ DATASETS: dict[str, Loader] = {
     "sim": load_sim,
     "gpclog": load_gpclog,
     "mrclam": load_mrclam,
+    "cora": load_cora,
+    "murp": load_murp,
 }
 
 
