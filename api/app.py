@@ -1,0 +1,120 @@
+"""The HTTP app: `create_app(config)` builds a FastAPI app over one `FleetService`.
+
+One uvicorn worker per process (the fleets live in memory); scale out by sharding fleets across
+processes by fleet id (deploy/README.md). Routes are versioned under `/v1`; OpenAPI at
+`/openapi.json`.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.openapi.utils import get_openapi
+from fastapi.responses import JSONResponse
+
+from api.errors import GPCError, InputError, RunLogError
+from api.models import MeasurementsCreate
+from api.routers import agents, batch, fleets, health, measurements, poses
+from gpc_server.config import GPCConfig
+from gpc_server.service import FleetService
+from gpc_server.service.errors import (
+    AgentConflict,
+    BodyTooLarge,
+    Busy,
+    Forbidden,
+    MalformedBody,
+    NotAuthenticated,
+    NotReady,
+    SeqTooOld,
+    UnknownAgent,
+    UnknownFleet,
+    UnsupportedMediaType,
+)
+
+log = logging.getLogger(__name__)
+
+# first match wins: subclasses before their parents
+STATUS: list[tuple[type[Exception], int]] = [
+    (NotAuthenticated, 401),
+    (Forbidden, 403),
+    (UnknownFleet, 404),
+    (UnknownAgent, 404),
+    (AgentConflict, 409),
+    (SeqTooOld, 409),
+    (BodyTooLarge, 413),
+    (UnsupportedMediaType, 415),
+    (Busy, 429),
+    (NotReady, 503),
+    (MalformedBody, 400),
+    (RunLogError, 400),
+    (InputError, 422),
+    (GPCError, 500),
+]
+
+
+def status_of(exc: Exception) -> int:
+    return next((code for cls, code in STATUS if isinstance(exc, cls)), 500)
+
+
+async def gpc_error_handler(request: Request, exc: Exception) -> JSONResponse:
+    """The one mapping from domain errors to HTTP: status, a message that says how to fix it."""
+    code = status_of(exc)
+    headers: dict[str, str] = {}
+    if isinstance(exc, Busy):
+        headers["Retry-After"] = str(exc.retry_after_s)
+    elif isinstance(exc, NotReady):
+        headers["Retry-After"] = "1"
+    elif isinstance(exc, NotAuthenticated):
+        headers["WWW-Authenticate"] = "Bearer"
+    if code >= 500:
+        log.error("%s %s: %s", request.method, request.url.path, exc)
+    service = getattr(request.app.state, "service", None)
+    if service is not None:
+        service.metrics.requests_refused.labels(type(exc).__name__).inc()
+    return JSONResponse(
+        {"detail": str(exc), "error": type(exc).__name__}, status_code=code, headers=headers
+    )
+
+
+def create_app(config: GPCConfig | None = None, *, data_dir: str | Path | None = None) -> FastAPI:
+    """The app; its lifespan opens the store and rebuilds every fleet before serving."""
+    cfg = config if config is not None else GPCConfig()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        service = FleetService(cfg, data_dir)
+        service.start()
+        app.state.service = service
+        try:
+            yield
+        finally:
+            service.close()
+
+    app = FastAPI(
+        title="GPC",
+        version="1",
+        summary="Localize fleets of robots together: push measurements, read poses.",
+        lifespan=lifespan,
+    )
+    app.add_exception_handler(GPCError, gpc_error_handler)
+    for router in (fleets, agents, measurements, poses, batch, health):
+        app.include_router(router.router)
+    app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
+    return app
+
+
+def _openapi(app: FastAPI) -> dict[str, Any]:
+    """FastAPI's schema, plus the measurement body the routes read by hand (two content types)."""
+    if app.openapi_schema is None:
+        schema = get_openapi(title=app.title, version=app.version, routes=app.routes)
+        body = MeasurementsCreate.model_json_schema(ref_template="#/components/schemas/{model}")
+        components = schema.setdefault("components", {}).setdefault("schemas", {})
+        components.update(body.pop("$defs", {}))
+        components["MeasurementsCreate"] = body
+        app.openapi_schema = schema
+    return app.openapi_schema

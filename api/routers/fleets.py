@@ -1,0 +1,34 @@
+"""`/v1/fleets`: create a fleet (its token is shown once) and read its state."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, status
+
+from api.deps import FleetDep, ServiceDep
+from api.models import FleetCreate, FleetCreated, FleetPublic
+from api.routers import errors
+
+router = APIRouter(prefix="/v1/fleets", tags=["fleets"])
+
+
+@router.post(
+    "", status_code=status.HTTP_201_CREATED, response_model=FleetCreated, responses=errors(422)
+)
+def create_fleet(body: FleetCreate, service: ServiceDep) -> FleetCreated:
+    """Create a fleet. The bearer token in the answer opens this fleet only; keep it, it is
+    stored hashed and never shown again."""
+    session, token = service.create_fleet(method=body.method, meta=body.meta)
+    return FleetCreated(fleet_id=session.fleet_id, token=token, method=session.method)
+
+
+@router.get("/{fleet_id}", response_model=FleetPublic, responses=errors(401, 403, 404))
+def read_fleet(fleet: FleetDep) -> FleetPublic:
+    """Counters of the fleet; `in_flight == 0` once every acknowledged packet is applied."""
+    return FleetPublic(
+        fleet_id=fleet.fleet_id,
+        method=fleet.method,
+        created_s=fleet.created_s,
+        agents=list(fleet.specs),
+        stats=fleet.stats(),
+        **fleet.status(),
+    )
