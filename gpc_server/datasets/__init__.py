@@ -16,6 +16,7 @@ from pathlib import Path
 from api.errors import DatasetError
 from gpc_server.config import GPCConfig
 from gpc_server.datasets.cora import load_cora
+from gpc_server.datasets.g2o import load_g2o_run
 from gpc_server.datasets.mrclam import load_mrclam
 from gpc_server.datasets.murp import load_murp
 from gpc_server.runlog import RunLog, read_run_log
@@ -52,6 +53,7 @@ DATASETS: dict[str, Loader] = {
     "mrclam": load_mrclam,
     "cora": load_cora,
     "murp": load_murp,
+    "g2o": load_g2o_run,
 }
 
 

@@ -1,0 +1,39 @@
+"""`g2o:NAME`: the odometry chain as a run log, and the whole graph for batch solving."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from api.errors import DatasetError
+from gpc_server.config import GPCConfig
+from gpc_server.datasets import load_dataset
+from gpc_server.datasets.g2o import g2o_problem
+from gpc_server.replay import replay
+from graph.batch import solve_lm
+from graph.g2o import poses_xyt
+
+
+def test_intel_chain_as_a_run_log(data_cfg: GPCConfig) -> None:
+    run = load_dataset("g2o:intel", data_cfg)
+    assert len(run.packets) == 1728
+    assert run.header.meta.config["loop_closures"] == 2512 - 1727
+    assert run.packets[0].odometry is None and run.packets[1].odometry is not None
+    assert np.all(np.diff([p.stamp_s for p in run.packets]) > 0)
+    res = replay(run, "dead-reckoning", data_cfg)
+    assert res.metrics is None and len(res.result.estimates["robot"]) == 1728
+
+
+def test_intel_batch_solve_reduces_the_error(data_cfg: GPCConfig) -> None:
+    problem = g2o_problem("intel", data_cfg)
+    result = solve_lm(problem)
+    assert result.chi2 < 0.1 * result.initial_chi2
+    assert poses_xyt(result.values).shape == (1728, 3)
+
+
+def test_3d_graphs_are_batch_only(data_cfg: GPCConfig) -> None:
+    with pytest.raises(DatasetError, match="3D graph"):
+        load_dataset("g2o:smallGrid3D", data_cfg)
+    assert g2o_problem("smallGrid3D", data_cfg).initial.size() == 125
+    with pytest.raises(DatasetError, match="not found"):
+        load_dataset("g2o:nowhere", data_cfg)
