@@ -50,24 +50,55 @@ def wrap_angle(theta: np.ndarray | float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Observation:
-    """A scan prepared for the model: a polar grid (lidar) or RSSI with beacons (radio)."""
+    """A scan prepared for the model: a polar grid (lidar) or RSSI with beacons (radio).
+
+    `points` (P, 3) are the sensor-frame points the operator moves: the raw beams in 2D, the
+    returns of a 360-bin grid in 3D (a cap on the cost of moving a 16 x 1024 range image).
+    """
 
     kind: str
     polar: np.ndarray | None = None  # (rows, A)
     elevations_rad: np.ndarray | None = None  # (rows,)
+    points: np.ndarray | None = None  # (P, 3)
     rssi_dbm: np.ndarray | None = None  # (K,)
     beacon_xy_m: np.ndarray | None = None  # (K, 2)
     radio: RadioParams | None = None
+
+    @property
+    def grid(self) -> np.ndarray:
+        """The polar grid of a lidar observation, (rows, A)."""
+        if self.polar is None:
+            raise InputError(f"a {self.kind} observation has no polar grid")
+        return self.polar
+
+    @property
+    def rssi(self) -> np.ndarray:
+        """RSSI of a radio observation, (K,)."""
+        if self.rssi_dbm is None or self.beacon_xy_m is None:
+            raise InputError(f"a {self.kind} observation has no RSSI")
+        return self.rssi_dbm
+
+
+LIDAR3D_POINT_BINS = 360
 
 
 def observe(scan: np.ndarray, sensor: SensorParams, *, bins: int) -> Observation:
     """A wire scan (ranges or RSSI, api.schemas.Scan.values()) -> Observation."""
     if isinstance(sensor, Lidar2DParams):
-        return Observation("lidar2d", polar=scans.polar_from_lidar2d(scan, sensor, bins))
-    if isinstance(sensor, Lidar3DParams):
-        polar = scans.polar_from_lidar3d(scan, sensor, bins)
         return Observation(
-            "lidar3d", polar=polar, elevations_rad=scans.lidar3d_elevations_rad(sensor)
+            "lidar2d",
+            polar=scans.polar_from_lidar2d(scan, sensor, bins),
+            elevations_rad=np.zeros(1),
+            points=scans.lidar2d_points(scan, sensor),
+        )
+    if isinstance(sensor, Lidar3DParams):
+        elev = scans.lidar3d_elevations_rad(sensor)
+        fine = scans.polar_from_lidar3d(scan, sensor, LIDAR3D_POINT_BINS)
+        return Observation(
+            "lidar3d",
+            polar=scans.polar_from_lidar3d(scan, sensor, bins),
+            elevations_rad=elev,
+            points=scans.points_from_polar(fine, elev),
         )
     if isinstance(sensor, RadioParams):
         rssi, xy = scans.radio_features(scan, sensor)
@@ -82,23 +113,33 @@ def hypothesis_poses(hyps: np.ndarray, bins: int) -> np.ndarray:
     return np.stack([c * hyps[:, 0] - s * hyps[:, 1], s * hyps[:, 0] + c * hyps[:, 1], yaw], 1)
 
 
-def prepare_hypotheses(
-    obs: Observation, hyps: np.ndarray, *, bins: int, per_sector: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The scan side of `Z_b o x`: hypotheses (u_x, u_y, yaw_bins), (C, 3) ->
-    (U, rows, A) moved grids, one per distinct (u, yaw mod A/M); (C,) index into them; (C,) the
-    whole sectors k left to roll the latents by."""
-    assert obs.polar is not None
-    yaw = np.rint(hyps[:, 2]).astype(np.int64) % bins
+def move_grids(obs: Observation, moves: np.ndarray, *, bins: int) -> np.ndarray:
+    """The scan side of `Z_b o x`: moves (u_x, u_y, n), (U, 3) -> (U, rows, A) grids of scan b
+    moved by u in its own frame, then rotated by n < A / M polar bins."""
+    assert obs.points is not None and obs.elevations_rad is not None
+    shift = np.zeros((len(moves), 3))
+    shift[:, :2] = moves[:, :2]
+    moved = scans.transform_points(obs.points, shift, obs.elevations_rad, bins)  # (U, rows, A)
+    n = np.rint(moves[:, 2]).astype(np.int64)
+    if np.any(n):
+        moved = np.stack(
+            [scans.rotate_polar_bins(g, int(k)) for g, k in zip(moved, n, strict=True)]
+        )
+    return moved
+
+
+def encode_moves(model: GPCModel, obs: Observation, moves: np.ndarray) -> torch.Tensor:
+    """Latents of scan b under each move (u_x, u_y, n), (U, 3) -> (U, M, E); differentiable.
+    Rolling a row of the result by k sectors gives the hypothesis yaw = n + k A / M bins."""
+    grids = move_grids(obs, moves, bins=model.config.polar_bins)
+    return model.encode_lidar(torch.from_numpy(grids), obs.kind)
+
+
+def split_yaw(hyps: np.ndarray, per_sector: int) -> tuple[np.ndarray, np.ndarray]:
+    """(C, 3) hypotheses (u_x, u_y, yaw_bins) -> ((C, 3) moves (u_x, u_y, n), (C,) sectors k)."""
+    yaw = np.rint(hyps[:, 2]).astype(np.int64)
     n, k = yaw % per_sector, yaw // per_sector
-    keys = np.stack([hyps[:, 0], hyps[:, 1], n], axis=1)
-    uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
-    moves = np.stack([uniq[:, 0], uniq[:, 1], np.zeros(len(uniq))], 1)
-    moved = scans.transform_polar(obs.polar, moves, obs.elevations_rad)  # (U, rows, A)
-    moved = np.stack(
-        [scans.rotate_polar_bins(g, int(s)) for g, s in zip(moved, uniq[:, 2], strict=True)]
-    )
-    return moved, inverse.reshape(-1), k
+    return np.stack([hyps[:, 0], hyps[:, 1], n], axis=1), k
 
 
 def encode_hypotheses(model: GPCModel, obs: Observation, hyps: np.ndarray) -> torch.Tensor:
@@ -107,11 +148,18 @@ def encode_hypotheses(model: GPCModel, obs: Observation, hyps: np.ndarray) -> to
     One encoding per distinct (u, yaw mod A/M); the whole sectors are a roll of the latents.
     """
     cfg = model.config
-    moved, inverse, k = prepare_hypotheses(
-        obs, hyps, bins=cfg.polar_bins, per_sector=cfg.bins_per_sector
-    )
-    z = model.encode_lidar(torch.from_numpy(moved), obs.kind)  # (U, M, E)
-    return roll_latents(z[torch.from_numpy(inverse)], torch.from_numpy(k))
+    moves, k = split_yaw(hyps, cfg.bins_per_sector)
+    uniq, inverse = np.unique(moves, axis=0, return_inverse=True)
+    z = encode_moves(model, obs, uniq)  # (U, M, E)
+    return roll_latents(z[torch.from_numpy(inverse.reshape(-1))], torch.from_numpy(k))
+
+
+def subbin_offset(left: float, centre: float, right: float) -> float:
+    """Vertex of the parabola through three equally spaced scores, in bins, within +-0.5."""
+    curvature = left - 2 * centre + right
+    if curvature >= 0:
+        return 0.0
+    return float(np.clip(0.5 * (left - right) / curvature, -0.5, 0.5))
 
 
 @dataclass(frozen=True)
@@ -142,16 +190,25 @@ class Calibrator:
     @torch.no_grad()
     def encode(self, obs: Observation) -> torch.Tensor:
         """Observation -> (M, E) latents Z*."""
-        if obs.kind == "radio":
-            rssi = torch.from_numpy(obs.rssi_dbm[None])
-            return self.model.encode_radio(rssi, torch.from_numpy(obs.beacon_xy_m))[0]
-        return self.model.encode_lidar(torch.from_numpy(obs.polar[None]), obs.kind)[0]
+        return self.encode_batch([obs])[0]
+
+    @torch.no_grad()
+    def encode_batch(self, observations: list[Observation]) -> torch.Tensor:
+        """N observations of one kind -> (N, M, E), one batched forward pass."""
+        if not observations:
+            raise InputError("encode_batch needs at least one observation")
+        first = observations[0]
+        if first.kind == "radio":
+            assert first.beacon_xy_m is not None
+            rssi = torch.from_numpy(np.stack([o.rssi for o in observations]))
+            return self.model.encode_radio(rssi, torch.from_numpy(first.beacon_xy_m))
+        grids = torch.from_numpy(np.stack([o.grid for o in observations]))  # (N, rows, A)
+        return self.model.encode_lidar(grids, first.kind)
 
     @torch.no_grad()
     def descriptors(self, observations: list[Observation]) -> np.ndarray:
         """(N, descriptor_dim) unit-norm place descriptors."""
-        z = torch.stack([self.encode(o) for o in observations])  # (N, M, E)
-        return self.model.descriptor(z).numpy()
+        return self.model.descriptor(self.encode_batch(observations)).numpy()
 
     def candidate_pairs(self, observations: list[Observation]) -> list[tuple[int, int, float]]:
         """Place recognition: (i, j, cosine) for i < j whose descriptor cosine passes
@@ -176,13 +233,17 @@ class Calibrator:
 
     @torch.no_grad()
     def search(self, za: torch.Tensor, obs_b: Observation) -> SearchResult:
-        """Eq. (14) on a lidar pair: (M, E) latents of a, observation of b -> SearchResult."""
+        """Eq. (14) on a lidar pair: (M, E) latents of a, observation of b -> SearchResult.
+
+        Every encoded move (u, n) is scored against all M sector rotations at once
+        (`GPCModel.ring_logits`), so the candidates are U x M for U encodings.
+        """
         cfg = self.config
-        per, bins = cfg.bins_per_sector, cfg.polar_bins
+        per, bins, m = cfg.bins_per_sector, cfg.polar_bins, cfg.num_latents
         step = cfg.search_step_m
         axis = np.arange(-cfg.search_radius_m, cfg.search_radius_m + 1e-9, step)
-        ux, uy, k = np.meshgrid(axis, axis, np.arange(cfg.num_latents) * per, indexing="ij")
-        hyps = np.stack([ux.ravel(), uy.ravel(), k.ravel()], axis=1)  # (C0, 3)
+        ux, uy = np.meshgrid(axis, axis, indexing="ij")
+        moves = np.stack([ux.ravel(), uy.ravel(), np.zeros(ux.size)], axis=1)  # (U0, 3)
         seen: list[np.ndarray] = []
         all_logits: list[torch.Tensor] = []
         levels = 1 if cfg.variant == "no_gestalt" else cfg.search_levels
@@ -190,33 +251,57 @@ class Calibrator:
         for level in range(levels):
             if level:
                 step, yaw_step = step / 2, max(1, round(yaw_step / 3))
-                best = seen[-1][self._select(all_logits[-1], cfg.search_top_k)]
-                d = np.array([-1.0, 0.0, 1.0])
-                dx, dy, dk = np.meshgrid(d * step, d * step, d * yaw_step, indexing="ij")
-                offs = np.stack([dx.ravel(), dy.ravel(), dk.ravel()], axis=1)  # (27, 3)
-                hyps = np.unique((best[:, None, :] + offs[None]).reshape(-1, 3), axis=0)
-            zc = encode_hypotheses(self.model, obs_b, hyps)  # (C, M, E)
-            all_logits.append(self.model.candidate_logits(za[None], zc[None])[0])
-            seen.append(hyps)
-        hyps_all, logits = np.concatenate(seen), torch.cat(all_logits)
+                moves = self._neighbours(seen, all_logits, step, yaw_step if per > 1 else 0)
+                if not len(moves):
+                    break
+            zc = encode_moves(self.model, obs_b, moves)  # (U, M, E)
+            all_logits.append(self.model.ring_logits(za, zc))  # (U, M)
+            seen.append(moves)
+        moves_all, logits = np.concatenate(seen), torch.cat(all_logits)  # (U, 3), (U, M)
+        flat = logits.reshape(-1)
         if cfg.variant == "no_gestalt":
-            pick = int(self.rng.integers(len(hyps_all)))
+            pick = int(self.rng.integers(len(flat)))
         elif cfg.variant == "no_gumbel":
-            pick = int(logits.argmax())
+            pick = int(flat.argmax())
         else:
             # a hard sample of the candidate distribution at the end temperature of training,
             # softmax(s g / tau_end); the straight-through form is the one training used
             one_hot = gumbel_softmax(
-                logits / cfg.gumbel_tau_end, tau=1.0, hard=True, generator=self.generator
+                flat / cfg.gumbel_tau_end, tau=1.0, hard=True, generator=self.generator
             )
             pick = int(one_hot.argmax())
-        poses = hypothesis_poses(hyps_all, bins)
+        u, k = divmod(pick, m)
+        hyps = candidate_hypotheses(moves_all, per, m)  # (U * M, 3)
+        best = hyps[pick].copy()
+        if per == 1 and cfg.variant != "no_gestalt":  # neighbouring rolls are the next yaw bins
+            row = logits[u].numpy()
+            best[2] += subbin_offset(row[(k - 1) % m], row[k], row[(k + 1) % m])
+        poses = hypothesis_poses(hyps, bins)
+        T = hypothesis_poses(best[None], bins)[0]
         floor_xy = max(cfg.min_sigma_xy_m, step / math.sqrt(12))
         floor_rad = max(cfg.min_sigma_rad, yaw_step * 2 * math.pi / bins / math.sqrt(12))
-        cov = spread_covariance(poses, logits.numpy(), poses[pick], floor_xy, floor_rad)
-        z_best = encode_hypotheses(self.model, obs_b, hyps_all[pick : pick + 1])[0]
-        confidence = float(self.model.similarity(za, z_best))
-        return SearchResult(poses[pick], cov, confidence, poses, logits.numpy())
+        cov = spread_covariance(poses, flat.numpy(), T, floor_xy, floor_rad)
+        confidence = float(flat[pick] / self.model.log_score_scale.exp())
+        return SearchResult(T, cov, confidence, poses, flat.numpy())
+
+    def _neighbours(
+        self, seen: list[np.ndarray], logits: list[torch.Tensor], step: float, yaw_step: int
+    ) -> np.ndarray:
+        """Moves (u, n) around the `search_top_k` kept hypotheses of the last level that are
+        not encoded yet: u +- step on a 3 x 3 grid, yaw +- yaw_step bins."""
+        cfg = self.config
+        per, m = cfg.bins_per_sector, cfg.num_latents
+        keep = self._select(logits[-1].reshape(-1), cfg.search_top_k)
+        best = candidate_hypotheses(seen[-1], per, m)[keep]  # (k, 3)
+        d = np.array([-1.0, 0.0, 1.0])
+        dk = d * yaw_step if yaw_step else np.zeros(1)
+        dx, dy, dyaw = np.meshgrid(d * step, d * step, dk, indexing="ij")
+        offs = np.stack([dx.ravel(), dy.ravel(), dyaw.ravel()], axis=1)
+        hyps = (best[:, None, :] + offs[None]).reshape(-1, 3)
+        moves = np.unique(split_yaw(hyps, per)[0], axis=0)
+        done = {tuple(r) for r in np.round(np.concatenate(seen), 9)}
+        fresh = [r for r in moves if tuple(np.round(r, 9)) not in done]
+        return np.array(fresh).reshape(-1, 3)
 
     @torch.no_grad()
     def locate_radio(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, float]:
@@ -235,7 +320,8 @@ class Calibrator:
         step = 4 * cfg.radio_grid_step_m
         gx, gy = np.meshgrid(*(np.arange(lo[i], hi[i] + 1e-9, step) for i in range(2)))
         cands = np.stack([gx.ravel(), gy.ravel()], 1)  # (C, 2)
-        seen, all_logits = [], []
+        seen: list[np.ndarray] = []
+        all_logits: list[torch.Tensor] = []
         for level in range(2):
             if level:
                 best = cands[self._select(all_logits[-1], cfg.search_top_k)]
@@ -244,9 +330,7 @@ class Calibrator:
                 offs = np.stack([ox.ravel(), oy.ravel()], 1)
                 cands = np.unique((best[:, None] + offs[None]).reshape(-1, 2), axis=0)
                 step = cfg.radio_grid_step_m
-            dist = np.linalg.norm(cands[:, None] - beacons[None], axis=-1).clip(min=0.1)
-            rssi = radio.p0_dbm - 10 * radio.path_loss_exponent * np.log10(dist)  # (C, K)
-            rssi = np.maximum(rssi, radio.floor_dbm).astype(np.float32)
+            rssi = scans.synth_rssi(cands, radio)  # (C, K)
             zc = self.model.encode_radio(torch.from_numpy(rssi), torch.from_numpy(obs.beacon_xy_m))
             all_logits.append(self.model.candidate_logits(za[None], zc[None])[0])
             seen.append(cands)
@@ -307,12 +391,8 @@ class Calibrator:
         result = self.search(self.encode(obs_a), obs_b)
         T, cov, provenance = result.T_a_b, result.cov_xyt, f"gpc:{obs_a.kind}"
         if refine is not None:
-            elev = np.zeros(1) if obs_a.elevations_rad is None else obs_a.elevations_rad
-            refined = refine(
-                scans.points_from_polar(obs_a.polar, elev),
-                scans.points_from_polar(obs_b.polar, elev),
-                T,
-            )
+            assert obs_a.points is not None and obs_b.points is not None
+            refined = refine(obs_a.points, obs_b.points, T)
             if refined is not None:
                 T, cov = refined
                 provenance += "+icp"
@@ -324,6 +404,15 @@ class Calibrator:
             provenance=provenance,
             extras={"search_candidates": float(len(result.poses))},
         )
+
+
+def candidate_hypotheses(moves: np.ndarray, per_sector: int, sectors: int) -> np.ndarray:
+    """(U, 3) moves (u_x, u_y, n) -> (U * M, 3) hypotheses (u_x, u_y, n + k A / M), row-major
+    as `ring_logits(...).reshape(-1)`."""
+    k = np.arange(sectors) * per_sector
+    hyps = np.repeat(moves, sectors, axis=0)
+    hyps[:, 2] += np.tile(k, len(moves))
+    return hyps
 
 
 def spread_covariance(

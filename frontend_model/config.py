@@ -21,7 +21,7 @@ class TrainSettings(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     seed: int = 0
-    steps: int = Field(2000, gt=0, description="optimizer steps of a full run")
+    steps: int = Field(3000, gt=0, description="optimizer steps of a full run")
     quick_steps: int = Field(4, gt=0, description="optimizer steps in quick mode (tests)")
     batch_size: int = Field(16, gt=0, description="scan pairs per step")
     lr: float = Field(1e-3, gt=0)
@@ -40,7 +40,13 @@ class TrainSettings(BaseModel):
 
 
 class ModelConfig(BaseModel):
-    """Perceiver encoder and gestalt calibrator settings (paper section 4.1-4.2)."""
+    """Perceiver encoder and gestalt calibrator settings (paper section 4.1-4.2).
+
+    Defaults are sized for the CPU: M = A = 90 (one latent per 4-degree polar bin, so every yaw
+    bin is a roll of the latents and the yaw search costs no encoding; a parabola through the
+    neighbouring rolls gives sub-bin yaw), E = 32, T = 2. On one core an encoding takes about
+    0.5 ms and a pair search (25 + 2 x 9 moves) tens of ms; `gpc bench frontend` measures it.
+    """
 
     model_config = ConfigDict(extra="forbid")
 
@@ -50,13 +56,13 @@ class ModelConfig(BaseModel):
         "argmax), no_gestalt (random candidate matching)",
     )
     # --- encoder, eq. (5)-(7)
-    num_latents: int = Field(36, gt=0, description="M, latent queries = azimuth sectors (eq. 5)")
-    latent_dim: int = Field(64, gt=0, description="E = D, latent and byte width (eq. 5)")
+    num_latents: int = Field(90, gt=0, description="M, latent queries = azimuth sectors (eq. 5)")
+    latent_dim: int = Field(32, gt=0, description="E = D, latent and byte width (eq. 5)")
     num_iterations: int = Field(2, gt=0, description="T, cross+self attention repeats (eq. 7)")
-    num_heads: int = Field(4, gt=0, description="heads of the latent self-attention (eq. 6)")
+    num_heads: int = Field(2, gt=0, description="heads of the latent self-attention (eq. 6)")
     ffn_mult: int = Field(2, gt=0, description="FFN hidden width / E (eq. 6)")
     fourier_bands: int = Field(8, gt=0, description="frequencies of the relative-angle features")
-    polar_bins: int = Field(360, gt=0, description="A, azimuth bins a lidar scan is binned into")
+    polar_bins: int = Field(90, gt=0, description="A, azimuth bins a lidar scan is binned into")
     lidar3d_rows: int = Field(16, gt=0, description="rows of a 3D range image (Lidar3DParams)")
     range_scale_m: float = Field(30.0, gt=0, description="range that maps to 1 in byte features")
     rssi_floor_dbm: float = Field(-100.0, description="RSSI at or below this is no reception")
@@ -72,10 +78,10 @@ class ModelConfig(BaseModel):
     # --- calibrator, eq. (14)
     gumbel_tau_start: float = Field(1.0, gt=0, description="Gumbel-softmax temperature, step 0")
     gumbel_tau_end: float = Field(0.1, gt=0, description="temperature at the last train step")
-    search_radius_m: float = Field(4.0, gt=0, description="half-width of the translation search")
-    search_step_m: float = Field(1.0, gt=0, description="coarse translation grid step")
+    search_radius_m: float = Field(3.0, gt=0, description="half-width of the translation search")
+    search_step_m: float = Field(1.5, gt=0, description="coarse translation grid step")
     search_levels: int = Field(3, ge=1, description="coarse-to-fine levels; step halves each")
-    search_top_k: int = Field(3, ge=1, description="hypotheses refined at each finer level")
+    search_top_k: int = Field(2, ge=1, description="hypotheses refined at each finer level")
     min_sigma_xy_m: float = Field(0.05, gt=0, description="floor of the translation sigma")
     min_sigma_rad: float = Field(math.radians(1.0), gt=0, description="floor of the yaw sigma")
     radio_yaw_sigma_rad: float = Field(math.pi, gt=0, description="yaw sigma of a radio pair")

@@ -136,6 +136,7 @@ class RingSelfAttention(nn.Module):
         self.heads = heads
         self.offset_bias = nn.Parameter(torch.zeros(heads, num_latents))
         m = torch.arange(num_latents)
+        self.offset: torch.Tensor
         self.register_buffer("offset", (m[None, :] - m[:, None]) % num_latents, persistent=False)
 
     def forward(self, y: torch.Tensor) -> torch.Tensor:
@@ -177,6 +178,7 @@ class RingPerceiver(nn.Module):
         # one sector gives bit-identical table entries.
         a, s = config.polar_bins, config.bins_per_sector
         offset = (torch.arange(a)[None, :] - s * torch.arange(m)[:, None]) % a  # (M, A)
+        self.rel_angle: torch.Tensor
         self.register_buffer("rel_angle", offset * (2 * math.pi / a), persistent=False)
 
     def forward(self, c: torch.Tensor, *, angular: bool) -> torch.Tensor:
@@ -276,6 +278,57 @@ def gestalt_terms(za: torch.Tensor, zb: torch.Tensor) -> torch.Tensor:
     return torch.stack([prox, sim, cont, clos, sym], dim=-1)
 
 
+def _roll_index(m: int, device: torch.device) -> torch.Tensor:
+    """(M, M) index: entry [k, m] = (m - k) mod M, row m of `roll_latents(z, k)` (a gather)."""
+    r = torch.arange(m, device=device)
+    return (r[None, :] - r[:, None]) % m
+
+
+def ring_gestalt_terms(za: torch.Tensor, zb: torch.Tensor) -> torch.Tensor:
+    """Eq. (9)-(13) for every whole-sector rotation of zb at once:
+    (..., M, E) x (..., U, M, E) -> (..., U, M, 5), entry [u, k] = gestalt_terms(za,
+    roll_latents(zb[u], k)).
+
+    This is what makes the M-fold yaw search cheap: instead of materialising M rolled copies, each
+    term is read off an M x M table of one pair of arrays (pairwise distances and cosines for
+    eq. 9-10, ring steps for eq. 11-12, self-cosines for eq. 13) along its k-th wrapped diagonal.
+    """
+    m, scale = za.shape[-2], za.shape[-1] ** 0.5
+    za = za.unsqueeze(-3)  # (..., 1, M, E)
+    idx = _roll_index(m, za.device)  # (M_k, M_m)
+    rows = torch.arange(m, device=za.device)
+
+    def diagonals(table: torch.Tensor) -> torch.Tensor:
+        """(..., U, M_m, M_j) -> (..., U, M_k, M_m): entry [k, m] = table[m, (m - k) % M]."""
+        return table[..., rows[None, :], idx]
+
+    # |a - b|^2 = |a|^2 + |b|^2 - 2 a.b: an (M, M) table per pair without a (U, M, M, E) tensor
+    sq = (za * za).sum(-1)[..., :, None] + (zb * zb).sum(-1)[..., None, :] - 2 * za @ zb.mT
+    dist = torch.sqrt(sq.clamp(min=0) + 1e-12)  # (..., U, M_m, M_j)
+    prox = torch.exp(-diagonals(dist).mean(-1) / scale)  # (..., U, M_k)
+    na, nb = F.normalize(za, dim=-1, eps=1e-8), F.normalize(zb, dim=-1, eps=1e-8)
+    sim = (1 + diagonals(na @ nb.mT).mean(-1)) / 2
+
+    steps_a = _norm(torch.roll(za, -1, dims=-2) - za) / scale  # (..., 1, M)
+    steps_b = _norm(torch.roll(zb, -1, dims=-2) - zb) / scale  # (..., U, M)
+    steps_b_rolled = steps_b[..., idx]  # (..., U, M_k, M_m): steps of roll_k(zb) = steps_b[m-k]
+    cont = torch.exp(-(steps_a.unsqueeze(-2) - steps_b_rolled).abs().mean(-1))
+    gap_a = _norm(za[..., 0, :] - za[..., -1, :]) / scale  # (..., 1)
+    gap_b = steps_b[..., (m - 1 - rows) % m]  # (..., U, M_k): |zb_{-k} - zb_{M-1-k}|
+    clos = torch.exp(-(gap_a[..., None] - gap_b).abs())
+
+    half = m // 2
+    sym_a = F.cosine_similarity(
+        za[..., :half, :], torch.flip(za, dims=[-2])[..., :half, :], dim=-1, eps=1e-8
+    ).mean(-1)  # (..., 1)
+    self_cos = nb @ nb.mT  # (..., U, M, M)
+    i = (rows[None, :half] - rows[:, None]) % m  # (M_k, half): m - k
+    j = (m - 1 - rows[None, :half] - rows[:, None]) % m  # (M_k, half): M - 1 - m - k
+    sym_b = self_cos[..., i, j].mean(-1)  # (..., U, M_k)
+    sym = 1 - (sym_a[..., None] - sym_b).abs() / 2
+    return torch.stack([prox, sim, cont, clos, sym], dim=-1)
+
+
 class GestaltSimilarity(nn.Module):
     """Eq. (8), g = sum_k alpha_k g_k, with learnable alpha > 0 (a softplus of a free parameter),
     initialised to the paper's best (0.3, 0.7, 0.3, 0.4, 0.2) and divided by sum(alpha) so that
@@ -293,6 +346,11 @@ class GestaltSimilarity(nn.Module):
     def forward(self, za: torch.Tensor, zb: torch.Tensor) -> torch.Tensor:
         alpha = self.alpha
         return (gestalt_terms(za, zb) * alpha).sum(-1) / alpha.sum()
+
+    def ring(self, za: torch.Tensor, zb: torch.Tensor) -> torch.Tensor:
+        """Eq. (8) for all M rotations of each zb: (..., M, E), (..., U, M, E) -> (..., U, M)."""
+        alpha = self.alpha
+        return (ring_gestalt_terms(za, zb) * alpha).sum(-1) / alpha.sum()
 
 
 # --- Gumbel-softmax, eq. (14) --------------------------------------------------------------------
@@ -347,6 +405,11 @@ class GPCModel(nn.Module):
     def candidate_logits(self, za: torch.Tensor, zc: torch.Tensor) -> torch.Tensor:
         """(B, M, E) and (B, C, M, E) candidates Z_b o x_c -> (B, C) logits s * g (eq. 14)."""
         return self.log_score_scale.exp() * self.similarity(za[:, None], zc)
+
+    def ring_logits(self, za: torch.Tensor, zmoved: torch.Tensor) -> torch.Tensor:
+        """(..., M, E) and (..., U, M, E) moved-scan latents -> (..., U, M) logits s * g of the
+        U x M hypotheses "moved scan u, rotated by k whole sectors" (eq. 14)."""
+        return self.log_score_scale.exp() * self.gestalt.ring(za, zmoved)
 
     def descriptor(self, z: torch.Tensor) -> torch.Tensor:
         """(B, M, E) -> (B, descriptor_dim), unit norm; mean and max over the ring make it

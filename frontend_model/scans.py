@@ -86,10 +86,23 @@ def transform_polar(
     and is binned again; in 3D it goes to the row of the nearest elevation, or is dropped when it
     falls between rows' fans further than half a row spacing.
     """
-    rows, bins = polar.shape
     elev = np.zeros(1) if elevations_rad is None else np.asarray(elevations_rad, dtype=float)
-    T = np.atleast_2d(np.asarray(T_xyt, dtype=np.float64))  # (C, 3)
     pts = points_from_polar(polar, elev)  # (P, 3)
+    return transform_points(pts, T_xyt, elev, polar.shape[1])
+
+
+def transform_points(
+    points: np.ndarray, T_xyt: np.ndarray, elevations_rad: np.ndarray, bins: int
+) -> np.ndarray:
+    """Sensor-frame points (P, 3) moved by poses (C, 3), binned -> (C, rows, A) polar grids.
+
+    `transform_polar` on the points themselves: moving the raw beams, not the bin centres, keeps
+    the re-projection exact however coarse the grid (`Observation.points`).
+    """
+    elev = np.asarray(elevations_rad, dtype=float)
+    rows = len(elev)
+    T = np.atleast_2d(np.asarray(T_xyt, dtype=np.float64))  # (C, 3)
+    pts = np.asarray(points, dtype=np.float64)
     c, s = np.cos(T[:, 2:3]), np.sin(T[:, 2:3])  # (C, 1)
     x = c * pts[:, 0] - s * pts[:, 1] + T[:, 0:1]  # (C, P)
     y = s * pts[:, 0] + c * pts[:, 1] + T[:, 1:2]  # (C, P)
@@ -107,6 +120,24 @@ def transform_polar(
     flat = (cand * rows + row) * bins + _azimuth_bin(np.arctan2(y, x), bins)
     out = _bin_min(flat[keep], r[keep], T.shape[0] * rows * bins)
     return out.reshape(T.shape[0], rows, bins).astype(np.float32)  # (C, rows, A)
+
+
+def lidar2d_points(ranges_m: np.ndarray, params: Lidar2DParams) -> np.ndarray:
+    """(K,) ranges -> (P, 3) sensor-frame points of the valid beams (z = 0)."""
+    ranges = np.asarray(ranges_m, dtype=np.float64)
+    ok = _valid(ranges, params.range_min_m, params.range_max_m)
+    ang = params.beam_angles_rad()[ok]
+    r = ranges[ok]
+    return np.stack([r * np.cos(ang), r * np.sin(ang), np.zeros_like(r)], 1)
+
+
+def synth_rssi(xy_m: np.ndarray, params: RadioParams) -> np.ndarray:
+    """Log-distance RSSI (C, K) in dBm of receivers at (C, 2) positions (no walls, no shadowing):
+    the radio half of the eq. (14) operator, a scan re-synthesised at a moved receiver."""
+    beacons = np.asarray(params.beacon_xy_m, dtype=np.float64)
+    dist = np.linalg.norm(np.asarray(xy_m)[:, None] - beacons[None], axis=-1).clip(min=0.1)
+    rssi = params.p0_dbm - 10 * params.path_loss_exponent * np.log10(dist)
+    return np.maximum(rssi, params.floor_dbm).astype(np.float32)
 
 
 def rotate_polar_bins(polar: np.ndarray, shift_bins: int) -> np.ndarray:

@@ -3,15 +3,18 @@ this module never simulates; `gpc train` feeds it simulator pairs.
 
 Per lidar pair (scan a, scan b, true T_a_b = (t, theta)) the loss has three parts:
 - candidate cross-entropy: the true hypothesis (u* = R(theta)^T t, yaw* = theta in bins) against
-  wrong translations around it (`translation_candidates`, std `translation_jitter_m`) times all M
-  sector rotations plus two wrong in-sector yaws, all scored by s * g(Z_a, Z_b o x), eq. (14);
+  wrong translations around it (`translation_candidates`, at scales from 0.25 to 2 times
+  `translation_jitter_m`) and two wrong in-sector yaws (when A / M > 1), each move times all M
+  sector rotations, all scored by s * g(Z_a, Z_b o x), eq. (14), through `ring_logits`;
 - relaxed pose loss (variant gpc only): the Gumbel-softmax sample over the same candidates at the
   annealed temperature tau_t = tau_start (tau_end / tau_start)^(t / (steps - 1)) gives an
   expected pose; its squared error to the truth (metres, and unit yaw vectors) back-propagates
   through the relaxation (no_gumbel, greedy, has no such gradient);
 - place recognition InfoNCE between the descriptors of a and b over the batch (also radio).
-Radio pairs train the shared encoder through the InfoNCE term only (no pose supervision: the
-batch's radio T_a_b is not needed).
+Radio pairs train the shared encoder through InfoNCE and, when the batch carries the receivers'
+positions in the beacon frame (`PairBatch.xy_a_m`), through the radio form of eq. (14): the real
+scan against scans re-synthesised at the true and at wrong positions (`scans.synth_rssi`),
+cross-entropy on s * g, the search `Calibrator.locate_radio` runs at inference.
 """
 
 from __future__ import annotations
@@ -30,14 +33,17 @@ import torch
 import torch.nn.functional as F
 
 from api.errors import ModelError
+from api.schemas import RadioParams
+from frontend_model import scans
 from frontend_model.calibrator import (
     SensorParams,
+    candidate_hypotheses,
     hypothesis_poses,
+    move_grids,
     observe,
-    prepare_hypotheses,
 )
 from frontend_model.config import ModelConfig
-from frontend_model.model import GPCModel, gumbel_softmax, roll_latents
+from frontend_model.model import GPCModel, gumbel_softmax
 
 log = logging.getLogger(__name__)
 CHECKPOINT_FORMAT = 1
@@ -56,6 +62,8 @@ class PairBatch:
     scans_a: np.ndarray
     scans_b: np.ndarray
     T_a_b: np.ndarray
+    xy_a_m: np.ndarray | None = None  # (B, 2) radio: receiver positions in the beacon frame
+    xy_b_m: np.ndarray | None = None
 
 
 @dataclass
@@ -71,64 +79,86 @@ def temperature(config: ModelConfig, step: int, steps: int) -> float:
     return config.gumbel_tau_start * (config.gumbel_tau_end / config.gumbel_tau_start) ** frac
 
 
-def training_hypotheses(
+JITTER_SCALES = (0.25, 0.5, 1.0, 2.0)  # times translation_jitter_m: near and far negatives
+
+
+def training_moves(
     T_a_b: np.ndarray, config: ModelConfig, rng: np.random.Generator
-) -> np.ndarray:
-    """(C, 3) hypotheses (u_x, u_y, yaw_bins) for one pair; row 0 is the truth."""
+) -> tuple[np.ndarray, int]:
+    """(U, 3) moves (u_x, u_y, n) for one pair and the index of the true hypothesis among the
+    U x M candidates `candidate_hypotheses(moves)`; move 0 is the true (u*, n*)."""
     tr, bins, per = config.train, config.polar_bins, config.bins_per_sector
     x, y, th = T_a_b
     c, s = math.cos(th), math.sin(th)
     u_true = np.array([c * x + s * y, -s * x + c * y])  # R(theta)^T t
-    jitter = rng.normal(0.0, tr.translation_jitter_m, (tr.translation_candidates, 2))
+    scale = rng.choice(JITTER_SCALES, size=(tr.translation_candidates, 1))
+    jitter = rng.normal(0.0, 1.0, (tr.translation_candidates, 2)) * scale * tr.translation_jitter_m
     norm = np.linalg.norm(jitter, axis=1, keepdims=True).clip(min=1e-9)
-    jitter *= np.maximum(norm, 0.2) / norm  # wrong hypotheses at least 0.2 m off the truth
+    jitter *= np.maximum(norm, 0.1) / norm  # wrong hypotheses at least 0.1 m off the truth
     us = np.concatenate([u_true[None], u_true + jitter])  # (1 + J, 2)
-    yaw_true = round(th * bins / (2 * math.pi))
-    inner = rng.choice(np.r_[-(per // 2) : 0, 1 : per // 2 + 1], size=2, replace=False)
-    yaws = np.r_[yaw_true + per * np.arange(config.num_latents), yaw_true + inner]  # (M + 2,)
-    uu = np.repeat(us, len(yaws), axis=0)
-    return np.concatenate([uu, np.tile(yaws, len(us))[:, None]], axis=1).astype(np.float64)
+    yaw_true = round(th * bins / (2 * math.pi)) % bins
+    n_true, k_true = yaw_true % per, yaw_true // per
+    ns = [n_true]
+    if per > 1:
+        inner = rng.choice(np.r_[-(per // 2) : 0, 1 : per // 2 + 1], size=2, replace=False)
+        ns += [int((n_true + d) % per) for d in inner]
+    moves = np.array([(ux, uy, n) for ux, uy in us for n in ns], dtype=np.float64)
+    return moves, int(k_true)
 
 
 def _lidar_losses(
     model: GPCModel, batch: PairBatch, rng: np.random.Generator, tau: float, gen: torch.Generator
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
     cfg = model.config
-    bins, per = cfg.polar_bins, cfg.bins_per_sector
+    bins, per, m = cfg.polar_bins, cfg.bins_per_sector, cfg.num_latents
     obs_a = [observe(s, batch.sensor, bins=bins) for s in batch.scans_a]
     obs_b = [observe(s, batch.sensor, bins=bins) for s in batch.scans_b]
-    kind = obs_a[0].kind
-    hyps = [training_hypotheses(T, cfg, rng) for T in batch.T_a_b]
-    prepared = [
-        prepare_hypotheses(o, h, bins=bins, per_sector=per)
-        for o, h in zip(obs_b, hyps, strict=True)
-    ]
-    grids = [o.polar for o in obs_a] + [o.polar for o in obs_b] + [p[0] for p in prepared]
-    sizes = [len(p[0]) for p in prepared]
-    z = model.encode_lidar(
-        torch.from_numpy(np.concatenate([g.reshape(-1, *g.shape[-2:]) for g in grids])), kind
-    )
-    n = len(obs_a)
-    za, zb, zmoved = z[:n], z[n : 2 * n], torch.split(z[2 * n :], sizes)
-    ce, pose, top1 = [], [], []
-    for i, (moved_z, (_, inverse, k)) in enumerate(zip(zmoved, prepared, strict=True)):
-        zc = roll_latents(moved_z[torch.from_numpy(inverse)], torch.from_numpy(k))  # (C, M, E)
-        logits = model.candidate_logits(za[i : i + 1], zc[None])[0]  # (C,)
-        ce.append(F.cross_entropy(logits[None], torch.zeros(1, dtype=torch.long)))
-        top1.append((logits.argmax() == 0).float())
-        if cfg.variant == "gpc" and cfg.train.pose_loss_weight > 0:
-            poses = torch.from_numpy(hypothesis_poses(hyps[i], bins)).float()  # (C, 3)
-            w = gumbel_softmax(logits, tau=tau, hard=False, generator=gen)  # (C,)
-            t_hat = w @ poses[:, :2]
-            yaw_hat = w @ torch.stack([poses[:, 2].cos(), poses[:, 2].sin()], 1)
-            truth = torch.from_numpy(batch.T_a_b[i]).float()
-            yaw_true = torch.stack([truth[2].cos(), truth[2].sin()])
-            pose.append(((t_hat - truth[:2]) ** 2).sum() + ((yaw_hat - yaw_true) ** 2).sum())
-    losses = {"ce": torch.stack(ce).mean()}
-    if pose:
-        losses["pose"] = torch.stack(pose).mean()
-    losses["top1"] = torch.stack(top1).mean().detach()
+    kind, n = obs_a[0].kind, len(obs_a)
+    prepared = [training_moves(T, cfg, rng) for T in batch.T_a_b]
+    u = len(prepared[0][0])
+    grids = [o.grid[None] for o in obs_a] + [o.grid[None] for o in obs_b]
+    grids += [move_grids(o, mv, bins=bins) for o, (mv, _) in zip(obs_b, prepared, strict=True)]
+    z = model.encode_lidar(torch.from_numpy(np.concatenate(grids)), kind)  # (2B + B U, M, E)
+    za, zb = z[:n], z[n : 2 * n]
+    zmoved = z[2 * n :].reshape(n, u, m, -1)  # (B, U, M, E)
+    logits = model.ring_logits(za, zmoved).reshape(n, u * m)  # (B, U M)
+    target = torch.tensor([k for _, k in prepared])  # move 0, roll k*
+    losses = {"ce": F.cross_entropy(logits, target)}
+    if cfg.variant == "gpc" and cfg.train.pose_loss_weight > 0:
+        poses = np.stack(
+            [hypothesis_poses(candidate_hypotheses(mv, per, m), bins) for mv, _ in prepared]
+        )
+        poses_t = torch.from_numpy(poses).float()  # (B, U M, 3)
+        w = gumbel_softmax(logits, tau=tau, hard=False, generator=gen)  # (B, U M)
+        t_hat = torch.einsum("bc,bcd->bd", w, poses_t[..., :2])
+        unit = torch.stack([poses_t[..., 2].cos(), poses_t[..., 2].sin()], -1)
+        yaw_hat = torch.einsum("bc,bcd->bd", w, unit)
+        truth = torch.from_numpy(np.asarray(batch.T_a_b)).float()
+        yaw_true = torch.stack([truth[:, 2].cos(), truth[:, 2].sin()], -1)
+        err = ((t_hat - truth[:, :2]) ** 2).sum(-1) + ((yaw_hat - yaw_true) ** 2).sum(-1)
+        losses["pose"] = err.mean()
+    losses["top1"] = (logits.argmax(-1) == target).float().mean().detach()
     return losses, za, zb
+
+
+def _radio_pose_loss(
+    model: GPCModel, batch: PairBatch, za: torch.Tensor, rng: np.random.Generator
+) -> torch.Tensor:
+    """Eq. (14) for radio: the real scan against re-synthesised ones at the true (index 0) and
+    at wrong receiver positions, cross-entropy on s * g."""
+    assert isinstance(batch.sensor, RadioParams) and batch.xy_a_m is not None
+    tr = model.config.train
+    xy = np.asarray(batch.xy_a_m, dtype=np.float64)  # (B, 2)
+    scale = rng.choice(JITTER_SCALES, size=(len(xy), tr.translation_candidates, 1))
+    jitter = rng.normal(0.0, 1.0, (len(xy), tr.translation_candidates, 2)) * scale * 2.0
+    cands = np.concatenate([xy[:, None], xy[:, None] + jitter], axis=1)  # (B, C, 2)
+    rssi = scans.synth_rssi(cands.reshape(-1, 2), batch.sensor)  # (B C, K)
+    beacons = torch.tensor(batch.sensor.beacon_xy_m, dtype=torch.float32)
+    zc = model.encode_radio(torch.from_numpy(rssi), beacons).reshape(
+        *cands.shape[:2], *za.shape[1:]
+    )
+    logits = model.candidate_logits(za, zc)  # (B, C)
+    return F.cross_entropy(logits, torch.zeros(len(xy), dtype=torch.long))
 
 
 def _radio_latents(model: GPCModel, batch: PairBatch) -> tuple[torch.Tensor, torch.Tensor]:
@@ -181,12 +211,15 @@ def train(
         if batch.sensor.kind == "radio":
             parts: dict[str, torch.Tensor] = {}
             za, zb = _radio_latents(model, batch)
+            if batch.xy_a_m is not None:
+                parts["radio_ce"] = _radio_pose_loss(model, batch, za, rng)
         else:
             parts, za, zb = _lidar_losses(model, batch, rng, tau, gen)
         if len(za) > 1:
             parts["nce"] = info_nce(za, zb, model, tr.descriptor_temperature)
         total = (
             parts.get("ce", torch.zeros(()))
+            + parts.get("radio_ce", torch.zeros(()))
             + tr.pose_loss_weight * parts.get("pose", torch.zeros(()))
             + tr.descriptor_loss_weight * parts.get("nce", torch.zeros(()))
         )

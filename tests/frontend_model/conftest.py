@@ -94,6 +94,7 @@ def tiny_model_config() -> ModelConfig:
     """Small and fast: M = 12 sectors of 30 bins, E = 32, one repeat."""
     return ModelConfig(
         num_latents=12,
+        polar_bins=360,
         latent_dim=32,
         num_iterations=1,
         num_heads=2,

@@ -66,7 +66,8 @@ def test_operator_matches_encoding_of_transformed_scan(tiny_model_config, room, 
             yaw = h[2] * 2 * np.pi / cfg.polar_bins
             c, s = np.cos(yaw), np.sin(yaw)
             x = np.array([c * h[0] - s * h[1], s * h[0] + c * h[1], yaw])  # T = (R u, yaw)
-            moved = scans.transform_polar(obs.polar, x)  # one re-projection of the points
+            # one re-projection of the raw points
+            moved = scans.transform_points(obs.points, x, obs.elevations_rad, cfg.polar_bins)
             z_ref = model.encode_lidar(torch.from_numpy(moved))[0]
             # within-bin rounding of re-projected azimuths can move a point by one bin
             assert (z - z_ref).abs().max() < 0.05
@@ -151,3 +152,31 @@ def test_lidar3d_and_radio_shapes(tiny_model_config, room, lidar3d_params):
 def test_config_rejects_sectors_that_do_not_divide_bins():
     with pytest.raises(ValueError, match="multiple of num_latents"):
         ModelConfig(num_latents=32, polar_bins=360)
+
+
+@pytest.mark.parametrize("m", [12, 13])
+def test_ring_terms_equal_the_terms_of_every_rolled_array(m):
+    """ring_gestalt_terms(za, zb)[u, k] == gestalt_terms(za, roll_k(zb[u])) for all u, k."""
+    from frontend_model.model import ring_gestalt_terms
+
+    g = torch.Generator().manual_seed(m)
+    za, zb = torch.randn(m, 8, generator=g), torch.randn(3, m, 8, generator=g)
+    ring = ring_gestalt_terms(za, zb)  # (3, M, 5)
+    ref = torch.stack(
+        [torch.stack([gestalt_terms(za, roll_latents(z, k)) for k in range(m)]) for z in zb]
+    )
+    torch.testing.assert_close(ring, ref, atol=1e-5, rtol=0)
+
+
+def test_default_ring_makes_every_yaw_bin_a_roll(room, lidar2d_params):
+    """M = A (the default): rotating the scan by any whole bin rolls the latents exactly."""
+    cfg = ModelConfig()
+    assert cfg.bins_per_sector == 1
+    torch.manual_seed(0)
+    model = GPCModel(config=cfg).eval()
+    polar = _polar(room, [0.1, 0.2, 0.3], lidar2d_params, cfg.polar_bins)
+    grids = np.stack([scans.rotate_polar_bins(polar, k) for k in (0, 1, 37)])
+    with torch.no_grad():
+        z = model.encode_lidar(torch.from_numpy(grids))
+    for i, k in enumerate((1, 37), start=1):
+        assert torch.allclose(roll_latents(z[0], k), z[i], atol=EQUIVARIANCE_TOL)
