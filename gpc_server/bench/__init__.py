@@ -1,0 +1,1 @@
+"""Benchmarks: functions returning JSON-ready results; `gpc bench ...` prints them."""

@@ -1,0 +1,291 @@
+"""Back-end benchmarks: consistency (ANEES), speed against bare GTSAM, g2o, robustness.
+
+Each function returns a plain JSON-ready dict; `gpc bench ...` (gpc_server/cli/bench_graph.py)
+only parses options and prints. Every ratio compares two things measured in the same run.
+"""
+
+from __future__ import annotations
+
+import gzip
+import multiprocessing as mp
+import resource
+import time
+from pathlib import Path
+from typing import Any
+
+import gtsam
+import numpy as np
+from scipy.stats import chi2
+
+from api.schemas import OdometryNoise
+from gpc_server import se2
+from gpc_server.config import GPCConfig, SimConfig
+from gpc_server.methods import run_method
+from gpc_server.metrics import rmse_m
+from gpc_server.odometry import odometry_increment
+from gpc_server.runlog import RunLog
+from gpc_server.sim import simulate
+
+# Gaussian, control-independent odometry noise: the graph's noise model is then the truth's.
+MATCHED_NOISE = OdometryNoise(v_frac=0.0, omega_frac=0.0, v_floor_mps=0.05, omega_floor_radps=0.05)
+
+
+def consistency(
+    runs: int, *, agents: int = 4, steps: int = 150, seed0: int = 1000
+) -> dict[str, Any]:
+    """ANEES of the final smoothed pose of every agent over `runs` seeded simulations.
+
+    The simulation's noise is Gaussian and the estimator's noise models equal it (odometry
+    `MATCHED_NOISE`, UWB sigma 0.133 m both sides, start poses known exactly). NEES is eq. (21),
+    not divided by the dimension: a consistent estimator scores 3.
+    """
+    cfg = GPCConfig(graph={"prior_sigma_xy_m": 1e-4, "prior_sigma_theta_rad": 1e-4})
+    nees: list[float] = []
+    per_run: list[float] = []
+    for k in range(runs):
+        run = simulate(
+            SimConfig(
+                world="outdoor",
+                agents=agents,
+                steps=steps,
+                seed=seed0 + k,
+                odometry_noise=MATCHED_NOISE,
+                sensor="radio",
+                radio_beacons=1,
+                threads=1,
+            )
+        )
+        est = run_method("odom-range", run, cfg).estimates
+        run_nees = []
+        for agent, gt in run.truth_trajectories().items():
+            e = se2.log(se2.between(est[agent].xyt[-1], gt.xyt[-1]))
+            cov = est[agent].cov_xyt
+            assert cov is not None
+            run_nees.append(float(e @ np.linalg.solve(cov[-1], e)))
+        nees += run_nees
+        per_run.append(float(np.mean(run_nees)))
+    n = len(nees)
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * n) / n
+    run_lo, run_hi = chi2.ppf([0.025, 0.975], 3 * runs) / runs
+    anees = float(np.mean(nees))
+    return {
+        "runs": runs,
+        "agents": agents,
+        "steps": steps,
+        "n_poses": n,
+        "anees": anees,
+        "bounds": [float(lo), float(hi)],
+        "inside_bounds": bool(lo <= anees <= hi),
+        "bounds_one_pose_per_run": [float(run_lo), float(run_hi)],
+        "inside_7815_frac": float(np.mean(np.array(nees) < 7.815)),
+        "note": "NEES is eq. (21), not divided by the dimension: consistent scores 3",
+    }
+
+
+# --- speed ----------------------------------------------------------------------------------
+
+
+class _RecordingISAM2:
+    """Forwards to an ISAM2 and keeps a copy of every (factors, values) update it is given."""
+
+    def __init__(self, inner: gtsam.ISAM2) -> None:
+        self._inner = inner
+        self.calls: list[tuple[gtsam.NonlinearFactorGraph, gtsam.Values]] = []
+
+    def update(self, graph: Any = None, values: Any = None) -> Any:
+        if graph is None:
+            return self._inner.update()
+        self.calls.append((gtsam.NonlinearFactorGraph(graph), gtsam.Values(values)))
+        return self._inner.update(graph, values)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+
+def _speed_child(agents: int, steps: int, seed: int, queue: Any) -> None:
+    queue.put(_speed(agents, steps, seed))
+
+
+def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
+    """Time `graph.FleetGraph` calls per stamp, then a bare iSAM2 given the same factors.
+
+    Packet decoding and odometry covariance are done before the clock starts: what is timed is
+    our graph layer (keyframing, composition, factor building, iSAM2 update) against iSAM2
+    updates alone, with the identical factor graphs and initial values recorded from ours.
+    """
+    from graph.fleet_graph import FleetGraph
+
+    run = simulate(
+        SimConfig(
+            world="outdoor",
+            agents=agents,
+            steps=steps,
+            seed=seed,
+            sensor="radio",
+            radio_beacons=1,
+            comm_range_m=15.0,
+            threads=1,
+        )
+    )
+    cfg = GPCConfig()
+    specs = run.agents
+    steps_ops: dict[float, list[Any]] = {}
+    for p in run.packets:
+        ops = steps_ops.setdefault(p.stamp_s, [])
+        if p.odometry is not None:
+            delta, cov = odometry_increment(p.odometry, specs[p.agent_id].odometry_noise)
+            ops.append(("odo", p.agent_id, delta, cov))
+        ops += [("range", p.agent_id, r.to_agent, r.range_m) for r in p.ranges]
+    fg = FleetGraph(cfg.graph)
+    recorder = _RecordingISAM2(fg._isam)  # noqa: SLF001 - record what our layer hands iSAM2
+    fg._isam = recorder  # type: ignore[assignment]  # noqa: SLF001
+    for a, spec in specs.items():
+        sp = spec.start_pose
+        assert sp is not None
+        fg.add_agent(a, np.array([sp.x, sp.y, sp.theta]), stamp_s=0.0)
+    ours_ms, marg_ms = [], []
+    for stamp in sorted(steps_ops)[1:]:
+        ops = steps_ops[stamp]
+        t0 = time.perf_counter()
+        for op in ops:
+            if op[0] == "odo":
+                fg.add_odometry(op[1], stamp, op[2], op[3])
+        for op in ops:
+            if op[0] == "range":
+                fg.add_range(op[1], op[2], stamp, op[3], 0.133)
+        fg.update()
+        ours_ms.append((time.perf_counter() - t0) * 1e3)
+        t1 = time.perf_counter()
+        fg.latest_estimates()
+        marg_ms.append((time.perf_counter() - t1) * 1e3)
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(cfg.graph.relinearize_threshold)
+    params.relinearizeSkip = cfg.graph.relinearize_skip
+    bare = gtsam.ISAM2(params)
+    bare_ms = [0.0] * (len(ours_ms) - len(recorder.calls) + 1)  # stamps with nothing to add
+    for graph, values in recorder.calls:
+        t0 = time.perf_counter()
+        bare.update(graph, values)
+        bare_ms.append((time.perf_counter() - t0) * 1e3)
+    return {
+        "agents": agents,
+        "steps": len(ours_ms),
+        "ours_ms_median": float(np.median(ours_ms)),
+        "bare_ms_median": float(np.median(bare_ms)),
+        "ours_ms_mean": float(np.mean(ours_ms)),
+        "bare_ms_mean": float(np.mean(bare_ms)),
+        "ratio": float(np.sum(ours_ms) / np.sum(bare_ms)),
+        "marginals_ms_median": float(np.median(marg_ms)),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "factors": int(fg.counts()["factors"]),
+        "note": "ratio = total time of our graph layer / total time of bare iSAM2 updates "
+        "given the same factors; medians include stamps where keyframing adds nothing",
+    }
+
+
+def speed(agent_counts: list[int], *, steps: int = 200, seed: int = 5) -> list[dict[str, Any]]:
+    """Per-step cost of our graph layer vs a bare iSAM2 loop given the identical factors.
+
+    Each agent count runs in a fresh process, so `peak_rss_mb` is that run's own peak.
+    """
+    ctx = mp.get_context("spawn")
+    out = []
+    for n in agent_counts:
+        queue = ctx.Queue()
+        proc = ctx.Process(target=_speed_child, args=(n, steps, seed, queue))
+        proc.start()
+        out.append(queue.get())
+        proc.join()
+    return out
+
+
+# --- g2o ------------------------------------------------------------------------------------
+
+
+def g2o(names: list[str], data_dir: Path) -> list[dict[str, Any]]:
+    """Our g2o path (graph.g2o + graph.batch.solve_lm) vs bare gtsam.readG2o + LM."""
+    from graph.batch import solve_lm
+    from graph.g2o import load_g2o
+
+    out = []
+    for name in names:
+        path = data_dir / "pose_graphs" / f"{name}.g2o.gz"
+        t0 = time.perf_counter()
+        ours = solve_lm(load_g2o(path))
+        ours_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        bare_chi2, bare_iters = _bare_g2o(path)
+        bare_s = time.perf_counter() - t0
+        out.append(
+            {
+                "name": name,
+                "chi2": ours.chi2,
+                "bare_chi2": bare_chi2,
+                "rel_diff": abs(ours.chi2 - bare_chi2) / bare_chi2,
+                "iterations": ours.iterations,
+                "bare_iterations": bare_iters,
+                "wall_s": ours_s,
+                "bare_wall_s": bare_s,
+                "time_ratio": ours_s / bare_s,
+            }
+        )
+    return out
+
+
+def _bare_g2o(path: Path) -> tuple[float, int]:
+    import tempfile
+
+    with tempfile.NamedTemporaryFile("w", suffix=".g2o") as tmp, gzip.open(path, "rt") as src:
+        tmp.write(src.read())
+        tmp.flush()
+        graph, initial = gtsam.readG2o(tmp.name, False)
+    graph.add(
+        gtsam.PriorFactorPose2(0, initial.atPose2(0), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6))
+    )
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    params.setRelativeErrorTol(1e-5)
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+    values = opt.optimize()
+    return 2.0 * graph.error(values), opt.iterations()
+
+
+# --- accuracy and robustness ----------------------------------------------------------------
+
+
+def robustness(
+    runs: int,
+    *,
+    steps: int = 400,
+    fractions: tuple[float, ...] = (0.3, 0.5),
+    method: str = "odom-range-icp",
+    seed0: int = 1,
+) -> dict[str, Any]:
+    """RMSE of dead reckoning, odom-range and `method` clean and with false factors injected."""
+    rows: dict[str, list[float]] = {}
+    for k in range(runs):
+        run: RunLog = simulate(SimConfig(agents=6, steps=steps, seed=seed0 + k, threads=0))
+        truth = run.truth_trajectories()
+        for name, m, frac in [
+            ("dead-reckoning", "dead-reckoning", 0.0),
+            ("odom-range", "odom-range", 0.0),
+            (method, method, 0.0),
+            *[(f"{method}+false{f:.0%}", method, f) for f in fractions],
+        ]:
+            cfg = GPCConfig(fusion={"false_factor_fraction": frac, "false_factor_seed": k})
+            rmse = rmse_m(run_method(m, run, cfg).estimates, truth).rmse_m
+            assert rmse is not None, "simulated runs have ground truth"
+            rows.setdefault(name, []).append(rmse)
+    clean = np.array(rows[method])
+    result: dict[str, Any] = {
+        "runs": runs,
+        "steps": steps,
+        "agents": 6,
+        "rmse_m": {k: float(np.mean(v)) for k, v in rows.items()},
+    }
+    result["false_factor_rmse_ratio"] = {
+        f"{f:.0%}": float(np.max(np.array(rows[f"{method}+false{f:.0%}"]) / clean))
+        for f in fractions
+    }
+    result["rmse_vs_dead_reckoning"] = float(np.mean(clean / np.array(rows["dead-reckoning"])))
+    return result

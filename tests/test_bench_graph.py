@@ -1,0 +1,46 @@
+"""Back-end benchmarks: the promises of the graph issue, measured by the same code as the CLI."""
+
+from __future__ import annotations
+
+import pytest
+
+from gpc_server.bench.graph import consistency, g2o, robustness, speed
+
+
+@pytest.mark.slow
+def test_anees_of_fifty_matched_noise_runs_is_inside_the_95_bounds() -> None:
+    result = consistency(50)
+    lo, hi = result["bounds"]
+    assert lo <= result["anees"] <= hi
+    assert result["n_poses"] == 200
+
+
+def test_consistency_keys_and_a_quick_run() -> None:
+    result = consistency(4, agents=2, steps=60)
+    assert set(result) >= {"anees", "bounds", "inside_7815_frac"}
+    assert 0.5 < result["anees"] < 10.0
+
+
+def test_speed_reports_ours_bare_ratio_marginals_and_memory() -> None:
+    (row,) = speed([3], steps=30)
+    assert set(row) >= {
+        "ours_ms_median",
+        "bare_ms_median",
+        "ratio",
+        "marginals_ms_median",
+        "peak_rss_mb",
+    }
+    assert row["ratio"] > 0 and row["peak_rss_mb"] > 0
+
+
+def test_g2o_matches_bare_gtsam(data_dir) -> None:  # type: ignore[no-untyped-def]
+    for row in g2o(["intel", "M3500"], data_dir):
+        assert row["rel_diff"] < 1e-6
+
+
+@pytest.mark.slow
+def test_false_factors_keep_rmse_within_ten_percent() -> None:
+    result = robustness(1, steps=300)
+    assert result["rmse_vs_dead_reckoning"] < 0.5
+    for ratio in result["false_factor_rmse_ratio"].values():
+        assert ratio <= 1.10
