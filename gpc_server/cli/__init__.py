@@ -54,5 +54,5 @@ def main() -> None:
 
 
 # command modules register themselves on import (kept last: they import `app` from here)
-from gpc_server.cli import bench, bench_graph, replay, sim  # noqa: E402, F401
+from gpc_server.cli import bench, bench_graph, replay, serve, sim  # noqa: E402, F401
 from gpc_server.cli import config as config_cmd  # noqa: E402, F401

@@ -183,10 +183,11 @@ class FleetSession:
                     f"fleet {self.fleet_id}: register it first or drop the measurement"
                 )
         known = self.meta.landmarks_xy_m or {}
-        for rb in p.range_bearings:
-            if rb.landmark_id is not None and rb.landmark_id not in known:
+        landmarks = [r.landmark_id for r in p.range_bearings if r.landmark_id is not None]
+        for lm in landmarks + [r.landmark_id for r in getattr(p, "landmark_ranges", [])]:
+            if lm not in known:
                 raise InputError(
-                    f"packets[{i}]: landmark {rb.landmark_id!r} is not in the fleet's map: "
+                    f"packets[{i}]: landmark {lm!r} is not in the fleet's map: "
                     "create the fleet with meta.landmarks_xy_m or drop the measurement"
                 )
 

@@ -162,7 +162,7 @@ def _arrays_to_wire(obj: Any, float16: bool) -> Any:
 def packet_to_wire(packet: MeasurementPacket, *, float16: bool = False) -> dict[str, Any]:
     """A packet as a msgpack-ready map (scan arrays as raw bytes)."""
     dumped = packet.model_dump(mode="python", exclude_none=True)
-    for name in ("ranges", "range_bearings"):
+    for name in ("ranges", "range_bearings", "landmark_ranges"):
         if not dumped.get(name):
             dumped.pop(name, None)
     return _arrays_to_wire(dumped, float16)

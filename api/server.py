@@ -1,0 +1,128 @@
+"""Running the app: blocking `serve`, an in-process `ServerThread` (demo, tests) and a
+`ServerProcess` subprocess that can be SIGKILLed (crash tests, benchmarks). 127.0.0.1 only
+where a port is picked here."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from types import TracebackType
+
+import httpx
+import uvicorn
+
+from api.app import create_app
+from gpc_server.config import GPCConfig
+
+LOCALHOST = "127.0.0.1"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind((LOCALHOST, 0))
+        return int(s.getsockname()[1])
+
+
+def serve(cfg: GPCConfig, *, host: str, port: int, data_dir: Path, log_level: str = "info") -> None:
+    """Serve until interrupted: one uvicorn worker, since the fleets live in this process."""
+    app = create_app(cfg, data_dir=data_dir)
+    uvicorn.run(app, host=host, port=port, workers=1, log_level=log_level, access_log=False)
+
+
+def wait_ready(
+    url: str, *, timeout_s: float = 60.0, proc: subprocess.Popen[bytes] | None = None
+) -> None:
+    """Poll `/readyz` until 200 (every fleet rebuilt) or raise TimeoutError."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"the server exited with {proc.returncode} before it was ready")
+        with contextlib.suppress(httpx.TransportError):
+            if httpx.get(f"{url}/readyz", timeout=2.0).status_code == 200:
+                return
+        time.sleep(0.05)
+    raise TimeoutError(f"{url} was not ready within {timeout_s} s")
+
+
+class ServerThread:
+    """`with ServerThread(cfg, data_dir) as url:` an app on 127.0.0.1 in a daemon thread."""
+
+    def __init__(self, cfg: GPCConfig, data_dir: Path, *, port: int | None = None) -> None:
+        self.port = port or free_port()
+        self.url = f"http://{LOCALHOST}:{self.port}"
+        config = uvicorn.Config(
+            create_app(cfg, data_dir=data_dir),
+            host=LOCALHOST,
+            port=self.port,
+            log_level="warning",
+            access_log=False,
+        )
+        self._server = uvicorn.Server(config)
+        self._thread = threading.Thread(target=self._server.run, name="gpc-uvicorn", daemon=True)
+
+    def __enter__(self) -> str:
+        self._thread.start()
+        wait_ready(self.url)
+        return self.url
+
+    def __exit__(
+        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self._server.should_exit = True
+        self._thread.join(10.0)
+
+
+class ServerProcess:
+    """`gpc serve` as a subprocess on 127.0.0.1 that `kill()` ends with SIGKILL."""
+
+    def __init__(
+        self, data_dir: Path, *, port: int | None = None, env: dict[str, str] | None = None
+    ):
+        self.data_dir, self.port = Path(data_dir), port or free_port()
+        self.url = f"http://{LOCALHOST}:{self.port}"
+        self._env = {**os.environ, **(env or {})}
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.log_path = self.data_dir / "server.log"
+
+    def start(self, *, timeout_s: float = 60.0) -> None:
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        cmd = [sys.executable, "-m", "gpc_server.cli", "serve", "--host", LOCALHOST]
+        cmd += [
+            "--port",
+            str(self.port),
+            "--data-dir",
+            str(self.data_dir),
+            "--log-level",
+            "warning",
+        ]
+        with open(self.log_path, "ab") as logf:
+            self.proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=self._env)
+        wait_ready(self.url, timeout_s=timeout_s, proc=self.proc)
+
+    def kill(self) -> None:
+        """SIGKILL: no shutdown hook runs, as in a crash."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(10.0)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10.0)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+    def __enter__(self) -> ServerProcess:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
