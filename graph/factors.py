@@ -2,7 +2,8 @@
 
 eq. (16) prior/motion term -> `odometry_factor`; eq. (17) likelihood: communication term ->
 `range_factor`, measurement term h_i(x, M) -> `absolute_pose_factor` (scan-to-map) and
-`rssi_factor` (radio beacons); eq. (18)-(19) relative-pose constraints -> `relative_pose_factor`.
+`rssi_factor` (radio beacons), `landmark_range_bearing_factor` (a known landmark); between agents
+`range_bearing_factor`; eq. (18)-(19) relative-pose constraints -> `relative_pose_factor`.
 
 Paper note: eq. (18) writes the relative pose as a Dirac delta enforced with Lagrange multipliers
 (19). A hard constraint would let one wrong front-end output break the whole estimate, so it is
@@ -17,7 +18,7 @@ import math
 import gtsam
 import numpy as np
 
-from graph import noise
+from graph import noise, range_bearing
 from graph.lie import pose2
 
 _TEN_OVER_LN10 = 10.0 / math.log(10.0)
@@ -115,3 +116,76 @@ def rssi_factor(
         return np.array([predicted - rssi_dbm])
 
     return gtsam.CustomFactor(noise.scalar_sigma(sigma=sigma_db), [key], error)
+
+
+def landmark_range_bearing_factor(
+    key: int,
+    landmark_xy_m: np.ndarray,
+    range_m: float,
+    bearing_rad: float,
+    *,
+    sigma_range_m: float,
+    sigma_bearing_rad: float,
+    kernel: noise.RobustKernel = "none",
+    width: float = 1.0,
+) -> gtsam.CustomFactor:
+    """eq. (17) measurement term h_i(x, M): range and bearing to a landmark at a known position.
+
+    The landmark is a constant of the map M, not a variable, so this is a unary factor on the
+    pose with the analytic Jacobian of `graph.range_bearing.predict`.
+    """
+    landmark = np.asarray(landmark_xy_m, dtype=float).reshape(2).copy()
+
+    def error(
+        this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[np.ndarray] | None
+    ) -> np.ndarray:
+        z, jac, _ = range_bearing.predict(values.atPose2(this.keys()[0]), landmark)
+        if jacobians is not None:
+            jacobians[0] = jac
+        return range_bearing.residual(z, range_m, bearing_rad)
+
+    model = noise.robust(
+        noise.range_bearing_sigmas(
+            sigma_range_m=sigma_range_m, sigma_bearing_rad=sigma_bearing_rad
+        ),
+        kernel=kernel,
+        width=width,
+    )
+    return gtsam.CustomFactor(model, [key], error)
+
+
+def range_bearing_factor(
+    key_a: int,
+    key_b: int,
+    range_m: float,
+    bearing_rad: float,
+    *,
+    sigma_range_m: float,
+    sigma_bearing_rad: float,
+    kernel: noise.RobustKernel = "none",
+    width: float = 1.0,
+) -> gtsam.CustomFactor:
+    """Inter-agent range and bearing of agent b's position seen from agent a's body frame.
+
+    Stronger than eq. (3)'s range: it fixes b's position relative to a (not b's heading).
+    """
+
+    def error(
+        this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[np.ndarray] | None
+    ) -> np.ndarray:
+        keys = this.keys()
+        z, jac_a, jac_b = range_bearing.predict_between(
+            values.atPose2(keys[0]), values.atPose2(keys[1])
+        )
+        if jacobians is not None:
+            jacobians[0], jacobians[1] = jac_a, jac_b
+        return range_bearing.residual(z, range_m, bearing_rad)
+
+    model = noise.robust(
+        noise.range_bearing_sigmas(
+            sigma_range_m=sigma_range_m, sigma_bearing_rad=sigma_bearing_rad
+        ),
+        kernel=kernel,
+        width=width,
+    )
+    return gtsam.CustomFactor(model, [key_a, key_b], error)

@@ -22,10 +22,10 @@ import gtsam
 import numpy as np
 
 from api.errors import GraphError, InputError
-from graph import factors, gating
+from graph import factors, gating, range_bearing
 from graph.batch import BatchProblem
-from graph.config import GraphConfig
-from graph.keys import key_label, pose_key
+from graph.config import GraphConfig, RobustKernel
+from graph.keys import key_label, pose_key, split_pose_key
 from graph.lie import as_xyt, compose_with_cov, pose2, symmetric
 from graph.types import (
     WORLD_FRAME,
@@ -41,6 +41,8 @@ from graph.types import (
 _log = logging.getLogger(__name__)
 _ZERO_COV = np.zeros((3, 3))
 _INLIER_KINDS = frozenset({"prior", "gauge", "odometry", "range", "rssi"})
+# range-bearings between two frames needed (as inliers) before they can merge the frames
+RANGE_BEARING_MERGE_MIN = 4
 
 
 def _stamp_us(stamp_s: float) -> int:
@@ -104,6 +106,21 @@ class _PendingRange:
     sigma_m: float
 
 
+@dataclass
+class _PendingRangeBearing:
+    """A range-bearing whose two ends are in different frames (a landmark is in the world)."""
+
+    observer: str
+    key_observer: int
+    target: str | None  # agent id, or None for a landmark
+    key_target: int | None
+    landmark_xy_m: np.ndarray | None
+    range_m: float
+    bearing_rad: float
+    sigma_range_m: float
+    sigma_bearing_rad: float
+
+
 class FleetGraph:
     """iSAM2 over all agents of a fleet; see the module docstring for the calling order."""
 
@@ -119,6 +136,8 @@ class FleetGraph:
         self._candidates: list[_Candidate] = []
         self._pending_ranges: list[_PendingRange] = []
         self._last_range_us: dict[frozenset[str], int] = {}
+        self._pending_range_bearings: list[_PendingRangeBearing] = []
+        self._last_range_bearing_us: dict[tuple[str, str], int] = {}
 
     # --- agents and odometry -----------------------------------------------------------------
 
@@ -423,6 +442,251 @@ class FleetGraph:
         self._commit(factor, "rssi")
         self._counts["rssi"] += 1
         return "committed"
+
+    # --- range and bearing: to known landmarks (eq. (17) h_i(x, M)) and between agents ---------
+
+    def add_landmark_range_bearing(
+        self,
+        agent_id: str,
+        stamp_s: float,
+        landmark_xy_m: np.ndarray,
+        range_m: float,
+        bearing_rad: float,
+        *,
+        sigma_range_m: float,
+        sigma_bearing_rad: float,
+    ) -> str:
+        """Range and bearing to a landmark at a known world position.
+
+        A merged agent's measurement is gated (chi-square, 2 dof, against the pose marginal) and
+        committed under the robust kernel. An unmerged agent's is buffered until the buffered
+        ones align its frame with the world (`range_bearing.align_frames`), then it merges.
+        Outcomes: committed, rejected, buffered, merged.
+        """
+        agent = self._agent(agent_id)
+        key = self._key_at(agent, _stamp_us(stamp_s))
+        if key is None:
+            raise InputError(
+                f"landmark range-bearing of {agent_id!r} at {stamp_s} s: send its odometry up to "
+                "that stamp first"
+            )
+        m = _PendingRangeBearing(
+            agent_id,
+            key,
+            None,
+            None,
+            np.asarray(landmark_xy_m, dtype=float).reshape(2),
+            float(range_m),
+            float(bearing_rad),
+            sigma_range_m,
+            sigma_bearing_rad,
+        )
+        if agent.frame == WORLD_FRAME:
+            return self._gate_range_bearing(m)
+        return self._buffer_range_bearing(m, WORLD_FRAME, agent.frame)
+
+    def add_range_bearing(
+        self,
+        agent_a: str,
+        agent_b: str,
+        stamp_s: float,
+        range_m: float,
+        bearing_rad: float,
+        *,
+        sigma_range_m: float,
+        sigma_bearing_rad: float,
+    ) -> str:
+        """Range and bearing of agent b's position in agent a's body frame, at a stamp both reached.
+
+        Same frame: gated against the joint marginal and committed robustly. Different frames:
+        buffered until the buffered measurements align the two frames, then merged (a
+        range-bearing fixes b's position relative to a; a few over time fix the frame rotation).
+        Pairs closer than `range_min_interval_s` are thinned. Outcomes: committed, rejected,
+        buffered, merged, thinned.
+        """
+        if agent_a == agent_b:
+            raise InputError(f"range-bearing from {agent_a!r} to itself: it is between two agents")
+        a, b = self._agent(agent_a), self._agent(agent_b)
+        stamp_us = _stamp_us(stamp_s)
+        last_us = self._last_range_bearing_us.get((agent_a, agent_b))
+        if last_us is not None and stamp_us - last_us < _stamp_us(self.config.range_min_interval_s):
+            self._counts["range_bearings_thinned"] += 1
+            return "thinned"
+        key_a, key_b = self._key_at(a, stamp_us), self._key_at(b, stamp_us)
+        if key_a is None or key_b is None:
+            raise InputError(
+                f"range-bearing {agent_a!r}-{agent_b!r} at {stamp_s} s: both agents need odometry "
+                "up to that stamp first (add_odometry for every agent, then the measurements)"
+            )
+        self._last_range_bearing_us[(agent_a, agent_b)] = stamp_us
+        m = _PendingRangeBearing(
+            agent_a,
+            key_a,
+            agent_b,
+            key_b,
+            None,
+            float(range_m),
+            float(bearing_rad),
+            sigma_range_m,
+            sigma_bearing_rad,
+        )
+        self._settle_range_bearings()
+        if a.frame == b.frame:
+            return self._gate_range_bearing(m)
+        return self._buffer_range_bearing(m, a.frame, b.frame)
+
+    def _range_bearing_factor(
+        self, m: _PendingRangeBearing, kernel: RobustKernel
+    ) -> gtsam.NonlinearFactor:
+        width = self.config.robust_kernel_width
+        if m.key_target is None:
+            assert m.landmark_xy_m is not None
+            return factors.landmark_range_bearing_factor(
+                m.key_observer,
+                m.landmark_xy_m,
+                m.range_m,
+                m.bearing_rad,
+                sigma_range_m=m.sigma_range_m,
+                sigma_bearing_rad=m.sigma_bearing_rad,
+                kernel=kernel,
+                width=width,
+            )
+        return factors.range_bearing_factor(
+            m.key_observer,
+            m.key_target,
+            m.range_m,
+            m.bearing_rad,
+            sigma_range_m=m.sigma_range_m,
+            sigma_bearing_rad=m.sigma_bearing_rad,
+            kernel=kernel,
+            width=width,
+        )
+
+    def _commit_range_bearing(self, m: _PendingRangeBearing) -> None:
+        kind = "landmark_range_bearing" if m.key_target is None else "range_bearing"
+        self._commit(
+            self._range_bearing_factor(m, self.config.robust_kernel),
+            kind,
+            gaussian=self._range_bearing_factor(m, "none"),
+        )
+        self._counts[kind] += 1
+
+    def _gate_range_bearing(self, m: _PendingRangeBearing) -> str:
+        """Chi-square gate (2 dof) of the innovation against the marginal of the pose(s)."""
+        self.update()
+        T_obs = self._isam.calculateEstimatePose2(m.key_observer)
+        if m.key_target is None:
+            assert m.landmark_xy_m is not None
+            z, jac, _ = range_bearing.predict(T_obs, m.landmark_xy_m)
+            cov = self._isam.marginalCovariance(m.key_observer)
+        else:
+            z, jac_a, jac_b = range_bearing.predict_between(
+                T_obs, self._isam.calculateEstimatePose2(m.key_target)
+            )
+            keys = [m.key_observer, m.key_target]
+            joint = self._isam.jointMarginalCovariance(gtsam.KeyVector(keys))
+            cov = np.block([[joint.at(i, j) for j in keys] for i in keys])
+            jac = np.hstack([jac_a, jac_b])
+        innovation = range_bearing.residual(z, m.range_m, m.bearing_rad)
+        s = jac @ cov @ jac.T + np.diag([m.sigma_range_m**2, m.sigma_bearing_rad**2])
+        d2 = float(innovation @ np.linalg.solve(symmetric(s), innovation))
+        threshold = gating.chi2_threshold(self.config.gate_probability, 2)
+        if d2 > threshold:
+            kind = "landmark_range_bearing" if m.key_target is None else "range_bearing"
+            self._rejections.append(
+                Rejection(
+                    kind=kind,
+                    agent_a=m.observer,
+                    agent_b=m.target or "landmark",
+                    stamp_a_s=self._stamp_of(m.key_observer),
+                    stamp_b_s=self._stamp_of(m.key_observer),
+                    reason="chi-square gate",
+                    mahalanobis_sq=d2,
+                    threshold=threshold,
+                    provenance="range-bearing",
+                )
+            )
+            self._counts["rejected:chi-square gate"] += 1
+            self._counts["rejected"] += 1
+            return "rejected"
+        self._commit_range_bearing(m)
+        return "committed"
+
+    def _stamp_of(self, key: int) -> float:
+        agent_index, keyframe = split_pose_key(key)
+        agent = next(a for a in self._agents.values() if a.index == agent_index)
+        return agent.keyframe_stamps_us[keyframe] * 1e-6
+
+    def _buffer_range_bearing(self, m: _PendingRangeBearing, frame_a: str, frame_b: str) -> str:
+        self._pending_range_bearings.append(m)
+        self._counts["range_bearings_buffered"] += 1
+        if len(self._pending_range_bearings) > self.config.merge_buffer_size:
+            self._pending_range_bearings.pop(0)
+            self._counts["range_bearings_dropped_unmerged"] += 1
+        return "merged" if self._try_range_bearing_merge(frame_a, frame_b) else "buffered"
+
+    def _frames_of_rb(self, m: _PendingRangeBearing) -> tuple[str, str]:
+        """(observer's frame, target's frame); a landmark is in the world."""
+        target = WORLD_FRAME if m.target is None else self._agents[m.target].frame
+        return self._agents[m.observer].frame, target
+
+    def _try_range_bearing_merge(self, frame_a: str, frame_b: str) -> bool:
+        """Align frames A and B from the buffered range-bearings between them; merge if sound.
+
+        Accepted when at least `RANGE_BEARING_MERGE_MIN` measurements are inliers, they are 3/4
+        of the buffer, their whitened RMS is at most `range_merge_max_rms`, and the transform's
+        sigmas are within `range_merge_max_sigma_m` / `_rad`. Outliers are dropped.
+        """
+        cfg = self.config
+        group = [
+            m
+            for m in self._pending_range_bearings
+            if set(self._frames_of_rb(m)) == {frame_a, frame_b}
+        ]
+        if len(group) < RANGE_BEARING_MERGE_MIN:
+            return False
+        self.update()
+        observer_xyt = np.array([as_xyt(self._current_guess(m.key_observer)) for m in group])
+        in_a = np.array([self._frames_of_rb(m)[0] == frame_a for m in group])
+        target_xy = np.array(
+            [
+                m.landmark_xy_m
+                if m.key_target is None
+                else as_xyt(self._current_guess(m.key_target))[:2]
+                for m in group
+            ]
+        )
+        z = np.array([[m.range_m, m.bearing_rad] for m in group])
+        sigmas = np.array([[m.sigma_range_m, m.sigma_bearing_rad] for m in group])
+        fit = range_bearing.align_frames(observer_xyt, in_a, target_xy, z, sigmas)
+        sig = np.sqrt(np.abs(np.diag(fit.cov_xyt)))
+        ok = (
+            int(fit.inliers.sum()) >= RANGE_BEARING_MERGE_MIN
+            and fit.inliers.mean() >= 0.75
+            and fit.rms_whitened <= cfg.range_merge_max_rms
+            and max(sig[:2]) <= cfg.range_merge_max_sigma_m
+            and sig[2] <= cfg.range_merge_max_sigma_rad
+        )
+        _log.debug("range-bearing alignment %s-%s: %s accepted=%s", frame_a, frame_b, fit, ok)
+        if not ok:
+            self._counts["range_bearing_alignments_refused"] += 1
+            return False
+        for m, inlier in zip(group, fit.inliers, strict=True):
+            self._pending_range_bearings.remove(m)
+            if inlier:
+                self._commit_range_bearing(m)
+            else:
+                self._counts["range_bearings_dropped_outlier"] += 1
+        self._merge(frame_a, frame_b, fit.T_A_B, f"{int(fit.inliers.sum())} range-bearings")
+        self._settle_after_merge()
+        self._settle_range_bearings()
+        return True
+
+    def _settle_range_bearings(self) -> None:
+        """Buffered range-bearings whose ends now share a frame (after any merge) are gated."""
+        for m in [m for m in self._pending_range_bearings if len(set(self._frames_of_rb(m))) == 1]:
+            self._pending_range_bearings.remove(m)
+            self._gate_range_bearing(m)
 
     # --- merging frames --------------------------------------------------------------------------
 

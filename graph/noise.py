@@ -24,6 +24,13 @@ def scalar_sigma(*, sigma: float) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Isotropic.Sigma(1, sigma)
 
 
+def range_bearing_sigmas(
+    *, sigma_range_m: float, sigma_bearing_rad: float
+) -> gtsam.noiseModel.Base:
+    """Diagonal noise of a (range, bearing) measurement, in that order."""
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_range_m, sigma_bearing_rad]))
+
+
 def robust(
     base: gtsam.noiseModel.Base, *, kernel: RobustKernel, width: float
 ) -> gtsam.noiseModel.Base:
