@@ -91,6 +91,15 @@ class FusionConfig(_Section):
     icp_max_matches_per_scan: int = Field(2, ge=0)
     false_factor_fraction: float = Field(0.0, ge=0, lt=1, description="robustness tests only")
     false_factor_seed: int = 0
+    odometry_source: Literal["wheel", "kiss-icp"] = Field(
+        "wheel", description="kiss-icp: lidar3d agents take odometry from their scans"
+    )
+    use_map: bool = Field(False, description="use the known map M: scan-to-map and RSSI factors")
+    map_every_s: float = Field(1.0, gt=0, description="per agent, one map factor this often")
+    map_point_spacing_m: float = Field(0.05, gt=0)
+    rssi_model_sigma_db: float = Field(
+        2.0, ge=0, description="added to shadowing: the factor ignores wall attenuation"
+    )
     range_bearing_sigma_range_m: float = Field(0.1, gt=0)
     range_bearing_sigma_bearing_rad: float = Field(0.05, gt=0)
 

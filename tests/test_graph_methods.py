@@ -89,3 +89,24 @@ def test_every_packet_stamp_has_a_pose_and_a_covariance(six_agent_run: RunLog) -
         np.testing.assert_array_equal(est[agent].stamps_s, gt.stamps_s)
         assert est[agent].cov_xyt is not None
         assert np.all(np.linalg.eigvalsh(est[agent].cov_xyt) > 0)
+
+
+def test_known_map_scan_to_map_factors_pin_the_fleet() -> None:
+    run = simulate(SimConfig(agents=2, steps=150, seed=8, threads=1))
+    plain = _rmse(run, "odom-range")
+    res = run_method("odom-range", run, _with_fusion(use_map=True))
+    assert res.stats["counts"]["map_pose_committed"] > 10
+    assert rmse_m(res.estimates, run.truth_trajectories()).rmse_m < 0.5 * plain
+
+
+def test_rssi_factors_against_known_beacons_are_added_for_radio_agents() -> None:
+    run = simulate(SimConfig(agents=2, steps=60, seed=8, sensor="radio", threads=1))
+    res = run_method("odom-range", run, _with_fusion(use_map=True))
+    assert res.stats["counts"]["rssi_factors"] > 0
+
+
+def test_kiss_icp_odometry_replaces_wheel_odometry_for_lidar3d() -> None:
+    run = simulate(SimConfig(agents=1, steps=40, seed=2, sensor="lidar3d", threads=1))
+    res = run_method("odom-range", run, _with_fusion(odometry_source="kiss-icp"))
+    assert res.stats["counts"]["odometry_kiss_icp"] == 40  # every packet after the first scan
+    assert rmse_m(res.estimates, run.truth_trajectories()).rmse_m < 0.2

@@ -6,6 +6,9 @@
 - range-bearing to agents and to known landmarks (the measurement model h_i against a known map);
 - optional 2D ICP relative poses (intra-agent loops and inter-agent), and an optional front-end
   whose relative poses are eq. (18)'s x_ij^*;
+- with a known map M (`fusion.use_map`), the measurement model h_i of eq. (2)/(17): scan-to-map
+  ICP as absolute pose factors (lidar2d) and RSSI against known beacons (radio);
+- for lidar3d agents, KISS-ICP odometry instead of wheel odometry (`fusion.odometry_source`);
 - optional injection of false inter-agent relative poses, to measure robustness.
 
 Packets from different agents arrive interleaved; the graph needs every agent's odometry up to a
@@ -24,9 +27,17 @@ from typing import Any, Protocol
 import numpy as np
 
 from api.errors import InputError
-from api.schemas import AgentSpec, Lidar2DParams, MeasurementPacket, Scan
+from api.schemas import (
+    AgentSpec,
+    Lidar2DParams,
+    Lidar3DParams,
+    MeasurementPacket,
+    RadioParams,
+    Scan,
+)
 from gpc_server import se2
 from gpc_server.config import GPCConfig
+from gpc_server.lidar_odometry import KissOdometry
 from gpc_server.methods.base import AgentEstimate
 from gpc_server.odometry import odometry_increment
 from gpc_server.runlog import RunMeta
@@ -70,6 +81,9 @@ class _AgentLog:
     deltas: list[np.ndarray] = field(default_factory=list)
     covs: list[np.ndarray] = field(default_factory=list)
     last_scan_xyt: np.ndarray | None = None
+    last_map_s: float = -np.inf
+    kiss: KissOdometry | None = None
+    kiss_ready: bool = False  # the previous packet's scan was registered
 
 
 class GraphEstimator:
@@ -95,13 +109,21 @@ class GraphEstimator:
         self._counts: dict[str, int] = defaultdict(int)
         self._rng = np.random.default_rng(self._fusion.false_factor_seed)
         self._landmarks = meta.landmarks_xy_m or {}
+        self._map_xy = (
+            _map_points(np.asarray(meta.map_walls_xy_m), self._fusion.map_point_spacing_m)
+            if self._fusion.use_map and meta.map_walls_xy_m
+            else None
+        )
 
     # --- Estimator protocol ------------------------------------------------------------------
 
     def add_agent(self, spec: AgentSpec) -> None:
         if spec.agent_id in self._agents:
             raise InputError(f"agent {spec.agent_id!r} is already registered")
-        self._agents[spec.agent_id] = _AgentLog(spec)
+        log = _AgentLog(spec)
+        if self._fusion.odometry_source == "kiss-icp" and isinstance(spec.sensor, Lidar3DParams):
+            log.kiss = KissOdometry(spec.sensor)
+        self._agents[spec.agent_id] = log
 
     def ingest(self, packet: MeasurementPacket) -> None:
         log = self._agents.get(packet.agent_id)
@@ -159,7 +181,7 @@ class GraphEstimator:
         for p in ordered:
             self._apply_inter_agent(p, stamp_s, here)
         self._graph.update()
-        if self._use_icp or self._frontend is not None:
+        if self._use_icp or self._frontend is not None or self._fusion.use_map:
             estimates = self._graph.latest_estimates()
             for p in ordered:
                 if p.scan is not None:
@@ -168,12 +190,17 @@ class GraphEstimator:
 
     def _apply_motion(self, p: MeasurementPacket, stamp_s: float) -> None:
         log = self._agents[p.agent_id]
+        kiss_step = self._kiss_step(log, p)
         if not log.started:
             sp = log.spec.start_pose
             start = None if sp is None else np.array([sp.x, sp.y, sp.theta])
             self._graph.add_agent(p.agent_id, start, stamp_s=stamp_s)
             log.started = True
             delta, cov = np.zeros(3), np.zeros((3, 3))
+        elif kiss_step is not None:
+            delta, cov = kiss_step
+            self._graph.add_odometry(p.agent_id, stamp_s, delta, cov)
+            self._counts["odometry_kiss_icp"] += 1
         elif p.odometry is None:
             self._counts["packets_without_odometry"] += 1
             return
@@ -184,6 +211,19 @@ class GraphEstimator:
         log.stamps_s.append(stamp_s)
         log.deltas.append(delta)
         log.covs.append(cov)
+
+    def _kiss_step(
+        self, log: _AgentLog, p: MeasurementPacket
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """KISS-ICP increment when this and the previous packet both carry a lidar3d scan."""
+        if log.kiss is None:
+            return None
+        if p.scan is None or p.scan.ranges_m is None:
+            log.kiss_ready = False
+            return None
+        step = log.kiss.register(p.scan.ranges_m)
+        ready, log.kiss_ready = log.kiss_ready, True
+        return step if ready else None
 
     def _apply_inter_agent(self, p: MeasurementPacket, stamp_s: float, here: set[str]) -> None:
         if self._use_ranges:
@@ -238,6 +278,9 @@ class GraphEstimator:
         if self._frontend is not None:
             for m in self._frontend.observe(p.agent_id, stamp_s, p.scan, log.spec):
                 self._add_relative_pose(m)
+        if self._fusion.use_map and stamp_s - log.last_map_s >= self._fusion.map_every_s:
+            log.last_map_s = stamp_s
+            self._apply_map(p, stamp_s, estimates[p.agent_id].xyt)
         if not self._use_icp or not isinstance(log.spec.sensor, Lidar2DParams):
             return
         est = estimates[p.agent_id]
@@ -258,6 +301,46 @@ class GraphEstimator:
         for old in self._icp_candidates(new, estimates):
             self._match(old, new)
         self._scans.append(new)
+
+    def _apply_map(self, p: MeasurementPacket, stamp_s: float, xyt: np.ndarray) -> None:
+        """h_i(x, M): scan-to-map ICP (lidar2d) or RSSI of known beacons (radio)."""
+        assert p.scan is not None
+        sensor = self._agents[p.agent_id].spec.sensor
+        if isinstance(sensor, RadioParams) and p.scan.rssi_dbm is not None:
+            for beacon_xy, rssi in zip(sensor.beacon_xy_m, p.scan.rssi_dbm, strict=True):
+                if rssi <= sensor.floor_dbm:
+                    continue
+                self._graph.add_rssi(
+                    p.agent_id,
+                    stamp_s,
+                    np.asarray(beacon_xy),
+                    float(rssi),
+                    sigma_db=sensor.shadowing_sigma_db + self._fusion.rssi_model_sigma_db,
+                    tx_power_dbm=sensor.p0_dbm,
+                    path_loss_exponent=sensor.path_loss_exponent,
+                )
+                self._counts["rssi_factors"] += 1
+            return
+        if self._map_xy is None or not isinstance(sensor, Lidar2DParams):
+            return
+        points = ranges_to_points(
+            p.scan.values(),
+            sensor.beam_angles_rad(),
+            range_min_m=sensor.range_min_m,
+            range_max_m=sensor.range_max_m,
+        )
+        near = np.linalg.norm(self._map_xy - xyt[:2], axis=1) < sensor.range_max_m
+        res = match_scans(
+            points, self._map_xy[near], initial_xyt=xyt, config=self._cfg.graph.scan_matching
+        )
+        self._counts["map_matches"] += 1
+        if not res.accepted:
+            self._counts["map_match_failed"] += 1
+            return
+        outcome = self._graph.add_absolute_pose(
+            p.agent_id, stamp_s, res.T_target_source_xyt, res.cov_xyt
+        )
+        self._counts[f"map_pose_{outcome}"] += 1
 
     def _icp_candidates(self, new: _ScanKeyframe, estimates: dict[str, Any]) -> list[_ScanKeyframe]:
         frame = estimates[new.agent_id].frame
@@ -363,3 +446,13 @@ class GraphEstimator:
                 pose, p = se2.compose(pose, d), ad @ p @ ad.T + q
             xyt[i], cov[i] = pose, p
         return Trajectory(stamps_s=np.array(log.stamps_s), xyt=xyt, cov_xyt=cov, frame=kf.frame)
+
+
+def _map_points(walls_xy_m: np.ndarray, spacing_m: float) -> np.ndarray:
+    """Points every `spacing_m` along the map's wall segments, (P, 2), for scan-to-map ICP."""
+    out = []
+    for x0, y0, x1, y1 in walls_xy_m:
+        n = max(2, int(np.hypot(x1 - x0, y1 - y0) / spacing_m) + 1)
+        t = np.linspace(0.0, 1.0, n)[:, None]
+        out.append(np.array([x0, y0]) + t * np.array([x1 - x0, y1 - y0]))
+    return np.concatenate(out)
