@@ -15,6 +15,7 @@ from pathlib import Path
 
 from api.errors import DatasetError
 from gpc_server.config import GPCConfig
+from gpc_server.datasets.carmen import load_carmen
 from gpc_server.datasets.cora import load_cora
 from gpc_server.datasets.g2o import load_g2o_run
 from gpc_server.datasets.mrclam import load_mrclam
@@ -54,6 +55,7 @@ DATASETS: dict[str, Loader] = {
     "cora": load_cora,
     "murp": load_murp,
     "g2o": load_g2o_run,
+    "carmen": load_carmen,
 }
 
 

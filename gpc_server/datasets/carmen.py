@@ -1,0 +1,245 @@
+"""`carmen:NAME[,split=N,source=auto|text|bag]`: a CARMEN-style 2D laser log (the Freiburg SLAM
+benchmark layout, e.g. the Intel lab) as a run log, and its Kummerle relations.
+
+Files under `cfg.data_dir / NAME` (`GPC_DATA_DIR`, default `../shared/data`; see
+`intel/SOURCE.md` for the formats):
+- `NAME.scans_odom.txt.gz`: text dump, `ODOM t x y theta` and `SCAN t angle_min angle_increment
+  range_min range_max n r_1 .. r_n` (read first when present, `source=auto`);
+- `NAME.sort.bag`: the same log as a ROS 1 bag (`/scan`, `/odom`), read with `rosbags`;
+- `NAME.relations`: `t1 t2 x y z roll pitch yaw`, the true pose of the robot at t2 in its frame at
+  t1. A relation is matched to the scans whose stamps are nearest to t1 and t2, within 1 ms.
+
+The run: one packet per scan (beams at or beyond range_max are "no return", 0.0), with the
+body-frame odometry increment since the previous scan (odometry poses interpolated at the scan
+stamps); stamps in seconds since the first scan. No ground truth: the relations are the truth.
+`split=N` cuts the log into N consecutive pieces, agents `r0 .. r{N-1}`, each starting at stamp 0
+in its own unknown frame (no start pose): one robot's log as a fleet that must be merged (issue 7).
+With one agent the start pose is the odometry pose of the first scan.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from api.errors import DatasetError, MissingDependencyError
+from api.schemas import AgentSpec, Lidar2DParams, MeasurementPacket, Odometry, Pose2D, Scan
+from gpc_server import se2
+from gpc_server.config import GPCConfig
+from gpc_server.datasets.common import STAMP_DECIMALS, interpolate_poses, open_text, parse_options
+from gpc_server.runlog import RunHeader, RunLog, RunMeta
+
+log = logging.getLogger(__name__)
+MATCH_TOLERANCE_S = 1e-3
+OPTIONS: dict[str, Any] = {"split": 1, "source": "auto"}
+
+
+@dataclass(frozen=True)
+class CarmenLog:
+    """A laser log: scans with their odometry poses (absolute stamps)."""
+
+    name: str
+    sensor: Lidar2DParams
+    scan_stamps_s: np.ndarray  # (S,)
+    ranges_m: np.ndarray  # (S, K), 0.0 = no return
+    odom_xyt: np.ndarray  # (S, 3) odometry pose at each scan
+
+
+@dataclass(frozen=True)
+class Relations:
+    """Relations matched to scans: T_a_b is the pose of scan b's robot in scan a's frame."""
+
+    index_a: np.ndarray  # (R,) scan indices
+    index_b: np.ndarray  # (R,)
+    T_a_b: np.ndarray  # (R, 3)
+    unmatched: int
+
+
+def _log_from_arrays(
+    name: str,
+    head: tuple[float, float, float, float],
+    stamps: np.ndarray,
+    ranges: np.ndarray,
+    odom: np.ndarray,
+) -> CarmenLog:
+    angle_min, increment, range_min, range_max = head
+    sensor = Lidar2DParams(
+        num_beams=ranges.shape[1],
+        angle_min_rad=angle_min,
+        angle_increment_rad=increment,
+        range_min_m=range_min,
+        range_max_m=range_max,
+    )
+    order = np.argsort(stamps, kind="stable")
+    stamps, ranges = stamps[order], ranges[order]
+    keep = (stamps >= odom[0, 0]) & (stamps <= odom[-1, 0])
+    keep[1:] &= np.diff(stamps) > 0
+    stamps, ranges = stamps[keep], ranges[keep]
+    ok = np.isfinite(ranges) & (ranges >= range_min) & (ranges < range_max)
+    poses, _ = interpolate_poses(odom[:, 0], odom[:, 1:], stamps, max_gap_s=np.inf)
+    return CarmenLog(name, sensor, stamps, np.where(ok, ranges, 0.0).astype(np.float32), poses)
+
+
+def read_text_dump(path: Path, name: str = "carmen") -> CarmenLog:
+    """`NAME.scans_odom.txt(.gz)` -> CarmenLog."""
+    stamps, rows, odom = [], [], []
+    head: tuple[float, float, float, float] | None = None
+    with open_text(path) as f:
+        for line in f:
+            if line.startswith("SCAN"):
+                parts = line.split()
+                n = int(parts[6])
+                head = head or (float(parts[2]), float(parts[3]), float(parts[4]), float(parts[5]))
+                stamps.append(float(parts[1]))
+                rows.append(np.array(parts[7 : 7 + n], dtype=np.float64))
+            elif line.startswith("ODOM"):
+                odom.append([float(v) for v in line.split()[1:5]])
+    if head is None or len(odom) < 2:
+        raise DatasetError(f"{path}: needs SCAN and ODOM lines (see intel/SOURCE.md)")
+    odom_arr = np.array(sorted(odom))
+    return _log_from_arrays(name, head, np.array(stamps), np.stack(rows), odom_arr)
+
+
+def read_bag_log(path: Path, name: str = "carmen") -> CarmenLog:
+    """`NAME.sort.bag` (/scan LaserScan, /odom Odometry) -> CarmenLog, through `rosbags`."""
+    try:
+        from rosbags.highlevel import AnyReader
+    except ImportError as exc:  # pragma: no cover - a dependency of gpc
+        raise MissingDependencyError("reading bags needs rosbags: pip install rosbags") from exc
+    stamps, rows, odom = [], [], []
+    head: tuple[float, float, float, float] | None = None
+    with AnyReader([path]) as reader:
+        wanted = [c for c in reader.connections if c.topic in {"/scan", "/odom"}]
+        for conn, _, raw in reader.messages(connections=wanted):
+            msg = reader.deserialize(raw, conn.msgtype)
+            t = float(msg.header.stamp.sec) + 1e-9 * float(msg.header.stamp.nanosec)
+            if conn.topic == "/scan":
+                head = head or (
+                    float(msg.angle_min),
+                    float(msg.angle_increment),
+                    float(msg.range_min),
+                    float(msg.range_max),
+                )
+                stamps.append(t)
+                rows.append(np.asarray(msg.ranges, dtype=np.float64))
+            else:
+                q = msg.pose.pose.orientation
+                yaw = float(np.arctan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y**2 + q.z**2)))
+                odom.append([t, msg.pose.pose.position.x, msg.pose.pose.position.y, yaw])
+    if head is None or len(odom) < 2:
+        raise DatasetError(f"{path}: needs /scan and /odom messages")
+    return _log_from_arrays(name, head, np.array(stamps), np.stack(rows), np.array(sorted(odom)))
+
+
+def read_relations(path: Path) -> np.ndarray:
+    """`NAME.relations` -> (R, 5) rows t1, t2, x, y, yaw."""
+    with open_text(path) as f:
+        table = np.loadtxt(f, comments="#", ndmin=2)
+    if table.shape[1] != 8:
+        raise DatasetError(f"{path}: a relation line is 't1 t2 x y z roll pitch yaw'")
+    return table[:, [0, 1, 2, 3, 7]]
+
+
+def match_relations(
+    log_: CarmenLog, relations: np.ndarray, tolerance_s: float = MATCH_TOLERANCE_S
+) -> Relations:
+    """Relations whose two stamps both have a scan within `tolerance_s`."""
+    stamps = log_.scan_stamps_s
+
+    def nearest(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        j = np.clip(np.searchsorted(stamps, t), 1, len(stamps) - 1)
+        j = np.where(np.abs(stamps[j - 1] - t) <= np.abs(stamps[j] - t), j - 1, j)
+        return j, np.abs(stamps[j] - t) <= tolerance_s
+
+    ia, oka = nearest(relations[:, 0])
+    ib, okb = nearest(relations[:, 1])
+    ok = oka & okb
+    return Relations(ia[ok], ib[ok], relations[ok, 2:5].copy(), int((~ok).sum()))
+
+
+def log_dir(name: str, cfg: GPCConfig) -> Path:
+    folder = Path(cfg.data_dir) / name
+    if not folder.is_dir():
+        raise DatasetError(
+            f"{folder} not found: set GPC_DATA_DIR (now {cfg.data_dir}) to the folder that holds "
+            f"{name}/ (e.g. carmen:intel)"
+        )
+    return folder
+
+
+def load_carmen_log(name: str, cfg: GPCConfig, source: str = "auto") -> CarmenLog:
+    folder = log_dir(name, cfg)
+    text, bag = folder / f"{name}.scans_odom.txt.gz", folder / f"{name}.sort.bag"
+    if source in ("auto", "text") and text.is_file():
+        return read_text_dump(text, name)
+    if source in ("auto", "bag") and bag.is_file():
+        return read_bag_log(bag, name)
+    raise DatasetError(f"{folder} holds neither {text.name} nor {bag.name} (source={source})")
+
+
+def load_carmen_relations(name: str, cfg: GPCConfig, log_: CarmenLog) -> Relations:
+    path = log_dir(name, cfg) / f"{name}.relations"
+    if not path.is_file():
+        raise DatasetError(f"{path} not found: the benchmark needs the relations of {name}")
+    return match_relations(log_, read_relations(path))
+
+
+def to_run_log(log_: CarmenLog, *, split: int = 1) -> RunLog:
+    """CarmenLog -> RunLog with `split` agents (see the module docstring)."""
+    if not 1 <= split <= len(log_.scan_stamps_s):
+        raise DatasetError(f"split={split} must be between 1 and the number of scans")
+    pieces = np.array_split(np.arange(len(log_.scan_stamps_s)), split)
+    ids = ["robot"] if split == 1 else [f"r{i}" for i in range(split)]
+    t0 = {a: float(log_.scan_stamps_s[p[0]]) for a, p in zip(ids, pieces, strict=True)}
+    first = log_.odom_xyt[0]
+    agents = [
+        AgentSpec(
+            agent_id=a,
+            sensor=log_.sensor,
+            start_pose=Pose2D(x=first[0], y=first[1], theta=first[2]) if split == 1 else None,
+        )
+        for a in ids
+    ]
+    run = RunLog(
+        header=RunHeader(
+            meta=RunMeta(
+                dataset=f"carmen:{log_.name}",
+                description=f"CARMEN laser log {log_.name}: {len(log_.scan_stamps_s)} scans, "
+                f"{split} agent(s)",
+                config={"t0_s": t0, "split": split},
+            ),
+            agents=agents,
+        )
+    )
+    for agent, piece in zip(ids, pieces, strict=True):
+        deltas = se2.between(log_.odom_xyt[piece[:-1]], log_.odom_xyt[piece[1:]])
+        for seq, k in enumerate(piece):
+            odo = None
+            if seq > 0:
+                d = deltas[seq - 1]
+                odo = Odometry(dx_m=float(d[0]), dy_m=float(d[1]), dtheta_rad=float(d[2]))
+            run.packets.append(
+                MeasurementPacket(
+                    agent_id=agent,
+                    seq=seq,
+                    stamp_s=round(float(log_.scan_stamps_s[k]) - t0[agent], STAMP_DECIMALS),
+                    odometry=odo,
+                    scan=Scan(kind="lidar2d", ranges_m=log_.ranges_m[k]),
+                )
+            )
+    run.packets.sort(key=lambda p: (p.stamp_s, p.agent_id))
+    return run
+
+
+def load_carmen(arg: str, cfg: GPCConfig) -> RunLog:
+    """The registry loader: `carmen:NAME[,split=N,source=auto|text|bag]`."""
+    name, options = parse_options(arg, OPTIONS, dataset="carmen")
+    if not name:
+        raise DatasetError("name the log: carmen:NAME, e.g. carmen:intel")
+    run = to_run_log(load_carmen_log(name, cfg, options["source"]), split=int(options["split"]))
+    log.info("carmen:%s: %d packets", name, len(run.packets))
+    return run

@@ -1,0 +1,82 @@
+"""carmen:NAME loader: text dump parsing, relations matched by stamp, split into agents."""
+
+from __future__ import annotations
+
+import gzip
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from api.errors import DatasetError
+from gpc_server import se2
+from gpc_server.config import GPCConfig
+from gpc_server.datasets import load_dataset
+from gpc_server.datasets.carmen import load_carmen_log, load_carmen_relations
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def _write_tiny_log(root: Path, name: str = "tiny") -> np.ndarray:
+    """6 scans of 4 beams at t = 100.0 .. 100.5 and odometry moving 0.1 m and 0.05 rad a step."""
+    folder = root / name
+    folder.mkdir()
+    odom = np.array([[100.0 + 0.1 * k, 0.1 * k, 0.0, 0.05 * k] for k in range(7)])
+    lines = ["# tiny"]
+    for k in range(6):
+        lines.append("ODOM " + " ".join(f"{v:.6f}" for v in odom[k]))
+        ranges = [1.0 + k, 2.0, 80.0, 0.5]  # 80.0 = range_max: no return
+        lines.append(
+            f"SCAN {100.0 + 0.1 * k:.6f} -1.5 1.0 0.1 80.0 4 " + " ".join(map(str, ranges))
+        )
+    lines.append("ODOM " + " ".join(f"{v:.6f}" for v in odom[6]))
+    with gzip.open(folder / f"{name}.scans_odom.txt.gz", "wt") as f:
+        f.write("\n".join(lines) + "\n")
+    rel = ["100.0000 100.2004 0.2 0.0 0 0 0 0.1", "100.1 100.9 0 0 0 0 0 0"]  # second: no scan
+    (folder / f"{name}.relations").write_text("\n".join(rel) + "\n")
+    return odom
+
+
+def test_text_dump_becomes_a_run_with_odometry_increments(tmp_path):
+    odom = _write_tiny_log(tmp_path)
+    cfg = GPCConfig(data_dir=tmp_path)
+    run = load_dataset("carmen:tiny", cfg)
+    assert len(run.packets) == 6 and run.header.agents[0].sensor.num_beams == 4
+    first = run.packets[0]
+    assert first.stamp_s == 0.0 and first.odometry is None
+    np.testing.assert_array_equal(first.scan.values(), [1.0, 2.0, 0.0, 0.5])
+    d = run.packets[1].odometry
+    np.testing.assert_allclose(
+        [d.dx_m, d.dy_m, d.dtheta_rad], se2.between(odom[0, 1:], odom[1, 1:]), atol=1e-9
+    )
+
+
+def test_relations_match_scans_within_a_millisecond(tmp_path):
+    _write_tiny_log(tmp_path)
+    cfg = GPCConfig(data_dir=tmp_path)
+    log = load_carmen_log("tiny", cfg)
+    rel = load_carmen_relations("tiny", cfg, log)
+    assert rel.index_a.tolist() == [0] and rel.index_b.tolist() == [2] and rel.unmatched == 1
+    np.testing.assert_allclose(rel.T_a_b[0], [0.2, 0.0, 0.1])
+
+
+def test_split_makes_agents_in_unknown_frames(tmp_path):
+    _write_tiny_log(tmp_path)
+    run = load_dataset("carmen:tiny,split=2", GPCConfig(data_dir=tmp_path))
+    assert [a.agent_id for a in run.header.agents] == ["r0", "r1"]
+    assert all(a.start_pose is None for a in run.header.agents)
+    r1 = [p for p in run.packets if p.agent_id == "r1"]
+    assert [p.seq for p in r1] == [0, 1, 2] and r1[0].stamp_s == 0.0
+
+
+def test_missing_log_names_the_data_dir(tmp_path):
+    with pytest.raises(DatasetError, match="GPC_DATA_DIR"):
+        load_dataset("carmen:nothere", GPCConfig(data_dir=tmp_path))
+
+
+@pytest.mark.skipif(not (REAL / "intel").is_dir(), reason="no Intel log in the data directory")
+def test_intel_log_and_every_relation_match():
+    cfg = GPCConfig(data_dir=REAL)
+    log = load_carmen_log("intel", cfg)
+    rel = load_carmen_relations("intel", cfg, log)
+    assert log.ranges_m.shape[1] == 180 and len(rel.index_a) == 2984 and rel.unmatched == 0
