@@ -183,9 +183,12 @@ def train(
     config: ModelConfig,
     quick: bool = False,
     checkpoint: str | Path | BinaryIO | None = None,
+    snapshot: str | Path | None = None,
+    snapshot_every: int = 250,
 ) -> TrainResult:
     """Train from an iterable of PairBatch (one per step; a list is cycled), seeded by
-    `config.train.seed`. Logs losses; writes a checkpoint with config and metrics if asked."""
+    `config.train.seed`. Logs losses; writes a checkpoint with config and metrics if asked, and
+    a snapshot of the weights every `snapshot_every` steps to `snapshot` (to watch a long run)."""
     tr = config.train
     steps = tr.quick_steps if quick else tr.steps
     torch.manual_seed(tr.seed)
@@ -232,6 +235,8 @@ def train(
         history.append(row)
         if step % tr.log_every == 0 or step == steps - 1:
             log.info("step %d %s", step, " ".join(f"{k}={v:.4f}" for k, v in row.items()))
+        if snapshot is not None and step and step % snapshot_every == 0:
+            save_checkpoint(snapshot, model=model, metrics={"steps": float(step)})
     model.eval()
     tail = history[-10:]
     metrics = {

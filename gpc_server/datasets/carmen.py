@@ -115,7 +115,7 @@ def read_bag_log(path: Path, name: str = "carmen") -> CarmenLog:
     with AnyReader([path]) as reader:
         wanted = [c for c in reader.connections if c.topic in {"/scan", "/odom"}]
         for conn, _, raw in reader.messages(connections=wanted):
-            msg = reader.deserialize(raw, conn.msgtype)
+            msg: Any = reader.deserialize(raw, conn.msgtype)
             t = float(msg.header.stamp.sec) + 1e-9 * float(msg.header.stamp.nanosec)
             if conn.topic == "/scan":
                 head = head or (

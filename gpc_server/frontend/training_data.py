@@ -10,7 +10,8 @@ taste, not of the method. The true pose is T_a_b = T_world_a^-1 T_world_b (the s
 agent's origin in the simulator). Radio pairs also carry the receivers' positions in the beacon
 frame (the world frame of the simulator), which trains the radio form of eq. (14).
 
-Seeds: training uses `TRAIN_SEEDS`; the benchmark uses `BENCH_SEEDS`, which training never sees.
+Seeds: training uses `TRAIN_SEEDS`, its validation `VALIDATION_SEEDS`; the benchmark uses
+`BENCH_SEEDS`, which training never sees.
 Everything is seeded: the same arguments give the same pairs.
 """
 
@@ -33,7 +34,8 @@ log = logging.getLogger(__name__)
 
 SensorParams = Lidar2DParams | Lidar3DParams | RadioParams
 WORLDS = ("indoor", "outdoor", "mixed")
-TRAIN_SEEDS = range(0, 1000)
+TRAIN_SEEDS = range(0, 900)
+VALIDATION_SEEDS = range(900, 1000)  # threshold and validation metrics of `gpc train`
 BENCH_SEEDS = range(1000, 2000)
 
 
