@@ -94,6 +94,9 @@ class FusionConfig(_Section):
     odometry_source: Literal["wheel", "kiss-icp"] = Field(
         "wheel", description="kiss-icp: lidar3d agents take odometry from their scans"
     )
+    window_s: float | None = Field(
+        None, gt=0, description="re-anchor the graph every window (bounded memory); None: never"
+    )
     use_map: bool = Field(False, description="use the known map M: scan-to-map and RSSI factors")
     map_every_s: float = Field(1.0, gt=0, description="per agent, one map factor this often")
     map_point_spacing_m: float = Field(0.05, gt=0)

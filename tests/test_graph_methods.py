@@ -110,3 +110,13 @@ def test_kiss_icp_odometry_replaces_wheel_odometry_for_lidar3d() -> None:
     res = run_method("odom-range", run, _with_fusion(odometry_source="kiss-icp"))
     assert res.stats["counts"]["odometry_kiss_icp"] == 40  # every packet after the first scan
     assert rmse_m(res.estimates, run.truth_trajectories()).rmse_m < 0.2
+
+
+def test_windowed_reanchoring_bounds_the_graph(six_agent_run: RunLog) -> None:
+    full = run_method("odom-range", six_agent_run, GPCConfig())
+    windowed = run_method("odom-range", six_agent_run, _with_fusion(window_s=10.0))
+    assert windowed.stats["counts"]["reanchors"] >= 2
+    truth = six_agent_run.truth_trajectories()
+    for agent, traj in windowed.estimates.items():
+        np.testing.assert_array_equal(traj.stamps_s, truth[agent].stamps_s)
+    assert rmse_m(windowed.estimates, truth).rmse_m < 2 * rmse_m(full.estimates, truth).rmse_m

@@ -20,7 +20,7 @@ from scipy.stats import chi2
 from api.schemas import OdometryNoise
 from gpc_server import se2
 from gpc_server.config import GPCConfig, SimConfig
-from gpc_server.methods import run_method
+from gpc_server.methods import make_estimator, run_method
 from gpc_server.metrics import rmse_m
 from gpc_server.odometry import odometry_increment
 from gpc_server.runlog import RunLog
@@ -193,6 +193,63 @@ def speed(agent_counts: list[int], *, steps: int = 200, seed: int = 5) -> list[d
     for n in agent_counts:
         queue = ctx.Queue()
         proc = ctx.Process(target=_speed_child, args=(n, steps, seed, queue))
+        proc.start()
+        out.append(queue.get())
+        proc.join()
+    return out
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+
+
+def _long_child(steps: int, window_s: float | None, queue: Any) -> None:
+    run = simulate(
+        SimConfig(
+            world="outdoor",
+            agents=6,
+            steps=steps,
+            seed=9,
+            sensor="radio",
+            radio_beacons=1,
+            threads=1,
+        )
+    )
+    cfg = GPCConfig(fusion={"window_s": window_s})
+    est = make_estimator("odom-range", run.header.meta, cfg)
+    for spec in run.header.agents:
+        est.add_agent(spec)
+    block = 6 * 1000
+    rss, step_ms = [], []
+    t0 = time.perf_counter()
+    for i, p in enumerate(run.packets, start=1):
+        est.ingest(p)
+        if i % block == 0:
+            step_ms.append((time.perf_counter() - t0) * 1e3 / 1000)
+            rss.append(_rss_mb())
+            t0 = time.perf_counter()
+    truth = run.truth_trajectories()
+    queue.put(
+        {
+            "window_s": window_s,
+            "steps": steps,
+            "rss_mb_per_1000_steps": rss,
+            "step_ms_per_1000_steps": step_ms,
+            "rmse_m": rmse_m(est.trajectories(), truth).rmse_m,
+            "factors": est.stats()["counts"].get("factors"),
+        }
+    )
+
+
+def long_run(steps: int, window_s: float = 60.0) -> list[dict[str, Any]]:
+    """Memory and step time over a long 6-agent run: the default (full smoothing with keyframing
+    and range thinning) against windowed re-anchoring every `window_s`."""
+    ctx = mp.get_context("spawn")
+    out = []
+    for w in (None, window_s):
+        queue = ctx.Queue()
+        proc = ctx.Process(target=_long_child, args=(steps, w, queue))
         proc.start()
         out.append(queue.get())
         proc.join()

@@ -39,9 +39,15 @@ ConfigOpt = Annotated[
 
 
 def load(config: Path | None, **overrides: Any) -> GPCConfig:
+    """The effective config; a bad value (file, `GPC_` variable) exits 2 with pydantic's words."""
+    from pydantic import ValidationError
+
     from gpc_server.config import load_config
 
-    return load_config(config, **overrides)
+    try:
+        return load_config(config, **overrides)
+    except ValidationError as exc:
+        fail(ValueError(f"invalid configuration (check --config and GPC_ variables): {exc}"))
 
 
 def fail(exc: Exception) -> NoReturn:

@@ -88,6 +88,23 @@ def robustness(
     _emit(run(runs, steps=steps), as_json)
 
 
+@bench_app.command("long")
+def long(
+    steps: Annotated[int, typer.Option(help="steps of 0.1 s for 6 agents")] = 20000,
+    window_s: Annotated[float, typer.Option(help="re-anchoring window of the bounded mode")] = 60.0,
+    as_json: JsonOpt = False,
+) -> None:
+    """Memory and per-step time over a long run: full smoothing vs windowed re-anchoring.
+
+    \b
+    Example:
+      gpc bench long --steps 20000 --json
+    """
+    from gpc_server.bench.graph import long_run
+
+    _emit(long_run(steps, window_s=window_s), as_json)
+
+
 @bench_app.command("sim")
 def sim(
     agents: Annotated[int, typer.Option(help="fleet size")] = 6,

@@ -11,6 +11,12 @@
 - for lidar3d agents, KISS-ICP odometry instead of wheel odometry (`fusion.odometry_source`);
 - optional injection of false inter-agent relative poses, to measure robustness.
 
+Bounded cost on long runs: keyframing and range thinning always (the default); with
+`fusion.window_s` set, the graph is also re-anchored every window: each agent's latest pose and
+marginal covariance become the prior of a fresh graph and the finished window's estimates are
+frozen. Re-anchoring drops the cross-agent correlations of the marginals (each agent gets an
+independent prior), which is the price of constant memory; `gpc bench long` measures both.
+
 Packets from different agents arrive interleaved; the graph needs every agent's odometry up to a
 stamp before the ranges of that stamp. Packets are therefore buffered by stamp and a stamp is
 applied once every agent has reached it, or once the newest stamp seen is `sync_window_s` later
@@ -33,6 +39,7 @@ from api.schemas import (
     Lidar3DParams,
     MeasurementPacket,
     RadioParams,
+    RangeBearing,
     Scan,
 )
 from gpc_server import se2
@@ -109,6 +116,9 @@ class GraphEstimator:
         self._counts: dict[str, int] = defaultdict(int)
         self._rng = np.random.default_rng(self._fusion.false_factor_seed)
         self._landmarks = meta.landmarks_xy_m or {}
+        self._frozen: dict[str, list[Trajectory]] = defaultdict(list)
+        self._window_start_s: float | None = None
+        self._retired_counts: dict[str, int] = defaultdict(int)
         self._map_xy = (
             _map_points(np.asarray(meta.map_walls_xy_m), self._fusion.map_point_spacing_m)
             if self._fusion.use_map and meta.map_walls_xy_m
@@ -148,10 +158,16 @@ class GraphEstimator:
     def trajectories(self) -> dict[str, Trajectory]:
         self._apply_ready(flush=True)
         solved = self._batch_solution() if self._fusion.batch != "none" else None
-        return {a: self._trajectory(a, solved) for a, log in self._agents.items() if log.started}
+        return {
+            a: _concatenate([*self._frozen[a], *filter(None, [self._trajectory(a, solved)])])
+            for a, log in self._agents.items()
+            if log.started
+        }
 
     def stats(self) -> dict[str, Any]:
-        counts = {**self._graph.counts(), **self._counts}
+        counts = dict(self._retired_counts)
+        for k, v in {**self._graph.counts(), **self._counts}.items():
+            counts[k] = counts.get(k, 0) + v
         merges = {a: self._graph.merge_info(a).state for a, g in self._agents.items() if g.started}
         return {"counts": counts, "merge_state": merges}
 
@@ -187,6 +203,36 @@ class GraphEstimator:
                 if p.scan is not None:
                     self._apply_scan(p, stamp_s, estimates)
             self._graph.update()
+        self._maybe_reanchor(stamp_s)
+
+    def _maybe_reanchor(self, stamp_s: float) -> None:
+        """Start a fresh graph from the latest marginals once a window is full (see above)."""
+        window = self._fusion.window_s
+        if window is None:
+            return
+        if self._window_start_s is None:
+            self._window_start_s = stamp_s
+        started = [a for a, log in self._agents.items() if log.started]
+        if stamp_s - self._window_start_s < window or any(
+            self._graph.merge_info(a).state != "merged" for a in started
+        ):
+            return
+        latest = self._graph.latest_estimates()
+        for a in started:
+            seg = self._trajectory(a, None)
+            if seg is not None:
+                self._frozen[a].append(seg)
+            log = self._agents[a]
+            log.stamps_s, log.deltas, log.covs = [], [], []
+        for k, v in self._graph.counts().items():
+            self._retired_counts[k] += v
+        self._graph = FleetGraph(self._cfg.graph)
+        for a in started:
+            e = latest[a]
+            self._graph.add_agent(a, e.xyt, stamp_s=e.stamp_s, start_cov_xyt=e.cov_xyt)
+        self._graph.update()
+        self._window_start_s = stamp_s
+        self._counts["reanchors"] += 1
 
     def _apply_motion(self, p: MeasurementPacket, stamp_s: float) -> None:
         log = self._agents[p.agent_id]
@@ -238,15 +284,17 @@ class GraphEstimator:
         for rb in p.range_bearings:
             self._apply_range_bearing(p.agent_id, stamp_s, rb, here)
 
-    def _apply_range_bearing(self, agent_id: str, stamp_s: float, rb: Any, here: set[str]) -> None:
+    def _apply_range_bearing(
+        self, agent_id: str, stamp_s: float, rb: RangeBearing, here: set[str]
+    ) -> None:
+        """Range-bearing to a known landmark (h_i against the map M) or to another agent."""
         sig_r = rb.sigma_range_m or self._fusion.range_bearing_sigma_range_m
         sig_b = rb.sigma_bearing_rad or self._fusion.range_bearing_sigma_bearing_rad
         if rb.landmark_id is not None:
-            add_lm = getattr(self._graph, "add_landmark_range_bearing", None)
-            if add_lm is None or rb.landmark_id not in self._landmarks:
-                self._counts["range_bearings_unused"] += 1
+            if rb.landmark_id not in self._landmarks:
+                self._counts["range_bearings_unknown_landmark"] += 1
                 return
-            add_lm(
+            outcome = self._graph.add_landmark_range_bearing(
                 agent_id,
                 stamp_s,
                 np.asarray(self._landmarks[rb.landmark_id]),
@@ -255,20 +303,19 @@ class GraphEstimator:
                 sigma_range_m=sig_r,
                 sigma_bearing_rad=sig_b,
             )
-            return
-        add_rb = getattr(self._graph, "add_range_bearing", None)
-        if add_rb is None or rb.to_agent not in here:
-            self._counts["range_bearings_unused"] += 1
-            return
-        add_rb(
-            agent_id,
-            rb.to_agent,
-            stamp_s,
-            rb.range_m,
-            rb.bearing_rad,
-            sigma_range_m=sig_r,
-            sigma_bearing_rad=sig_b,
-        )
+        elif rb.to_agent in here:
+            outcome = self._graph.add_range_bearing(
+                agent_id,
+                str(rb.to_agent),
+                stamp_s,
+                rb.range_m,
+                rb.bearing_rad,
+                sigma_range_m=sig_r,
+                sigma_bearing_rad=sig_b,
+            )
+        else:
+            outcome = "unsynchronised"
+        self._counts[f"range_bearing_{outcome}"] += 1
 
     # --- scans: ICP and the front-end ----------------------------------------------------------
 
@@ -427,9 +474,11 @@ class GraphEstimator:
             if log.started
         }
 
-    def _trajectory(self, agent_id: str, solved: dict[str, np.ndarray] | None) -> Trajectory:
-        """Per-packet poses: smoothed keyframes composed with the odometry since each."""
+    def _trajectory(self, agent_id: str, solved: dict[str, np.ndarray] | None) -> Trajectory | None:
+        """Per-packet poses of the current window: keyframes composed with the odometry since."""
         log = self._agents[agent_id]
+        if not log.stamps_s:
+            return None
         kf = self._graph.trajectory(agent_id)
         kf_xyt = solved[agent_id] if solved is not None else kf.xyt
         kf_cov = self._graph.keyframe_covariances(agent_id)
@@ -456,3 +505,15 @@ def _map_points(walls_xy_m: np.ndarray, spacing_m: float) -> np.ndarray:
         t = np.linspace(0.0, 1.0, n)[:, None]
         out.append(np.array([x0, y0]) + t * np.array([x1 - x0, y1 - y0]))
     return np.concatenate(out)
+
+
+def _concatenate(parts: list[Trajectory]) -> Trajectory:
+    """One trajectory from consecutive windows (all in the frame of the last one)."""
+    if len(parts) == 1:
+        return parts[0]
+    return Trajectory(
+        stamps_s=np.concatenate([t.stamps_s for t in parts]),
+        xyt=np.concatenate([t.xyt for t in parts]),
+        cov_xyt=np.concatenate([t.cov_xyt for t in parts if t.cov_xyt is not None]),
+        frame=parts[-1].frame,
+    )
