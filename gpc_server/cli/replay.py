@@ -1,4 +1,4 @@
-"""`gpc replay` and `gpc demo`: run a method over a run and print its metrics."""
+"""`gpc replay`: run a method over a run and print its metrics."""
 
 from __future__ import annotations
 
@@ -98,29 +98,6 @@ def _solve_g2o(path: Path) -> None:
             }
         )
     )
-
-
-@app.command()
-def demo(
-    agents: Annotated[int, typer.Option(help="fleet size")] = 6,
-    steps: Annotated[int, typer.Option(help="time steps of 0.1 s")] = 500,
-    seed: Annotated[int, typer.Option(help="random seed")] = 1,
-    config: ConfigOpt = None,
-) -> None:
-    """Simulate a fleet and print per-agent metrics (the main job of `make demo`).
-
-    \b
-    Example:
-      gpc demo --agents 6 --steps 500
-    """
-    from gpc_server.datasets import load_dataset
-    from gpc_server.replay import replay as do_replay
-
-    cfg = load(config)
-    typer.echo(f"simulating {agents} agents for {steps} steps (indoor, lidar2d, seed {seed}) ...")
-    log = load_dataset(f"sim:agents={agents},steps={steps},seed={seed}", cfg)
-    res = do_replay(log, "dead-reckoning", cfg)
-    print_metrics(res.to_json())
 
 
 def print_metrics(m: dict[str, Any]) -> None:
