@@ -6,6 +6,7 @@ in time.
 
 from __future__ import annotations
 
+import logging
 import random
 import threading
 import time
@@ -21,6 +22,8 @@ from api.server import ServerProcess
 from gpc_server.config import GPCConfig
 from gpc_server.replay import replay
 from gpc_server.runlog import RunLog
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -167,8 +170,8 @@ def load_trial(
     url: str, run: RunLog, *, agents: int, rate_hz: float = 10.0, seconds: float = 3.0
 ) -> LoadResult:
     """`agents` threads, each posting its own agent's packets (one per request, msgpack) at
-    `rate_hz` to the per-agent route, then polling the agent's pose until it shows the packet's
-    stamp: latency = POST start to pose readable. Packets cycle through the run's agents."""
+    `rate_hz` to the per-agent route with `?wait=true`, which answers once the packet is
+    applied: latency = POST start to pose readable."""
     from gpc_server.service.wire import MSGPACK, encode_batch
 
     specs = run.header.agents[:agents]
@@ -176,7 +179,15 @@ def load_trial(
         fleet = admin.create_fleet(meta=run.header.meta.model_dump(mode="json"))
         admin.register_agents(fleet.fleet_id, specs)
         token = admin.token
-    per_agent = {s.agent_id: [p for p in run.packets if p.agent_id == s.agent_id] for s in specs}
+    ids = {s.agent_id for s in specs}
+    per_agent = {
+        a: [  # ranges to agents outside the subset would be refused: drop them
+            p.model_copy(update={"ranges": [r for r in p.ranges if r.to_agent in ids]})
+            for p in run.packets
+            if p.agent_id == a
+        ]
+        for a in ids
+    }
     latencies: list[float] = []
     sent = [0]
     lock = threading.Lock()
@@ -191,22 +202,14 @@ def load_trial(
                 due = start + k / rate_hz
                 time.sleep(max(0.0, due - time.monotonic()))
                 t = time.perf_counter()
-                r = http.post(
-                    f"{base}/agents/{agent_id}/measurements",
-                    content=encode_batch([p]),
-                    headers=headers,
-                )
-                if r.status_code != 200:
-                    continue
-                deadline = t + 2.0
-                while time.perf_counter() < deadline:
-                    est = http.get(f"{base}/poses", headers=headers).json()["agents"].get(agent_id)
-                    if est is not None and est["stamp"] >= p.stamp_s:
-                        with lock:
-                            latencies.append(1000.0 * (time.perf_counter() - t))
-                            sent[0] += 1
-                        break
-                    time.sleep(0.001)
+                url_k = f"{base}/agents/{agent_id}/measurements?wait=true"
+                r = http.post(url_k, content=encode_batch([p]), headers=headers)
+                if r.status_code == 200 and r.json()["applied"]:
+                    with lock:
+                        latencies.append(1000.0 * (time.perf_counter() - t))
+                        sent[0] += 1
+                else:
+                    log.warning("load: %s seq %d: %s", agent_id, p.seq, r.text[:200])
 
     threads = [threading.Thread(target=agent_loop, args=(s.agent_id,)) for s in specs]
     for th in threads:
@@ -254,6 +257,7 @@ def fuzz(url: str, run: RunLog, *, cases: int, time_limit_s: float = 600.0) -> F
         import schemathesis
         from hypothesis import HealthCheck, Verbosity, given, settings
         from hypothesis.errors import Unsatisfiable
+        from schemathesis.core.result import Ok
     except ImportError as exc:
         from api.errors import MissingDependencyError
 
@@ -266,7 +270,7 @@ def fuzz(url: str, run: RunLog, *, cases: int, time_limit_s: float = 600.0) -> F
         admin.post_packets(fleet.fleet_id, run.packets[:30])
         auth = {"Authorization": f"Bearer {admin.token}"}
     schema = schemathesis.openapi.from_url(f"{url}/openapi.json")
-    ops = [r.ok() for r in schema.get_all_operations()]
+    ops = [r.ok() for r in schema.get_all_operations() if isinstance(r, Ok)]
     ops = [op for op in ops if not op.path.endswith("/stream")]
     modes = list(schemathesis.GenerationMode)
     per_round = max(1, cases // (len(ops) * len(modes) * 4))

@@ -71,6 +71,9 @@ class MeasurementsAck(_Model):
     duplicates: int = Field(description="repeated seqs: acknowledged, not applied twice")
     queue_depth: int
     next_seq: dict[str, int]
+    applied: bool | None = Field(
+        None, description="with ?wait=true: whether they were applied before the answer"
+    )
 
 
 class PosePublic(_Model):

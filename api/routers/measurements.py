@@ -6,9 +6,9 @@ body is declared here for both content types.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Query, Request
 
 from api.deps import AgentId, FleetDep, MeasurementBody
 from api.models import MeasurementsAck
@@ -34,7 +34,15 @@ _BODY: dict[str, Any] = {
 _ERRORS = errors(400, 401, 403, 404, 409, 413, 415, 422, 429, 503)
 
 
-def _ingest(fleet: FleetSession, request: Request, body: bytes, agent_id: str | None) -> Any:
+WaitQuery = Annotated[
+    bool,
+    Query(description="answer only once these packets are applied (pose readable); max 10 s"),
+]
+
+
+def _ingest(
+    fleet: FleetSession, request: Request, body: bytes, agent_id: str | None, wait: bool
+) -> Any:
     packets = parse_packets(
         body,
         request.headers.get("content-type"),
@@ -46,11 +54,13 @@ def _ingest(fleet: FleetSession, request: Request, body: bytes, agent_id: str | 
             if p.agent_id != agent_id:
                 raise _wrong_agent(i, p.agent_id, agent_id)
     ack = fleet.accept(packets)
+    applied = fleet.wait_applied(ack.released, 10.0) if wait else None
     return MeasurementsAck(
         accepted=ack.accepted,
         duplicates=ack.duplicates,
         queue_depth=ack.queue_depth,
         next_seq=ack.next_seq,
+        applied=applied,
     )
 
 
@@ -68,19 +78,25 @@ def _wrong_agent(i: int, got: str, path: str) -> MalformedBody:
     openapi_extra=_BODY,
 )
 def post_agent_measurements(
-    agent_id: AgentId, fleet: FleetDep, request: Request, body: MeasurementBody
+    agent_id: AgentId,
+    fleet: FleetDep,
+    request: Request,
+    body: MeasurementBody,
+    wait: WaitQuery = False,
 ) -> Any:
     """Packets of one agent (they may omit `agent_id`). All are stored before the answer, or
     none: a repeated seq is acknowledged as a duplicate; a seq older than the out-of-order window
     refuses the request (409); a full queue answers 429 with Retry-After."""
     if agent_id not in fleet.specs:
         raise fleet.unknown_agent(agent_id)
-    return _ingest(fleet, request, body, agent_id)
+    return _ingest(fleet, request, body, agent_id, wait)
 
 
 @router.post(
     "/measurements", response_model=MeasurementsAck, responses=_ERRORS, openapi_extra=_BODY
 )
-def post_fleet_measurements(fleet: FleetDep, request: Request, body: MeasurementBody) -> Any:
+def post_fleet_measurements(
+    fleet: FleetDep, request: Request, body: MeasurementBody, wait: WaitQuery = False
+) -> Any:
     """Packets of any agents of the fleet, applied in the order sent (a gateway, a log push)."""
-    return _ingest(fleet, request, body, None)
+    return _ingest(fleet, request, body, None, wait)

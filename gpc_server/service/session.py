@@ -56,6 +56,7 @@ class Ack:
     duplicates: int
     queue_depth: int
     next_seq: dict[str, int]
+    released: int  # events released to the worker so far, this request's included
 
 
 class FleetSession:
@@ -75,6 +76,8 @@ class FleetSession:
         self._snapshot: Snapshot | None = None
         self.version = self.n_stored = self.n_applied = self.apply_errors = 0
         self.rebuilding = False
+        self._n_released = 0
+        self._applied = threading.Condition()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"gpc-{self.fleet_id}", daemon=True)
 
@@ -96,6 +99,7 @@ class FleetSession:
         if self._snapshot is not None:
             self._latest = _estimates_from_json(self._snapshot.latest_json)
         self.rebuilding = bool(self._replay)
+        self._n_released = len(self._replay)
 
     def start(self) -> None:
         self._thread.start()
@@ -123,7 +127,7 @@ class FleetSession:
             [idx] = self._store.append(self.fleet_id, [("agent", spec.agent_id, None, body)])
             self._specs[spec.agent_id] = spec
             self.n_stored += 1
-            self._queue.put(_Job(idx, "agent", spec))
+            self._put(_Job(idx, "agent", spec))
         return True
 
     def accept(self, packets: list[MeasurementPacket]) -> Ack:
@@ -150,12 +154,22 @@ class FleetSession:
                 now = time.perf_counter()
                 for p, i in zip(new, idx, strict=True):
                     for job in self._seq.offer(p.agent_id, p.seq, _Job(i, "packet", p, now)):
-                        self._queue.put(job)
+                        self._put(job)
                 self.n_stored += len(new)
             next_seq = {a: self._seq.next_seq(a) for a in {p.agent_id for p in packets}}
+            released = self._n_released
         self._metrics.packets_accepted.labels(self.fleet_id).inc(len(new))
         self._metrics.packets_duplicate.labels(self.fleet_id).inc(len(packets) - len(new))
-        return Ack(len(new), len(packets) - len(new), self._queue.qsize(), next_seq)
+        return Ack(len(new), len(packets) - len(new), self._queue.qsize(), next_seq, released)
+
+    def _put(self, job: _Job) -> None:
+        self._n_released += 1
+        self._queue.put(job)
+
+    def wait_applied(self, released: int, timeout_s: float) -> bool:
+        """Block until the first `released` events are applied (read-your-writes), or timeout."""
+        with self._applied:
+            return self._applied.wait_for(lambda: self.n_applied >= released, timeout_s)
 
     def _check_open(self) -> None:
         if self._stop.is_set():
@@ -266,6 +280,8 @@ class FleetSession:
         ):
             self._latest, self._stats = latest, stats
         self.version += 1
+        with self._applied:
+            self._applied.notify_all()
         now = time.perf_counter()
         for job in jobs:
             if job.accepted_s is not None:

@@ -1,0 +1,140 @@
+"""`gpc bench service | crash | fuzz`: the HTTP service against a live `gpc serve` subprocess on
+127.0.0.1 (store in a temporary folder). Every loop is bounded in count and time."""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from gpc_server.cli import ConfigOpt, load
+from gpc_server.cli.bench import bench_app
+from gpc_server.cli.serve import http
+
+JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON object")]
+
+
+def _emit(result: dict[str, Any], as_json: bool) -> None:
+    typer.echo(json.dumps(result) if as_json else json.dumps(result, indent=2))
+
+
+def _sim(agents: int, steps: int, seed: int, config: Path | None) -> Any:
+    from gpc_server.sim import simulate
+
+    cfg = load(config)
+    sim_cfg = cfg.sim.model_validate(
+        {**cfg.sim.model_dump(), "agents": agents, "steps": steps, "seed": seed}
+    )
+    return simulate(sim_cfg)
+
+
+@bench_app.command("service")
+def service(
+    seconds: Annotated[float, typer.Option(help="length of each load step")] = 5.0,
+    max_agents: Annotated[int, typer.Option(help="largest fleet tried for max_agents_10hz")] = 96,
+    as_json: JsonOpt = False,
+    config: ConfigOpt = None,
+) -> None:
+    """Latency from POSTing a scan to its pose being readable at 6 agents x 10 Hz; the largest
+    fleet sustained at 10 Hz (>= 95 % of the rate, p95 under 100 ms; fleets of 6, 8, 12, 16, 24
+    ...); bytes per agent per 100-step episode of the 6-agent demo fleet.
+
+    \b
+    Example:
+      gpc bench service --json
+    """
+    from gpc_server.service.wire import encode_batch
+
+    loadtest, server_mod = http("loadtest"), http("server")
+    run = _sim(max_agents, int(seconds * 10) + 5, 1, config)
+    six_run = _sim(6, 100, 1, config)  # the demo's fleet: bytes of one agent's episode
+    first = six_run.header.agents[0].agent_id
+    episode = [p for p in six_run.packets if p.agent_id == first and p.seq < 100]
+    sizes = {
+        "msgpack_f32": sum(len(encode_batch([p])) for p in episode),
+        "msgpack_f16": sum(len(encode_batch([p], float16=True)) for p in episode),
+        "json": sum(len(json.dumps({"packets": [p.model_dump(mode="json")]})) for p in episode),
+    }
+    steps: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory() as d, server_mod.ServerProcess(Path(d)) as server:
+        six = loadtest.load_trial(server.url, run, agents=6, seconds=seconds)
+        best = 0
+        for n in [k for k in (6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256) if k <= max_agents]:
+            trial = six if n == 6 else loadtest.load_trial(server.url, run, agents=n, seconds=3.0)
+            steps.append(
+                {
+                    "agents": n,
+                    "hz_per_agent": round(trial.achieved_hz_per_agent, 2),
+                    "p95_ms": round(trial.p95_ms, 2),
+                    "sustained": trial.sustained(),
+                }
+            )
+            if not trial.sustained():
+                break
+            best = n
+    _emit(
+        {
+            "latency_p50_ms": round(six.p50_ms, 3),
+            "latency_p95_ms": round(six.p95_ms, 3),
+            "latency_samples": len(six.latency_ms),
+            "max_agents_10hz": best,
+            "max_agents_tried": steps,
+            "bytes_per_agent_episode": sizes["msgpack_f32"],
+            "bytes_per_agent_episode_by_encoding": sizes,
+            "note": "bodies only (HTTP headers not counted); one packet per request at 10 Hz; "
+            "load generator and server share this machine's cores",
+        },
+        as_json,
+    )
+
+
+@bench_app.command("crash")
+def crash(
+    kills: Annotated[int, typer.Option(help="SIGKILLs at random moments")] = 20,
+    agents: Annotated[int, typer.Option(help="fleet size")] = 10,
+    steps: Annotated[int, typer.Option(help="time steps (agents x (steps+1) packets)")] = 1000,
+    seed: Annotated[int, typer.Option(help="random seed of run and kill moments")] = 1,
+    as_json: JsonOpt = False,
+    config: ConfigOpt = None,
+) -> None:
+    """Stream a simulated run (10k packets by default) into `gpc serve`, SIGKILL it `kills`
+    times, restart it; count acknowledged packets lost (must be 0) and the largest difference
+    to an uninterrupted run (must be <= 1e-6 m).
+
+    \b
+    Example:
+      gpc bench crash --kills 20 --json
+    """
+    run = _sim(agents, steps, seed, config)
+    with tempfile.TemporaryDirectory() as d:
+        res = http("loadtest").crash_trial(run, Path(d), kills=kills, seed=seed, batch=25)
+    out = res.to_json()
+    out["ok"] = res.lost_acked == 0 and res.missing_stamps == 0 and res.max_diff_m <= 1e-6
+    _emit(out, as_json)
+    if not out["ok"]:
+        raise typer.Exit(1)
+
+
+@bench_app.command("fuzz")
+def fuzz(
+    cases: Annotated[int, typer.Option(help="schemathesis cases")] = 5000,
+    time_limit_s: Annotated[float, typer.Option(help="stop after this long")] = 1200.0,
+    as_json: JsonOpt = False,
+    config: ConfigOpt = None,
+) -> None:
+    """schemathesis against /openapi.json of a live server: positive and negative cases for
+    every operation; fails on any 5xx.
+
+    \b
+    Example:
+      gpc bench fuzz --cases 5000 --json
+    """
+    run = _sim(3, 40, 3, config)
+    with tempfile.TemporaryDirectory() as d, http("server").ServerProcess(Path(d)) as server:
+        res = http("loadtest").fuzz(server.url, run, cases=cases, time_limit_s=time_limit_s)
+    _emit(res.to_json(), as_json)
+    if res.server_errors:
+        raise typer.Exit(1)
