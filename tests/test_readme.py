@@ -30,6 +30,8 @@ def _snippet_lines() -> list[str]:
 @pytest.mark.slow
 def test_every_readme_snippet_runs(tmp_path: Path) -> None:
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    # snippets run in a scratch folder: point them at the data directory beside the repo
+    env.setdefault("GPC_DATA_DIR", str(REPO.parent / "shared" / "data"))
     for line in _snippet_lines():
         cmd = SUBSTITUTE.get(line, line)
         if cmd is None:
