@@ -118,6 +118,39 @@ def rssi_factor(
     return gtsam.CustomFactor(noise.scalar_sigma(sigma=sigma_db), [key], error)
 
 
+def landmark_range_prediction(
+    T_world_body: gtsam.Pose2, landmark_xy_m: np.ndarray
+) -> tuple[float, np.ndarray]:
+    """Eq. (3) with one end known: |t - L| and its 1x3 Jacobian in the body-frame tangent.
+
+    A right perturbation moves the position by R(theta) (vx, vy), so d|t - L| / dxi =
+    [u^T R, 0] with u the unit vector from the landmark to the agent.
+    """
+    t = np.array([T_world_body.x(), T_world_body.y()])
+    diff = t - np.asarray(landmark_xy_m, dtype=float)
+    dist = max(float(np.linalg.norm(diff)), 1e-9)
+    c, s = np.cos(T_world_body.theta()), np.sin(T_world_body.theta())
+    rot = np.array([[c, -s], [s, c]])
+    return dist, np.array([[*(diff / dist) @ rot, 0.0]])
+
+
+def landmark_range_factor(
+    key: int, landmark_xy_m: np.ndarray, range_m: float, *, sigma_m: float
+) -> gtsam.CustomFactor:
+    """Eq. (3)/(17) range to a fixed landmark of the map M (a UWB anchor): unary on the pose."""
+    landmark = np.asarray(landmark_xy_m, dtype=float).reshape(2).copy()
+
+    def error(
+        this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[np.ndarray] | None
+    ) -> np.ndarray:
+        predicted, jacobian = landmark_range_prediction(values.atPose2(this.keys()[0]), landmark)
+        if jacobians is not None:
+            jacobians[0] = jacobian
+        return np.array([predicted - range_m])
+
+    return gtsam.CustomFactor(noise.scalar_sigma(sigma=sigma_m), [key], error)
+
+
 def landmark_range_bearing_factor(
     key: int,
     landmark_xy_m: np.ndarray,

@@ -445,6 +445,36 @@ class FleetGraph:
 
     # --- range and bearing: to known landmarks (eq. (17) h_i(x, M)) and between agents ---------
 
+    def add_landmark_range(
+        self,
+        agent_id: str,
+        stamp_s: float,
+        landmark_xy_m: np.ndarray,
+        range_m: float,
+        *,
+        sigma_m: float,
+    ) -> str:
+        """Range to a fixed landmark (UWB anchor) of the known map; needs a merged agent.
+
+        Like inter-agent ranges it is a Gaussian known inlier (GNC never drops it); an unmerged
+        agent's landmark ranges are skipped and counted (one range cannot fix a frame).
+        """
+        agent = self._agent(agent_id)
+        if agent.frame != WORLD_FRAME:
+            self._counts["landmark_ranges_skipped_unmerged"] += 1
+            return "skipped"
+        key = self._key_at(agent, _stamp_us(stamp_s))
+        if key is None:
+            raise InputError(
+                f"landmark range of {agent_id!r} at {stamp_s} s: send its odometry up to that "
+                "stamp first"
+            )
+        self._commit(
+            factors.landmark_range_factor(key, landmark_xy_m, range_m, sigma_m=sigma_m), "range"
+        )
+        self._counts["landmark_ranges"] += 1
+        return "committed"
+
     def add_landmark_range_bearing(
         self,
         agent_id: str,

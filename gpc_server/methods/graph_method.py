@@ -283,6 +283,18 @@ class GraphEstimator:
                     self._inject_false_factors(stamp_s, here)
         for rb in p.range_bearings:
             self._apply_range_bearing(p.agent_id, stamp_s, rb, here)
+        for lr in p.landmark_ranges if self._use_ranges else []:
+            if lr.landmark_id not in self._landmarks:
+                self._counts["landmark_ranges_unknown_landmark"] += 1
+                continue
+            sigma = lr.sigma_m or self._agents[p.agent_id].spec.range_sigma_m
+            self._graph.add_landmark_range(
+                p.agent_id,
+                stamp_s,
+                np.asarray(self._landmarks[lr.landmark_id]),
+                lr.range_m,
+                sigma_m=sigma,
+            )
 
     def _apply_range_bearing(
         self, agent_id: str, stamp_s: float, rb: RangeBearing, here: set[str]

@@ -64,3 +64,21 @@ def test_composed_covariance_matches_monte_carlo(seed: int) -> None:
         b = T_bc.retract(rng.multivariate_normal(np.zeros(3), cov_bc))
         samples.append(T_ac.localCoordinates(a.compose(b)))
     np.testing.assert_allclose(np.cov(np.array(samples).T), cov, atol=1.5e-3)
+
+
+def test_landmark_range_jacobian_matches_central_differences() -> None:
+    from graph.factors import landmark_range_prediction
+
+    rng = np.random.default_rng(5)
+    for _ in range(8):
+        pose = gtsam.Pose2(*rng.uniform(-5, 5, 2), rng.uniform(-np.pi, np.pi))
+        landmark = rng.uniform(-5, 5, 2)
+        _, jac = landmark_range_prediction(pose, landmark)
+        eps, num = 1e-6, np.zeros((1, 3))
+        for k in range(3):
+            d = np.zeros(3)
+            d[k] = eps
+            hi = landmark_range_prediction(pose.retract(d), landmark)[0]
+            lo = landmark_range_prediction(pose.retract(-d), landmark)[0]
+            num[0, k] = (hi - lo) / (2 * eps)
+        np.testing.assert_allclose(jac, num, atol=1e-6)
