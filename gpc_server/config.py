@@ -107,11 +107,36 @@ class FusionConfig(_Section):
     range_bearing_sigma_bearing_rad: float = Field(0.05, gt=0)
 
 
+class BaselineConfig(_Section):
+    """The paper's eight comparison methods (`gpc_server/methods/baselines/`, sect. 5.2)."""
+
+    seed: int = Field(0, description="seed of the particle filter (SI-LoT)")
+    gate_prob: float = Field(0.997, gt=0, lt=1, description="chi-square gate of EKF updates")
+    particles: int = Field(200, gt=0, description="SI-LoT: particles per agent")
+    shared_particles: int = Field(32, gt=0, description="SI-LoT: particles sent to neighbours")
+    outlier_weight: float = Field(0.05, ge=0, lt=1, description="SI-LoT: uniform mixture part")
+    window_s: float = Field(3.0, gt=0, description="VIO-UWB-CLSR: fixed lag of the smoother")
+    keyframe_every: int = Field(5, gt=0, description="VIO-UWB-CLSR: packets per keyframe")
+    consensus_rounds: int = Field(3, gt=0, description="CDC-CL: consensus rounds per stamp")
+    nlos_sigma_db: float = Field(6.0, ge=0, description="3DMA-GNSS-DCL: added on NLOS links")
+    fix_min_anchors: int = Field(3, ge=3, description="MS/AE-CL: anchors for a fix")
+    target_speed_mps: float = Field(1.0, gt=0, description="MAS-RDI: tracked agents' speed bound")
+    place_distance_max: float = Field(0.15, gt=0, description="CCM-SLAM: Scan Context accept")
+
+
 class EvalConfig(_Section):
-    """Metrics. `alignment` is the default APE policy; both are always reported."""
+    """Metrics and `gpc eval` (sect. 5). `alignment` is the default APE policy; both are
+    always reported. Episodes are `sim` runs of every world x sensor, seeds 0..runs-1."""
 
     alignment: Literal["fleet", "per_agent"] = "fleet"
     rpe_delta_m: float = Field(1.0, gt=0)
+    worlds: list[WorldKind] = ["indoor", "outdoor", "mixed"]
+    sensors: list[Literal["lidar2d", "radio"]] = ["lidar2d", "radio"]
+    agents: int = Field(6, gt=0, description="six agents, as in the paper")
+    steps: int = Field(300, gt=0, description="packets per agent per episode")
+    quick_agents: int = Field(3, gt=0)
+    quick_steps: int = Field(60, gt=0)
+    baselines: BaselineConfig = BaselineConfig()
 
 
 class ServerConfig(_Section):

@@ -10,6 +10,7 @@ from functools import partial
 
 from api.errors import InputError
 from gpc_server.config import GPCConfig
+from gpc_server.methods import baselines
 from gpc_server.methods.base import (
     AgentEstimate,
     Estimator,
@@ -25,6 +26,14 @@ METHODS: dict[str, EstimatorFactory] = {
     "dead-reckoning": DeadReckoning,
     "odom-range": partial(GraphEstimator, use_ranges=True),
     "odom-range-icp": partial(GraphEstimator, use_ranges=True, use_icp=True),
+    "3dma-gnss-dcl": baselines.GnssDcl,
+    "ms-ae-cl": baselines.MsAeCl,
+    "si-lot": baselines.SiLot,
+    "ccm-slam": baselines.ccm_slam,
+    "uwb-cl": baselines.UwbCl,
+    "cdc-cl": baselines.CdcCl,
+    "vio-uwb-clsr": baselines.VioUwbClsr,
+    "mas-rdi": baselines.MasRdi,
 }
 
 

@@ -1,0 +1,90 @@
+"""MS/AE-CL: localization as source localization, by analytical then iterative multilateration.
+
+Kept: at every stamp each agent is a "source" located from its ranges to anchors of known
+position: first in closed form (the linearised range equations, each minus the first, solved by
+least squares), then refined by Gauss-Newton / Levenberg-Marquardt (`common.multilaterate`),
+whose inverse Gauss-Newton information is the fix's covariance.
+Adapted: the anchors are the neighbours' broadcast estimates (their covariance added to the
+range variance) and, on radio runs, the known beacons with ranges from path-loss inversion of
+the RSSI. A snapshot fix gives no heading, so the fix enters an odometry Kalman filter as a
+position measurement (chi-square gated), and the heading comes from odometry alone. With fewer
+than `fix_min_anchors` anchors (or a collinear geometry) the agent dead-reckons.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from api.schemas import AgentSpec, MeasurementPacket, RadioParams
+from gpc_server.methods.baselines.common import (
+    RadioModel,
+    SyncedFleet,
+    ekf_update,
+    gate_threshold,
+    multilaterate,
+    predict_pose,
+)
+from gpc_server.odometry import odometry_increment
+
+_H_POSITION = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+
+class MsAeCl(SyncedFleet):
+    """Per-agent snapshot multilateration fused with odometry."""
+
+    def _on_agent(self, spec: AgentSpec) -> None:
+        if isinstance(spec.sensor, RadioParams) and not hasattr(self, "_radio"):
+            self._radio = RadioModel.of(spec.sensor, self.meta)
+
+    def _step(self, stamp_s: float, packets: dict[str, MeasurementPacket]) -> None:
+        for a, pk in packets.items():
+            t = self.tracks[a]
+            if pk.odometry is not None:
+                delta, q = odometry_increment(pk.odometry, t.spec.odometry_noise)
+                t.xyt, t.cov_world = predict_pose(t.xyt, t.cov_world, delta, q)
+        shared = {a: (t.xyt[:2].copy(), t.cov_world[:2, :2].copy()) for a, t in self.tracks.items()}
+        for a, pk in packets.items():
+            self.broadcast_estimate(a, stamp_s)
+            if self.tracks[a].known_start:
+                self._fix_update(pk, shared)
+            self._record(a, stamp_s)
+
+    def _anchors(
+        self, pk: MeasurementPacket, shared: dict[str, tuple[np.ndarray, np.ndarray]]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        xy, rng, sig = [], [], []
+        for r in pk.ranges:
+            if r.to_agent in shared and self.tracks[r.to_agent].known_start:
+                pj, cj = shared[r.to_agent]
+                xy.append(pj)
+                rng.append(r.range_m)
+                sig.append(np.sqrt(self.range_sigma_m(pk, r.sigma_m) ** 2 + np.trace(cj) / 2))
+        if pk.scan is not None and pk.scan.rssi_dbm is not None:
+            heard = pk.scan.rssi_dbm > self._radio.floor_dbm
+            d, s = self._radio.ranges_m(pk.scan.rssi_dbm.astype(float))
+            xy.extend(self._radio.beacons_xy_m[heard])
+            rng.extend(d[heard])
+            sig.extend(s[heard])
+        return np.reshape(xy, (-1, 2)), np.asarray(rng), np.asarray(sig)
+
+    def _fix_update(
+        self, pk: MeasurementPacket, shared: dict[str, tuple[np.ndarray, np.ndarray]]
+    ) -> None:
+        anchors, ranges, sigmas = self._anchors(pk, shared)
+        if len(anchors) < self.params.fix_min_anchors:
+            self.count("too_few_anchors")
+            return
+        fix = multilaterate(anchors, ranges, sigmas)
+        if fix is None:
+            self.count("degenerate_geometry")
+            return
+        t = self.tracks[pk.agent_id]
+        t.xyt, t.cov_world, ok = ekf_update(
+            t.xyt,
+            t.cov_world,
+            fix.xy_m - t.xyt[:2],
+            _H_POSITION,
+            fix.cov_xy,
+            gate=gate_threshold(2, self.params.gate_prob),
+        )
+        self.count("fixes_applied" if ok else "fixes_gated")
