@@ -47,6 +47,7 @@ from frontend_model.model import GPCModel, gumbel_softmax
 
 log = logging.getLogger(__name__)
 CHECKPOINT_FORMAT = 1
+DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "gpc.pt"
 
 
 @dataclass(frozen=True)
@@ -281,3 +282,14 @@ def load_checkpoint(source: str | Path | BinaryIO) -> tuple[GPCModel, dict]:
     model = GPCModel(config=ModelConfig(**payload["config"]))
     model.load_state_dict(payload["state_dict"])
     return model.eval(), payload
+
+
+def load_default_model() -> GPCModel:
+    """The weights shipped in the package (`frontend_model/weights/gpc.pt`, made by
+    `gpc train`), read with `torch.load(weights_only=True)`."""
+    if not DEFAULT_WEIGHTS.is_file():
+        raise ModelError(
+            f"{DEFAULT_WEIGHTS} is missing: reinstall gpc, or train with "
+            f"`gpc train --out {DEFAULT_WEIGHTS}`"
+        )
+    return load_checkpoint(DEFAULT_WEIGHTS)[0]

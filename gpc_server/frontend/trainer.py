@@ -23,6 +23,7 @@ from gpc_server.frontend.evaluation import best_f1_threshold, precision_recall, 
 from gpc_server.frontend.training_data import (
     QUICK_PLAN,
     VALIDATION_SEEDS,
+    WORLDS,
     DataPlan,
     LabelledPairs,
     sample_pairs,
@@ -41,11 +42,12 @@ class FitResult:
 
 
 def validation_pairs(*, quick: bool, seed: int = 0) -> list[LabelledPairs]:
-    """Labelled lidar2d pairs (half overlapping) from one validation run per world."""
+    """Labelled lidar2d pairs (half overlapping) from one validation run per world (quick: one
+    small indoor run)."""
     rng = np.random.default_rng(seed)
-    count, agents, steps = (8, 4, 200) if quick else (40, 8, 600)
+    count, agents, steps = (3, 4, 200) if quick else (40, 8, 600)
     out = []
-    for k, world in enumerate(("indoor", "outdoor", "mixed")):
+    for k, world in enumerate(("indoor",) if quick else WORLDS):
         kf = simulate_keyframes(
             world, "lidar2d", VALIDATION_SEEDS.start + k, agents=agents, steps=steps
         )

@@ -185,10 +185,17 @@ class DataPlan:
     lidar3d_batches_per_run: int = 15  # a 16 x 1024 range image is 64 KB
     agents: int = 8
     steps: int = 600
+    worlds: tuple[str, ...] = WORLDS
 
 
 QUICK_PLAN = DataPlan(
-    lidar2d_runs=1, radio_runs=1, lidar3d_runs=0, batches_per_run=2, agents=4, steps=200
+    lidar2d_runs=1,
+    radio_runs=1,
+    lidar3d_runs=0,
+    batches_per_run=2,
+    agents=4,
+    steps=200,
+    worlds=("indoor",),
 )
 
 
@@ -202,7 +209,7 @@ def training_batches(
     counts = {"lidar2d": plan.lidar2d_runs, "radio": plan.radio_runs, "lidar3d": plan.lidar3d_runs}
     run_seed = iter(rng.permutation(len(TRAIN_SEEDS)) + TRAIN_SEEDS.start)
     for sensor, runs in counts.items():
-        for world in WORLDS:
+        for world in plan.worlds:
             for _ in range(runs):
                 kf = simulate_keyframes(
                     world, sensor, int(next(run_seed)), agents=plan.agents, steps=plan.steps

@@ -10,6 +10,7 @@ from functools import partial
 
 from api.errors import InputError
 from gpc_server.config import GPCConfig
+from gpc_server.frontend.pipeline import make_gpc_estimator
 from gpc_server.methods import baselines
 from gpc_server.methods.base import (
     AgentEstimate,
@@ -34,6 +35,7 @@ METHODS: dict[str, EstimatorFactory] = {
     "cdc-cl": baselines.CdcCl,
     "vio-uwb-clsr": baselines.VioUwbClsr,
     "mas-rdi": baselines.MasRdi,
+    "gpc": make_gpc_estimator,
 }
 
 

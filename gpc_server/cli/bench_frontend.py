@@ -1,0 +1,62 @@
+"""`gpc bench frontend`: GPC against Scan Context, on unseen simulated seeds and a real log."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from api.errors import GPCError
+from gpc_server.cli import ConfigOpt, fail, load
+from gpc_server.cli.bench import bench_app
+
+
+@bench_app.command("frontend")
+def frontend(
+    real: Annotated[str, typer.Option(help="real log for the relations, or 'none'")] = (
+        "carmen:intel"
+    ),
+    weights: Annotated[
+        Path | None, typer.Option(help="checkpoint (default: the shipped weights)")
+    ] = None,
+    pairs: Annotated[int, typer.Option(help="overlapping simulated pairs per world")] = 40,
+    real_pairs: Annotated[int, typer.Option(help="relations sampled from the log (0 = all)")] = 300,
+    lidar3d_pairs: Annotated[int, typer.Option(help="lidar3d pairs (0 = skip)")] = 12,
+    threads: Annotated[int, typer.Option(help="torch threads for the speed section")] = 2,
+    seed: Annotated[int, typer.Option(help="seed of the pair sampling")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    config: ConfigOpt = None,
+) -> None:
+    """Place recognition, pose before and after ICP (GPC and Scan Context), real relations, speed.
+
+    \b
+    Examples:
+      gpc bench frontend --json
+      gpc bench frontend --real carmen:intel --real-pairs 0 --json
+      gpc bench frontend --weights my.pt --real none --pairs 10
+    """
+    import torch
+
+    from frontend_model.train import load_checkpoint, load_default_model
+    from gpc_server.frontend.bench import BenchSettings, bench_frontend
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    torch.set_num_threads(1)
+    try:
+        cfg = load(config)
+        model = load_default_model() if weights is None else load_checkpoint(weights)[0]
+        settings = BenchSettings(
+            pairs_per_world=pairs,
+            real=None if real.lower() == "none" else real,
+            real_pairs=real_pairs,
+            lidar3d_pairs=lidar3d_pairs,
+            speed_threads=threads,
+            seed=seed,
+        )
+        result = bench_frontend(model, cfg, settings).to_json()
+    except (GPCError, ValueError) as exc:
+        fail(exc)
+    typer.echo(json.dumps(result) if as_json else json.dumps(result, indent=2))

@@ -1,0 +1,285 @@
+"""`gpc bench frontend`: GPC against Scan Context on simulated pairs of unseen seeds, GPC on the
+real relations of a CARMEN log, and the front-end's speed. Returns a `FrontendBench`.
+
+- Simulated: one lidar2d run per world from `BENCH_SEEDS` (never trained on), labelled pairs
+  (`training_data.sample_pairs`: overlapping = at most 3 m apart in line of sight, negatives at
+  least 8 m apart). Place recognition: GPC's descriptor cosine against the checkpoint's
+  `place_threshold`; Scan Context's 1 - distance against its best-F1 threshold on
+  `VALIDATION_SEEDS` pairs (both thresholds are fixed before the benchmark's pairs are seen).
+  Poses on the overlapping pairs, before ICP; then ICP seeded with each (`evaluation.py`).
+  Scan Context gives yaw only: its pose is (0, 0, yaw).
+- Radio (under `radio`): GPC's receiver displacement in the beacon frame against the truth.
+- Real (under `real`): a seeded sample of the log's relations (scan at t1, scan at t2, true
+  T_1_2); GPC + ICP; success = within `ICP_OK_M` and `ICP_OK_DEG` of the relation.
+- Speed (under `speed`, `speed_threads` torch threads): batched encoding, one pair search, all 15
+  pairs of 6 agents; the same for radio.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from api.schemas import Lidar2DParams, Lidar3DParams
+from frontend_model import scan_context as sc
+from frontend_model.calibrator import Calibrator, observe
+from frontend_model.model import GPCModel
+from gpc_server.config import GPCConfig
+from gpc_server.frontend.evaluation import (
+    best_f1_threshold,
+    precision_recall,
+    score_poses,
+)
+from gpc_server.frontend.icp import icp_refine
+from gpc_server.frontend.training_data import (
+    BENCH_SEEDS,
+    VALIDATION_SEEDS,
+    WORLDS,
+    LabelledPairs,
+    sample_pairs,
+    simulate_keyframes,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BenchSettings:
+    pairs_per_world: int = 40  # overlapping pairs; as many negatives
+    real: str | None = "carmen:intel"
+    real_pairs: int = 300  # seeded sample of the relations (all: 0)
+    lidar3d_pairs: int = 12
+    speed_threads: int = 2
+    seed: int = 0
+
+
+@dataclass
+class FrontendBench:
+    gpc: dict[str, Any] = field(default_factory=dict)
+    scancontext: dict[str, Any] = field(default_factory=dict)
+    radio: dict[str, Any] = field(default_factory=dict)
+    lidar3d: dict[str, Any] = field(default_factory=dict)
+    real: dict[str, Any] = field(default_factory=dict)
+    speed: dict[str, Any] = field(default_factory=dict)
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items()}
+
+
+def _sim_pairs(seeds: range, sensor: str, count: int, rng: np.random.Generator) -> list:
+    return [
+        sample_pairs(
+            simulate_keyframes(world, sensor, seeds.start + k),
+            rng,
+            positives=count,
+            negatives=count,
+        )
+        for k, world in enumerate(WORLDS)
+    ]
+
+
+def _gpc_scores(cal: Calibrator, pairs: list[LabelledPairs]) -> tuple[np.ndarray, np.ndarray]:
+    bins = cal.config.polar_bins
+    scores, labels = [], []
+    for p in pairs:
+        da = cal.descriptors([observe(s, p.sensor, bins=bins) for s in p.scans_a])
+        db = cal.descriptors([observe(s, p.sensor, bins=bins) for s in p.scans_b])
+        scores.append((da * db).sum(-1))
+        labels.append(p.overlap)
+    return np.concatenate(scores), np.concatenate(labels)
+
+
+def _gpc_poses(cal: Calibrator, pairs: list[LabelledPairs]) -> dict[str, Any]:
+    T_hat, T_icp, T_true = [], [], []
+    for p in pairs:
+        for i in np.flatnonzero(p.overlap):
+            rel = cal.calibrate(p.scans_a[i], p.scans_b[i], p.sensor)
+            T_hat.append(rel.T_a_b)
+            T_true.append(p.T_a_b[i])
+            T_icp.append(_icp(p.scans_a[i], p.scans_b[i], p.sensor, rel.T_a_b))
+    return score_poses(np.array(T_hat), np.array(T_true), T_icp).to_json()
+
+
+def _icp(
+    scan_a: np.ndarray, scan_b: np.ndarray, sensor: Any, T_init: np.ndarray
+) -> np.ndarray | None:
+    a, b = sc.points_of(scan_a, sensor), sc.points_of(scan_b, sensor)
+    refined = icp_refine(a, b, T_init)
+    return None if refined is None else refined[0]
+
+
+def _sc_config(sensor: Lidar2DParams | Lidar3DParams) -> sc.ScanContextConfig:
+    return sc.ScanContextConfig(max_range_m=min(sensor.range_max_m, 30.0))
+
+
+def _sc_scores(pairs: list[LabelledPairs]) -> tuple[np.ndarray, np.ndarray, list, list]:
+    scores, labels, T_hat, T_true = [], [], [], []
+    for p in pairs:
+        assert isinstance(p.sensor, Lidar2DParams | Lidar3DParams)
+        cfg = _sc_config(p.sensor)
+        for i in range(len(p.overlap)):
+            da = sc.describe_scan(p.scans_a[i], p.sensor, cfg)
+            db = sc.describe_scan(p.scans_b[i], p.sensor, cfg)
+            T, d = sc.relative_pose(da, db)
+            scores.append(1.0 - d)
+            labels.append(p.overlap[i])
+            if p.overlap[i]:
+                T_hat.append((p, i, T))
+                T_true.append(p.T_a_b[i])
+    return np.array(scores), np.array(labels), T_hat, T_true
+
+
+def bench_sim(cal: Calibrator, settings: BenchSettings) -> tuple[dict, dict]:
+    """(gpc, scancontext) sections on simulated lidar2d pairs of unseen seeds."""
+    rng = np.random.default_rng(settings.seed)
+    pairs = _sim_pairs(BENCH_SEEDS, "lidar2d", settings.pairs_per_world, rng)
+    scores, labels = _gpc_scores(cal, pairs)
+    precision, recall = precision_recall(scores, labels, cal.config.place_threshold)
+    gpc: dict[str, Any] = {"precision": precision, "recall": recall}
+    gpc["place_threshold"] = cal.config.place_threshold
+    gpc |= _gpc_poses(cal, pairs)
+
+    val = _sim_pairs(VALIDATION_SEEDS, "lidar2d", settings.pairs_per_world // 2, rng)
+    threshold = best_f1_threshold(*_sc_scores(val)[:2])
+    s_scores, s_labels, s_hat, s_true = _sc_scores(pairs)
+    precision, recall = precision_recall(s_scores, s_labels, threshold)
+    T_icp = [_icp(p.scans_a[i], p.scans_b[i], p.sensor, T) for p, i, T in s_hat]
+    scan_ctx: dict[str, Any] = {"precision": precision, "recall": recall}
+    scan_ctx["place_threshold"] = threshold
+    scan_ctx |= score_poses(np.array([T for _, _, T in s_hat]), np.array(s_true), T_icp).to_json()
+    return gpc, scan_ctx
+
+
+def bench_radio(cal: Calibrator, settings: BenchSettings) -> dict[str, Any]:
+    """GPC's radio displacement (beacon frame) on overlapping radio pairs of unseen seeds."""
+    rng = np.random.default_rng(settings.seed + 1)
+    pairs = _sim_pairs(BENCH_SEEDS, "radio", settings.pairs_per_world // 2, rng)
+    errors, sigmas = [], []
+    for p in pairs:
+        for i in np.flatnonzero(p.overlap):
+            rel = cal.calibrate(p.scans_a[i], p.scans_b[i], p.sensor)
+            truth = p.xy_b_m[i] - p.xy_a_m[i]
+            errors.append(float(np.linalg.norm(rel.T_a_b[:2] - truth)))
+            sigmas.append(float(np.sqrt(np.trace(rel.cov_xyt[:2, :2]) / 2)))
+    scores, labels = _gpc_scores(cal, pairs)
+    precision, recall = precision_recall(scores, labels, cal.config.place_threshold)
+    return {
+        "trans_err_median_m": float(np.median(errors)) if errors else math.nan,
+        "sigma_xy_median_m": float(np.median(sigmas)) if sigmas else math.nan,
+        "precision": precision,
+        "recall": recall,
+        "pairs": len(errors),
+    }
+
+
+def bench_lidar3d(cal: Calibrator, settings: BenchSettings) -> dict[str, Any]:
+    """GPC on a few overlapping lidar3d pairs of one unseen indoor run."""
+    rng = np.random.default_rng(settings.seed + 2)
+    kf = simulate_keyframes("indoor", "lidar3d", BENCH_SEEDS.start, agents=6, steps=300)
+    pairs = [sample_pairs(kf, rng, positives=settings.lidar3d_pairs)]
+    return _gpc_poses(cal, pairs)
+
+
+def bench_real(cal: Calibrator, name: str, cfg: GPCConfig, settings: BenchSettings) -> dict:
+    """GPC + ICP on the relations of a CARMEN log (`carmen:NAME`)."""
+    from gpc_server.datasets.carmen import load_carmen_log, load_carmen_relations
+
+    log_name = name.partition(":")[2] or name
+    data = load_carmen_log(log_name, cfg)
+    rel = load_carmen_relations(log_name, cfg, data)
+    order = np.random.default_rng(settings.seed).permutation(len(rel.index_a))
+    if settings.real_pairs:
+        order = order[: settings.real_pairs]
+    T_hat, T_icp, T_true = [], [], []
+    for k in order:
+        a, b = data.ranges_m[rel.index_a[k]], data.ranges_m[rel.index_b[k]]
+        est = cal.calibrate(a, b, data.sensor).T_a_b
+        T_hat.append(est)
+        T_icp.append(_icp(a, b, data.sensor, est))
+        T_true.append(rel.T_a_b[k])
+    before = score_poses(np.array(T_hat), np.array(T_true))
+    icp_ok = [t if t is not None else np.full(3, np.nan) for t in T_icp]
+    after = score_poses(np.array(icp_ok), np.array(T_true), T_icp)
+    dist = np.linalg.norm(rel.T_a_b[order, :2], axis=1)
+    return {
+        "log": name,
+        "pairs": len(order),
+        "relations": len(rel.index_a),
+        "success_frac": after.icp_success_frac,
+        "trans_err_median_m": _nanmedian_err(icp_ok, T_true, "trans"),
+        "yaw_err_median_deg": _nanmedian_err(icp_ok, T_true, "yaw"),
+        "before_icp_trans_err_median_m": before.trans_err_median_m,
+        "before_icp_yaw_err_median_deg": before.yaw_err_median_deg,
+        "relation_dist_median_m": float(np.median(dist)),
+    }
+
+
+def _nanmedian_err(est: list[np.ndarray], truth: list[np.ndarray], kind: str) -> float | None:
+    from gpc_server.frontend.evaluation import pose_errors
+
+    trans, yaw = pose_errors(np.array(est), np.array(truth))
+    vals = trans if kind == "trans" else yaw
+    vals = vals[np.isfinite(vals)]
+    return float(np.median(vals)) if len(vals) else None
+
+
+def bench_speed(cal: Calibrator, settings: BenchSettings) -> dict[str, Any]:
+    """Encoder throughput (batched), one pair search, all 15 pairs of 6 agents; lidar2d, radio."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(settings.speed_threads)
+    try:
+        rng = np.random.default_rng(settings.seed)
+        out: dict[str, Any] = {"threads": settings.speed_threads}
+        for sensor in ("lidar2d", "radio"):
+            kf = simulate_keyframes("indoor", sensor, BENCH_SEEDS.start + 7, agents=6, steps=100)
+            obs = [observe(s, kf.sensor, bins=cal.config.polar_bins) for s in kf.scans[:256]]
+            cal.encode_batch(obs[:8])  # warm-up
+            t = time.perf_counter()
+            cal.encode_batch(obs)
+            rate = len(obs) / (time.perf_counter() - t)
+            six = kf.scans[-6:]
+            t = time.perf_counter()
+            for i in range(6):
+                for j in range(i + 1, 6):
+                    cal.calibrate(six[i], six[j], kf.sensor)
+            all6 = (time.perf_counter() - t) * 1000
+            idx = rng.integers(0, len(kf.scans), (10, 2))
+            t = time.perf_counter()
+            for i, j in idx:
+                cal.calibrate(kf.scans[i], kf.scans[j], kf.sensor)
+            pair = (time.perf_counter() - t) * 1000 / len(idx)
+            prefix = "" if sensor == "lidar2d" else "radio_"
+            out |= {
+                f"{prefix}encode_scans_per_s": rate,
+                f"{prefix}pair_ms": pair,
+                f"{prefix}all_pairs_6_ms": all6,
+            }
+        return out
+    finally:
+        torch.set_num_threads(old)
+
+
+def bench_frontend(
+    model: GPCModel, cfg: GPCConfig, settings: BenchSettings = BenchSettings()
+) -> FrontendBench:
+    """The whole benchmark (see the module docstring)."""
+    cal = Calibrator(model=model, seed=settings.seed)
+    result = FrontendBench(settings=dict(settings.__dict__))
+    started = time.perf_counter()
+    result.gpc, result.scancontext = bench_sim(cal, settings)
+    log.info("simulated pairs done in %.0f s", time.perf_counter() - started)
+    result.radio = bench_radio(cal, settings)
+    if settings.lidar3d_pairs:
+        result.lidar3d = bench_lidar3d(cal, settings)
+    if settings.real:
+        result.real = bench_real(cal, settings.real, cfg, settings)
+        log.info("real pairs done in %.0f s", time.perf_counter() - started)
+    result.speed = bench_speed(cal, settings)
+    return result
