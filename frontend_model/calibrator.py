@@ -154,6 +154,21 @@ def encode_hypotheses(model: GPCModel, obs: Observation, hyps: np.ndarray) -> to
     return roll_latents(z[torch.from_numpy(inverse.reshape(-1))], torch.from_numpy(k))
 
 
+def _subgrid_offset(moves: np.ndarray, scores: np.ndarray, best: int, step: float) -> np.ndarray:
+    """Sub-step translation of move `best`: a parabola along x and along y through its two
+    neighbours at the finest grid step, where both were encoded (else 0 on that axis)."""
+    index = {tuple(np.round(mv, 6)): i for i, mv in enumerate(moves)}
+    offset = np.zeros(2)
+    for axis in range(2):
+        d = np.zeros(3)
+        d[axis] = step
+        lo = index.get(tuple(np.round(moves[best] - d, 6)))
+        hi = index.get(tuple(np.round(moves[best] + d, 6)))
+        if lo is not None and hi is not None:
+            offset[axis] = step * subbin_offset(scores[lo], scores[best], scores[hi])
+    return offset
+
+
 def subbin_offset(left: float, centre: float, right: float) -> float:
     """Vertex of the parabola through three equally spaced scores, in bins, within +-0.5."""
     curvature = left - 2 * centre + right
@@ -276,6 +291,7 @@ class Calibrator:
         if per == 1 and cfg.variant != "no_gestalt":  # neighbouring rolls are the next yaw bins
             row = logits[u].numpy()
             best[2] += subbin_offset(row[(k - 1) % m], row[k], row[(k + 1) % m])
+            best[:2] += _subgrid_offset(moves_all, logits[:, k].numpy(), u, step)
         poses = hypothesis_poses(hyps, bins)
         T = hypothesis_poses(best[None], bins)[0]
         floor_xy = max(cfg.min_sigma_xy_m, step / math.sqrt(12))

@@ -45,7 +45,8 @@ class ModelConfig(BaseModel):
     Defaults are sized for the CPU: M = A = 90 (one latent per 4-degree polar bin, so every yaw
     bin is a roll of the latents and the yaw search costs no encoding; a parabola through the
     neighbouring rolls gives sub-bin yaw), E = 32, T = 2. On one core an encoding takes about
-    0.5 ms and a pair search (25 + 2 x 9 moves) tens of ms; `gpc bench frontend` measures it.
+    0.5 ms and a pair search (25 moves, then 2 levels of up to 4 x 9) tens of ms; `gpc bench
+    frontend` measures it.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -81,7 +82,7 @@ class ModelConfig(BaseModel):
     search_radius_m: float = Field(3.0, gt=0, description="half-width of the translation search")
     search_step_m: float = Field(1.5, gt=0, description="coarse translation grid step")
     search_levels: int = Field(3, ge=1, description="coarse-to-fine levels; step halves each")
-    search_top_k: int = Field(2, ge=1, description="hypotheses refined at each finer level")
+    search_top_k: int = Field(4, ge=1, description="hypotheses refined at each finer level")
     min_sigma_xy_m: float = Field(0.05, gt=0, description="floor of the translation sigma")
     min_sigma_rad: float = Field(math.radians(1.0), gt=0, description="floor of the yaw sigma")
     radio_yaw_sigma_rad: float = Field(math.pi, gt=0, description="yaw sigma of a radio pair")
