@@ -80,7 +80,7 @@ def crash_trial(
             before = dict(acked)
             server.kill()
             t = time.monotonic()
-            server.start()
+            server.start(rebuilt=False)
             restarts.append(time.monotonic() - t)
             with GPCClient(server.url, token=token) as check:
                 after = {a.agent_id: a.next_seq for a in check.agents(fleet_id)}
@@ -167,7 +167,13 @@ class LoadResult:
 
 
 def load_trial(
-    url: str, run: RunLog, *, agents: int, rate_hz: float = 10.0, seconds: float = 3.0
+    url: str,
+    run: RunLog,
+    *,
+    agents: int,
+    rate_hz: float = 10.0,
+    seconds: float = 3.0,
+    method: str | None = None,
 ) -> LoadResult:
     """`agents` threads, each posting its own agent's packets (one per request, msgpack) at
     `rate_hz` to the per-agent route with `?wait=true`, which answers once the packet is
@@ -176,7 +182,7 @@ def load_trial(
 
     specs = run.header.agents[:agents]
     with GPCClient(url) as admin:
-        fleet = admin.create_fleet(meta=run.header.meta.model_dump(mode="json"))
+        fleet = admin.create_fleet(method=method, meta=run.header.meta.model_dump(mode="json"))
         admin.register_agents(fleet.fleet_id, specs)
         token = admin.token
     ids = {s.agent_id for s in specs}
@@ -249,7 +255,9 @@ class FuzzResult:
         }
 
 
-def fuzz(url: str, run: RunLog, *, cases: int, time_limit_s: float = 600.0) -> FuzzResult:
+def fuzz(
+    url: str, run: RunLog, *, cases: int, time_limit_s: float = 600.0, method: str | None = None
+) -> FuzzResult:
     """schemathesis against `/openapi.json`: positive and negative cases for every operation
     but the stream (it stays open), three in four aimed at a real fleet with its token so
     they get past auth; counts every status, keeps the 5xx. Stops at `cases` or the limit."""
@@ -265,7 +273,7 @@ def fuzz(url: str, run: RunLog, *, cases: int, time_limit_s: float = 600.0) -> F
             "fuzzing needs schemathesis: pip install -e '.[dev]' (or pip install schemathesis)"
         ) from exc
     with GPCClient(url) as admin:
-        fleet = admin.create_fleet(meta=run.header.meta.model_dump(mode="json"))
+        fleet = admin.create_fleet(method=method, meta=run.header.meta.model_dump(mode="json"))
         admin.register_agents(fleet.fleet_id, run.header.agents)
         admin.post_packets(fleet.fleet_id, run.packets[:30])
         auth = {"Authorization": f"Bearer {admin.token}"}

@@ -37,15 +37,19 @@ def serve(cfg: GPCConfig, *, host: str, port: int, data_dir: Path, log_level: st
 
 
 def wait_ready(
-    url: str, *, timeout_s: float = 60.0, proc: subprocess.Popen[bytes] | None = None
+    url: str,
+    *,
+    timeout_s: float = 60.0,
+    proc: subprocess.Popen[bytes] | None = None,
+    path: str = "/readyz",
 ) -> None:
-    """Poll `/readyz` until 200 (every fleet rebuilt) or raise TimeoutError."""
+    """Poll `path` until 200 (`/readyz`: every fleet rebuilt; `/healthz`: serving) or raise."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc is not None and proc.poll() is not None:
             raise RuntimeError(f"the server exited with {proc.returncode} before it was ready")
         with contextlib.suppress(httpx.TransportError):
-            if httpx.get(f"{url}/readyz", timeout=2.0).status_code == 200:
+            if httpx.get(f"{url}{path}", timeout=2.0).status_code == 200:
                 return
         time.sleep(0.05)
     raise TimeoutError(f"{url} was not ready within {timeout_s} s")
@@ -91,7 +95,9 @@ class ServerProcess:
         self.proc: subprocess.Popen[bytes] | None = None
         self.log_path = self.data_dir / "server.log"
 
-    def start(self, *, timeout_s: float = 60.0) -> None:
+    def start(self, *, timeout_s: float = 60.0, rebuilt: bool = True) -> None:
+        """Start and wait for `/readyz` (or only `/healthz` with rebuilt=False: ingest is
+        accepted while fleets rebuild)."""
         self.data_dir.mkdir(parents=True, exist_ok=True)
         cmd = [sys.executable, "-m", "gpc_server.cli", "serve", "--host", LOCALHOST]
         cmd += [
@@ -104,7 +110,8 @@ class ServerProcess:
         ]
         with open(self.log_path, "ab") as logf:
             self.proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=self._env)
-        wait_ready(self.url, timeout_s=timeout_s, proc=self.proc)
+        path = "/readyz" if rebuilt else "/healthz"
+        wait_ready(self.url, timeout_s=timeout_s, proc=self.proc, path=path)
 
     def kill(self) -> None:
         """SIGKILL: no shutdown hook runs, as in a crash."""

@@ -12,9 +12,13 @@ import typer
 
 from gpc_server.cli import ConfigOpt, load
 from gpc_server.cli.bench import bench_app
+from gpc_server.cli.demo import FAST_METHOD
 from gpc_server.cli.serve import http
 
 JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON object")]
+MethodOpt = Annotated[
+    str, typer.Option(help="the fleets' method; `gpc` (learned front-end) is ~0.4 s per packet")
+]
 
 
 def _emit(result: dict[str, Any], as_json: bool) -> None:
@@ -35,6 +39,7 @@ def _sim(agents: int, steps: int, seed: int, config: Path | None) -> Any:
 def service(
     seconds: Annotated[float, typer.Option(help="length of each load step")] = 5.0,
     max_agents: Annotated[int, typer.Option(help="largest fleet tried for max_agents_10hz")] = 96,
+    method: MethodOpt = FAST_METHOD,
     as_json: JsonOpt = False,
     config: ConfigOpt = None,
 ) -> None:
@@ -60,10 +65,14 @@ def service(
     }
     steps: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as d, server_mod.ServerProcess(Path(d)) as server:
-        six = loadtest.load_trial(server.url, run, agents=6, seconds=seconds)
+        six = loadtest.load_trial(server.url, run, agents=6, seconds=seconds, method=method)
         best = 0
         for n in [k for k in (6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256) if k <= max_agents]:
-            trial = six if n == 6 else loadtest.load_trial(server.url, run, agents=n, seconds=3.0)
+            trial = (
+                six
+                if n == 6
+                else loadtest.load_trial(server.url, run, agents=n, seconds=3.0, method=method)
+            )
             steps.append(
                 {
                     "agents": n,
@@ -77,6 +86,7 @@ def service(
             best = n
     _emit(
         {
+            "method": method,
             "latency_p50_ms": round(six.p50_ms, 3),
             "latency_p95_ms": round(six.p95_ms, 3),
             "latency_samples": len(six.latency_ms),
@@ -97,6 +107,7 @@ def crash(
     agents: Annotated[int, typer.Option(help="fleet size")] = 10,
     steps: Annotated[int, typer.Option(help="time steps (agents x (steps+1) packets)")] = 1000,
     seed: Annotated[int, typer.Option(help="random seed of run and kill moments")] = 1,
+    method: MethodOpt = FAST_METHOD,
     as_json: JsonOpt = False,
     config: ConfigOpt = None,
 ) -> None:
@@ -110,8 +121,10 @@ def crash(
     """
     run = _sim(agents, steps, seed, config)
     with tempfile.TemporaryDirectory() as d:
-        res = http("loadtest").crash_trial(run, Path(d), kills=kills, seed=seed, batch=25)
-    out = res.to_json()
+        res = http("loadtest").crash_trial(
+            run, Path(d), kills=kills, seed=seed, batch=25, method=method
+        )
+    out = {"method": method, **res.to_json()}
     out["ok"] = res.lost_acked == 0 and res.missing_stamps == 0 and res.max_diff_m <= 1e-6
     _emit(out, as_json)
     if not out["ok"]:
@@ -122,6 +135,7 @@ def crash(
 def fuzz(
     cases: Annotated[int, typer.Option(help="schemathesis cases")] = 5000,
     time_limit_s: Annotated[float, typer.Option(help="stop after this long")] = 1200.0,
+    method: MethodOpt = FAST_METHOD,
     as_json: JsonOpt = False,
     config: ConfigOpt = None,
 ) -> None:
@@ -134,7 +148,9 @@ def fuzz(
     """
     run = _sim(3, 40, 3, config)
     with tempfile.TemporaryDirectory() as d, http("server").ServerProcess(Path(d)) as server:
-        res = http("loadtest").fuzz(server.url, run, cases=cases, time_limit_s=time_limit_s)
+        res = http("loadtest").fuzz(
+            server.url, run, cases=cases, time_limit_s=time_limit_s, method=method
+        )
     _emit(res.to_json(), as_json)
     if res.server_errors:
         raise typer.Exit(1)

@@ -20,6 +20,10 @@ from api.errors import GPCError
 from gpc_server.cli import ConfigOpt, app, fail, load
 from gpc_server.cli.serve import http
 
+# The fast graph method keeps the demo well under a minute on two CPU cores; the server's own
+# default (server.method_preference) is the full `gpc` pipeline.
+FAST_METHOD = "odom-range-icp"
+
 if TYPE_CHECKING:
     from gpc_server.runlog import RunLog
     from gpc_server.trajectory import Trajectory
@@ -30,7 +34,10 @@ def demo(
     agents: Annotated[int, typer.Option(help="fleet size")] = 6,
     steps: Annotated[int, typer.Option(help="time steps of 0.1 s")] = 500,
     seed: Annotated[int, typer.Option(help="random seed")] = 1,
-    method: Annotated[str | None, typer.Option(help="default: the server's best method")] = None,
+    method: Annotated[
+        str,
+        typer.Option(help="a registered method; `gpc` (learned front-end) is ~0.4 s per packet"),
+    ] = FAST_METHOD,
     out: Annotated[Path, typer.Option(help="PNG of true and estimated trajectories")] = Path(
         "demo.png"
     ),

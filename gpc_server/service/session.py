@@ -357,13 +357,14 @@ class FleetSession:
         )
 
     def status(self) -> dict[str, Any]:
-        depth, buffered = self._queue.qsize(), self._seq.buffered()
+        with self._accept_lock:
+            depth, buffered, stored = self._queue.qsize(), self._seq.buffered(), self.n_stored
         return {
             "queue_depth": depth,
             "buffered": buffered,
-            "stored": self.n_stored,
+            "stored": stored,
             "applied": self.n_applied,
-            "in_flight": self.n_stored - self.n_applied - buffered,
+            "in_flight": stored - self.n_applied - buffered,
             "apply_errors": self.apply_errors,
             "rebuilding": self.rebuilding,
         }

@@ -17,6 +17,13 @@ from gpc_server.sim import simulate
 
 
 @pytest.fixture(scope="session")
+def graph_method() -> str:
+    """The fast graph method (odometry, ranges, ICP scan matching): `gpc` (the learned
+    front-end) is the server default but takes ~0.4 s per packet here, too slow for these."""
+    return "odom-range-icp"
+
+
+@pytest.fixture(scope="session")
 def three_agent_fleet() -> RunLog:
     """3 agents, 40 steps of lidar2d indoors (123 packets)."""
     return simulate(SimConfig(agents=3, steps=40, seed=3, threads=1))

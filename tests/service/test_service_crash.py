@@ -13,9 +13,13 @@ from gpc_server.sim import simulate
 
 
 @pytest.mark.slow
-def test_five_sigkills_lose_no_acknowledged_packet_and_change_no_estimate(tmp_path: Path) -> None:
+def test_five_sigkills_lose_no_acknowledged_packet_and_change_no_estimate(
+    tmp_path: Path, graph_method: str
+) -> None:
     run = simulate(SimConfig(agents=3, steps=120, seed=8, threads=1))
-    res = crash_trial(run, tmp_path / "store", kills=5, seed=1, batch=6, timeout_s=120)
+    res = crash_trial(
+        run, tmp_path / "store", kills=5, seed=1, batch=6, method=graph_method, timeout_s=120
+    )
     assert res.kills == 5
     assert res.lost_acked == 0
     assert res.missing_stamps == 0

@@ -29,10 +29,11 @@ def _assert_same_estimates(client: GPCClient, fleet_id: str, run: RunLog, method
 
 
 def test_fleet_route_in_log_order_reaches_the_replay_estimates(
-    live_server: ServerProcess, three_agent_fleet: RunLog
+    live_server: ServerProcess, three_agent_fleet: RunLog, graph_method: str
 ) -> None:
     with GPCClient(live_server.url) as client:
-        fleet = client.create_fleet(meta=three_agent_fleet.header.meta.model_dump(mode="json"))
+        meta = three_agent_fleet.header.meta.model_dump(mode="json")
+        fleet = client.create_fleet(method=graph_method, meta=meta)
         client.register_agents(fleet.fleet_id, three_agent_fleet.header.agents)
         acks = client.post_packets(fleet.fleet_id, three_agent_fleet.packets, batch_size=25)
         assert sum(a.accepted for a in acks) == len(three_agent_fleet.packets)
