@@ -143,7 +143,8 @@ class RingSelfAttention(nn.Module):
         b, m, e = y.shape
         qkv = self.qkv(self.ln(y)).reshape(b, m, 3, self.heads, e // self.heads)  # (B,M,3,H,E/H)
         q, k, v = qkv.permute(2, 0, 3, 1, 4)  # each (B, H, M, E/H)
-        bias = self.offset_bias[:, self.offset]  # (H, M, M)
+        # one query (radio's collapsed ring, `RingPerceiver.forward`): softmax over one key is 1
+        bias = self.offset_bias[:, self.offset] if m > 1 else None  # (H, M, M)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)  # (B, H, M, E/H)
         return self.out(out.transpose(1, 2).reshape(b, m, e))  # (B, M, E)
 
@@ -184,14 +185,19 @@ class RingPerceiver(nn.Module):
     def forward(self, c: torch.Tensor, *, angular: bool) -> torch.Tensor:
         """(B, L, D) bytes -> (B, M, E) latents; `angular` bytes are the A polar bins."""
         rel = None
+        m = self.config.num_latents
         if angular:
             rel = self.rel_proj(fourier_features(self.rel_angle, self.config.fourier_bands))
-        x = self.latent0.expand(c.shape[0], self.config.num_latents, -1)  # (B, M, E)
+        else:
+            # without angles all M queries see the same bytes and stay equal, and self-attention
+            # over equal rows returns each row's own value: one row is computed, then repeated
+            m = 1
+        x = self.latent0.expand(c.shape[0], m, -1)  # (B, M, E)
         for _ in range(self.config.num_iterations):
             x = x + self.cross(x, c, rel)
             x = x + self.self_attn(x)
             x = x + self.ffn(self.ffn_ln(x))
-        return self.ln_f(x)
+        return self.ln_f(x).expand(-1, self.config.num_latents, -1)  # (B, M, E)
 
 
 class RingCNN(nn.Module):

@@ -180,3 +180,19 @@ def test_default_ring_makes_every_yaw_bin_a_roll(room, lidar2d_params):
         z = model.encode_lidar(torch.from_numpy(grids))
     for i, k in enumerate((1, 37), start=1):
         assert torch.allclose(roll_latents(z[0], k), z[i], atol=EQUIVARIANCE_TOL)
+
+
+def test_radio_one_row_shortcut_equals_the_full_ring(tiny_model_config):
+    """Radio bytes carry no angle: computing one latent row and repeating it is exact."""
+    torch.manual_seed(0)
+    model = GPCModel(config=tiny_model_config).eval()
+    rssi, xy = torch.rand(3, 5) * -60 - 40, torch.rand(5, 2) * 30
+    enc, m = model.encoder, tiny_model_config.num_latents
+    c = model.bytes.radio(rssi, xy)
+    x = enc.latent0.expand(3, m, -1)
+    with torch.no_grad():
+        for _ in range(tiny_model_config.num_iterations):
+            x = x + enc.cross(x, c, None)
+            x = x + enc.self_attn(x)
+            x = x + enc.ffn(enc.ffn_ln(x))
+        torch.testing.assert_close(model.encode_radio(rssi, xy), enc.ln_f(x), atol=1e-5, rtol=0)
