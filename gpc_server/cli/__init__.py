@@ -63,5 +63,6 @@ def main() -> None:
 from gpc_server.cli import bench, bench_graph, bench_service, demo, replay, serve, sim  # noqa: E402, F401
 from gpc_server.cli import bench_frontend as bench_frontend_cmd  # noqa: E402, F401
 from gpc_server.cli import config as config_cmd  # noqa: E402, F401
+from gpc_server.cli import eval as eval_cmd  # noqa: E402, F401
 from gpc_server.cli import import_bag as import_bag_cmd  # noqa: E402, F401
 from gpc_server.cli import train as train_cmd  # noqa: E402, F401

@@ -1,0 +1,69 @@
+"""`gpc eval`: the paper's experiments (sect. 5) into self-describing result folders."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from api.errors import GPCError
+from gpc_server.cli import ConfigOpt, app, fail, load
+
+_CHOICES = (
+    "table1",
+    "table2",
+    "ablation",
+    "gestalt-weights",
+    "estimator-params",
+    "qualitative",
+    "all",
+)
+
+
+@app.command("eval")
+def eval_cmd(
+    experiment: Annotated[str, typer.Argument(help=f"one of: {', '.join(_CHOICES)}")],
+    runs: Annotated[int, typer.Option(min=1, help="Monte-Carlo runs per world and sensor")] = 3,
+    out: Annotated[Path, typer.Option(help="result folder (one sub-folder per experiment)")] = Path(
+        "results/eval"
+    ),
+    quick: Annotated[bool, typer.Option(help="small CI version (about a minute)")] = False,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="print the written folders as JSON")
+    ] = False,
+    config: ConfigOpt = None,
+) -> None:
+    """Run an experiment of the paper on simulated episodes; write config.yaml, metrics.json,
+    Markdown tables, PNG figures and TUM trajectories.
+
+    Methods that are not registered (the GPC variants until their module lands) get a row
+    "not available (method not registered)"; everything else runs.
+
+    \b
+    Examples:
+      gpc eval table1 --runs 3 --out /tmp/eval_table1
+      gpc eval all --quick --out /tmp/eval_quick
+      gpc eval estimator-params --runs 2 --out results/fig4
+    """
+    import logging
+
+    from gpc_server.evaluation import run_experiment, save_experiment
+
+    if experiment not in _CHOICES:
+        fail(ValueError(f"unknown experiment {experiment!r}: choose one of {', '.join(_CHOICES)}"))
+    logging.basicConfig(level=logging.WARNING)
+    cfg = load(config)
+    try:
+        results = run_experiment(experiment, cfg, runs, quick)
+        folders = [save_experiment(r, out, cfg) for r in results]
+    except GPCError as exc:
+        fail(exc)
+    if as_json:
+        typer.echo(json.dumps({"folders": [str(f) for f in folders]}))
+        return
+    for res, folder in zip(results, folders, strict=True):
+        typer.echo(f"{res.name}: {folder}")
+        for stem, md in res.tables.items():
+            typer.echo(f"\n{stem}\n{md}")

@@ -1,0 +1,275 @@
+"""The experiments of sect. 5 as functions that return an `ExperimentResult` (`report.py` saves).
+
+- table1: accuracy (RMSE eq. 20, NEES eq. 21) of GPC, the eight comparison methods and the
+  field baselines, per sensor, with one-way ANOVA p-values against GPC (Table 1);
+- table2: average time per episode and communication per agent (Table 2);
+- ablation: GPC and its four variants (Tables 3-4);
+- gestalt-weights: alpha_1..alpha_5 from 0 to 1, the others at 0.2 (Fig. 3);
+- estimator-params: Q, R, S from 0.1 to 1, the others at 0.5 (Fig. 4), for GPC, MAS-RDI and
+  VIO-UWB-CLSR. A value v scales the sigma the estimator assumes by v / 0.5 (0.5 = the noise
+  the agents declare); the simulated data are unchanged. Q: odometry noise, R: the scan
+  sensor's noise (lidar range sigma, radio shadowing), S: the inter-agent range sigma;
+- qualitative: truth against GPC and the paper's two strongest baselines, per world (Fig. 2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from api.schemas import AgentSpec, Lidar2DParams, RadioParams
+from gpc_server.config import GPCConfig
+from gpc_server.evaluation.runner import (
+    Episode,
+    MethodSummary,
+    episodes,
+    run_methods,
+)
+from gpc_server.methods import METHODS
+from gpc_server.methods.baselines import PAPER_NAMES
+from gpc_server.runlog import RunLog
+from gpc_server.trajectory import Trajectory
+
+GPC = "gpc"
+FIELD_BASELINES = ["dead-reckoning", "odom-range", "odom-range-icp"]
+ABLATIONS = ["gpc-no-gestalt", "gpc-no-perceiver", "gpc-no-gumbel", "gpc-no-map"]
+LABELS = {
+    **{v: k for k, v in PAPER_NAMES.items()},
+    GPC: "GPC (Ours)",
+    "gpc-no-gestalt": "GPC-NoGestalt",
+    "gpc-no-perceiver": "GPC-NoPerceiver",
+    "gpc-no-gumbel": "GPC-NoGumbel",
+    "gpc-no-map": "GPC-NoMAP",
+    "dead-reckoning": "Dead reckoning",
+    "odom-range": "iSAM2 odometry + ranges",
+    "odom-range-icp": "iSAM2 + Scan Context/ICP",
+}
+STRONGEST = ["vio-uwb-clsr", "mas-rdi"]  # the paper's two strongest baselines (Fig. 2)
+EXPERIMENTS = (
+    "table1",
+    "table2",
+    "ablation",
+    "gestalt-weights",
+    "estimator-params",
+    "qualitative",
+)
+
+
+@dataclass(frozen=True)
+class EvalPlan:
+    """How big: runs per world x sensor, fleet size, sweep grid and swept parameters."""
+
+    runs: int
+    agents: int
+    steps: int
+    worlds: list[str]
+    sensors: list[str]
+    grid: list[float]  # sweep values
+    alphas: list[int]  # which gestalt weights (0-based) the Fig. 3 sweep varies
+    params: list[str]  # which of Q, R, S the Fig. 4 sweep varies
+
+    @classmethod
+    def of(cls, cfg: GPCConfig, runs: int, quick: bool) -> EvalPlan:
+        """`quick`: one short episode per sensor, one point of each sweep (CI smoke run)."""
+        e = cfg.eval
+        if quick:
+            return cls(
+                1, e.quick_agents, e.quick_steps, ["indoor"], list(e.sensors), [1.0], [1], ["Q"]
+            )
+        grid = [round(0.1 * i, 1) for i in range(11)]
+        return cls(
+            runs,
+            e.agents,
+            e.steps,
+            list(e.worlds),
+            list(e.sensors),
+            grid,
+            list(range(5)),
+            ["Q", "R", "S"],
+        )
+
+
+@dataclass
+class Curve:
+    """One line of a sweep figure: RMSE (mean, std) per parameter value."""
+
+    method: str
+    parameter: str
+    values: list[float]
+    rmse_mean: list[float | None]
+    rmse_std: list[float | None]
+    status: str = "ok"
+
+
+@dataclass
+class ExperimentResult:
+    name: str
+    plan: EvalPlan
+    summaries: dict[tuple[str, str], MethodSummary] = field(default_factory=dict)
+    tables: dict[str, str] = field(default_factory=dict)  # file stem -> Markdown
+    curves: list[Curve] = field(default_factory=list)
+    trajectories: dict[str, dict[str, dict[str, Trajectory]]] = field(default_factory=dict)
+    truth: dict[str, dict[str, Trajectory]] = field(default_factory=dict)  # episode -> agents
+    notes: list[str] = field(default_factory=list)
+
+    def metrics_json(self) -> dict[str, Any]:
+        return {
+            "experiment": self.name,
+            "plan": self.plan.__dict__,
+            "methods": [s.to_json() for s in self.summaries.values()],
+            "curves": [c.__dict__ for c in self.curves],
+            "notes": self.notes,
+        }
+
+
+def comparison(
+    cfg: GPCConfig, plan: EvalPlan, methods: list[str]
+) -> dict[tuple[str, str], MethodSummary]:
+    eps = episodes(cfg, plan.runs, plan.sensors, plan.worlds)
+    summaries, _ = run_methods(methods, eps, cfg, agents=plan.agents, steps=plan.steps)
+    return summaries
+
+
+def table1_methods() -> list[str]:
+    return [*PAPER_NAMES.values(), *FIELD_BASELINES, GPC]
+
+
+def accuracy_and_efficiency(cfg: GPCConfig, plan: EvalPlan, name: str) -> ExperimentResult:
+    """Tables 1 and 2 share their episodes: one run of every method, both tables."""
+    from gpc_server.evaluation import tables
+
+    res = ExperimentResult(name, plan, comparison(cfg, plan, table1_methods()))
+    res.tables["table1"] = tables.accuracy_table(res.summaries, table1_methods(), plan.sensors)
+    res.tables["table2"] = tables.efficiency_table(res.summaries, table1_methods(), plan.sensors)
+    return res
+
+
+def ablation(cfg: GPCConfig, plan: EvalPlan) -> ExperimentResult:
+    from gpc_server.evaluation import tables
+
+    methods = [GPC, *ABLATIONS]
+    res = ExperimentResult("ablation", plan, comparison(cfg, plan, methods))
+    res.tables["table3"] = tables.accuracy_table(res.summaries, methods, plan.sensors)
+    res.tables["table4"] = tables.efficiency_table(res.summaries, methods, plan.sensors)
+    return res
+
+
+def _sweep_point(
+    cfg: GPCConfig, plan: EvalPlan, method: str, transform: Any = None
+) -> MethodSummary:
+    eps = episodes(cfg, plan.runs, plan.sensors[:1], plan.worlds[:1])
+    s, _ = run_methods(
+        [method], eps, cfg, agents=plan.agents, steps=plan.steps, transform=transform
+    )
+    return s[(method, plan.sensors[0])]
+
+
+def _curve(method: str, parameter: str, grid: list[float], points: list[MethodSummary]) -> Curve:
+    status = next((p.status for p in points if p.status != "ok"), "ok")
+    return Curve(
+        method,
+        parameter,
+        grid,
+        [p.mean.get("rmse_m") for p in points],
+        [p.std.get("rmse_m") for p in points],
+        status,
+    )
+
+
+def gestalt_weights(cfg: GPCConfig, plan: EvalPlan) -> ExperimentResult:
+    from gpc_server.evaluation import tables
+
+    res = ExperimentResult("gestalt-weights", plan)
+    for i in plan.alphas:
+        points = []
+        for v in plan.grid:
+            alpha = tuple(v if k == i else 0.2 for k in range(5))
+            c = cfg.model_copy(update={"model": cfg.model.model_copy(update={"alpha_init": alpha})})
+            points.append(_sweep_point(c, plan, GPC))
+            if GPC not in METHODS:
+                break
+        res.curves.append(_curve(GPC, f"alpha_{i + 1}", plan.grid, points))
+    res.tables["fig3_gestalt_weights"] = tables.curve_table(res.curves)
+    res.notes.append("alpha_init is the calibrator's initial weights (trained ones override)")
+    return res
+
+
+def scale_noise(run: RunLog, *, q: float, r: float, s: float) -> RunLog:
+    """The run with the agents' declared sigmas scaled (estimators read them from the specs)."""
+
+    def spec(a: AgentSpec) -> AgentSpec:
+        on = a.odometry_noise
+        noise = on.model_copy(update={k: getattr(on, k) * q for k in type(on).model_fields})
+        sensor = a.sensor
+        if isinstance(sensor, RadioParams):
+            sensor = sensor.model_copy(update={"shadowing_sigma_db": sensor.shadowing_sigma_db * r})
+        elif isinstance(sensor, Lidar2DParams):
+            sensor = sensor.model_copy(update={"range_sigma_m": sensor.range_sigma_m * r})
+        return a.model_copy(
+            update={"odometry_noise": noise, "sensor": sensor, "range_sigma_m": a.range_sigma_m * s}
+        )
+
+    header = run.header.model_copy(update={"agents": [spec(a) for a in run.header.agents]})
+    return RunLog(header=header, packets=run.packets, truth=run.truth)
+
+
+def estimator_params(cfg: GPCConfig, plan: EvalPlan) -> ExperimentResult:
+    from gpc_server.evaluation import tables
+
+    res = ExperimentResult("estimator-params", plan)
+    grid = [v for v in plan.grid if v > 0]
+    for method in [GPC, *STRONGEST]:
+        for name in plan.params:
+            points = []
+            for v in grid:
+                k = {p: (v if p == name else 0.5) / 0.5 for p in ("Q", "R", "S")}
+
+                def transform(run: RunLog, k: dict[str, float] = k) -> RunLog:
+                    return scale_noise(run, q=k["Q"], r=k["R"], s=k["S"])
+
+                points.append(_sweep_point(cfg, plan, method, transform))
+                if method not in METHODS:
+                    break
+            res.curves.append(_curve(method, name, grid, points))
+    res.tables["fig4_estimator_params"] = tables.curve_table(res.curves)
+    return res
+
+
+def qualitative(cfg: GPCConfig, plan: EvalPlan) -> ExperimentResult:
+    from gpc_server.evaluation.runner import simulate_episode
+
+    res = ExperimentResult("qualitative", plan)
+    methods = [GPC, *STRONGEST]
+    eps = [Episode(w, plan.sensors[0], 0) for w in plan.worlds]
+    summaries, kept = run_methods(
+        methods, eps, cfg, agents=plan.agents, steps=plan.steps, keep=lambda e: True
+    )
+    res.summaries = summaries
+    for s in kept:
+        res.trajectories.setdefault(s.episode.label, {})[s.method] = s.estimates
+    for ep in eps:
+        res.truth[ep.label] = simulate_episode(
+            ep, cfg, agents=plan.agents, steps=plan.steps
+        ).truth_trajectories()
+    res.notes += [f"{m}: {summaries[(m, plan.sensors[0])].status}" for m in methods]
+    return res
+
+
+def run_experiment(name: str, cfg: GPCConfig, runs: int, quick: bool) -> list[ExperimentResult]:
+    """One experiment by name, or all of them (`all`: tables 1 and 2 from one set of runs)."""
+    plan = EvalPlan.of(cfg, runs, quick)
+    if name == "all":
+        out = [accuracy_and_efficiency(cfg, plan, "tables1-2")]
+        return out + [run_experiment(n, cfg, runs, quick)[0] for n in EXPERIMENTS[2:]]
+    if name in ("table1", "table2"):
+        return [accuracy_and_efficiency(cfg, plan, name)]
+    fn = {
+        "ablation": ablation,
+        "gestalt-weights": gestalt_weights,
+        "estimator-params": estimator_params,
+        "qualitative": qualitative,
+    }[name]
+    return [fn(cfg, plan)]
+
+
+__all__ = ["EXPERIMENTS", "ExperimentResult", "run_experiment"]

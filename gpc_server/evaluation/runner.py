@@ -1,0 +1,194 @@
+"""Episodes and their scores: one simulated run through one method, then mean +- std over runs.
+
+An episode is a `sim` run (world, sensor, seed) with the eval section's fleet size; every method
+sees the same episodes. Per episode we keep RMSE (eq. 20), NEES (eq. 21) as the paper prints it
+(divided by the 3 degrees of freedom) and undivided (ANEES, consistent = 3), the wall time of the
+whole episode, and the communication per agent in bytes counted from the messages actually sent:
+each packet the method consumes, serialised as the service stores it (`encode_packet`: msgpack
+of `model_dump`, scans as raw float32), plus the peer-to-peer messages the method reports in
+`stats()["peer_bytes"]`. A method that reads no scan is sent packets without their scan.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.stats import f_oneway
+
+from api.schemas import MeasurementPacket
+from gpc_server.config import GPCConfig, SimConfig
+from gpc_server.methods import METHODS, run_method
+from gpc_server.metrics import NEES_DOF, evaluate
+from gpc_server.runlog import RunLog
+from gpc_server.service.wire import encode_packet
+from gpc_server.sim import simulate
+from gpc_server.trajectory import Trajectory
+
+_log = logging.getLogger(__name__)
+
+NOT_REGISTERED = "not available (method not registered)"
+# methods that read no scan: their agents send odometry and ranges only
+SCAN_FREE = {"dead-reckoning", "odom-range", "uwb-cl", "cdc-cl", "vio-uwb-clsr"}
+METRICS = ("rmse_m", "nees_paper", "anees", "inside_7815_frac", "time_s", "comm_mb_per_agent")
+
+RunTransform = Callable[[RunLog], RunLog]
+
+
+@dataclass(frozen=True)
+class Episode:
+    world: str
+    sensor: str
+    seed: int
+
+    @property
+    def label(self) -> str:
+        return f"{self.sensor}/{self.world}/seed{self.seed}"
+
+
+@dataclass
+class EpisodeScore:
+    method: str
+    episode: Episode
+    values: dict[str, float | None]
+    estimates: dict[str, Trajectory] = field(default_factory=dict)
+
+
+@dataclass
+class MethodSummary:
+    """Mean and std of every metric of one method on one sensor (None: not available)."""
+
+    method: str
+    sensor: str
+    n_episodes: int
+    mean: dict[str, float | None]
+    std: dict[str, float | None]
+    status: str = "ok"
+    per_episode: dict[str, list[float | None]] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "method": self.method,
+            "sensor": self.sensor,
+            "status": self.status,
+            "n_episodes": self.n_episodes,
+            "mean": self.mean,
+            "std": self.std,
+            "per_episode": self.per_episode,
+        }
+
+
+def episodes(cfg: GPCConfig, runs: int, sensors: list[str], worlds: list[str]) -> list[Episode]:
+    return [Episode(w, s, seed) for s in sensors for w in worlds for seed in range(runs)]
+
+
+def simulate_episode(ep: Episode, cfg: GPCConfig, *, agents: int, steps: int) -> RunLog:
+    sim = cfg.sim.model_copy(
+        update={
+            "world": ep.world,
+            "sensor": ep.sensor,
+            "seed": ep.seed,
+            "agents": agents,
+            "steps": steps,
+        }
+    )
+    return simulate(SimConfig.model_validate(sim.model_dump()))
+
+
+def uplink_bytes_per_agent(run: RunLog, method: str) -> float:
+    """Mean over agents of the bytes of the packets the method is sent."""
+    total = 0
+    for p in run.packets:
+        sent: MeasurementPacket = p.model_copy(update={"scan": None}) if method in SCAN_FREE else p
+        total += len(encode_packet(sent))
+    return total / max(len(run.agents), 1)
+
+
+def score_episode(method: str, run: RunLog, ep: Episode, cfg: GPCConfig) -> EpisodeScore:
+    """Run one method on one episode; raises whatever the method raises."""
+    t0 = time.perf_counter()
+    result = run_method(method, run, cfg)
+    wall_s = time.perf_counter() - t0
+    m = evaluate(result.estimates, run.truth_trajectories(), alignment=cfg.eval.alignment)
+    peer = result.stats.get("peer_bytes", {}) if isinstance(result.stats, dict) else {}
+    peer_per_agent = sum(peer.values()) / max(len(run.agents), 1) if peer else 0.0
+    anees = m.nees.nees_mean
+    values: dict[str, float | None] = {
+        "rmse_m": m.rmse.rmse_m,
+        "nees_paper": None if anees is None else anees / NEES_DOF,
+        "anees": anees,
+        "inside_7815_frac": m.nees.inside_7815_frac,
+        "time_s": wall_s,
+        "comm_mb_per_agent": (uplink_bytes_per_agent(run, method) + peer_per_agent) / 1e6,
+    }
+    return EpisodeScore(method, ep, values, result.estimates)
+
+
+def summarise(method: str, sensor: str, scores: list[EpisodeScore]) -> MethodSummary:
+    per = {k: [s.values[k] for s in scores] for k in METRICS}
+    mean: dict[str, float | None] = {}
+    std: dict[str, float | None] = {}
+    for k, vals in per.items():
+        arr = np.array([v for v in vals if v is not None], dtype=float)
+        mean[k] = float(arr.mean()) if arr.size else None
+        std[k] = float(arr.std(ddof=1)) if arr.size > 1 else (0.0 if arr.size else None)
+    return MethodSummary(method, sensor, len(scores), mean, std, per_episode=per)
+
+
+def run_methods(
+    methods: list[str],
+    eps: list[Episode],
+    cfg: GPCConfig,
+    *,
+    agents: int,
+    steps: int,
+    transform: RunTransform | None = None,
+    keep: Callable[[Episode], bool] | None = None,
+) -> tuple[dict[tuple[str, str], MethodSummary], list[EpisodeScore]]:
+    """Every method on every episode; unregistered or failing methods are marked, not raised."""
+    scores: dict[tuple[str, str], list[EpisodeScore]] = {}
+    status: dict[str, str] = {m: "ok" for m in methods if m in METHODS}
+    kept: list[EpisodeScore] = []
+    for ep in eps:
+        run = simulate_episode(ep, cfg, agents=agents, steps=steps)
+        if transform is not None:
+            run = transform(run)
+        for method in status:
+            if status[method] != "ok":
+                continue
+            try:
+                s = score_episode(method, run, ep, cfg)
+            except Exception as exc:  # a method that fails is a table row, not a crash
+                _log.warning("%s failed on %s: %s", method, ep.label, exc)
+                status[method] = f"failed: {type(exc).__name__}: {exc}"[:200]
+                continue
+            scores.setdefault((method, ep.sensor), []).append(s)
+            if keep is not None and keep(ep):
+                kept.append(s)
+            else:
+                s.estimates = {}
+    sensors = sorted({ep.sensor for ep in eps})
+    out: dict[tuple[str, str], MethodSummary] = {}
+    for method in methods:
+        for sensor in sensors:
+            if method not in METHODS or status[method] != "ok":
+                why = NOT_REGISTERED if method not in METHODS else status[method]
+                out[(method, sensor)] = MethodSummary(method, sensor, 0, {}, {}, status=why)
+            else:
+                out[(method, sensor)] = summarise(method, sensor, scores.get((method, sensor), []))
+    return out, kept
+
+
+def anova_p(reference: MethodSummary, other: MethodSummary, metric: str = "rmse_m") -> float | None:
+    """One-way ANOVA (scipy f_oneway) of the per-episode metric, reference vs other."""
+    if reference.status != "ok" or other.status != "ok" or reference.method == other.method:
+        return None
+    a = [v for v in reference.per_episode.get(metric, []) if v is not None]
+    b = [v for v in other.per_episode.get(metric, []) if v is not None]
+    if len(a) < 2 or len(b) < 2 or (np.ptp(a + b) == 0):
+        return None
+    return float(f_oneway(a, b).pvalue)

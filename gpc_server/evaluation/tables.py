@@ -1,0 +1,90 @@
+"""Markdown tables laid out like the paper's: mean +- std over the Monte-Carlo episodes."""
+
+from __future__ import annotations
+
+from gpc_server.evaluation.runner import MethodSummary, anova_p
+
+REFERENCE = "gpc"
+
+
+def _label(method: str) -> str:
+    from gpc_server.evaluation.experiments import LABELS
+
+    return LABELS.get(method, method)
+
+
+def _pm(s: MethodSummary, key: str, scale: float = 1.0, nd: int = 3) -> str:
+    m, sd = s.mean.get(key), s.std.get(key)
+    if m is None:
+        return "-"
+    return f"{m * scale:.{nd}f} ± {(sd or 0.0) * scale:.{nd}f}"
+
+
+def _p(p: float | None) -> str:
+    return "-" if p is None else (f"{p:.3g}" + (" *" if p < 0.05 else ""))
+
+
+def accuracy_table(
+    summaries: dict[tuple[str, str], MethodSummary], methods: list[str], sensors: list[str]
+) -> str:
+    """Table 1 / 3: Sensor | Method | RMSE (m) | NEES (paper, /3) | ANEES (3-DoF) | p vs GPC."""
+    lines = [
+        "| Sensor | Method | RMSE (m) | NEES (paper: ANEES / 3) | ANEES (3-DoF, consistent = 3) "
+        "| in chi2(3) 95 % | ANOVA p vs GPC (RMSE) | ANOVA p vs GPC (NEES) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for sensor in sensors:
+        ref = summaries.get((REFERENCE, sensor))
+        for method in methods:
+            s = summaries[(method, sensor)]
+            name = f"**{_label(method)}**" if method == REFERENCE else _label(method)
+            if s.status != "ok":
+                lines.append(f"| {sensor} | {name} | {s.status} | | | | | |")
+                continue
+            p_r = anova_p(ref, s) if ref is not None else None
+            p_n = anova_p(ref, s, "anees") if ref is not None else None
+            lines.append(
+                f"| {sensor} | {name} | {_pm(s, 'rmse_m')} | {_pm(s, 'nees_paper')} | "
+                f"{_pm(s, 'anees', nd=2)} | {_pm(s, 'inside_7815_frac', nd=2)} | {_p(p_r)} | "
+                f"{_p(p_n)} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def efficiency_table(
+    summaries: dict[tuple[str, str], MethodSummary], methods: list[str], sensors: list[str]
+) -> str:
+    """Table 2 / 4: Method | Sensor | Average time (s) | Average communication (MB per agent)."""
+    lines = [
+        "| Method | Sensor | Average time per episode (s) | Average communication per agent (MB) |",
+        "|---|---|---|---|",
+    ]
+    for method in methods:
+        for sensor in sensors:
+            s = summaries[(method, sensor)]
+            if s.status != "ok":
+                lines.append(f"| {_label(method)} | {sensor} | {s.status} | |")
+                continue
+            lines.append(
+                f"| {_label(method)} | {sensor} | {_pm(s, 'time_s')} | "
+                f"{_pm(s, 'comm_mb_per_agent', nd=4)} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def curve_table(curves: list) -> str:
+    """Sweep figures as a table: method, parameter, then RMSE (m) per value."""
+    if not curves:
+        return ""
+    values = curves[0].values
+    head = "| Method | Parameter | " + " | ".join(f"{v:g}" for v in values) + " |"
+    lines = [head, "|---|---|" + "---|" * len(values)]
+    for c in curves:
+        if c.status != "ok":
+            lines.append(
+                f"| {_label(c.method)} | {c.parameter} | {c.status} |" + " |" * (len(values) - 1)
+            )
+            continue
+        cells = ["-" if m is None else f"{m:.3f}" for m in c.rmse_mean]
+        lines.append(f"| {_label(c.method)} | {c.parameter} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

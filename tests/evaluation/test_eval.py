@@ -1,0 +1,63 @@
+"""`gpc eval`: the quick run writes a self-describing folder; unregistered methods become
+"not available" rows; communication is counted from real bytes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from gpc_server.cli import app
+from gpc_server.config import GPCConfig, SimConfig
+from gpc_server.evaluation.experiments import EvalPlan, ablation
+from gpc_server.evaluation.runner import NOT_REGISTERED, uplink_bytes_per_agent
+from gpc_server.methods import METHODS
+from gpc_server.service.wire import encode_packet
+from gpc_server.sim import simulate
+
+
+@pytest.fixture
+def tiny_eval_config(tmp_path: Path) -> Path:
+    path = tmp_path / "eval.yaml"
+    path.write_text(
+        yaml.safe_dump({"eval": {"quick_agents": 2, "quick_steps": 20, "sensors": ["radio"]}})
+    )
+    return path
+
+
+def test_quick_table1_writes_a_self_describing_folder(
+    tmp_path: Path, tiny_eval_config: Path
+) -> None:
+    out = tmp_path / "eval"
+    res = CliRunner().invoke(
+        app, ["eval", "table1", "--quick", "--out", str(out), "--config", str(tiny_eval_config)]
+    )
+    assert res.exit_code == 0, res.output
+    folder = out / "table1"
+    assert {"config.yaml", "metrics.json", "table1.md", "table2.md"} <= {
+        p.name for p in folder.iterdir()
+    }
+    metrics = json.loads((folder / "metrics.json").read_text())
+    rows = {(m["method"], m["sensor"]): m for m in metrics["methods"]}
+    uwb = rows[("uwb-cl", "radio")]
+    assert uwb["status"] == "ok" and uwb["mean"]["rmse_m"] > 0
+    assert uwb["mean"]["comm_mb_per_agent"] > 0 and uwb["std"]["rmse_m"] == 0.0
+    assert "| radio | UWB-CL |" in (folder / "table1.md").read_text()
+
+
+def test_unregistered_methods_are_rows_not_failures(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delitem(METHODS, "gpc", raising=False)
+    cfg = GPCConfig(eval={"quick_agents": 2, "quick_steps": 5, "sensors": ["radio"]})
+    res = ablation(cfg, EvalPlan.of(cfg, 1, quick=True))
+    assert res.summaries[("gpc-no-gumbel", "radio")].status == NOT_REGISTERED
+    assert NOT_REGISTERED in res.tables["table3"]
+
+
+def test_communication_counts_the_serialised_packets() -> None:
+    run = simulate(SimConfig(agents=2, steps=5, seed=1, threads=1))
+    full = sum(len(encode_packet(p)) for p in run.packets) / 2
+    assert uplink_bytes_per_agent(run, "ccm-slam") == full
+    assert uplink_bytes_per_agent(run, "uwb-cl") < full / 10  # no scans sent
