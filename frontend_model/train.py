@@ -244,7 +244,9 @@ def train(
         "steps": float(len(history)),
         "seconds": time.perf_counter() - started,
         "final_loss": float(np.mean([h["loss"] for h in tail])) if tail else float("nan"),
-        "final_top1": float(np.mean([h.get("top1", np.nan) for h in tail])) if tail else 0.0,
+        "final_top1": float(np.mean(top1))
+        if (top1 := [h["top1"] for h in tail if "top1" in h])
+        else float("nan"),
         "score_scale": float(model.log_score_scale.detach().exp()),
     }
     metrics |= {f"alpha_{i}": float(a) for i, a in enumerate(model.gestalt.alpha.detach())}
