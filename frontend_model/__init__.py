@@ -6,15 +6,16 @@
   place descriptor, and the NoPerceiver CNN;
 - `calibrator.py`: eq. (14), the coarse-to-fine search over `Z_b o x`, and `Calibrator`;
 - `consensus.py`: eq. (15) over all agents;
-- `train.py`: the training loop on caller-given `PairBatch`es, checkpoints;
+- `train.py`: the training loop on caller-given `PairBatch`es, checkpoints, `load_default_model`;
+- `scan_context.py`: the Scan Context baseline (Kim & Kim 2018), numpy;
+- `weights/gpc.pt`: the shipped weights (`gpc train`, docs/frontend.md);
 - `types.py`: the plain results `gpc_server` reads (`RelativePose`, `ConsensusResult`).
 
 Inference on a pair of 2D scans:
 
     from frontend_model.calibrator import Calibrator
-    from frontend_model.train import load_checkpoint
-    model, _ = load_checkpoint("frontend_model/weights/gpc.pt")
-    rel = Calibrator(model=model).calibrate(ranges_a, ranges_b, Lidar2DParams())
+    from frontend_model.train import load_default_model
+    rel = Calibrator(model=load_default_model()).calibrate(ranges_a, ranges_b, Lidar2DParams())
     rel.T_a_b, rel.cov_xyt, rel.confidence
 
 This package never imports gtsam, `graph/` or `gpc_server/`.
