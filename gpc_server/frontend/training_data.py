@@ -18,7 +18,7 @@ Everything is seeded: the same arguments give the same pairs.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -180,9 +180,11 @@ class DataPlan:
 
     lidar2d_runs: int = 10
     radio_runs: int = 4
-    lidar3d_runs: int = 1
+    lidar3d_runs: int = 2
     batches_per_run: int = 60
-    lidar3d_batches_per_run: int = 15  # a 16 x 1024 range image is 64 KB
+    lidar3d_batches_per_run: int = 30  # a 16 x 1024 range image is 64 KB
+    fov_crop_frac: float = 0.4  # lidar2d batches cut to a front field of view (real lasers)
+    fov_deg: tuple[float, float] = (180.0, 270.0)
     agents: int = 8
     steps: int = 600
     worlds: tuple[str, ...] = WORLDS
@@ -197,6 +199,22 @@ QUICK_PLAN = DataPlan(
     steps=200,
     worlds=("indoor",),
 )
+
+
+def crop_fov(batch: PairBatch, plan: DataPlan, rng: np.random.Generator) -> PairBatch:
+    """With probability `fov_crop_frac`, keep only the beams within a random front field of view
+    of both scans (no return elsewhere): a 180-degree laser such as the Intel log's is then no
+    stranger to the model. The true pose is unchanged."""
+    if rng.random() >= plan.fov_crop_frac or not isinstance(batch.sensor, Lidar2DParams):
+        return batch
+    half = np.radians(rng.uniform(*plan.fov_deg)) / 2
+    angles = (batch.sensor.beam_angles_rad() + np.pi) % (2 * np.pi) - np.pi
+    keep = np.abs(angles) <= half
+    return replace(
+        batch,
+        scans_a=np.where(keep, batch.scans_a, 0.0),
+        scans_b=np.where(keep, batch.scans_b, 0.0),
+    )
 
 
 def training_batches(
@@ -219,6 +237,8 @@ def training_batches(
                 )
                 pairs = sample_pairs(kf, rng, positives=per_run * batch_size)
                 made = to_batches(pairs, batch_size)
+                if sensor == "lidar2d":
+                    made = [crop_fov(b, plan, rng) for b in made]
                 log.info(
                     "%s %s: %d keyframes -> %d batches", world, sensor, len(kf.stamps_s), len(made)
                 )

@@ -7,6 +7,7 @@ import pytest
 
 from gpc_server.frontend.training_data import (
     QUICK_PLAN,
+    DataPlan,
     relative_poses,
     sample_pairs,
     simulate_keyframes,
@@ -39,9 +40,24 @@ def test_pairs_are_labelled_by_distance_and_seeded(indoor_lidar):
     np.testing.assert_allclose(np.linalg.norm(p.T_a_b[:, :2], axis=1), dist, atol=1e-9)
 
 
-def test_quick_plan_covers_lidar_and_radio_in_all_worlds():
+def test_quick_plan_covers_lidar_and_radio():
     batches = training_batches(seed=0, batch_size=4, plan=QUICK_PLAN)
     kinds = {b.sensor.kind for b in batches}
-    assert kinds == {"lidar2d", "radio"} and len(batches) == 12
+    assert kinds == {"lidar2d", "radio"} and len(batches) == 4
+    assert DataPlan().worlds == ("indoor", "outdoor", "mixed")
     radio = next(b for b in batches if b.sensor.kind == "radio")
     assert radio.xy_a_m is not None and radio.xy_a_m.shape == (4, 2)
+
+
+def test_fov_crop_keeps_only_front_beams_and_the_pose():
+    from api.schemas import Lidar2DParams
+    from frontend_model.train import PairBatch
+    from gpc_server.frontend.training_data import crop_fov
+
+    ones = np.ones((2, 360), np.float32)
+    batch = PairBatch(Lidar2DParams(), ones, ones, np.zeros((2, 3)))
+    cut = crop_fov(
+        batch, DataPlan(fov_crop_frac=1.0, fov_deg=(180.0, 180.0)), np.random.default_rng(0)
+    )
+    assert (cut.scans_a[0] > 0).sum() == 181 and cut.scans_a[0, 0] == 0.0  # beam 0 looks back
+    np.testing.assert_array_equal(cut.T_a_b, batch.T_a_b)
