@@ -66,7 +66,7 @@ def crash_trial(
     server.start()
     t0 = time.monotonic()
     acked: dict[str, int] = {}
-    progress = [0]
+    progress, fired = [0], [0]
     lost, restarts = [0], []
     stop = threading.Event()
 
@@ -79,6 +79,7 @@ def crash_trial(
             time.sleep(rng.uniform(0.0, 0.01))
             before = dict(acked)
             server.kill()
+            fired[0] += 1
             t = time.monotonic()
             server.start(rebuilt=False)
             restarts.append(time.monotonic() - t)
@@ -101,6 +102,8 @@ def crash_trial(
             thread.start()
             try:
                 for k in range(n_batches):
+                    while fired[0] < sum(t < k for t in at) and thread.is_alive():
+                        time.sleep(0.001)  # each kill lands inside its batch, never after
                     part = run.packets[k * batch : (k + 1) * batch]
                     client.post_packets(fleet.fleet_id, part, batch_size=batch)
                     for p in part:
