@@ -19,7 +19,12 @@ from fastapi.responses import JSONResponse
 
 from api.errors import GPCError, InputError, RunLogError
 from api.models import MeasurementsCreate
-from api.routers import agents, batch, fleets, health, measurements, poses
+from api.routers.agents import router as agents_router
+from api.routers.batch import router as batch_router
+from api.routers.fleets import router as fleets_router
+from api.routers.health import router as health_router
+from api.routers.measurements import router as measurements_router
+from api.routers.poses import router as poses_router
 from gpc_server.config import GPCConfig
 from gpc_server.service import FleetService
 from gpc_server.service.errors import (
@@ -102,8 +107,15 @@ def create_app(config: GPCConfig | None = None, *, data_dir: str | Path | None =
         lifespan=lifespan,
     )
     app.add_exception_handler(GPCError, gpc_error_handler)
-    for router in (fleets, agents, measurements, poses, batch, health):
-        app.include_router(router.router)
+    for router in (
+        fleets_router,
+        agents_router,
+        measurements_router,
+        poses_router,
+        batch_router,
+        health_router,
+    ):
+        app.include_router(router)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app
 
