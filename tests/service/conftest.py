@@ -32,7 +32,9 @@ def three_agent_fleet() -> RunLog:
 @pytest.fixture(scope="session")
 def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
     """`gpc serve` on a free port of 127.0.0.1, its store a real SQLite file in tmp."""
-    server = ServerProcess(tmp_path_factory.mktemp("store"))
+    # its default method is the fast one, so fleets the fuzzer creates cost little
+    env = {"GPC_SERVER__METHOD": "odom-range-icp"}
+    server = ServerProcess(tmp_path_factory.mktemp("store"), env=env)
     server.start()
     yield server
     server.stop()
@@ -53,10 +55,10 @@ def app_client(tmp_path: Path, small_limits_config: GPCConfig) -> Iterator[TestC
 
 @pytest.fixture
 def fleet(app_client: TestClient, three_agent_fleet: RunLog) -> tuple[str, dict[str, str]]:
-    """A fleet with the three agents registered: (fleet_id, auth headers)."""
-    r = app_client.post(
-        "/v1/fleets", json={"meta": three_agent_fleet.header.meta.model_dump(mode="json")}
-    )
+    """A dead-reckoning fleet (the 4xx paths do not depend on the method) with the three agents
+    registered: (fleet_id, auth headers)."""
+    meta = three_agent_fleet.header.meta.model_dump(mode="json")
+    r = app_client.post("/v1/fleets", json={"method": "dead-reckoning", "meta": meta})
     assert r.status_code == 201, r.text
     fid, headers = r.json()["fleet_id"], {"Authorization": f"Bearer {r.json()['token']}"}
     for spec in three_agent_fleet.header.agents:

@@ -147,7 +147,7 @@ def test_a_full_queue_answers_429_with_retry_after(
 def test_a_token_opens_its_own_fleet_only(
     app_client: TestClient, fleet: Fleet, three_agent_fleet: RunLog
 ) -> None:
-    other = app_client.post("/v1/fleets", json={}).json()
+    other = app_client.post("/v1/fleets", json={"method": "dead-reckoning"}).json()
     mine, headers = fleet
     other_headers = {"Authorization": f"Bearer {other['token']}"}
     for method, url in [
