@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import lidar2d_scan, random_room, relative_pose
+from synthetic_scans import lidar2d_scan, random_room, relative_pose
 
 from api.schemas import RadioParams
 from frontend_model.calibrator import Calibrator, observe
@@ -110,7 +110,7 @@ def test_place_recognition_ranks_pairs(tiny_model_config, lidar2d_params):
 
 @pytest.mark.slow
 def test_quickly_trained_model_recovers_pose_on_unseen_rooms(tiny_model_config, lidar2d_params):
-    from conftest import scan_pairs
+    from synthetic_scans import scan_pairs
 
     from frontend_model.train import PairBatch, train
 

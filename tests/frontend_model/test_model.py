@@ -20,7 +20,7 @@ EQUIVARIANCE_TOL = 1e-4  # float32 rounding of a re-ordered sum; measured ~1e-6
 
 
 def _polar(room, pose, params, bins):
-    from conftest import lidar2d_scan
+    from synthetic_scans import lidar2d_scan
 
     return scans.polar_from_lidar2d(lidar2d_scan(room, np.asarray(pose), params), params, bins)
 
@@ -54,7 +54,7 @@ def test_operator_matches_encoding_of_transformed_scan(tiny_model_config, room, 
     cfg = tiny_model_config
     model = GPCModel(config=cfg).eval()
     obs = observe(
-        __import__("conftest").lidar2d_scan(room, np.array([0.4, 0.1, -1.0]), lidar2d_params),
+        __import__("synthetic_scans").lidar2d_scan(room, np.array([0.4, 0.1, -1.0]), lidar2d_params),
         lidar2d_params,
         bins=cfg.polar_bins,
     )
@@ -135,7 +135,7 @@ def test_descriptor_invariant_to_sector_rotation(tiny_model_config, room, lidar2
 
 
 def test_lidar3d_and_radio_shapes(tiny_model_config, room, lidar3d_params):
-    from conftest import lidar3d_scan
+    from synthetic_scans import lidar3d_scan
 
     model = GPCModel(config=tiny_model_config).eval()
     obs = observe(lidar3d_scan(room, np.zeros(3), lidar3d_params), lidar3d_params, bins=360)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import lidar2d_scan, lidar3d_scan, random_room
+from synthetic_scans import lidar2d_scan, lidar3d_scan, random_room
 
 from frontend_model import scan_context as sc
 

@@ -7,7 +7,7 @@ import io
 import numpy as np
 import pytest
 import torch
-from conftest import scan_pairs
+from synthetic_scans import scan_pairs
 
 from api.errors import ModelError
 from api.schemas import RadioParams

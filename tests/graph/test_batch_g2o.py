@@ -3,7 +3,7 @@ import io
 import gtsam
 import numpy as np
 import pytest
-from conftest import Scenario, feed
+from graph_scenarios import Scenario, feed
 
 from graph.batch import BatchProblem, solve_gnc, solve_lm
 from graph.config import GraphConfig

@@ -1,7 +1,7 @@
 import gtsam
 import numpy as np
 import pytest
-from conftest import Scenario, feed
+from graph_scenarios import Scenario, feed
 from scipy.stats import chi2
 
 from api.errors import GraphError, InputError

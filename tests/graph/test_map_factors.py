@@ -1,5 +1,5 @@
 import numpy as np
-from conftest import Scenario, feed
+from graph_scenarios import Scenario, feed
 
 from graph.fleet_graph import FleetGraph
 from graph.types import WORLD_FRAME
