@@ -6,12 +6,11 @@ Each entry builds an online `Estimator` (see `base.py`).
 
 from __future__ import annotations
 
-from functools import partial
+import importlib
+from typing import Any
 
 from api.errors import InputError
 from gpc_server.config import GPCConfig
-from gpc_server.frontend.pipeline import make_gpc_estimator
-from gpc_server.methods import baselines
 from gpc_server.methods.base import (
     AgentEstimate,
     Estimator,
@@ -19,23 +18,35 @@ from gpc_server.methods.base import (
     MethodResult,
     run_estimator,
 )
-from gpc_server.methods.dead_reckoning import DeadReckoning
-from gpc_server.methods.graph_method import GraphEstimator
 from gpc_server.runlog import RunLog, RunMeta
 
+
+def _lazy(module: str, attr: str, **kwargs: Any) -> EstimatorFactory:
+    """A factory that imports its method on first use, so that loading the registry (the server
+    start, `gpc --help`) does not pull in open3d, gtsam or torch."""
+
+    def factory(meta: RunMeta, cfg: GPCConfig) -> Estimator:
+        return getattr(importlib.import_module(module), attr)(meta, cfg, **kwargs)
+
+    return factory
+
+
+_BASELINES = "gpc_server.methods.baselines"
+_GRAPH = "gpc_server.methods.graph_method"
+
 METHODS: dict[str, EstimatorFactory] = {
-    "dead-reckoning": DeadReckoning,
-    "odom-range": partial(GraphEstimator, use_ranges=True),
-    "odom-range-icp": partial(GraphEstimator, use_ranges=True, use_icp=True),
-    "3dma-gnss-dcl": baselines.GnssDcl,
-    "ms-ae-cl": baselines.MsAeCl,
-    "si-lot": baselines.SiLot,
-    "ccm-slam": baselines.ccm_slam,
-    "uwb-cl": baselines.UwbCl,
-    "cdc-cl": baselines.CdcCl,
-    "vio-uwb-clsr": baselines.VioUwbClsr,
-    "mas-rdi": baselines.MasRdi,
-    "gpc": make_gpc_estimator,
+    "dead-reckoning": _lazy("gpc_server.methods.dead_reckoning", "DeadReckoning"),
+    "odom-range": _lazy(_GRAPH, "GraphEstimator", use_ranges=True),
+    "odom-range-icp": _lazy(_GRAPH, "GraphEstimator", use_ranges=True, use_icp=True),
+    "3dma-gnss-dcl": _lazy(_BASELINES, "GnssDcl"),
+    "ms-ae-cl": _lazy(_BASELINES, "MsAeCl"),
+    "si-lot": _lazy(_BASELINES, "SiLot"),
+    "ccm-slam": _lazy(_BASELINES, "ccm_slam"),
+    "uwb-cl": _lazy(_BASELINES, "UwbCl"),
+    "cdc-cl": _lazy(_BASELINES, "CdcCl"),
+    "vio-uwb-clsr": _lazy(_BASELINES, "VioUwbClsr"),
+    "mas-rdi": _lazy(_BASELINES, "MasRdi"),
+    "gpc": _lazy("gpc_server.frontend.pipeline", "make_gpc_estimator"),
 }
 
 
