@@ -64,6 +64,7 @@ class GPCFrontEnd:
     cfg: GPCConfig
     settings: FrontEndSettings = FrontEndSettings()
     model: Any = None  # a GPCModel; default: the shipped weights
+    variant: str | None = None  # an ablation at inference: "no_gumbel" or "no_gestalt"
     _keyframes: dict[str, list[_Keyframe]] = field(default_factory=dict)
     _last_s: dict[str, float] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
@@ -72,7 +73,10 @@ class GPCFrontEnd:
         from frontend_model.calibrator import Calibrator
         from frontend_model.train import load_default_model
 
-        self.calibrator = Calibrator(model=self.model or load_default_model())
+        model = self.model or load_default_model()
+        if self.variant is not None:
+            model.config = model.config.model_copy(update={"variant": self.variant})
+        self.calibrator = Calibrator(model=model)
 
     def observe(
         self, agent_id: str, stamp_s: float, scan: Scan, spec: AgentSpec
@@ -145,8 +149,11 @@ class GPCFrontEnd:
         self.counts[key] = self.counts.get(key, 0) + 1
 
 
-def make_gpc_estimator(meta: RunMeta, cfg: GPCConfig) -> Any:
-    """Method `gpc`: the graph estimator (odometry, ranges) fed by `GPCFrontEnd`."""
+def make_gpc_estimator(meta: RunMeta, cfg: GPCConfig, *, variant: str | None = None) -> Any:
+    """Method `gpc`: the graph estimator (odometry, ranges) fed by `GPCFrontEnd`; `variant`
+    "no_gumbel" / "no_gestalt" runs the shipped weights as those ablations (no_perceiver needs
+    weights trained with `model.variant=no_perceiver`)."""
     from gpc_server.methods.graph_method import GraphEstimator
 
-    return GraphEstimator(meta, cfg, use_ranges=True, frontend=GPCFrontEnd(cfg))
+    frontend = GPCFrontEnd(cfg, variant=variant)
+    return GraphEstimator(meta, cfg, use_ranges=True, frontend=frontend)
