@@ -6,7 +6,11 @@ each agent are kept with their place descriptors. A new keyframe is compared (de
 sect. 4.2 place recognition) with the kept keyframes of the *other* agents; the `top_k` best above
 the checkpoint's `place_threshold` are calibrated (eq. 14), refined by ICP and emitted as
 `RelativePoseMeasurement`s when ICP accepts a pose within `icp_gate_m` / `icp_gate_rad` of the
-GPC estimate (ICP that slides elsewhere is a disagreement, not a refinement).
+GPC estimate (ICP that slides elsewhere is a disagreement, not a refinement), and only when g of
+the alignment is at least `min_confidence`. Measured on 100 unseen simulated pairs (half 5 m or
+more apart): descriptor + ICP alone emit 66 % correct poses, with the g gate 81 % (recall 0.86 of
+the overlapping pairs). Repeated rooms and corridors still alias: about one emitted pose in five
+is false, which the graph's consistency checks (PCM, chi-square gates) must reject.
 
 Covariance: ICP's sigma^2 H^-1 is optimistic for dense scans (`graph/scan_matching.py`), so it is
 inflated by `cov_inflation` and floored at `min_sigma_xy_m` / `min_sigma_rad`. Confidence: the
@@ -41,6 +45,7 @@ class FrontEndSettings:
     keyframe_every_s: float = 2.0
     window: int = 40  # keyframes kept per agent
     top_k: int = 2  # pairs calibrated per new keyframe
+    min_confidence: float = 0.85  # g of the alignment; measured: pair precision 0.66 -> 0.81
     icp_gate_m: float = 0.5
     icp_gate_rad: float = float(np.radians(5.0))
     cov_inflation: float = 10.0
@@ -119,6 +124,9 @@ class GPCFrontEnd:
         """T_a_b of keyframe b in keyframe a's frame, or None when ICP disagrees."""
         s = self.settings
         rel = self.calibrator.calibrate(a.values, b.values, spec.sensor)
+        if rel.confidence < s.min_confidence:
+            self._count("low_confidence")
+            return None
         from frontend_model.scan_context import points_of
 
         sensor = spec.sensor
