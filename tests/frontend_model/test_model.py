@@ -53,11 +53,10 @@ def test_operator_matches_encoding_of_transformed_scan(tiny_model_config, room, 
     torch.manual_seed(1)
     cfg = tiny_model_config
     model = GPCModel(config=cfg).eval()
-    obs = observe(
-        __import__("synthetic_scans").lidar2d_scan(room, np.array([0.4, 0.1, -1.0]), lidar2d_params),
-        lidar2d_params,
-        bins=cfg.polar_bins,
-    )
+    from synthetic_scans import lidar2d_scan
+
+    scan = lidar2d_scan(room, np.array([0.4, 0.1, -1.0]), lidar2d_params)
+    obs = observe(scan, lidar2d_params, bins=cfg.polar_bins)
     yaw_bins = np.array([0, 7, 30, 97, 359])
     hyps = np.stack([np.full(5, 0.5), np.full(5, -0.25), yaw_bins], 1).astype(float)
     with torch.no_grad():
