@@ -41,6 +41,9 @@ class GraphConfig(BaseModel):
         default=1e-3, gt=0, description="pins an unmerged frame's origin"
     )
     gauge_sigma_theta_rad: float = Field(default=1e-3, gt=0)
+    # weak prior left on a merged agent's first pose (keeps its frame determined, adds ~nothing)
+    merged_anchor_sigma_xy_m: float = Field(default=10.0, gt=0)
+    merged_anchor_sigma_theta_rad: float = Field(default=1.0, gt=0)
 
     # --- keyframing: a new pose after moving or turning more than this, or after max_interval
     keyframe_distance_m: float = Field(default=0.5, ge=0)

@@ -40,7 +40,7 @@ from graph.types import (
 
 _log = logging.getLogger(__name__)
 _ZERO_COV = np.zeros((3, 3))
-_INLIER_KINDS = frozenset({"prior", "gauge", "odometry", "range", "rssi"})
+_INLIER_KINDS = frozenset({"prior", "gauge", "anchor", "odometry", "range", "rssi"})
 # range-bearings between two frames needed (as inliers) before they can merge the frames
 RANGE_BEARING_MERGE_MIN = 4
 
@@ -842,9 +842,23 @@ class FleetGraph:
         moved_ids = {agent.agent_id for agent in moved}
         self._records.extend(self._new_records)
         self._new_records, self._new_values = [], gtsam.Values()
-        graph = gtsam.NonlinearFactorGraph()
         for record in self._records:
             record.removed = record.removed or record.gauge_of in moved_ids
+        for agent in moved:
+            # The gauge prior goes; a weak one stays (merged_anchor_sigma_*: 10 m, 1 rad), so
+            # that robust kernels down-weighting every inter-agent factor of an agent never
+            # leave its frame nearly free: iSAM2 then stops with IndeterminateLinearSystem
+            # (seen with `gpc` on 4 agents). Against 10 Hz odometry it adds next to nothing.
+            key = pose_key(agent.index, 0)
+            weak = factors.prior_factor(
+                key,
+                as_xyt(values.atPose2(key)),
+                sigma_xy_m=self.config.merged_anchor_sigma_xy_m,
+                sigma_theta_rad=self.config.merged_anchor_sigma_theta_rad,
+            )
+            self._records.append(_Record(weak, "anchor"))
+        graph = gtsam.NonlinearFactorGraph()
+        for record in self._records:
             if not record.removed:
                 graph.add(record.factor)
         self._isam = self._new_isam()
