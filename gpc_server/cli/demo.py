@@ -8,7 +8,6 @@ covariance ellipses.
 
 from __future__ import annotations
 
-import sys
 import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -106,40 +105,13 @@ def _print_table(
     merge: dict[str, str],
     cfg: Any,
 ) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
+    from gpc_server.cli.replay import print_metrics
     from gpc_server.metrics import evaluate
 
     m = evaluate(
         est, truth, alignment=cfg.eval.alignment, rpe_delta_m=cfg.eval.rpe_delta_m
     ).to_json()
-
-    def f(x: float | None, nd: int = 3) -> str:
-        return "-" if x is None else f"{x:.{nd}f}"
-
-    table = Table(title=f"method {method} over HTTP  (NEES: eq. 21, consistent 3-DoF scores 3)")
-    for col in ("agent", "poses", "RMSE m", "NEES", "inside 7.815", "merge state"):
-        table.add_column(col, justify="right")
-    for agent, a in sorted(m["per_agent"].items()):
-        table.add_row(
-            agent,
-            str(a["n_poses"]),
-            f(a["rmse_m"]),
-            f(a["nees_mean"], 2),
-            f(a["inside_7815_frac"], 2),
-            merge.get(agent, "-"),
-        )
-    table.add_row(
-        "fleet",
-        str(m["n_poses"]),
-        f(m["rmse_m"]),
-        f(m["nees_mean"], 2),
-        f(m["inside_7815_frac"], 2),
-        f"{sum(s == 'merged' for s in merge.values())}/{len(est)}",
-        style="bold",
-    )
-    Console(file=sys.stdout, width=110).print(table)
+    print_metrics(m, title=f"method {method} over HTTP", merge=merge)
 
 
 def _plot(out: Path, est: dict[str, Trajectory], truth: dict[str, Trajectory], run: RunLog) -> None:

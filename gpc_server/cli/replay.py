@@ -100,36 +100,45 @@ def _solve_g2o(path: Path) -> None:
     )
 
 
-def print_metrics(m: dict[str, Any]) -> None:
+def print_metrics(
+    m: dict[str, Any], *, title: str | None = None, merge: dict[str, str] | None = None
+) -> None:
+    """Per-agent and fleet metrics as a table; with `merge`, a merge-state column too."""
     from rich.console import Console
     from rich.table import Table
 
     def f(x: float | None, nd: int = 3) -> str:
         return "-" if x is None else f"{x:.{nd}f}"
 
-    table = Table(title=f"method {m['method']}  (NEES: eq. 21, consistent 3-DoF scores 3)")
-    for col in ("agent", "poses", "RMSE m", "NEES", "inside 7.815"):
+    head = title or f"method {m['method']}"
+    table = Table(title=f"{head}  (NEES: eq. 21, consistent 3-DoF scores 3)")
+    columns = ["agent", "poses", "RMSE m", "NEES", "inside 7.815"]
+    for col in columns + (["merge state"] if merge is not None else []):
         table.add_column(col, justify="right")
     for agent, a in sorted(m["per_agent"].items()):
+        extra = [merge.get(agent, "-")] if merge is not None else []
         table.add_row(
             agent,
             str(a["n_poses"]),
             f(a["rmse_m"]),
             f(a["nees_mean"], 2),
             f(a["inside_7815_frac"], 2),
+            *extra,
         )
+    merged = sum(s == "merged" for s in merge.values()) if merge is not None else 0
+    extra = [f"{merged}/{len(m['per_agent'])}"] if merge is not None else []
     table.add_row(
         "fleet",
         str(m["n_poses"]),
         f(m["rmse_m"]),
         f(m["nees_mean"], 2),
         f(m["inside_7815_frac"], 2),
+        *extra,
         style="bold",
     )
-    console = Console(file=sys.stdout, width=100)
+    console = Console(file=sys.stdout, width=110)
     console.print(table)
     bounds = m.get("anees_bounds_95")
     if bounds:
-        console.print(
-            f"ANEES 95 % bounds [{bounds[0]:.2f}, {bounds[1]:.2f}]; wall time {m['wall_s']:.3f} s"
-        )
+        wall = f"; wall time {m['wall_s']:.3f} s" if "wall_s" in m else ""
+        console.print(f"ANEES 95 % bounds [{bounds[0]:.2f}, {bounds[1]:.2f}]{wall}")
