@@ -12,6 +12,7 @@ cooperative update (every baseline here assumes known starts, as eq. (4) does).
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -54,7 +55,7 @@ class AgentTrack:
         return "world" if self.known_start else agent_frame(self.spec.agent_id)
 
 
-class SyncedFleet:
+class SyncedFleet(ABC):
     """Base of the baselines: buffers the packets of one stamp, then calls `_step` once.
 
     Packets of equal stamp (to 1 us) form a group; a packet with another stamp closes it, and
@@ -116,11 +117,12 @@ class SyncedFleet:
 
     # --- for subclasses ----------------------------------------------------------------------
 
-    def _on_agent(self, spec: AgentSpec) -> None:
-        """Hook: an agent was registered."""
+    def _on_agent(self, spec: AgentSpec) -> None:  # noqa: B027 - an optional hook
+        """Hook: an agent was registered (nothing to do by default)."""
 
+    @abstractmethod
     def _step(self, stamp_s: float, packets: dict[str, MeasurementPacket]) -> None:
-        raise NotImplementedError
+        """Apply one stamp's packets of every agent (each baseline's own update)."""
 
     def _flush(self) -> None:
         if not self._group:
