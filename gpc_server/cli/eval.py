@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -19,6 +19,7 @@ _CHOICES = (
     "estimator-params",
     "qualitative",
     "all",
+    "relations",
 )
 
 
@@ -30,6 +31,11 @@ def eval_cmd(
         "results/eval"
     ),
     quick: Annotated[bool, typer.Option(help="small CI version (about a minute)")] = False,
+    dataset: Annotated[
+        str, typer.Option(help="relations only: the CARMEN log, carmen:NAME")
+    ] = "carmen:intel",
+    split: Annotated[int, typer.Option(min=1, help="relations only: agents to split into")] = 1,
+    method: Annotated[str, typer.Option(help="relations only: the method")] = "odom-range-icp",
     as_json: Annotated[
         bool, typer.Option("--json", help="print the written folders as JSON")
     ] = False,
@@ -46,6 +52,7 @@ def eval_cmd(
       gpc eval table1 --runs 3 --out /tmp/eval_table1
       gpc eval all --quick --out /tmp/eval_quick
       gpc eval estimator-params --runs 2 --out results/fig4
+      gpc eval relations --dataset carmen:intel --split 4 --method gpc --json
     """
     import logging
 
@@ -55,6 +62,9 @@ def eval_cmd(
         fail(ValueError(f"unknown experiment {experiment!r}: choose one of {', '.join(_CHOICES)}"))
     logging.basicConfig(level=logging.WARNING)
     cfg = load(config)
+    if experiment == "relations":
+        _relations(dataset, split, method, cfg, as_json)
+        return
     try:
         results = run_experiment(experiment, cfg, runs, quick)
         folders = [save_experiment(r, out, cfg) for r in results]
@@ -67,3 +77,17 @@ def eval_cmd(
         typer.echo(f"{res.name}: {folder}")
         for stem, md in res.tables.items():
             typer.echo(f"\n{stem}\n{md}")
+
+
+def _relations(dataset: str, split: int, method: str, cfg: Any, as_json: bool) -> None:
+    """Kummerle 2009 relation errors of a CARMEN log replayed through a method."""
+    from gpc_server.evaluation.relations import evaluate_relations
+
+    prefix, _, name = dataset.partition(":")
+    if prefix != "carmen" or not name:
+        fail(ValueError(f"relations need a CARMEN log, carmen:NAME, not {dataset!r}"))
+    try:
+        result = evaluate_relations(name, method, split, cfg)
+    except GPCError as exc:
+        fail(exc)
+    typer.echo(json.dumps(result) if as_json else json.dumps(result, indent=2))

@@ -188,13 +188,33 @@ def load_carmen_relations(name: str, cfg: GPCConfig, log_: CarmenLog) -> Relatio
     return match_relations(log_, read_relations(path))
 
 
-def to_run_log(log_: CarmenLog, *, split: int = 1) -> RunLog:
-    """CarmenLog -> RunLog with `split` agents (see the module docstring)."""
+def _split(log_: CarmenLog, split: int) -> tuple[list[str], list[np.ndarray], dict[str, float]]:
+    """Agent ids, the scan indices of each, and each agent's first stamp (its time origin)."""
     if not 1 <= split <= len(log_.scan_stamps_s):
         raise DatasetError(f"split={split} must be between 1 and the number of scans")
     pieces = np.array_split(np.arange(len(log_.scan_stamps_s)), split)
     ids = ["robot"] if split == 1 else [f"r{i}" for i in range(split)]
     t0 = {a: float(log_.scan_stamps_s[p[0]]) for a, p in zip(ids, pieces, strict=True)}
+    return ids, pieces, t0
+
+
+def _stamp(log_: CarmenLog, k: int, t0_s: float) -> float:
+    return round(float(log_.scan_stamps_s[k]) - t0_s, STAMP_DECIMALS)
+
+
+def scan_keys(log_: CarmenLog, split: int = 1) -> list[tuple[str, float]]:
+    """(agent id, packet stamp) of every scan of the log, as `to_run_log` assigns them."""
+    ids, pieces, t0 = _split(log_, split)
+    keys: list[tuple[str, float]] = [("", 0.0)] * len(log_.scan_stamps_s)
+    for agent, piece in zip(ids, pieces, strict=True):
+        for k in piece:
+            keys[int(k)] = (agent, _stamp(log_, int(k), t0[agent]))
+    return keys
+
+
+def to_run_log(log_: CarmenLog, *, split: int = 1) -> RunLog:
+    """CarmenLog -> RunLog with `split` agents (see the module docstring)."""
+    ids, pieces, t0 = _split(log_, split)
     first = log_.odom_xyt[0]
     agents = [
         AgentSpec(
@@ -226,7 +246,7 @@ def to_run_log(log_: CarmenLog, *, split: int = 1) -> RunLog:
                 MeasurementPacket(
                     agent_id=agent,
                     seq=seq,
-                    stamp_s=round(float(log_.scan_stamps_s[k]) - t0[agent], STAMP_DECIMALS),
+                    stamp_s=_stamp(log_, int(k), t0[agent]),
                     odometry=odo,
                     scan=Scan(kind="lidar2d", ranges_m=log_.ranges_m[k]),
                 )

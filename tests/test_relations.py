@@ -1,0 +1,67 @@
+"""The Kummerle relation metric: exact on a perfect estimate, and the CLI on the Intel log."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from gpc_server import se2
+from gpc_server.evaluation.relations import relation_errors
+from gpc_server.trajectory import Trajectory
+
+
+def test_perfect_estimate_scores_zero_and_a_known_offset_scores_it() -> None:
+    rng = np.random.default_rng(3)
+    xyt = np.cumsum(rng.normal(0, 0.2, (50, 3)), axis=0)
+    stamps = np.arange(50) * 0.1
+    est = {"robot": Trajectory(stamps_s=stamps, xyt=xyt)}
+    keys = [("robot", float(s)) for s in stamps]
+    a, b = rng.integers(0, 50, 30), rng.integers(0, 50, 30)
+    truth = se2.between(xyt[a], xyt[b])
+    exact = relation_errors(est, keys, a, b, truth)
+    assert np.abs(exact.trans_err_m).max() < 1e-12
+    assert exact.to_json()["relations_used"] == 30
+    shifted = truth.copy()
+    shifted[:, 0] += 0.1  # every relation 10 cm off along its own x
+    assert relation_errors(est, keys, a, b, shifted).trans_err_m == pytest.approx(0.1, abs=1e-9)
+
+
+def test_relations_across_unmerged_frames_are_counted_not_scored() -> None:
+    stamps = np.arange(3) * 0.1
+    est = {
+        "r0": Trajectory(stamps_s=stamps, xyt=np.zeros((3, 3))),
+        "r1": Trajectory(stamps_s=stamps, xyt=np.zeros((3, 3)), frame="start:r1"),
+    }
+    keys = [("r0", 0.0), ("r0", 0.1), ("r1", 0.0)]
+    res = relation_errors(est, keys, np.array([0, 0]), np.array([1, 2]), np.zeros((2, 3)))
+    assert res.to_json()["relations_used"] == 1
+    assert res.unscored == 1
+
+
+def test_gpc_eval_relations_on_the_intel_log() -> None:
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "gpc_server.cli",
+            "eval",
+            "relations",
+            "--dataset",
+            "carmen:intel",
+            "--method",
+            "dead-reckoning",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    m = json.loads(out.stdout)
+    assert m["relations_used"] == 2984
+    for key in ("trans_err_mean_m", "trans_err_std_m", "rot_err_mean_deg", "rot_err_std_deg"):
+        assert m[key] > 0
