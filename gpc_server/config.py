@@ -89,6 +89,9 @@ class FusionConfig(_Section):
     icp_radius_m: float = Field(4.0, gt=0, description="match scans stored this close")
     icp_loop_min_age_s: float = Field(20.0, ge=0, description="intra-agent loops: older scans")
     icp_max_matches_per_scan: int = Field(2, ge=0)
+    icp_cov_inflation: float = Field(10.0, ge=1, description="ICP's covariance is optimistic")
+    icp_min_sigma_xy_m: float = Field(0.02, gt=0)
+    icp_min_sigma_rad: float = Field(0.005, gt=0)
     false_factor_fraction: float = Field(0.0, ge=0, lt=1, description="robustness tests only")
     false_factor_seed: int = 0
     odometry_source: Literal["wheel", "kiss-icp"] = Field(

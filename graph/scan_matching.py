@@ -70,10 +70,14 @@ def _se2_matrix(xyt: np.ndarray) -> np.ndarray:
     return matrix
 
 
+_MAX_CONDITION = 1e10
+
+
 def match_covariance(
     source_xy: np.ndarray, target_xy: np.ndarray, target_normals: np.ndarray, xyt: np.ndarray
-) -> np.ndarray:
-    """sigma^2 H^-1 of the point-to-line fit at xyt, for matched pairs (source_i, target_i)."""
+) -> np.ndarray | None:
+    """sigma^2 H^-1 of the point-to-line fit at xyt, for matched pairs (source_i, target_i);
+    None when the fit's information matrix is singular (the match fixes no full pose)."""
     c, s = np.cos(xyt[2]), np.sin(xyt[2])
     rotation = np.array([[c, -s], [s, c]])
     moved = source_xy @ rotation.T + xyt[:2]
@@ -83,6 +87,8 @@ def match_covariance(
     jacobian = np.c_[n_rotated, np.einsum("ni,ni->n", n_rotated, lever)]  # (N, 3), right pert.
     information = jacobian.T @ jacobian
     sigma_sq = float(residuals @ residuals) / max(len(residuals) - 3, 1)
+    if np.linalg.cond(information) > _MAX_CONDITION:
+        return None  # degenerate geometry (all normals parallel, too few points): no pose
     return sigma_sq * np.linalg.inv(information)
 
 
@@ -118,6 +124,8 @@ def match_scans(
     target_points = np.asarray(target.points)[pairs[:, 1], :2]
     normals = np.asarray(target.normals)[pairs[:, 1], :2]
     cov = match_covariance(source_points, target_points, normals, xyt)
+    if cov is None:
+        return ScanMatch(xyt, np.eye(3) * 1e6, float(result.fitness), np.inf, len(pairs), False)
     accepted = result.fitness >= cfg.min_fitness and bool(np.all(np.linalg.eigvalsh(cov) > 0))
     _log.debug("scan match %s fitness %.2f rmse %.3f", xyt, result.fitness, result.inlier_rmse)
     return ScanMatch(

@@ -397,7 +397,7 @@ class GraphEstimator:
             self._counts["map_match_failed"] += 1
             return
         outcome = self._graph.add_absolute_pose(
-            p.agent_id, stamp_s, res.T_target_source_xyt, res.cov_xyt
+            p.agent_id, stamp_s, res.T_target_source_xyt, self._icp_cov(res.cov_xyt)
         )
         self._counts[f"map_pose_{outcome}"] += 1
 
@@ -433,11 +433,21 @@ class GraphEstimator:
                 stamp_a_s=old.stamp_s,
                 stamp_b_s=new.stamp_s,
                 T_a_b_xyt=res.T_target_source_xyt,
-                cov_xyt=res.cov_xyt,
+                cov_xyt=self._icp_cov(res.cov_xyt),
                 confidence=float(res.fitness),
                 provenance="icp",
             )
         )
+
+    def _icp_cov(self, cov_xyt: np.ndarray) -> np.ndarray:
+        """ICP's sigma^2 H^-1 treats every point as independent, which is optimistic for dense
+        scans (on the Intel log it reached ~1e-8 m^2 and iSAM2 stopped, ill-conditioned):
+        inflate it and add a floor (`fusion.icp_cov_inflation`, `icp_min_sigma_*`)."""
+        fz = self._fusion
+        floor = np.diag(
+            [fz.icp_min_sigma_xy_m**2, fz.icp_min_sigma_xy_m**2, fz.icp_min_sigma_rad**2]
+        )
+        return fz.icp_cov_inflation * np.asarray(cov_xyt) + floor
 
     def _add_relative_pose(self, m: RelativePoseMeasurement) -> None:
         outcome = self._graph.add_relative_pose(m)

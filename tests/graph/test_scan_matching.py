@@ -65,3 +65,12 @@ def test_ranges_to_points_drops_beams_without_return() -> None:
         range_max_m=30.0,
     )
     np.testing.assert_allclose(points, [[1.0, 0.0], [-2.0, 0.0]], atol=1e-12)
+
+
+def test_degenerate_geometry_gives_no_pose_instead_of_an_error() -> None:
+    """Points on one straight wall fix no pose along it: refused, not a LinAlgError."""
+    from graph.scan_matching import match_scans
+
+    wall = np.stack([np.linspace(-3, 3, 200), np.full(200, 2.0)], axis=1)
+    res = match_scans(wall, wall + [0.0, 0.0])
+    assert not res.accepted
