@@ -410,6 +410,20 @@ class FleetGraph:
         self._counts["absolute_pose"] += 1
         return "committed"
 
+    def _world_key(self, agent_id: str, stamp_s: float, what: str) -> int | None:
+        """Key of a merged agent's pose at a stamp, for a factor against the known map M; None
+        (counted as `<what>_skipped_unmerged`) while the agent is in its own frame."""
+        agent = self._agent(agent_id)
+        if agent.frame != WORLD_FRAME:
+            self._counts[f"{what}_skipped_unmerged"] += 1
+            return None
+        key = self._key_at(agent, _stamp_us(stamp_s))
+        if key is None:
+            raise InputError(
+                f"{what} of {agent_id!r} at {stamp_s} s: send its odometry up to that stamp first"
+            )
+        return key
+
     def add_rssi(
         self,
         agent_id: str,
@@ -422,15 +436,9 @@ class FleetGraph:
         path_loss_exponent: float,
     ) -> str:
         """RSSI of a beacon at a known world position (radio agents); needs a merged agent."""
-        agent = self._agent(agent_id)
-        if agent.frame != WORLD_FRAME:
-            self._counts["rssi_skipped_unmerged"] += 1
-            return "skipped"
-        key = self._key_at(agent, _stamp_us(stamp_s))
+        key = self._world_key(agent_id, stamp_s, "rssi")
         if key is None:
-            raise InputError(
-                f"rssi of {agent_id!r} at {stamp_s} s: send its odometry up to that stamp first"
-            )
+            return "skipped"
         factor = factors.rssi_factor(
             key,
             beacon_xy_m,
@@ -459,16 +467,9 @@ class FleetGraph:
         Like inter-agent ranges it is a Gaussian known inlier (GNC never drops it); an unmerged
         agent's landmark ranges are skipped and counted (one range cannot fix a frame).
         """
-        agent = self._agent(agent_id)
-        if agent.frame != WORLD_FRAME:
-            self._counts["landmark_ranges_skipped_unmerged"] += 1
-            return "skipped"
-        key = self._key_at(agent, _stamp_us(stamp_s))
+        key = self._world_key(agent_id, stamp_s, "landmark_ranges")
         if key is None:
-            raise InputError(
-                f"landmark range of {agent_id!r} at {stamp_s} s: send its odometry up to that "
-                "stamp first"
-            )
+            return "skipped"
         self._commit(
             factors.landmark_range_factor(key, landmark_xy_m, range_m, sigma_m=sigma_m), "range"
         )
