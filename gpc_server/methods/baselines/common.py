@@ -70,6 +70,13 @@ class SyncedFleet(ABC):
         self.counts: dict[str, int] = {}
         self.peer_bytes: dict[str, int] = {}
         self._group: list[MeasurementPacket] = []
+        self._radio: RadioModel | None = None  # the beacons, from the first radio agent
+
+    @property
+    def radio(self) -> RadioModel:
+        """The beacons' model; only radio updates (RSSI in a packet) ask for it."""
+        assert self._radio is not None, "an RSSI update needs a registered radio agent"
+        return self._radio
 
     # --- Estimator protocol ------------------------------------------------------------------
 
@@ -80,6 +87,8 @@ class SyncedFleet(ABC):
         start = np.zeros(3) if sp is None else np.array([sp.x, sp.y, sp.theta])
         self.tracks[spec.agent_id] = AgentTrack(spec, start, self.p0_world.copy())
         self.peer_bytes[spec.agent_id] = 0
+        if isinstance(spec.sensor, RadioParams) and self._radio is None:
+            self._radio = RadioModel.of(spec.sensor, self.meta)
         self._on_agent(spec)
 
     def ingest(self, packet: MeasurementPacket) -> None:

@@ -18,9 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from api.schemas import AgentSpec, MeasurementPacket, RadioParams
+from api.schemas import MeasurementPacket
 from gpc_server.methods.baselines.common import (
-    RadioModel,
     SyncedFleet,
     ekf_update,
     gate_threshold,
@@ -32,10 +31,6 @@ from gpc_server.odometry import odometry_increment
 
 class GnssDcl(SyncedFleet):
     """One EKF per agent: map-aided beacon RSSI and neighbour ranges."""
-
-    def _on_agent(self, spec: AgentSpec) -> None:
-        if isinstance(spec.sensor, RadioParams) and not hasattr(self, "_radio"):
-            self._radio = RadioModel.of(spec.sensor, self.meta)
 
     def _step(self, stamp_s: float, packets: dict[str, MeasurementPacket]) -> None:
         for a, pk in packets.items():
@@ -54,7 +49,7 @@ class GnssDcl(SyncedFleet):
             self._record(a, stamp_s)
 
     def _absolute_update(self, agent_id: str, rssi_dbm: np.ndarray) -> None:
-        t, radio = self.tracks[agent_id], self._radio
+        t, radio = self.tracks[agent_id], self.radio
         heard = rssi_dbm > radio.floor_dbm
         if not np.any(heard):
             return

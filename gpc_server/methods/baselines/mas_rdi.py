@@ -15,10 +15,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from api.schemas import AgentSpec, MeasurementPacket, RadioParams
+from api.schemas import AgentSpec, MeasurementPacket
 from gpc_server import se2
 from gpc_server.methods.baselines.common import (
-    RadioModel,
     SyncedFleet,
     ekf_update,
     gate_threshold,
@@ -34,8 +33,6 @@ class MasRdi(SyncedFleet):
     """One EKF per agent over [own pose, others' positions]."""
 
     def _on_agent(self, spec: AgentSpec) -> None:
-        if isinstance(spec.sensor, RadioParams) and not hasattr(self, "_radio"):
-            self._radio = RadioModel.of(spec.sensor, self.meta)
         self._filters: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._last_s: dict[str, float] = {}
         ids = list(self.tracks)
@@ -134,7 +131,7 @@ class MasRdi(SyncedFleet):
             self._update(a, resid, h, np.diag([sr**2, sb**2]), "range_bearings")
 
     def _rssi(self, a: str, rssi_dbm: np.ndarray) -> None:
-        radio = self._radio
+        radio = self.radio
         heard = rssi_dbm > radio.floor_dbm
         if not np.any(heard):
             return

@@ -15,9 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from api.schemas import AgentSpec, MeasurementPacket, RadioParams
+from api.schemas import MeasurementPacket
 from gpc_server.methods.baselines.common import (
-    RadioModel,
     SyncedFleet,
     ekf_update,
     gate_threshold,
@@ -31,10 +30,6 @@ _H_POSITION = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 class MsAeCl(SyncedFleet):
     """Per-agent snapshot multilateration fused with odometry."""
-
-    def _on_agent(self, spec: AgentSpec) -> None:
-        if isinstance(spec.sensor, RadioParams) and not hasattr(self, "_radio"):
-            self._radio = RadioModel.of(spec.sensor, self.meta)
 
     def _step(self, stamp_s: float, packets: dict[str, MeasurementPacket]) -> None:
         for a, pk in packets.items():
@@ -60,9 +55,9 @@ class MsAeCl(SyncedFleet):
                 rng.append(r.range_m)
                 sig.append(np.sqrt(self.range_sigma_m(pk, r.sigma_m) ** 2 + np.trace(cj) / 2))
         if pk.scan is not None and pk.scan.rssi_dbm is not None:
-            heard = pk.scan.rssi_dbm > self._radio.floor_dbm
-            d, s = self._radio.ranges_m(pk.scan.rssi_dbm.astype(float))
-            xy.extend(self._radio.beacons_xy_m[heard])
+            heard = pk.scan.rssi_dbm > self.radio.floor_dbm
+            d, s = self.radio.ranges_m(pk.scan.rssi_dbm.astype(float))
+            xy.extend(self.radio.beacons_xy_m[heard])
             rng.extend(d[heard])
             sig.extend(s[heard])
         return np.reshape(xy, (-1, 2)), np.asarray(rng), np.asarray(sig)

@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from api.schemas import AgentSpec, MeasurementPacket, RadioParams
+from api.schemas import AgentSpec, MeasurementPacket
 from gpc_server import se2
-from gpc_server.methods.baselines.common import RadioModel, SyncedFleet
+from gpc_server.methods.baselines.common import SyncedFleet
 from gpc_server.odometry import odometry_increment
 
 _MAX_WALLS = 3
@@ -35,8 +35,6 @@ class SiLot(SyncedFleet):
             self._rng = np.random.default_rng(self.params.seed)
             self._particles: dict[str, np.ndarray] = {}
             self._weights: dict[str, np.ndarray] = {}
-        if isinstance(spec.sensor, RadioParams) and not hasattr(self, "_radio"):
-            self._radio = RadioModel.of(spec.sensor, self.meta)
         n = self.params.particles
         t = self.tracks[spec.agent_id]
         noise = self._rng.multivariate_normal(np.zeros(3), t.cov_world, n)
@@ -91,7 +89,7 @@ class SiLot(SyncedFleet):
         return out
 
     def _rssi_log_lik(self, a: str, rssi_dbm: np.ndarray) -> np.ndarray:
-        radio = self._radio
+        radio = self.radio
         heard = rssi_dbm > radio.floor_dbm
         xy = self._particles[a][:, :2]
         d = np.maximum(np.linalg.norm(xy[:, None] - radio.beacons_xy_m[heard][None], axis=-1), 0.1)
