@@ -26,7 +26,8 @@ def unicycle_delta(v_mps: ArrayLike, omega_radps: ArrayLike, dt_s: ArrayLike) ->
     small = np.abs(th) < _SMALL_DTHETA_RAD
     safe_w = np.where(small, 1.0, w)
     dx = np.where(small, v * dt_s, v / safe_w * np.sin(th))
-    dy = np.where(small, 0.5 * v * dt_s * th, v / safe_w * (1.0 - np.cos(th)))
+    # 1 - cos(th) as 2 sin^2(th / 2): the difference loses all digits for tiny turns
+    dy = np.where(small, 0.5 * v * dt_s * th, v / safe_w * 2.0 * np.sin(th / 2.0) ** 2)
     return np.stack([dx, dy, th], axis=-1)
 
 
@@ -36,11 +37,12 @@ def unicycle_jacobian(v_mps: float, omega_radps: float, dt_s: float) -> np.ndarr
     th = w * dt
     if abs(th) < _SMALL_DTHETA_RAD:
         return np.array([[dt, -v * w * dt**3 / 3.0], [0.5 * w * dt**2, 0.5 * v * dt**2], [0.0, dt]])
-    s, c = np.sin(th), np.cos(th)
+    s, one_minus_c = np.sin(th), 2.0 * np.sin(th / 2.0) ** 2
+    c = 1.0 - one_minus_c
     return np.array(
         [
             [s / w, v * (dt * c / w - s / w**2)],
-            [(1.0 - c) / w, v * (dt * s / w - (1.0 - c) / w**2)],
+            [one_minus_c / w, v * (dt * s / w - one_minus_c / w**2)],
             [0.0, dt],
         ]
     )
