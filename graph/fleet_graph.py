@@ -36,6 +36,7 @@ from graph.types import (
     RelativePoseMeasurement,
     Trajectory,
     own_frame,
+    to_stamp_us,
 )
 
 _log = logging.getLogger(__name__)
@@ -43,11 +44,6 @@ _ZERO_COV = np.zeros((3, 3))
 _INLIER_KINDS = frozenset({"prior", "gauge", "anchor", "odometry", "range", "rssi"})
 # range-bearings between two frames needed (as inliers) before they can merge the frames
 RANGE_BEARING_MERGE_MIN = 4
-
-
-def _stamp_us(stamp_s: float) -> int:
-    """Stamps are matched to the microsecond: agents send the same float stamps."""
-    return round(stamp_s * 1e6)
 
 
 @dataclass
@@ -157,8 +153,8 @@ class FleetGraph:
             agent_id=agent_id,
             index=len(self._agents),
             frame=WORLD_FRAME if anchored else own_frame(agent_id),
-            keyframe_stamps_us=[_stamp_us(stamp_s)],
-            last_stamp_us=_stamp_us(stamp_s),
+            keyframe_stamps_us=[to_stamp_us(stamp_s)],
+            last_stamp_us=to_stamp_us(stamp_s),
         )
         agent.keyframe_by_stamp[agent.last_stamp_us] = 0
         agent.history[agent.last_stamp_us] = (0, gtsam.Pose2(), _ZERO_COV)
@@ -190,7 +186,7 @@ class FleetGraph:
     ) -> None:
         """Body-frame motion since the agent's previous packet, eq. (1), with covariance Q."""
         agent = self._agent(agent_id)
-        stamp_us = _stamp_us(stamp_s)
+        stamp_us = to_stamp_us(stamp_s)
         if stamp_us <= agent.last_stamp_us:
             raise InputError(
                 f"odometry of {agent_id!r} at {stamp_s} s is not after its previous stamp "
@@ -238,7 +234,7 @@ class FleetGraph:
         return key
 
     def _prune_history(self, agent: _Agent) -> None:
-        horizon_us = agent.last_stamp_us - _stamp_us(self.config.odometry_history_s)
+        horizon_us = agent.last_stamp_us - to_stamp_us(self.config.odometry_history_s)
         while agent.history and next(iter(agent.history)) < horizon_us:
             agent.history.popitem(last=False)
 
@@ -274,9 +270,11 @@ class FleetGraph:
         if agent_a == agent_b:
             raise InputError(f"range from {agent_a!r} to itself: ranges are between two agents")
         a, b = self._agent(agent_a), self._agent(agent_b)
-        stamp_us, pair = _stamp_us(stamp_s), frozenset((agent_a, agent_b))
+        stamp_us, pair = to_stamp_us(stamp_s), frozenset((agent_a, agent_b))
         last_us = self._last_range_us.get(pair)
-        if last_us is not None and stamp_us - last_us < _stamp_us(self.config.range_min_interval_s):
+        if last_us is not None and stamp_us - last_us < to_stamp_us(
+            self.config.range_min_interval_s
+        ):
             self._counts["ranges_thinned"] += 1
             return "thinned"
         key_a, key_b = self._key_at(a, stamp_us), self._key_at(b, stamp_us)
@@ -313,8 +311,8 @@ class FleetGraph:
         if m.confidence < self.config.min_relative_pose_confidence:
             return self._reject(kind, m, f"confidence {m.confidence:.2f} below the minimum")
         at_a, at_b = (
-            self._attach(a, _stamp_us(m.stamp_a_s)),
-            self._attach(b, _stamp_us(m.stamp_b_s)),
+            self._attach(a, to_stamp_us(m.stamp_a_s)),
+            self._attach(b, to_stamp_us(m.stamp_b_s)),
         )
         if at_a is None or at_b is None:
             return self._reject(kind, m, "stamp not in the odometry history of the agent")
@@ -378,7 +376,7 @@ class FleetGraph:
     ) -> str:
         """Scan-to-map pose in the world frame; gated like a relative pose, merges if unmerged."""
         agent = self._agent(agent_id)
-        key = self._key_at(agent, _stamp_us(stamp_s))
+        key = self._key_at(agent, to_stamp_us(stamp_s))
         if key is None:
             raise InputError(
                 f"absolute pose of {agent_id!r} at {stamp_s} s: send its odometry up to that "
@@ -417,7 +415,7 @@ class FleetGraph:
         if agent.frame != WORLD_FRAME:
             self._counts[f"{what}_skipped_unmerged"] += 1
             return None
-        key = self._key_at(agent, _stamp_us(stamp_s))
+        key = self._key_at(agent, to_stamp_us(stamp_s))
         if key is None:
             raise InputError(
                 f"{what} of {agent_id!r} at {stamp_s} s: send its odometry up to that stamp first"
@@ -495,7 +493,7 @@ class FleetGraph:
         Outcomes: committed, rejected, buffered, merged.
         """
         agent = self._agent(agent_id)
-        key = self._key_at(agent, _stamp_us(stamp_s))
+        key = self._key_at(agent, to_stamp_us(stamp_s))
         if key is None:
             raise InputError(
                 f"landmark range-bearing of {agent_id!r} at {stamp_s} s: send its odometry up to "
@@ -538,9 +536,11 @@ class FleetGraph:
         if agent_a == agent_b:
             raise InputError(f"range-bearing from {agent_a!r} to itself: it is between two agents")
         a, b = self._agent(agent_a), self._agent(agent_b)
-        stamp_us = _stamp_us(stamp_s)
+        stamp_us = to_stamp_us(stamp_s)
         last_us = self._last_range_bearing_us.get((agent_a, agent_b))
-        if last_us is not None and stamp_us - last_us < _stamp_us(self.config.range_min_interval_s):
+        if last_us is not None and stamp_us - last_us < to_stamp_us(
+            self.config.range_min_interval_s
+        ):
             self._counts["range_bearings_thinned"] += 1
             return "thinned"
         key_a, key_b = self._key_at(a, stamp_us), self._key_at(b, stamp_us)

@@ -16,6 +16,11 @@ MergeState = Literal["unmerged", "merged"]
 WORLD_FRAME = "world"
 
 
+def to_stamp_us(stamp_s: float) -> int:
+    """Stamps are matched to the microsecond: agents send the same float stamps."""
+    return round(stamp_s * 1e6)
+
+
 def own_frame(agent_id: str) -> str:
     """Frame label of an unmerged component rooted at `agent_id` (its start pose is the origin)."""
     return f"start:{agent_id}"

@@ -70,11 +70,3 @@ def run_estimator(estimator: Estimator, run: RunLog) -> MethodResult:
     for packet in run.packets:
         estimator.ingest(packet)
     return MethodResult(estimates=estimator.trajectories(), stats=estimator.stats())
-
-
-def agent_frame(agent_id: str) -> str:
-    """The name of an agent's own start frame, used until it is merged into the world frame.
-
-    The same label as `graph.types.own_frame`, so every method names frames alike.
-    """
-    return f"start:{agent_id}"

@@ -16,10 +16,11 @@ from api.errors import InputError
 from api.schemas import AgentSpec, MeasurementPacket
 from gpc_server import se2
 from gpc_server.config import GPCConfig
-from gpc_server.methods.base import AgentEstimate, agent_frame
+from gpc_server.methods.base import AgentEstimate
 from gpc_server.odometry import odometry_increment
 from gpc_server.runlog import RunMeta
 from gpc_server.trajectory import Trajectory
+from graph.types import own_frame
 
 
 @dataclass
@@ -33,7 +34,7 @@ class _Track:
 
     @property
     def frame(self) -> str:
-        return "world" if self.spec.start_pose is not None else agent_frame(self.spec.agent_id)
+        return "world" if self.spec.start_pose is not None else own_frame(self.spec.agent_id)
 
 
 class DeadReckoning:

@@ -53,7 +53,7 @@ from graph.batch import solve_gnc, solve_lm
 from graph.fleet_graph import FleetGraph
 from graph.lie import as_xyt
 from graph.scan_matching import match_scans, ranges_to_points
-from graph.types import RelativePoseMeasurement
+from graph.types import RelativePoseMeasurement, to_stamp_us
 
 _log = logging.getLogger(__name__)
 
@@ -64,10 +64,6 @@ class FrontEnd(Protocol):
     def observe(
         self, agent_id: str, stamp_s: float, scan: Scan, spec: AgentSpec
     ) -> list[RelativePoseMeasurement]: ...
-
-
-def _stamp_us(stamp_s: float) -> int:
-    return round(stamp_s * 1e6)
 
 
 @dataclass
@@ -139,7 +135,7 @@ class GraphEstimator:
         log = self._agents.get(packet.agent_id)
         if log is None:
             raise InputError(f"agent {packet.agent_id!r} is not registered: register it first")
-        stamp_us = _stamp_us(packet.stamp_s)
+        stamp_us = to_stamp_us(packet.stamp_s)
         if stamp_us <= log.last_applied_us:
             raise InputError(
                 f"packet of {packet.agent_id!r} at {packet.stamp_s} s is older than its last "
@@ -174,7 +170,7 @@ class GraphEstimator:
     # --- applying stamps ---------------------------------------------------------------------
 
     def _apply_ready(self, flush: bool = False) -> None:
-        window_us = _stamp_us(self._fusion.sync_window_s)
+        window_us = to_stamp_us(self._fusion.sync_window_s)
         while self._pending:
             stamp_us = min(self._pending)
             reached = all(
@@ -253,7 +249,7 @@ class GraphEstimator:
         else:
             delta, cov = odometry_increment(p.odometry, log.spec.odometry_noise)
             self._graph.add_odometry(p.agent_id, stamp_s, delta, cov)
-        log.last_applied_us = _stamp_us(stamp_s)
+        log.last_applied_us = to_stamp_us(stamp_s)
         log.stamps_s.append(stamp_s)
         log.deltas.append(delta)
         log.covs.append(cov)
@@ -504,12 +500,12 @@ class GraphEstimator:
         kf = self._graph.trajectory(agent_id)
         kf_xyt = solved[agent_id] if solved is not None else kf.xyt
         kf_cov = self._graph.keyframe_covariances(agent_id)
-        kf_us = {_stamp_us(s): i for i, s in enumerate(kf.stamps_s)}
+        kf_us = {to_stamp_us(s): i for i, s in enumerate(kf.stamps_s)}
         xyt = np.zeros((len(log.stamps_s), 3))
         cov = np.zeros((len(log.stamps_s), 3, 3))
         pose, p = kf_xyt[0], kf_cov[0]
         for i, (s, d, q) in enumerate(zip(log.stamps_s, log.deltas, log.covs, strict=True)):
-            k = kf_us.get(_stamp_us(s))
+            k = kf_us.get(to_stamp_us(s))
             if k is not None:
                 pose, p = kf_xyt[k], kf_cov[k]
             else:

@@ -25,11 +25,12 @@ from api.errors import InputError
 from api.schemas import AgentSpec, MeasurementPacket, RadioParams
 from gpc_server import se2
 from gpc_server.config import GPCConfig
-from gpc_server.methods.base import AgentEstimate, agent_frame
+from gpc_server.methods.base import AgentEstimate
 from gpc_server.runlog import RunMeta
 from gpc_server.sim.sensors import walls_crossed
 from gpc_server.sim.worlds import World
 from gpc_server.trajectory import Trajectory
+from graph.types import own_frame
 
 _LN10 = float(np.log(10.0))
 _MIN_RANGE_M = 0.1
@@ -52,7 +53,7 @@ class AgentTrack:
 
     @property
     def frame(self) -> str:
-        return "world" if self.known_start else agent_frame(self.spec.agent_id)
+        return "world" if self.known_start else own_frame(self.spec.agent_id)
 
 
 class SyncedFleet(ABC):
