@@ -286,12 +286,26 @@ def load_checkpoint(source: str | Path | BinaryIO) -> tuple[GPCModel, dict]:
     return model.eval(), payload
 
 
-def load_default_model() -> GPCModel:
+def weights_path(variant: str = "gpc") -> Path:
+    """Where the shipped weights of a variant live: `weights/gpc.pt`, and for the one ablation
+    that needs its own training (a CNN encoder) `weights/gpc_no_perceiver.pt`. no_gumbel and
+    no_gestalt change inference only and run on the main weights."""
+    if variant == "no_perceiver":
+        return DEFAULT_WEIGHTS.with_name("gpc_no_perceiver.pt")
+    return DEFAULT_WEIGHTS
+
+
+def load_default_model(variant: str = "gpc") -> GPCModel:
     """The weights shipped in the package (`frontend_model/weights/gpc.pt`, made by
-    `gpc train`), read with `torch.load(weights_only=True)`."""
-    if not DEFAULT_WEIGHTS.is_file():
+    `gpc train`; `variant="no_perceiver"`: `gpc_no_perceiver.pt`, made by `gpc train --variant
+    no_perceiver`), read with `torch.load(weights_only=True)`."""
+    path = weights_path(variant)
+    if not path.is_file():
+        flag = "" if path == DEFAULT_WEIGHTS else f" --variant {variant}"
         raise ModelError(
-            f"{DEFAULT_WEIGHTS} is missing: reinstall gpc, or train with "
-            f"`gpc train --out {DEFAULT_WEIGHTS}`"
+            f"{path} is missing: reinstall gpc, or train with `gpc train{flag} --out {path}`"
         )
-    return load_checkpoint(DEFAULT_WEIGHTS)[0]
+    model = load_checkpoint(path)[0]
+    if path != DEFAULT_WEIGHTS and model.config.variant != variant:
+        raise ModelError(f"{path} holds variant {model.config.variant!r}, not {variant!r}")
+    return model

@@ -20,6 +20,12 @@ def train(
     seed: Annotated[int | None, typer.Option(help="seed (default: model.train.seed)")] = None,
     steps: Annotated[int | None, typer.Option(help="optimizer steps (model.train.steps)")] = None,
     threads: Annotated[int, typer.Option(help="torch CPU threads")] = 2,
+    variant: Annotated[
+        str | None,
+        typer.Option(
+            help="gpc, or an ablation: no_perceiver, no_gumbel, no_gestalt (model.variant)"
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print the metrics as JSON")] = False,
     config: ConfigOpt = None,
 ) -> None:
@@ -33,6 +39,7 @@ def train(
     Examples:
       gpc train --out frontend_model/weights/gpc.pt --seed 0 --threads 2
       gpc train --quick --out /tmp/quick.pt --json
+      gpc train --variant no_perceiver --out frontend_model/weights/gpc_no_perceiver.pt
       GPC_MODEL__TRAIN__STEPS=500 gpc train --out small.pt
     """
     from gpc_server.frontend.trainer import fit
@@ -43,7 +50,11 @@ def train(
         train_cfg = cfg.model.train.model_copy(
             update={k: v for k, v in {"seed": seed, "steps": steps}.items() if v is not None}
         )
-        model_cfg = cfg.model.model_copy(update={"train": train_cfg})
+        update: dict[str, object] = {"train": train_cfg}
+        if variant is not None:
+            update["variant"] = variant
+        # validate, so an unknown variant is an error that names the choices
+        model_cfg = type(cfg.model).model_validate(cfg.model.model_dump() | update)
         result = fit(model_cfg, quick=quick, checkpoint=out, threads=threads)
     except (GPCError, ValueError) as exc:
         fail(exc)

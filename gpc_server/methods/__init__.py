@@ -33,6 +33,7 @@ def _lazy(module: str, attr: str, **kwargs: Any) -> EstimatorFactory:
 
 _BASELINES = "gpc_server.methods.baselines"
 _GRAPH = "gpc_server.methods.graph_method"
+_ABLATIONS = "gpc_server.methods.ablations"
 
 METHODS: dict[str, EstimatorFactory] = {
     "dead-reckoning": _lazy("gpc_server.methods.dead_reckoning", "DeadReckoning"),
@@ -47,6 +48,11 @@ METHODS: dict[str, EstimatorFactory] = {
     "vio-uwb-clsr": _lazy(_BASELINES, "VioUwbClsr"),
     "mas-rdi": _lazy(_BASELINES, "MasRdi"),
     "gpc": _lazy("gpc_server.frontend.pipeline", "make_gpc_estimator"),
+    # the ablations of Tables 3-4 (sect. 5.4)
+    "gpc-no-gestalt": _lazy(_ABLATIONS, "no_gestalt"),
+    "gpc-no-perceiver": _lazy(_ABLATIONS, "no_perceiver"),
+    "gpc-no-gumbel": _lazy(_ABLATIONS, "no_gumbel"),
+    "gpc-no-map": _lazy(_ABLATIONS, "no_map"),
 }
 
 

@@ -49,7 +49,7 @@ def test_quick_table1_writes_a_self_describing_folder(
 
 
 def test_unregistered_methods_are_rows_not_failures(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delitem(METHODS, "gpc", raising=False)
+    monkeypatch.delitem(METHODS, "gpc-no-gumbel", raising=False)
     cfg = GPCConfig(eval={"quick_agents": 2, "quick_steps": 5, "sensors": ["radio"]})
     res = ablation(cfg, EvalPlan.of(cfg, 1, quick=True))
     assert res.summaries[("gpc-no-gumbel", "radio")].status == NOT_REGISTERED
