@@ -1,15 +1,15 @@
 """The Python client of the GPC service (httpx).
 
->>> with GPCClient("http://127.0.0.1:8000") as c:
-...     fleet = c.create_fleet(meta=run.header.meta.model_dump(mode="json"))
-...     c.token = fleet.token
+>>> with GPCClient("http://127.0.0.1:8000", admin_token=ADMIN) as c:
+...     fleet = c.create_fleet(meta=run.header.meta.model_dump(mode="json"))  # sets c.token
 ...     c.register_agents(fleet.fleet_id, run.header.agents)
 ...     c.post_packets(fleet.fleet_id, run.packets)
 ...     poses = c.poses(fleet.fleet_id)
 
 Every request is retried with exponential backoff on 429 (honouring Retry-After), 5xx and
 connection errors, within a bounded number of attempts and a deadline; retrying a measurement
-post is safe because ingest is idempotent per (agent, seq).
+post is safe because ingest is idempotent per (agent, seq), and retrying a fleet creation is safe
+because each `create_fleet` sends one `Idempotency-Key` with all its attempts.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import json
 import logging
 import random
 import time
+import uuid
 from collections.abc import Iterable, Iterator, Sequence
 from typing import Any
 
@@ -55,6 +56,7 @@ class GPCClient:
         base_url: str,
         *,
         token: str | None = None,
+        admin_token: str | None = None,
         timeout_s: float = 30.0,
         max_attempts: int = 50,
         retry_deadline_s: float = 60.0,
@@ -62,7 +64,7 @@ class GPCClient:
         max_backoff_s: float = 2.0,
         seed: int | None = None,
     ) -> None:
-        self.token = token
+        self.token, self.admin_token = token, admin_token
         self._http = httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout_s)
         self._max_attempts, self._deadline_s = max_attempts, retry_deadline_s
         self._backoff_s, self._max_backoff_s = backoff_s, max_backoff_s
@@ -82,11 +84,22 @@ class GPCClient:
     # --- fleets and agents ----------------------------------------------------------------
 
     def create_fleet(
-        self, *, method: str | None = None, meta: dict[str, Any] | None = None
+        self,
+        *,
+        method: str | None = None,
+        meta: dict[str, Any] | None = None,
+        idempotency_key: str | None = None,
     ) -> FleetCreated:
-        """A new fleet; its token is set on this client (and shown only in this answer)."""
+        """A new fleet (needs `admin_token`); its token is set on this client (and shown only in
+        this answer). Every attempt carries the same `Idempotency-Key` (a fresh UUID unless
+        given), so a retry after a lost answer gets the same fleet, not a second one."""
         body = {"method": method, "meta": meta or {}}
-        created = FleetCreated.model_validate(self._json("POST", "/v1/fleets", json=body))
+        headers = {
+            **self._auth(self.admin_token),
+            "Idempotency-Key": idempotency_key or str(uuid.uuid4()),
+        }
+        doc = self._json("POST", "/v1/fleets", json=body, headers=headers)
+        created = FleetCreated.model_validate(doc)
         self.token = created.token
         return created
 
@@ -177,16 +190,21 @@ class GPCClient:
                     data = []
 
     def batch(self, run_log: bytes, *, method: str | None = None) -> BatchPublic:
-        """Replay a run log on the server (the `gpc replay` code path)."""
+        """Replay a run log on the server (the `gpc replay` code path); sends the admin token if
+        set, else the fleet token."""
         params = {"method": method} if method else {}
-        headers = {"Content-Type": "application/octet-stream"}
+        headers = {
+            **self._auth(self.admin_token or self.token),
+            "Content-Type": "application/octet-stream",
+        }
         doc = self._json("POST", "/v1/batch", content=run_log, headers=headers, params=params)
         return BatchPublic.model_validate(doc)
 
     # --- transport ------------------------------------------------------------------------
 
-    def _auth(self) -> dict[str, str]:
-        return {"Authorization": f"Bearer {self.token}"} if self.token else {}
+    def _auth(self, token: str | None = None) -> dict[str, str]:
+        token = token or self.token
+        return {"Authorization": f"Bearer {token}"} if token else {}
 
     def _json(self, method: str, url: str, **kw: Any) -> Any:
         return self.request(method, url, **kw).json()

@@ -94,6 +94,7 @@ def crash_trial(
             max_attempts=10_000,
             max_backoff_s=0.2,
             seed=seed,
+            admin_token=server.admin_token,
         ) as client:
             fleet = client.create_fleet(method=method, meta=run.header.meta.model_dump(mode="json"))
             client.register_agents(fleet.fleet_id, run.header.agents)
@@ -177,6 +178,7 @@ def load_trial(
     rate_hz: float = 10.0,
     seconds: float = 3.0,
     method: str | None = None,
+    admin_token: str,
 ) -> LoadResult:
     """`agents` threads, each posting its own agent's packets (one per request, msgpack) at
     `rate_hz` to the per-agent route with `?wait=true`, which answers once the packet is
@@ -184,7 +186,7 @@ def load_trial(
     from gpc_server.service.wire import MSGPACK, encode_batch
 
     specs = run.header.agents[:agents]
-    with GPCClient(url) as admin:
+    with GPCClient(url, admin_token=admin_token) as admin:
         fleet = admin.create_fleet(method=method, meta=run.header.meta.model_dump(mode="json"))
         admin.register_agents(fleet.fleet_id, specs)
         token = admin.token
@@ -259,11 +261,18 @@ class FuzzResult:
 
 
 def fuzz(
-    url: str, run: RunLog, *, cases: int, time_limit_s: float = 600.0, method: str | None = None
+    url: str,
+    run: RunLog,
+    *,
+    cases: int,
+    admin_token: str,
+    time_limit_s: float = 600.0,
+    method: str | None = None,
 ) -> FuzzResult:
     """schemathesis against `/openapi.json`: positive and negative cases for every operation
-    but the stream (it stays open), three in four aimed at a real fleet with its token so
-    they get past auth; counts every status, keeps the 5xx. Stops at `cases` or the limit."""
+    but the stream (it stays open), three in four aimed at a real fleet with its token (the
+    admin token for the fleet-less routes) so they get past auth; counts every status, keeps
+    the 5xx. Stops at `cases` or the limit."""
     try:
         import schemathesis
         from hypothesis import HealthCheck, Verbosity, given, settings
@@ -275,11 +284,12 @@ def fuzz(
         raise MissingDependencyError(
             "fuzzing needs schemathesis: pip install -e '.[dev]' (or pip install schemathesis)"
         ) from exc
-    with GPCClient(url) as admin:
+    with GPCClient(url, admin_token=admin_token) as admin:
         fleet = admin.create_fleet(method=method, meta=run.header.meta.model_dump(mode="json"))
         admin.register_agents(fleet.fleet_id, run.header.agents)
         admin.post_packets(fleet.fleet_id, run.packets[:30])
         auth = {"Authorization": f"Bearer {admin.token}"}
+        admin_auth = {"Authorization": f"Bearer {admin_token}"}
     schema = schemathesis.openapi.from_url(f"{url}/openapi.json")
     ops = [r.ok() for r in schema.get_all_operations() if isinstance(r, Ok)]
     ops = [op for op in ops if not op.path.endswith("/stream")]
@@ -298,7 +308,9 @@ def fuzz(
             case.path_parameters["fleet_id"] = fleet.fleet_id
             if "agent_id" in case.path_parameters and n[0] % 2:
                 case.path_parameters["agent_id"] = "a0"
-        resp = case.call(base_url=url, headers=auth if aim else None, timeout=30)
+        fleetless = case.path in ("/v1/fleets", "/v1/batch")
+        headers = (admin_auth if fleetless else auth) if aim else None
+        resp = case.call(base_url=url, headers=headers, timeout=30)
         by_status[resp.status_code] = by_status.get(resp.status_code, 0) + 1
         if resp.status_code >= 500:
             errors.append(f"{case.method} {case.formatted_path} -> {resp.status_code}")

@@ -1,6 +1,7 @@
 """Running the app: blocking `serve`, an in-process `ServerThread` (demo, tests) and a
 `ServerProcess` subprocess that can be SIGKILLed (crash tests, benchmarks). 127.0.0.1 only
-where a port is picked here."""
+where a port is picked here. Both know the server's admin token (`.admin_token`): the one
+configured, else a fresh one they hand to the server."""
 
 from __future__ import annotations
 
@@ -17,9 +18,11 @@ from types import TracebackType
 
 import httpx
 import uvicorn
+from pydantic import SecretStr
 
 from api.app import create_app
 from gpc_server.config import GPCConfig
+from gpc_server.service.tokens import new_admin_token
 
 LOCALHOST = "127.0.0.1"
 
@@ -30,8 +33,18 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def with_admin_token(cfg: GPCConfig) -> tuple[GPCConfig, str]:
+    """`cfg` with `server.admin_token` set (a fresh one if unset), and that token."""
+    if cfg.server.admin_token is not None:
+        return cfg, cfg.server.admin_token.get_secret_value()
+    token = new_admin_token()
+    server = cfg.server.model_copy(update={"admin_token": SecretStr(token)})
+    return cfg.model_copy(update={"server": server}), token
+
+
 def serve(cfg: GPCConfig, *, host: str, port: int, data_dir: Path, log_level: str = "info") -> None:
-    """Serve until interrupted: one uvicorn worker, since the fleets live in this process."""
+    """Serve until interrupted: one uvicorn worker, since the fleets live in this process.
+    `cfg.server.admin_token` must be set (`with_admin_token`)."""
     app = create_app(cfg, data_dir=data_dir)
     uvicorn.run(app, host=host, port=port, workers=1, log_level=log_level, access_log=False)
 
@@ -61,6 +74,7 @@ class ServerThread:
     def __init__(self, cfg: GPCConfig, data_dir: Path, *, port: int | None = None) -> None:
         self.port = port or free_port()
         self.url = f"http://{LOCALHOST}:{self.port}"
+        cfg, self.admin_token = with_admin_token(cfg)
         config = uvicorn.Config(
             create_app(cfg, data_dir=data_dir),
             host=LOCALHOST,
@@ -92,6 +106,7 @@ class ServerProcess:
         self.data_dir, self.port = Path(data_dir), port or free_port()
         self.url = f"http://{LOCALHOST}:{self.port}"
         self._env = {**os.environ, **(env or {})}
+        self.admin_token = self._env.setdefault("GPC_SERVER__ADMIN_TOKEN", new_admin_token())
         self.proc: subprocess.Popen[bytes] | None = None
         self.log_path = self.data_dir / "server.log"
 

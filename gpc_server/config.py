@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, SecretStr
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -161,9 +161,17 @@ class ServerConfig(_Section):
     max_batch_bytes: int = Field(256 << 20, gt=0, description="uploaded run logs; 413 beyond")
     max_packets_per_request: int = Field(2000, gt=0)
     reorder_window: int = Field(8, ge=1, description="packets of one agent held for a gap")
-    snapshot_every: int = Field(500, gt=0, description="applied packets between snapshots")
+    snapshot_every: int = Field(500, gt=0, description="applied events between snapshots")
     sqlite_synchronous: Literal["FULL", "NORMAL"] = Field(
         "FULL", description="FULL survives power loss; NORMAL only process crashes"
+    )
+    admin_token: SecretStr | None = Field(
+        None,
+        description="bearer token that creates fleets and runs /v1/batch; unset: `gpc serve` "
+        "generates one per start and prints it (GPC_SERVER__ADMIN_TOKEN)",
+    )
+    snapshot_restore: bool = Field(
+        True, description="restart from the estimator snapshot where the method allows it"
     )
 
 

@@ -10,7 +10,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Request
 
-from api.deps import ConfigDep, RunLogBody
+from api.deps import BatchAuthDep, ConfigDep, RunLogBody
 from api.models import BatchPublic, TrajectoryPublic
 from api.routers import errors
 from gpc_server.replay import replay
@@ -29,16 +29,21 @@ _BODY: dict[str, Any] = {
 
 
 @router.post(
-    "", response_model=BatchPublic, responses=errors(400, 413, 415, 422), openapi_extra=_BODY
+    "",
+    response_model=BatchPublic,
+    responses=errors(400, 401, 403, 413, 415, 422),
+    openapi_extra=_BODY,
 )
 def run_batch(
     request: Request,
+    _auth: BatchAuthDep,
     body: RunLogBody,
     cfg: ConfigDep,
     method: Annotated[str | None, Query(max_length=64, description="default: the server's")] = None,
 ) -> BatchPublic:
     """Replay an uploaded run log (`.gpclog`, docs/run-log.md) through a method; the answer
-    holds what `gpc replay --json` prints (`metrics`) and every agent's trajectory."""
+    holds what `gpc replay --json` prints (`metrics`) and every agent's trajectory. Needs the
+    admin token or the token of any fleet of this server (it reads no fleet's state)."""
     media = (request.headers.get("content-type") or "").split(";")[0].strip().lower()
     if media != OCTET:
         raise UnsupportedMediaType(

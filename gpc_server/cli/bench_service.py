@@ -65,13 +65,18 @@ def service(
     }
     steps: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as d, server_mod.ServerProcess(Path(d)) as server:
-        six = loadtest.load_trial(server.url, run, agents=6, seconds=seconds, method=method)
+        admin = server.admin_token
+        six = loadtest.load_trial(
+            server.url, run, agents=6, seconds=seconds, method=method, admin_token=admin
+        )
         best = 0
         for n in [k for k in (6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256) if k <= max_agents]:
             trial = (
                 six
                 if n == 6
-                else loadtest.load_trial(server.url, run, agents=n, seconds=3.0, method=method)
+                else loadtest.load_trial(
+                    server.url, run, agents=n, seconds=3.0, method=method, admin_token=admin
+                )
             )
             steps.append(
                 {
@@ -149,7 +154,12 @@ def fuzz(
     run = _sim(3, 40, 3, config)
     with tempfile.TemporaryDirectory() as d, http("server").ServerProcess(Path(d)) as server:
         res = http("loadtest").fuzz(
-            server.url, run, cases=cases, time_limit_s=time_limit_s, method=method
+            server.url,
+            run,
+            cases=cases,
+            time_limit_s=time_limit_s,
+            method=method,
+            admin_token=server.admin_token,
         )
     _emit(res.to_json(), as_json)
     if res.server_errors:

@@ -54,11 +54,10 @@ def demo(
         cfg = load(config)
         typer.echo(f"simulating {agents} agents for {steps} steps (indoor, lidar2d, seed {seed})")
         run = load_dataset(f"sim:agents={agents},steps={steps},seed={seed}", cfg)
-        with (
-            tempfile.TemporaryDirectory() as store,
-            http("server").ServerThread(cfg, Path(store)) as url,
-        ):
-            used, est, merge = _stream(url, run, method)
+        with tempfile.TemporaryDirectory() as store:
+            server = http("server").ServerThread(cfg, Path(store))
+            with server as url:
+                used, est, merge = _stream(url, server.admin_token, run, method)
         truth = run.truth_trajectories()
         _print_table(used, est, truth, merge, cfg)
         _plot(out, est, truth, run)
@@ -68,7 +67,7 @@ def demo(
 
 
 def _stream(
-    url: str, run: RunLog, method: str | None
+    url: str, admin_token: str, run: RunLog, method: str | None
 ) -> tuple[str, dict[str, Any], dict[str, str]]:
     from rich.progress import Progress
 
@@ -77,7 +76,7 @@ def _stream(
     steps: dict[float, list[Any]] = {}
     for p in run.packets:
         steps.setdefault(p.stamp_s, []).append(p)
-    with http("client").GPCClient(url) as client:
+    with http("client").GPCClient(url, admin_token=admin_token) as client:
         fleet = client.create_fleet(method=method, meta=run.header.meta.model_dump(mode="json"))
         client.register_agents(fleet.fleet_id, run.header.agents)
         with Progress(transient=True) as progress:

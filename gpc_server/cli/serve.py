@@ -10,6 +10,7 @@ from types import ModuleType
 from typing import Annotated
 
 import typer
+from pydantic import SecretStr
 
 from api.errors import GPCError
 from gpc_server.cli import ConfigOpt, app, fail, load
@@ -17,6 +18,7 @@ from gpc_server.cli import ConfigOpt, app, fail, load
 fleet_app = typer.Typer(no_args_is_help=True, help="Fleets of a running server.")
 app.add_typer(fleet_app, name="fleet")
 ServerOpt = Annotated[str, typer.Option("--server", help="base URL of a `gpc serve`")]
+ADMIN_ENV = "GPC_SERVER__ADMIN_TOKEN"
 
 
 def http(module: str) -> ModuleType:
@@ -31,37 +33,71 @@ def serve(
     port: Annotated[int, typer.Option(help="TCP port")] = 8000,
     data_dir: Annotated[Path | None, typer.Option(help="store folder (server.store_dir)")] = None,
     log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
+    admin_token: Annotated[
+        str | None,
+        typer.Option(
+            help="token that creates fleets (server.admin_token); unset: one is generated "
+            "and printed",
+            envvar=ADMIN_ENV,
+            show_envvar=True,
+        ),
+    ] = None,
     config: ConfigOpt = None,
 ) -> None:
     """Serve the HTTP API (one process, one worker); every fleet is rebuilt from its log first.
 
+    Creating a fleet (and /v1/batch) needs the admin token: pass it, set GPC_SERVER__ADMIN_TOKEN,
+    or let this command generate one and print it (valid until the process stops).
+
     \b
     Example:
-      gpc serve --host 127.0.0.1 --port 8000 --data-dir gpc-store
+      GPC_SERVER__ADMIN_TOKEN=$(openssl rand -hex 24) gpc serve --port 8000 --data-dir gpc-store
     """
     cfg = load(config)
+    if admin_token:
+        secret = SecretStr(admin_token)
+        cfg = cfg.model_copy(
+            update={"server": cfg.server.model_copy(update={"admin_token": secret})}
+        )
     store = data_dir if data_dir is not None else cfg.server.store_dir
-    http("server").serve(cfg, host=host, port=port, data_dir=store, log_level=log_level)
+    server = http("server")
+    generated = cfg.server.admin_token is None
+    cfg, token = server.with_admin_token(cfg)
+    if generated:
+        typer.echo(f"admin token (creates fleets; set {ADMIN_ENV} to keep one): {token}")
+    server.serve(cfg, host=host, port=port, data_dir=store, log_level=log_level)
 
 
 @fleet_app.command("create")
 def fleet_create(
     server: ServerOpt,
     agents_from: Annotated[Path, typer.Option(help="a run log whose agents to register")],
+    admin_token: Annotated[
+        str,
+        typer.Option(help="the server's admin token", envvar=ADMIN_ENV, show_envvar=True),
+    ],
     method: Annotated[str | None, typer.Option(help="default: the server's best method")] = None,
+    idempotency_key: Annotated[
+        str | None,
+        typer.Option(help="re-run with the same key after a failure: same fleet, fresh token"),
+    ] = None,
 ) -> None:
     """Create a fleet, register a run's agents, print JSON with `fleet_id` and `token`.
 
     \b
     Example:
-      gpc fleet create --server http://127.0.0.1:8000 --agents-from run.gpclog
+      gpc fleet create --server http://127.0.0.1:8000 --agents-from run.gpclog --admin-token A
     """
     from gpc_server.runlog import iter_run_log
 
     try:
         header, _ = iter_run_log(agents_from)
-        with http("client").GPCClient(server) as client:
-            fleet = client.create_fleet(method=method, meta=header.meta.model_dump(mode="json"))
+        with http("client").GPCClient(server, admin_token=admin_token) as client:
+            fleet = client.create_fleet(
+                method=method,
+                meta=header.meta.model_dump(mode="json"),
+                idempotency_key=idempotency_key,
+            )
             client.register_agents(fleet.fleet_id, header.agents)
     except GPCError as exc:
         fail(exc)

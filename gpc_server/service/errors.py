@@ -40,6 +40,14 @@ class SeqTooOld(InputError):
     """A packet older than the out-of-order window: later packets were already applied."""
 
 
+class SeqConflict(InputError):
+    """A seq already accepted, repeated with different content (a seq names one packet)."""
+
+
+class IdempotencyKeyReused(InputError):
+    """An Idempotency-Key sent again with a different request body."""
+
+
 class NotAuthenticated(ServiceError):
     """No bearer token, or a malformed one."""
 

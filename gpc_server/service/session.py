@@ -29,12 +29,13 @@ from gpc_server.service.errors import (
     AgentConflict,
     Busy,
     NotReady,
+    SeqConflict,
     SeqTooOld,
     UnknownAgent,
 )
 from gpc_server.service.metrics import ServiceMetrics
 from gpc_server.service.sequencer import Sequencer
-from gpc_server.service.store import EventKind, FleetRow, Snapshot, Store
+from gpc_server.service.store import EventKind, FleetRow, Snapshot, Store, body_digest
 from gpc_server.service.wire import decode_packet, encode_packet
 from gpc_server.trajectory import Trajectory
 
@@ -141,6 +142,10 @@ class FleetSession:
             if old:
                 raise self._too_old(old)
             new = [p for p, v in zip(packets, verdicts, strict=True) if v == "new"]
+            bodies = {(p.agent_id, p.seq): encode_packet(p) for p in new}
+            repeats = [p for p, v in zip(packets, verdicts, strict=True) if v == "duplicate"]
+            if repeats:
+                self._check_repeats(repeats, bodies)
             depth = self._queue.qsize()
             if depth + len(new) > self._cfg.server.queue_max_packets:
                 raise Busy(
@@ -149,7 +154,7 @@ class FleetSession:
                     self._cfg.server.retry_after_s,
                 )
             if new:
-                rows = [("packet", p.agent_id, p.seq, encode_packet(p)) for p in new]
+                rows = [("packet", p.agent_id, p.seq, bodies[(p.agent_id, p.seq)]) for p in new]
                 idx = self._store.append(self.fleet_id, rows)  # type: ignore[arg-type]
                 now = time.perf_counter()
                 for p, i in zip(new, idx, strict=True):
@@ -161,6 +166,25 @@ class FleetSession:
         self._metrics.packets_accepted.labels(self.fleet_id).inc(len(new))
         self._metrics.packets_duplicate.labels(self.fleet_id).inc(len(packets) - len(new))
         return Ack(len(new), len(packets) - len(new), self._queue.qsize(), next_seq, released)
+
+    def _check_repeats(
+        self, repeats: list[MeasurementPacket], bodies: dict[tuple[str, int], bytes]
+    ) -> None:
+        """A repeated seq is acknowledged only if its content is the stored packet's (SHA-256 of
+        the stored bytes); else the request is refused, nothing stored."""
+        earlier = {k: body_digest(b) for k, b in bodies.items()}  # repeats within this request
+        keys = [(p.agent_id, p.seq) for p in repeats if (p.agent_id, p.seq) not in earlier]
+        stored = {**self._store.packet_digests(self.fleet_id, keys), **earlier}
+        for p in repeats:
+            digest = body_digest(encode_packet(p))
+            first = stored.get((p.agent_id, p.seq))
+            if first is not None and first != digest:
+                raise SeqConflict(
+                    f"agent {p.agent_id!r} seq {p.seq} was already accepted with other content "
+                    f"(sha256 {first[:12]}..., this one {digest[:12]}...): a seq names one "
+                    "packet; resend the original, or send new data under the next seq "
+                    f"({self._seq.next_seq(p.agent_id)} is the next to apply)"
+                )
 
     def _put(self, job: _Job) -> None:
         self._n_released += 1

@@ -3,15 +3,21 @@
 Tables:
 - `fleets`: id, SHA-256 of the token, method, run meta (JSON), creation time;
 - `events`: every accepted agent registration and packet of every fleet, in arrival order
-  (`idx`), the packet as msgpack bytes (`wire.encode_packet`), unique per (fleet, agent, seq);
-- `snapshots`: per fleet, how many events were applied and the latest estimates then (JSON).
+  (`idx`), the packet as msgpack bytes (`wire.encode_packet`) and their SHA-256, unique per
+  (fleet, agent, seq);
+- `snapshots`: per fleet, how many events were applied and the latest estimates then (JSON);
+- `estimator_snapshots`: per fleet, the estimator's state after `n_applied` events (msgpack of
+  plain data, `service/snapshot.py`), for the methods whose state is plain data;
+- `fleet_requests`: the `Idempotency-Key` of each POST /v1/fleets, its request digest, its fleet.
 
-Rebuilding a fleet replays its events in `idx` order through the same sequencer and
-estimator, so it reaches the estimates it had; nothing here is ever unpickled.
+Rebuilding a fleet replays its events in release order through the same sequencer and
+estimator (from the estimator snapshot on, where there is one), so it reaches the estimates it
+had; nothing here is ever unpickled.
 """
 
 from __future__ import annotations
 
+import hashlib
 import sqlite3
 import threading
 from collections.abc import Iterator
@@ -34,7 +40,18 @@ CREATE INDEX IF NOT EXISTS events_fleet_idx ON events(fleet_id, idx);
 CREATE TABLE IF NOT EXISTS snapshots (
     fleet_id TEXT PRIMARY KEY, n_applied INTEGER NOT NULL, latest_json TEXT NOT NULL,
     written_s REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS estimator_snapshots (
+    fleet_id TEXT PRIMARY KEY, n_applied INTEGER NOT NULL, fingerprint TEXT NOT NULL,
+    apply_errors INTEGER NOT NULL, state BLOB NOT NULL, written_s REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS fleet_requests (
+    idempotency_key TEXT PRIMARY KEY, request_sha256 TEXT NOT NULL, fleet_id TEXT NOT NULL,
+    created_s REAL NOT NULL);
 """
+
+
+def body_digest(body: bytes) -> str:
+    """SHA-256 of a stored packet's bytes: a repeated seq must carry the same digest."""
+    return hashlib.sha256(body).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -62,6 +79,15 @@ class Snapshot:
     written_s: float
 
 
+@dataclass(frozen=True)
+class EstimatorSnapshot:
+    n_applied: int  # events of the release order the state includes
+    fingerprint: str  # method, meta and estimator config it was taken under
+    apply_errors: int
+    state: bytes
+    written_s: float
+
+
 class Store:
     """Thread-safe access to the SQLite file; every write is one committed transaction."""
 
@@ -73,16 +99,40 @@ class Store:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute(f"PRAGMA synchronous={'FULL' if synchronous == 'FULL' else 'NORMAL'}")
         self._db.executescript(_SCHEMA)
+        columns = {r[1] for r in self._db.execute("PRAGMA table_info(events)")}
+        if "body_sha256" not in columns:  # a store written before content digests
+            self._db.execute("ALTER TABLE events ADD COLUMN body_sha256 TEXT")
 
     def close(self) -> None:
         with self._lock:
             self._db.close()
 
-    def add_fleet(self, row: FleetRow) -> None:
+    def add_fleet(self, row: FleetRow, request: tuple[str, str] | None = None) -> None:
+        """Store a fleet; with `request` = (idempotency key, request digest) in one transaction."""
         with self._lock, self._db:
             self._db.execute(
                 "INSERT INTO fleets VALUES (?, ?, ?, ?, ?)",
                 (row.fleet_id, row.token_sha256, row.method, row.meta_json, row.created_s),
+            )
+            if request is not None:
+                self._db.execute(
+                    "INSERT INTO fleet_requests VALUES (?, ?, ?, ?)",
+                    (*request, row.fleet_id, row.created_s),
+                )
+
+    def fleet_request(self, key: str) -> tuple[str, str] | None:
+        """(request digest, fleet id) of an idempotency key already used."""
+        with self._lock:
+            row = self._db.execute(
+                "SELECT request_sha256, fleet_id FROM fleet_requests WHERE idempotency_key = ?",
+                (key,),
+            ).fetchone()
+        return None if row is None else (row[0], row[1])
+
+    def set_token(self, fleet_id: str, token_sha256: str) -> None:
+        with self._lock, self._db:
+            self._db.execute(
+                "UPDATE fleets SET token_sha256 = ? WHERE fleet_id = ?", (token_sha256, fleet_id)
             )
 
     def fleets(self) -> list[FleetRow]:
@@ -99,9 +149,9 @@ class Store:
             try:
                 idx = [
                     self._db.execute(
-                        "INSERT INTO events (fleet_id, kind, agent_id, seq, body) "
-                        "VALUES (?, ?, ?, ?, ?)",
-                        (fleet_id, kind, agent_id, seq, body),
+                        "INSERT INTO events (fleet_id, kind, agent_id, seq, body, body_sha256) "
+                        "VALUES (?, ?, ?, ?, ?, ?)",
+                        (fleet_id, kind, agent_id, seq, body, body_digest(body)),
                     ).lastrowid
                     for kind, agent_id, seq, body in events
                 ]
@@ -133,6 +183,22 @@ class Store:
             by_idx = {r[0]: Event(*r) for r in rows}
             yield from (by_idx[i] for i in part)
 
+    def packet_digests(
+        self, fleet_id: str, keys: list[tuple[str, int]]
+    ) -> dict[tuple[str, int], str]:
+        """SHA-256 of the stored bodies of these (agent_id, seq), where stored."""
+        out: dict[tuple[str, int], str] = {}
+        with self._lock:
+            for agent_id, seq in keys:
+                row = self._db.execute(
+                    "SELECT body_sha256, body FROM events WHERE fleet_id = ? AND kind = 'packet' "
+                    "AND agent_id = ? AND seq = ?",
+                    (fleet_id, agent_id, seq),
+                ).fetchone()
+                if row is not None:
+                    out[(agent_id, seq)] = row[0] or body_digest(row[1])
+        return out
+
     def agent_bodies(self, fleet_id: str) -> list[bytes]:
         with self._lock:
             rows = self._db.execute(
@@ -155,3 +221,26 @@ class Store:
                 (fleet_id,),
             ).fetchone()
         return None if row is None else Snapshot(*row)
+
+    def write_estimator_snapshot(self, fleet_id: str, snap: EstimatorSnapshot) -> None:
+        with self._lock, self._db:
+            self._db.execute(
+                "INSERT OR REPLACE INTO estimator_snapshots VALUES (?, ?, ?, ?, ?, ?)",
+                (
+                    fleet_id,
+                    snap.n_applied,
+                    snap.fingerprint,
+                    snap.apply_errors,
+                    snap.state,
+                    snap.written_s,
+                ),
+            )
+
+    def estimator_snapshot(self, fleet_id: str) -> EstimatorSnapshot | None:
+        with self._lock:
+            row = self._db.execute(
+                "SELECT n_applied, fingerprint, apply_errors, state, written_s "
+                "FROM estimator_snapshots WHERE fleet_id = ?",
+                (fleet_id,),
+            ).fetchone()
+        return None if row is None else EstimatorSnapshot(*row)

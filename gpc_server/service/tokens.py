@@ -11,10 +11,15 @@ import hmac
 import secrets
 
 TOKEN_PREFIX = "gpct_"
+ADMIN_PREFIX = "gpca_"
 
 
 def new_token() -> str:
     return TOKEN_PREFIX + secrets.token_urlsafe(32)
+
+
+def new_admin_token() -> str:
+    return ADMIN_PREFIX + secrets.token_urlsafe(32)
 
 
 def token_digest(token: str) -> str:

@@ -54,11 +54,21 @@ def app_client(tmp_path: Path, small_limits_config: GPCConfig) -> Iterator[TestC
 
 
 @pytest.fixture
-def fleet(app_client: TestClient, three_agent_fleet: RunLog) -> tuple[str, dict[str, str]]:
+def admin_headers(app_client: TestClient) -> dict[str, str]:
+    """The app's admin token (generated at start: the config sets none) as a bearer header."""
+    return {"Authorization": f"Bearer {app_client.app.state.service.admin_token}"}  # type: ignore[attr-defined]
+
+
+@pytest.fixture
+def fleet(
+    app_client: TestClient, three_agent_fleet: RunLog, admin_headers: dict[str, str]
+) -> tuple[str, dict[str, str]]:
     """A dead-reckoning fleet (the 4xx paths do not depend on the method) with the three agents
     registered: (fleet_id, auth headers)."""
     meta = three_agent_fleet.header.meta.model_dump(mode="json")
-    r = app_client.post("/v1/fleets", json={"method": "dead-reckoning", "meta": meta})
+    r = app_client.post(
+        "/v1/fleets", json={"method": "dead-reckoning", "meta": meta}, headers=admin_headers
+    )
     assert r.status_code == 201, r.text
     fid, headers = r.json()["fleet_id"], {"Authorization": f"Bearer {r.json()['token']}"}
     for spec in three_agent_fleet.header.agents:

@@ -31,7 +31,7 @@ def _assert_same_estimates(client: GPCClient, fleet_id: str, run: RunLog, method
 def test_fleet_route_in_log_order_reaches_the_replay_estimates(
     live_server: ServerProcess, three_agent_fleet: RunLog, graph_method: str
 ) -> None:
-    with GPCClient(live_server.url) as client:
+    with GPCClient(live_server.url, admin_token=live_server.admin_token) as client:
         meta = three_agent_fleet.header.meta.model_dump(mode="json")
         fleet = client.create_fleet(method=graph_method, meta=meta)
         client.register_agents(fleet.fleet_id, three_agent_fleet.header.agents)
@@ -50,7 +50,7 @@ def test_per_agent_json_route_out_of_order_within_the_window_reaches_dead_reckon
     """Dead reckoning is independent per agent, so per-agent posts in any interleaving, each
     agent's packets shuffled within the out-of-order window, must give the replay result."""
     rng = random.Random(4)
-    with GPCClient(live_server.url) as client:
+    with GPCClient(live_server.url, admin_token=live_server.admin_token) as client:
         meta = three_agent_fleet.header.meta.model_dump(mode="json")
         fleet = client.create_fleet(method="dead-reckoning", meta=meta)
         client.register_agents(fleet.fleet_id, three_agent_fleet.header.agents)
@@ -75,7 +75,7 @@ def test_batch_upload_answers_what_replay_computes(
 
     buf = io.BytesIO()
     write_run_log(buf, three_agent_fleet)
-    with GPCClient(live_server.url) as client:
+    with GPCClient(live_server.url, admin_token=live_server.admin_token) as client:
         res = client.batch(buf.getvalue(), method="dead-reckoning")
     expected = replay(three_agent_fleet, "dead-reckoning", GPCConfig())
     assert res.metrics["rmse_m"] == expected.to_json()["rmse_m"]
@@ -87,7 +87,7 @@ def test_batch_upload_answers_what_replay_computes(
 def test_the_stream_sends_pose_updates(
     live_server: ServerProcess, three_agent_fleet: RunLog
 ) -> None:
-    with GPCClient(live_server.url) as client:
+    with GPCClient(live_server.url, admin_token=live_server.admin_token) as client:
         fleet = client.create_fleet(method="dead-reckoning")
         client.register_agents(fleet.fleet_id, three_agent_fleet.header.agents)
         client.post_packets(fleet.fleet_id, three_agent_fleet.packets[:9])

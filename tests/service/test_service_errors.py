@@ -108,12 +108,13 @@ def test_malformed_binary_bodies_say_what_the_format_needs(
 
 
 def test_a_wrong_content_type_is_415_and_names_the_accepted_ones(
-    app_client: TestClient, fleet: Fleet, accepted: int
+    app_client: TestClient, fleet: Fleet, accepted: int, admin_headers: dict[str, str]
 ) -> None:
     r = _post(app_client, fleet, b"a0,1,0.0", "text/csv")
     assert r.status_code == 415
     assert "application/json" in r.json()["detail"] and MSGPACK in r.json()["detail"]
-    r = app_client.post("/v1/batch", content=b"{}", headers={"Content-Type": "application/json"})
+    headers = {**admin_headers, "Content-Type": "application/json"}
+    r = app_client.post("/v1/batch", content=b"{}", headers=headers)
     assert r.status_code == 415 and "application/octet-stream" in r.json()["detail"]
     _unchanged(app_client, fleet, accepted)
 
@@ -145,9 +146,10 @@ def test_a_full_queue_answers_429_with_retry_after(
 
 
 def test_a_token_opens_its_own_fleet_only(
-    app_client: TestClient, fleet: Fleet, three_agent_fleet: RunLog
+    app_client: TestClient, fleet: Fleet, three_agent_fleet: RunLog, admin_headers: dict[str, str]
 ) -> None:
-    other = app_client.post("/v1/fleets", json={"method": "dead-reckoning"}).json()
+    body = {"method": "dead-reckoning"}
+    other = app_client.post("/v1/fleets", json=body, headers=admin_headers).json()
     mine, headers = fleet
     other_headers = {"Authorization": f"Bearer {other['token']}"}
     for method, url in [
