@@ -9,10 +9,18 @@ import numpy as np
 import pytest
 
 from api.errors import DatasetError
+from api.schemas import OdometryNoise
 from gpc_server import se2
 from gpc_server.config import GPCConfig
 from gpc_server.datasets import load_dataset
-from gpc_server.datasets.carmen import load_carmen_log, load_carmen_relations
+from gpc_server.datasets.carmen import (
+    INTEL_ODOMETRY_NOISE,
+    load_carmen_log,
+    load_carmen_relations,
+    measure_odometry_noise,
+    to_run_log,
+)
+from gpc_server.methods import run_method
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -80,3 +88,29 @@ def test_intel_log_and_every_relation_match():
     log = load_carmen_log("intel", cfg)
     rel = load_carmen_relations("intel", cfg, log)
     assert log.ranges_m.shape[1] == 180 and len(rel.index_a) == 2984 and rel.unmatched == 0
+
+
+@pytest.mark.skipif(not (REAL / "intel").is_dir(), reason="no Intel log in the data directory")
+def test_intel_odometry_noise_is_the_one_measured_on_its_short_relations():
+    cfg = GPCConfig(data_dir=REAL)
+    log = load_carmen_log("intel", cfg)
+    fit = measure_odometry_noise(log, load_carmen_relations("intel", cfg, log))
+    assert fit.relations > 1000
+    assert fit.noise == INTEL_ODOMETRY_NOISE
+    run = load_dataset("carmen:intel", cfg)
+    assert run.header.agents[0].odometry_noise == INTEL_ODOMETRY_NOISE
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (REAL / "intel").is_dir(), reason="no Intel log in the data directory")
+def test_intel_odometry_chain_stays_solvable_in_isam2():
+    """Regression (issue 3's open bug): the plain odometry chain of the Intel log stopped iSAM2
+    with IndeterminateLinearSystem at keyframe ~1665 under the default OdometryNoise (3-5x
+    tighter than measured; Hessian condition 2.9e11); with the measured noise it completes."""
+    cfg = GPCConfig(data_dir=REAL)
+    log = load_carmen_log("intel", cfg)
+    with pytest.raises(RuntimeError, match="Indeterminate"):
+        run_method("odom-range", to_run_log(log, odometry_noise=OdometryNoise()), cfg)
+    res = run_method("odom-range", to_run_log(log), cfg)
+    assert len(res.estimates["robot"].stamps_s) == len(log.scan_stamps_s)
+    assert res.stats["counts"]["keyframes"] > 1700

@@ -27,7 +27,15 @@ from typing import Any
 import numpy as np
 
 from api.errors import DatasetError, MissingDependencyError
-from api.schemas import AgentSpec, Lidar2DParams, MeasurementPacket, Odometry, Pose2D, Scan
+from api.schemas import (
+    AgentSpec,
+    Lidar2DParams,
+    MeasurementPacket,
+    Odometry,
+    OdometryNoise,
+    Pose2D,
+    Scan,
+)
 from gpc_server import se2
 from gpc_server.config import GPCConfig
 from gpc_server.datasets.common import STAMP_DECIMALS, interpolate_poses, open_text, parse_options
@@ -36,6 +44,18 @@ from gpc_server.runlog import RunHeader, RunLog, RunMeta
 log = logging.getLogger(__name__)
 MATCH_TOLERANCE_S = 1e-3
 OPTIONS: dict[str, Any] = {"split": 1, "source": "auto"}
+# Wheel odometry noise of the Intel log (delta form of `odometry_increment`: per scan packet,
+# sigma_xy = v_frac * |step| + 0.1 * v_floor_mps, sigma_theta = omega_frac * |turn| + 0.1 *
+# omega_floor_radps), measured by `measure_odometry_noise` on its 1754 short relations (<= 40
+# scans apart): per packet 4.6 mm / 6.0 mrad driving straight (5.8 cm and 6 mrad a packet), 3.3
+# mm / 12.3 mrad turning in place (91 mrad a packet). The default OdometryNoise (5 % + 1 mm, 5 % +
+# 2 mrad a packet) is 3-5x tighter: with it the Hessian of the plain odometry chain (1766
+# keyframes) has condition 2.9e11 and GTSAM's Cholesky (iSAM2) fails on it
+# (IndeterminateLinearSystem), ICP loops or not.
+INTEL_ODOMETRY_NOISE = OdometryNoise(
+    v_frac=0.02, omega_frac=0.07, v_floor_mps=0.033, omega_floor_radps=0.055
+)
+SHORT_RELATION_SCANS = 40
 
 
 @dataclass(frozen=True)
@@ -161,6 +181,74 @@ def match_relations(
     return Relations(ia[ok], ib[ok], relations[ok, 2:5].copy(), int((~ok).sum()))
 
 
+@dataclass(frozen=True)
+class OdometryNoiseFit:
+    """Per-packet odometry error in two regimes, and the OdometryNoise that reproduces them."""
+
+    straight_sigma_xy_m: float
+    straight_sigma_theta_rad: float
+    straight_step_m: float
+    straight_turn_rad: float
+    turning_sigma_xy_m: float
+    turning_sigma_theta_rad: float
+    turning_turn_rad: float
+    relations: int
+    noise: OdometryNoise
+
+
+def measure_odometry_noise(
+    log_: CarmenLog, relations: Relations, max_gap_scans: int = SHORT_RELATION_SCANS
+) -> OdometryNoiseFit:
+    """Fit the delta-form OdometryNoise to the odometry error on the short relations.
+
+    e = T_rel^-1 T_odo(a, b) over relations at most `max_gap_scans` apart; per packet sigma =
+    robust std (1.4826 MAD) / sqrt(median packets per relation), in two regimes: driving straight
+    (< 0.02 rad and > 3 cm a packet) and turning in place (< 1.5 mm and > 0.03 rad a packet).
+    The straight regime gives the floors, turning in place omega_frac; v_frac is what is left of
+    the translation error's growth with the step (at least 1 %).
+    """
+    odo = log_.odom_xyt
+    steps = se2.between(odo[:-1], odo[1:])
+    path = np.r_[0.0, np.cumsum(np.hypot(steps[:, 0], steps[:, 1]))]
+    turn = np.r_[0.0, np.cumsum(np.abs(steps[:, 2]))]
+    ia, ib = relations.index_a, relations.index_b
+    n = ib - ia
+    short = (n > 0) & (n <= max_gap_scans)
+    step_m = (path[ib] - path[ia]) / np.maximum(n, 1)
+    turn_rad = (turn[ib] - turn[ia]) / np.maximum(n, 1)
+    e = se2.between(relations.T_a_b, se2.between(odo[ia], odo[ib]))
+
+    def regime(m: np.ndarray) -> tuple[float, float]:
+        if m.sum() < 10:
+            raise DatasetError(f"{log_.name}: too few short relations to measure odometry noise")
+        root_n = float(np.sqrt(np.median(n[m])))
+        sxy = np.sqrt((_robust_std(e[m, 0]) ** 2 + _robust_std(e[m, 1]) ** 2) / 2.0)
+        return float(sxy) / root_n, _robust_std(e[m, 2]) / root_n
+
+    straight = short & (turn_rad < 0.02) & (step_m > 0.03)
+    turning = short & (step_m < 0.0015) & (turn_rad > 0.03)
+    s_xy, s_th = regime(straight)
+    t_xy, t_th = regime(turning)
+    d_s, th_s, th_t = (
+        float(np.median(x)) for x in (step_m[straight], turn_rad[straight], turn_rad[turning])
+    )
+    omega_frac = max((t_th - s_th) / max(th_t - th_s, 1e-6), 0.0)
+    floor_th = max(s_th - omega_frac * th_s, 1e-4)
+    v_frac = max((s_xy - t_xy) / max(d_s, 1e-6), 0.01)
+    floor_xy = max(min(s_xy, t_xy), 1e-4)
+    noise = OdometryNoise(
+        v_frac=round(v_frac, 2),
+        omega_frac=round(omega_frac, 2),
+        v_floor_mps=round(10.0 * floor_xy, 3),
+        omega_floor_radps=round(10.0 * floor_th, 3),
+    )
+    return OdometryNoiseFit(s_xy, s_th, d_s, th_s, t_xy, t_th, th_t, int(short.sum()), noise)
+
+
+def _robust_std(x: np.ndarray) -> float:
+    return float(1.4826 * np.median(np.abs(x - np.median(x))))
+
+
 def log_dir(name: str, cfg: GPCConfig) -> Path:
     folder = Path(cfg.data_dir) / name
     if not folder.is_dir():
@@ -212,14 +300,18 @@ def scan_keys(log_: CarmenLog, split: int = 1) -> list[tuple[str, float]]:
     return keys
 
 
-def to_run_log(log_: CarmenLog, *, split: int = 1) -> RunLog:
-    """CarmenLog -> RunLog with `split` agents (see the module docstring)."""
+def to_run_log(
+    log_: CarmenLog, *, split: int = 1, odometry_noise: OdometryNoise = INTEL_ODOMETRY_NOISE
+) -> RunLog:
+    """CarmenLog -> RunLog with `split` agents (see the module docstring); every agent gets
+    `odometry_noise` (measured on Intel, `INTEL_ODOMETRY_NOISE`)."""
     ids, pieces, t0 = _split(log_, split)
     first = log_.odom_xyt[0]
     agents = [
         AgentSpec(
             agent_id=a,
             sensor=log_.sensor,
+            odometry_noise=odometry_noise,
             start_pose=Pose2D(x=first[0], y=first[1], theta=first[2]) if split == 1 else None,
         )
         for a in ids
