@@ -63,7 +63,9 @@ def test_runs_deterministic_with_positive_definite_covariances(
     assert m.nees.nees_mean is not None and np.isfinite(m.nees.nees_mean)
 
 
-@pytest.mark.parametrize("method", ["uwb-cl", "vio-uwb-clsr", "mas-rdi", "si-lot"])
+@pytest.mark.parametrize(
+    "method", ["uwb-cl", "vio-uwb-clsr", "mas-rdi", "si-lot", "3dma-gnss-dcl", "cdc-cl"]
+)
 def test_cooperative_ranging_beats_dead_reckoning(
     method: str, drifting_odometry_run: RunLog
 ) -> None:

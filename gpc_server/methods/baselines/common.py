@@ -26,6 +26,7 @@ from api.schemas import AgentSpec, MeasurementPacket, RadioParams
 from gpc_server import se2
 from gpc_server.config import GPCConfig
 from gpc_server.methods.base import AgentEstimate
+from gpc_server.odometry import odometry_increment
 from gpc_server.runlog import RunMeta
 from gpc_server.sim.sensors import walls_crossed
 from gpc_server.sim.worlds import World
@@ -43,6 +44,7 @@ class AgentTrack:
     spec: AgentSpec
     xyt: np.ndarray
     cov_world: np.ndarray
+    cov_ind: np.ndarray  # the part of cov_world independent of the neighbours (split CI)
     stamps_s: list[float] = field(default_factory=list)
     poses: list[np.ndarray] = field(default_factory=list)
     covs: list[np.ndarray] = field(default_factory=list)
@@ -86,7 +88,9 @@ class SyncedFleet(ABC):
             raise InputError(f"agent {spec.agent_id!r} is already registered")
         sp = spec.start_pose
         start = np.zeros(3) if sp is None else np.array([sp.x, sp.y, sp.theta])
-        self.tracks[spec.agent_id] = AgentTrack(spec, start, self.p0_world.copy())
+        self.tracks[spec.agent_id] = AgentTrack(
+            spec, start, self.p0_world.copy(), self.p0_world.copy()
+        )
         self.peer_bytes[spec.agent_id] = 0
         if isinstance(spec.sensor, RadioParams) and self._radio is None:
             self._radio = RadioModel.of(spec.sensor, self.meta)
@@ -151,6 +155,34 @@ class SyncedFleet(ABC):
         t.stamps_s.append(stamp_s)
         t.poses.append(t.xyt.copy())
         t.covs.append(body_cov(t.xyt, t.cov_world) if cov_body is None else cov_body)
+
+    def predict(self, agent_id: str, packet: MeasurementPacket) -> None:
+        """EKF prediction of the agent's pose by the packet's odometry (no odometry: none);
+        the odometry noise is independent of everything, so it adds to `cov_ind` too."""
+        if packet.odometry is None:
+            return
+        t = self.tracks[agent_id]
+        delta, q = odometry_increment(packet.odometry, t.spec.odometry_noise)
+        f, g = motion_jacobians(t.xyt, delta)
+        t.cov_ind = f @ t.cov_ind @ f.T + g @ q @ g.T
+        t.xyt, t.cov_world = predict_pose(t.xyt, t.cov_world, delta, q)
+
+    def update(
+        self,
+        agent_id: str,
+        residual: np.ndarray,
+        h: np.ndarray,
+        r_ind: np.ndarray,
+        r_dep: np.ndarray | None = None,
+        *,
+        gate: float | None = None,
+    ) -> bool:
+        """`split_ci_update` of the agent's pose; True when the gate accepted it."""
+        t = self.tracks[agent_id]
+        t.xyt, t.cov_world, t.cov_ind, ok = split_ci_update(
+            t.xyt, t.cov_world, t.cov_ind, residual, h, r_ind, r_dep, gate=gate
+        )
+        return ok
 
     def count(self, name: str, n: int = 1) -> None:
         self.counts[name] = self.counts.get(name, 0) + n
@@ -226,6 +258,93 @@ def ekf_update(
     i_kh = np.eye(len(x)) - k @ h
     p_new = i_kh @ p @ i_kh.T + k @ r @ k.T
     return x + k @ residual, 0.5 * (p_new + p_new.T), True
+
+
+_GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
+_CI_ITERATIONS = 8  # golden-section steps for w: the bracket shrinks to 2 % of (0, 1)
+
+
+def split_ci_update(
+    x: np.ndarray,
+    p: np.ndarray,
+    p_ind: np.ndarray,
+    residual: np.ndarray,
+    h: np.ndarray,
+    r_ind: np.ndarray,
+    r_dep: np.ndarray | None = None,
+    *,
+    gate: float | None = None,
+    block: int = 3,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """Split covariance intersection (Julier & Uhlmann 2001; for cooperative localization, Li &
+    Nashashibi 2013): (x, P, P_ind, accepted).
+
+    P_ind <= P is the part of the prior's covariance known to be independent of everything else
+    (the start prior, odometry noise, fresh sensor noise); P - P_ind may be correlated with the
+    measurement in an unknown way. The measurement noise splits the same way: r_ind fresh (a
+    range's own sigma^2), r_dep possibly correlated (a neighbour's broadcast covariance, re-sent
+    at every stamp and itself built from what we sent it). For w in (0, 1) the Kalman update of
+    P1 = (P - P_ind) / w + P_ind with R = r_dep / (1 - w) + r_ind is consistent for ANY such
+    correlation; w minimises det of the leading `block` x `block` (the own pose) of the result
+    (golden-section search), w = 1 (measurement unused) included. Without r_dep it is the plain
+    Joseph-form EKF update, with P_ind carried along. The gate tests the innovation against
+    H P H^T + r_ind + r_dep.
+
+    The plain EKF update, used before for such measurements, counts the neighbour's error as
+    fresh noise at every stamp: the decentralised baselines reached ANEES 5-12 (consistent: 3).
+    """
+    r_all = r_ind if r_dep is None else r_ind + r_dep
+    if gate is not None:
+        s = h @ p @ h.T + r_all
+        if float(residual @ np.linalg.solve(s, residual)) > gate:
+            return x, p, p_ind, False
+    if r_dep is None:
+        return (*_kalman(x, p, p_ind, residual, h, r_ind, r_ind), True)
+    p_dep = p - p_ind
+
+    def det_at(w: float) -> float:
+        """det of the own-pose block after the update with weight w (standard form: the
+        optimal gain makes it equal to the Joseph form)."""
+        p1 = p_dep / w + p_ind
+        ph = p1[:block] @ h.T
+        s = h @ p1 @ h.T + r_dep / (1.0 - w) + r_ind
+        return float(np.linalg.det(p1[:block, :block] - ph @ np.linalg.solve(s, ph.T)))
+
+    # golden-section search of w on (0, 1) (log det is unimodal in w for plain CI)
+    lo, hi = 1e-3, 1.0 - 1e-3
+    a, b = hi - _GOLDEN * (hi - lo), lo + _GOLDEN * (hi - lo)
+    fa, fb = det_at(a), det_at(b)
+    for _ in range(_CI_ITERATIONS):
+        if fa < fb:
+            hi, b, fb = b, a, fa
+            a = hi - _GOLDEN * (hi - lo)
+            fa = det_at(a)
+        else:
+            lo, a, fa = a, b, fb
+            b = lo + _GOLDEN * (hi - lo)
+            fb = det_at(b)
+    w, det = (a, fa) if fa < fb else (b, fb)
+    if det >= float(np.linalg.det(p[:block, :block])):  # w = 1: the measurement adds nothing
+        return x, p, p_ind, True
+    r_w = r_dep / (1.0 - w) + r_ind
+    return (*_kalman(x, p_dep / w + p_ind, p_ind, residual, h, r_w, r_ind), True)
+
+
+def _kalman(
+    x: np.ndarray,
+    p: np.ndarray,
+    p_ind: np.ndarray,
+    residual: np.ndarray,
+    h: np.ndarray,
+    r: np.ndarray,
+    r_ind: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Joseph-form update of P and of its independent part with the same gain."""
+    k = p @ h.T @ np.linalg.inv(h @ p @ h.T + r)
+    i_kh = np.eye(len(x)) - k @ h
+    p_new = i_kh @ p @ i_kh.T + k @ r @ k.T
+    pi_new = i_kh @ p_ind @ i_kh.T + k @ r_ind @ k.T
+    return x + k @ residual, 0.5 * (p_new + p_new.T), 0.5 * (pi_new + pi_new.T)
 
 
 def range_and_gradient(p_a: np.ndarray, p_b: np.ndarray) -> tuple[float, np.ndarray]:

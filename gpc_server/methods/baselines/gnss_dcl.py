@@ -2,10 +2,17 @@
 plus inter-agent ranging.
 
 Kept: every agent runs its own EKF (decentralized: no joint state, neighbours' cross-
-correlations ignored) that fuses (a) absolute "satellite" measurements corrected with a known
+correlations unknown) that fuses (a) absolute "satellite" measurements corrected with a known
 building map (the 3DMA idea: predict from the map which links are blocked / reflected, then
 model them instead of trusting them) and (b) inter-agent ranges to neighbours, whose broadcast
 estimate and covariance enter as an uncertain anchor (R = sigma^2 + u^T P_j u).
+The ranges enter by split covariance intersection (`common.split_ci_update`: sigma^2 fresh,
+u^T P_j u possibly correlated), the beacons' RSSI by the plain EKF update (fresh, independent
+noise). The plain EKF update used before for the ranges treated the neighbour's error
+u^T P_j u as fresh noise at every stamp, although it is the same error re-sent ten times a
+second and is itself correlated with ours (the neighbour ranged us): information counted many
+times over, and ANEES 5-12 on 300-step episodes where the centralised UWB-CL, which keeps
+the cross-correlations, scores about 2 (`docs/evaluation.md`, before and after).
 Adapted: we simulate no GNSS. The radio sensor's fixed beacons (`RadioParams.beacon_xy_m`)
 play the satellites: each RSSI is a pseudo-range-like measurement through the log-distance
 model, and the known walls (`RunMeta.map_walls_xy_m`) predict the NLOS attenuation at the
@@ -21,12 +28,9 @@ import numpy as np
 from api.schemas import MeasurementPacket
 from gpc_server.methods.baselines.common import (
     SyncedFleet,
-    ekf_update,
     gate_threshold,
-    predict_pose,
     range_and_gradient,
 )
-from gpc_server.odometry import odometry_increment
 
 
 class GnssDcl(SyncedFleet):
@@ -35,9 +39,7 @@ class GnssDcl(SyncedFleet):
     def _step(self, stamp_s: float, packets: dict[str, MeasurementPacket]) -> None:
         for a, pk in packets.items():
             t = self.tracks[a]
-            if pk.odometry is not None:
-                delta, q = odometry_increment(pk.odometry, t.spec.odometry_noise)
-                t.xyt, t.cov_world = predict_pose(t.xyt, t.cov_world, delta, q)
+            self.predict(a, pk)
             if t.known_start and pk.scan is not None and pk.scan.rssi_dbm is not None:
                 self._absolute_update(a, pk.scan.rssi_dbm)
         shared = {a: (t.xyt.copy(), t.cov_world.copy()) for a, t in self.tracks.items()}
@@ -58,9 +60,8 @@ class GnssDcl(SyncedFleet):
         sigma = radio.sigma_db + self.params.nlos_sigma_db * (walls > 0)
         h = np.zeros((int(heard.sum()), 3))
         h[:, :2] = jac[heard]
-        t.xyt, t.cov_world, ok = ekf_update(
-            t.xyt,
-            t.cov_world,
+        ok = self.update(
+            agent_id,
             (rssi_dbm - pred)[heard].astype(float),
             h,
             np.diag(sigma[heard] ** 2),
@@ -81,12 +82,12 @@ class GnssDcl(SyncedFleet):
             d, u = range_and_gradient(t.xyt[:2], xj[:2])
             sigma = self.range_sigma_m(pk, r.sigma_m)
             h = np.array([[u[0], u[1], 0.0]])
-            t.xyt, t.cov_world, ok = ekf_update(
-                t.xyt,
-                t.cov_world,
+            ok = self.update(
+                pk.agent_id,
                 np.array([r.range_m - d]),
                 h,
-                np.array([[sigma**2 + u @ pj[:2, :2] @ u]]),
+                np.array([[sigma**2]]),
+                np.array([[u @ pj[:2, :2] @ u]]),
                 gate=gate,
             )
             self.count("ranges_applied" if ok else "ranges_gated")

@@ -7,6 +7,13 @@ bearing where the packet carries one (`range_bearings`, e.g. MRCLAM), plus the p
 neighbour broadcasts (communication as one more sensor). Because the own pose and the tracks
 share one filter, a range to a well-localised neighbour corrects i's own pose. On radio runs
 the RSSI of the known beacons is a further sensor of the own pose (log-distance model).
+The broadcast positions enter by split covariance intersection (`common.split_ci_update`, the
+whole broadcast covariance counted as possibly correlated, w chosen for the own pose): a
+neighbour re-sends the same estimate, with the same error, at every stamp, and that estimate
+already holds what we told it. Fused by the plain EKF update as a fresh independent
+measurement (before), the track of a neighbour shrank below the neighbour's own covariance
+and the ranges to that over-trusted track made the own pose overconfident. Own ranges and
+RSSI (fresh noise) use the plain EKF update.
 Adapted: the simulator gives no bearings between agents, so on simulated runs the relative
 sensor is range only; the original's radar/vision detections are not simulated.
 """
@@ -19,10 +26,10 @@ from api.schemas import AgentSpec, MeasurementPacket
 from gpc_server import se2
 from gpc_server.methods.baselines.common import (
     SyncedFleet,
-    ekf_update,
     gate_threshold,
     motion_jacobians,
     range_and_gradient,
+    split_ci_update,
 )
 from gpc_server.odometry import odometry_increment
 
@@ -33,7 +40,8 @@ class MasRdi(SyncedFleet):
     """One EKF per agent over [own pose, others' positions]."""
 
     def _on_agent(self, spec: AgentSpec) -> None:
-        self._filters: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        # per agent: state, covariance, and the covariance's independent part (split CI)
+        self._filters: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._last_s: dict[str, float] = {}
         ids = list(self.tracks)
         for a in ids:  # (re)build: the tracked set is every other registered agent
@@ -42,7 +50,7 @@ class MasRdi(SyncedFleet):
             )
             p = np.eye(len(x)) * _INITIAL_TRACK_SIGMA_M**2
             p[:3, :3] = self.tracks[a].cov_world
-            self._filters[a] = (x, p)
+            self._filters[a] = (x, p, p.copy())
         self._others = {a: [b for b in ids if b != a] for a in ids}
 
     def _slot(self, a: str, b: str) -> int:
@@ -62,12 +70,12 @@ class MasRdi(SyncedFleet):
                 self._relative(a, pk)
                 if pk.scan is not None and pk.scan.rssi_dbm is not None:
                     self._rssi(a, pk.scan.rssi_dbm)
-            x, p = self._filters[a]
+            x, p, _ = self._filters[a]
             self.tracks[a].xyt, self.tracks[a].cov_world = x[:3].copy(), p[:3, :3].copy()
             self._record(a, stamp_s)
 
     def _predict(self, a: str, pk: MeasurementPacket, stamp_s: float) -> None:
-        x, p = self._filters[a]
+        x, p, p_ind = self._filters[a]
         dt = max(stamp_s - self._last_s.get(a, stamp_s), 0.0)
         self._last_s[a] = stamp_s
         q_full = np.eye(len(x)) * (self.params.target_speed_mps * dt) ** 2
@@ -77,37 +85,48 @@ class MasRdi(SyncedFleet):
             f, g = motion_jacobians(x[:3], delta)
             x = x.copy()
             x[:3] = se2.compose(x[:3], delta)
-            p = p.copy()
-            p[:3, :] = f @ p[:3, :]
-            p[:, :3] = p[:, :3] @ f.T
+            p, p_ind = p.copy(), p_ind.copy()
+            for m in (p, p_ind):
+                m[:3, :] = f @ m[:3, :]
+                m[:, :3] = m[:, :3] @ f.T
             q_full[:3, :3] = g @ q @ g.T
-        self._filters[a] = (x, p + q_full)
+        self._filters[a] = (x, p + q_full, p_ind + q_full)
 
     def _update(
-        self, a: str, residual: np.ndarray, h: np.ndarray, r: np.ndarray, name: str
+        self,
+        a: str,
+        residual: np.ndarray,
+        h: np.ndarray,
+        r: np.ndarray,
+        name: str,
+        *,
+        correlated: bool = False,
     ) -> None:
-        x, p = self._filters[a]
-        x, p, ok = ekf_update(
-            x, p, residual, h, r, gate=gate_threshold(len(residual), self.params.gate_prob)
-        )
-        self._filters[a] = (x, p)
+        """EKF update of a's filter; `correlated`: r may be correlated with the state (split
+        covariance intersection, `common.split_ci_update`)."""
+        x, p, p_ind = self._filters[a]
+        r_ind, r_dep = (np.zeros_like(r), r) if correlated else (r, None)
+        gate = gate_threshold(len(residual), self.params.gate_prob)
+        x, p, p_ind, ok = split_ci_update(x, p, p_ind, residual, h, r_ind, r_dep, gate=gate)
+        self._filters[a] = (x, p, p_ind)
         self.count(f"{name}_applied" if ok else f"{name}_gated")
 
     def _communicated(self, a: str, shared: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
-        x, _ = self._filters[a]
+        x = self._filters[a][0]
         for b, (xy_b, p_b) in shared.items():
             if b == a or not self.tracks[b].known_start:
                 continue
             k = self._slot(a, b)
             h = np.zeros((2, len(x)))
             h[:, k : k + 2] = np.eye(2)
-            self._update(a, xy_b - x[k : k + 2], h, p_b + 1e-6 * np.eye(2), "broadcasts")
+            r = p_b + 1e-6 * np.eye(2)
+            self._update(a, xy_b - x[k : k + 2], h, r, "broadcasts", correlated=True)
 
     def _relative(self, a: str, pk: MeasurementPacket) -> None:
         for r in pk.ranges:
             if r.to_agent not in self._others[a] or not self.tracks[r.to_agent].known_start:
                 continue
-            x, _ = self._filters[a]
+            x = self._filters[a][0]
             k = self._slot(a, r.to_agent)
             d, u = range_and_gradient(x[:2], x[k : k + 2])
             h = np.zeros((1, len(x)))
@@ -117,7 +136,7 @@ class MasRdi(SyncedFleet):
         for rb in pk.range_bearings:
             if rb.to_agent is None or rb.to_agent not in self._others[a]:
                 continue
-            x, _ = self._filters[a]
+            x = self._filters[a][0]
             k = self._slot(a, rb.to_agent)
             d, u = range_and_gradient(x[k : k + 2], x[:2])
             bearing = np.arctan2(u[1], u[0]) - x[2]
@@ -135,7 +154,7 @@ class MasRdi(SyncedFleet):
         heard = rssi_dbm > radio.floor_dbm
         if not np.any(heard):
             return
-        x, _ = self._filters[a]
+        x = self._filters[a][0]
         pred, jac = radio.predict(x[:2], np.zeros(len(rssi_dbm)))
         h = np.zeros((int(heard.sum()), len(x)))
         h[:, :2] = jac[heard]
