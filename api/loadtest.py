@@ -22,6 +22,7 @@ from api.server import ServerProcess
 from gpc_server.config import GPCConfig
 from gpc_server.replay import replay
 from gpc_server.runlog import RunLog
+from gpc_server.service.tokens import new_admin_token
 
 log = logging.getLogger(__name__)
 
@@ -140,6 +141,93 @@ def crash_trial(
         wall_s=time.monotonic() - t0,
         restart_s=restarts,
     )
+
+
+# --- restart: from the estimator snapshot, or replaying the whole log ---------------------
+
+
+@dataclass
+class RestartRun:
+    snapshot_restore: bool
+    ready_s: float  # start of the process to /readyz 200
+    rebuild_s: float  # the fleet's own rebuild (restore + replay)
+    restored_from: int | None
+    max_diff_m: float  # final estimates vs the server that never stopped
+
+
+@dataclass
+class RestartResult:
+    method: str
+    events: int
+    not_snapshotable: str | None
+    runs: list[RestartRun]
+
+    def to_json(self) -> dict[str, Any]:
+        by = {("snapshot" if r.snapshot_restore else "full_replay"): r for r in self.runs}
+        out: dict[str, Any] = {
+            "method": self.method,
+            "events": self.events,
+            "not_snapshotable": self.not_snapshotable,
+        }
+        for name, r in by.items():
+            out[f"rebuild_s_{name}"] = round(r.rebuild_s, 4)
+            out[f"ready_s_{name}"] = round(r.ready_s, 3)
+            out[f"restored_from_{name}"] = r.restored_from
+            out[f"max_diff_m_{name}"] = r.max_diff_m
+        if len(by) == 2:
+            out["rebuild_ratio_full_over_snapshot"] = round(
+                by["full_replay"].rebuild_s / max(by["snapshot"].rebuild_s, 1e-9), 2
+            )
+            out["ready_ratio_full_over_snapshot"] = round(
+                by["full_replay"].ready_s / max(by["snapshot"].ready_s, 1e-9), 2
+            )
+        return out
+
+
+def restart_trial(
+    run: RunLog, data_dir: Path, *, method: str, batch: int = 500, timeout_s: float = 600.0
+) -> RestartResult:
+    """Stream `run` into `gpc serve`, read the final trajectories, SIGKILL it, then restart it
+    twice on the same store: once from the estimator snapshot (`server.snapshot_restore`), once
+    replaying the whole log; each time time the rebuild and compare the trajectories."""
+    admin = new_admin_token()
+    env = {"GPC_SERVER__ADMIN_TOKEN": admin}
+    first = ServerProcess(data_dir, env=env)
+    first.start(timeout_s=timeout_s)
+    try:
+        with GPCClient(first.url, admin_token=admin, retry_deadline_s=timeout_s) as client:
+            meta = run.header.meta.model_dump(mode="json")
+            fleet = client.create_fleet(method=method, meta=meta)
+            client.register_agents(fleet.fleet_id, run.header.agents)
+            client.post_packets(fleet.fleet_id, run.packets, batch_size=batch)
+            state = client.wait_idle(fleet.fleet_id, timeout_s=timeout_s)
+            token = client.token
+            before = {a: client.trajectory(fleet.fleet_id, a) for a in run.agents}
+    finally:
+        first.kill()
+    runs = []
+    for use in (True, False):
+        flag = {"GPC_SERVER__SNAPSHOT_RESTORE": "true" if use else "false"}
+        server = ServerProcess(data_dir, env={**env, **flag})
+        t0 = time.monotonic()
+        server.start(timeout_s=timeout_s)
+        ready_s = time.monotonic() - t0
+        try:
+            with GPCClient(server.url, token=token) as client:
+                f = client.fleet(fleet.fleet_id)
+                diff = 0.0
+                for a, t in before.items():
+                    got = client.trajectory(fleet.fleet_id, a)
+                    if len(got.stamps_s) != len(t.stamps_s):
+                        diff = float("inf")
+                        break
+                    d = np.abs(np.asarray(got.xyt)[:, :2] - np.asarray(t.xyt)[:, :2])
+                    diff = max(diff, float(d.max()))
+        finally:
+            server.kill()
+        assert f.rebuild_s is not None
+        runs.append(RestartRun(use, ready_s, f.rebuild_s, f.restored_from, diff))
+    return RestartResult(method, state.applied, state.not_snapshotable, runs)
 
 
 # --- latency and throughput --------------------------------------------------------------

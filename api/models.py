@@ -43,6 +43,15 @@ class FleetPublic(_Model):
     in_flight: int = Field(description="stored, released, not yet applied; 0 when idle")
     apply_errors: int
     rebuilding: bool
+    rebuild_s: float | None = Field(description="wall time of the last rebuild from the store")
+    restored_from: int | None = Field(
+        description="events the last rebuild took from the estimator snapshot instead of "
+        "replaying them; null: no snapshot used (whole log replayed)"
+    )
+    not_snapshotable: str | None = Field(
+        description="why this method's estimator state cannot be snapshotted (a restart then "
+        "replays the whole log); null: it can, or no snapshot was due yet"
+    )
     stats: dict[str, Any]
 
 

@@ -164,3 +164,41 @@ def fuzz(
     _emit(res.to_json(), as_json)
     if res.server_errors:
         raise typer.Exit(1)
+
+
+@bench_app.command("restart")
+def restart(
+    methods: Annotated[
+        str, typer.Option(help="comma-separated methods; each gets its own store")
+    ] = "dead-reckoning,ms-ae-cl,odom-range-icp",
+    agents: Annotated[int, typer.Option(help="fleet size")] = 10,
+    steps: Annotated[int, typer.Option(help="time steps (agents x (steps+1) packets)")] = 1000,
+    seed: Annotated[int, typer.Option(help="random seed of the run")] = 1,
+    as_json: JsonOpt = False,
+    config: ConfigOpt = None,
+) -> None:
+    """Restart time of a fleet with and without the estimator snapshot, in the same run: stream
+    a simulated run (10k packets by default) into `gpc serve`, SIGKILL it, restart it from the
+    snapshot, then again replaying the whole log (`server.snapshot_restore=false`); both must
+    reach the estimates of the server that never stopped (max_diff_m <= 1e-9 where the method
+    is snapshot-able). Methods whose state is not plain data (the iSAM2 graph methods) report
+    why and replay in both runs (held to the crash bench's 1e-6 m).
+
+    \b
+    Example:
+      gpc bench restart --json
+    """
+    run = _sim(agents, steps, seed, config)
+    results = []
+    for method in [m.strip() for m in methods.split(",") if m.strip()]:
+        with tempfile.TemporaryDirectory() as d:
+            res = http("loadtest").restart_trial(run, Path(d), method=method)
+        results.append(res.to_json())
+    ok = all(  # snapshot-able: bit-identical is expected; else the crash bench's 1e-6 m
+        r[k] <= (1e-9 if r["not_snapshotable"] is None else 1e-6)
+        for r in results
+        for k in ("max_diff_m_snapshot", "max_diff_m_full_replay")
+    )
+    _emit({"packets": len(run.packets), "results": results, "ok": ok}, as_json)
+    if not ok:
+        raise typer.Exit(1)

@@ -35,7 +35,15 @@ from gpc_server.service.errors import (
 )
 from gpc_server.service.metrics import ServiceMetrics
 from gpc_server.service.sequencer import Sequencer
-from gpc_server.service.store import EventKind, FleetRow, Snapshot, Store, body_digest
+from gpc_server.service.snapshot import NotSnapshotable, capture, fingerprint, restore
+from gpc_server.service.store import (
+    EstimatorSnapshot,
+    EventKind,
+    FleetRow,
+    Snapshot,
+    Store,
+    body_digest,
+)
 from gpc_server.service.wire import decode_packet, encode_packet
 from gpc_server.trajectory import Trajectory
 
@@ -65,6 +73,7 @@ class FleetSession:
         self.fleet_id, self.method, self.token_sha256 = row.fleet_id, row.method, row.token_sha256
         self.created_s = row.created_s
         self.meta = RunMeta.model_validate_json(row.meta_json)
+        self._fingerprint = fingerprint(row.method, row.meta_json, cfg)
         self._store, self._cfg, self._metrics = store, cfg, metrics
         self._estimator = make_estimator(self.method, self.meta, cfg)
         self._specs: dict[str, AgentSpec] = {}
@@ -77,6 +86,13 @@ class FleetSession:
         self._snapshot: Snapshot | None = None
         self.version = self.n_stored = self.n_applied = self.apply_errors = 0
         self.rebuilding = False
+        self.rebuild_s: float | None = None  # the last rebuild's wall time
+        self.restored_from: int | None = None  # events the estimator snapshot skipped
+        self.not_snapshotable: str | None = None  # why this method's state is not captured
+        try:  # a fresh estimator already shows most reasons (an iSAM2 graph ...)
+            capture(self._estimator)
+        except NotSnapshotable as exc:
+            self.not_snapshotable = str(exc)
         self._n_released = 0
         self._applied = threading.Condition()
         self._stop = threading.Event()
@@ -258,10 +274,66 @@ class FleetSession:
                     break
             self._apply(jobs)
 
+    def _restore(self, todo: list[int]) -> list[int]:
+        """Load the estimator snapshot if there is a usable one; the events still to replay."""
+        snap = self._store.estimator_snapshot(self.fleet_id)
+        if snap is None or not self._cfg.server.snapshot_restore:
+            return todo
+        if snap.fingerprint != self._fingerprint or snap.n_applied > len(todo):
+            log.warning(
+                "fleet %s: estimator snapshot at %d not usable (method, meta, config or GPC "
+                "version changed): replaying the whole log",
+                self.fleet_id,
+                snap.n_applied,
+            )
+            return todo
+        try:
+            fresh = make_estimator(self.method, self.meta, self._cfg)
+            self._estimator = restore(fresh, snap.state)
+        except NotSnapshotable as exc:
+            log.warning("fleet %s: %s: replaying the whole log", self.fleet_id, exc)
+            self._estimator = make_estimator(self.method, self.meta, self._cfg)
+            return todo
+        self.n_applied, self.apply_errors = snap.n_applied, snap.apply_errors
+        self.restored_from = snap.n_applied
+        with self._est_lock:
+            self._latest, self._stats = self._estimator.latest(), self._estimator.stats()
+        log.info("fleet %s: estimator restored at event %d", self.fleet_id, snap.n_applied)
+        return todo[snap.n_applied :]
+
+    def _write_snapshots(self, latest: dict[str, AgentEstimate]) -> None:
+        """The estimates (served during a rebuild) and, where the method's state is plain data,
+        the estimator itself (a restart then replays only what follows)."""
+        now = time.time()
+        self._store.write_snapshot(
+            self.fleet_id, Snapshot(self.n_applied, _estimates_to_json(latest), now)
+        )
+        if self.not_snapshotable is not None:
+            return
+        try:
+            with self._est_lock:
+                state = capture(self._estimator)
+        except NotSnapshotable as exc:
+            self.not_snapshotable = str(exc)
+            log.info(
+                "fleet %s: method %s is not snapshot-able (%s): a restart replays its whole log",
+                self.fleet_id,
+                self.method,
+                exc,
+            )
+            return
+        snap = EstimatorSnapshot(self.n_applied, self._fingerprint, self.apply_errors, state, now)
+        self._store.write_estimator_snapshot(self.fleet_id, snap)
+
     def _apply_replay(self) -> None:
         t0 = time.perf_counter()
-        todo, snap = self._replay, self._snapshot
-        cut = snap.n_applied if snap is not None and snap.n_applied <= len(todo) else None
+        todo, snap = self._restore(self._replay), self._snapshot
+        skipped = len(self._replay) - len(todo)
+        cut = (
+            snap.n_applied - skipped
+            if snap is not None and skipped < snap.n_applied <= len(self._replay)
+            else None
+        )
         start = 0
         while start < len(todo) and not self._stop.is_set():
             end = min(start + _DRAIN, len(todo))
@@ -272,11 +344,13 @@ class FleetSession:
                 self._verify(snap)
             start = end
         self._replay = []
+        self.rebuild_s = time.perf_counter() - t0
         log.info(
-            "fleet %s: rebuilt %d events in %.2f s",
+            "fleet %s: rebuilt in %.2f s (%d events from a snapshot, %d replayed)",
             self.fleet_id,
+            self.rebuild_s,
+            skipped,
             len(todo),
-            time.perf_counter() - t0,
         )
 
     def _apply(self, jobs: list[_Job]) -> None:
@@ -313,9 +387,7 @@ class FleetSession:
         self._metrics.packets_applied.labels(self.fleet_id).inc(n_packets)
         every = self._cfg.server.snapshot_every
         if not self.rebuilding and self.n_applied // every > n_before // every:
-            self._store.write_snapshot(
-                self.fleet_id, Snapshot(self.n_applied, _estimates_to_json(latest), time.time())
-            )
+            self._write_snapshots(latest)
 
     def _feed(self, payload: AgentSpec | MeasurementPacket) -> None:
         try:
@@ -391,6 +463,9 @@ class FleetSession:
             "in_flight": stored - self.n_applied - buffered,
             "apply_errors": self.apply_errors,
             "rebuilding": self.rebuilding,
+            "rebuild_s": self.rebuild_s,
+            "restored_from": self.restored_from,
+            "not_snapshotable": self.not_snapshotable,
         }
 
     def gauges(self) -> dict[str, Any]:

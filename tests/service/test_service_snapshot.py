@@ -1,0 +1,147 @@
+"""Estimator snapshots: a restart from one reaches exactly the estimates of never stopping.
+
+The codec round trip on each snapshot-able method (state after N packets, restored into a fresh
+estimator, fed the rest == fed everything), the explicit refusal for the iSAM2 graph methods,
+the decoder's refusals, and a SIGKILLed real `gpc serve` on a real SQLite file that restarts
+from the snapshot and replays only the events after it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from api.app import create_app
+from api.client import GPCClient
+from api.server import ServerProcess
+from gpc_server.config import GPCConfig
+from gpc_server.methods import make_estimator
+from gpc_server.replay import replay
+from gpc_server.runlog import RunLog
+from gpc_server.service.snapshot import NotSnapshotable, capture, restore
+
+SNAPSHOTABLE = [
+    "dead-reckoning",
+    "3dma-gnss-dcl",
+    "cdc-cl",
+    "mas-rdi",
+    "ms-ae-cl",
+    "si-lot",
+    "uwb-cl",
+]
+REPLAY_ONLY = ["odom-range", "odom-range-icp", "gpc", "ccm-slam", "vio-uwb-clsr"]
+
+
+def _fed(method: str, run: RunLog, n: int):  # type: ignore[no-untyped-def]
+    est = make_estimator(method, run.header.meta, GPCConfig())
+    for spec in run.header.agents:
+        est.add_agent(spec)
+    for p in run.packets[:n]:
+        est.ingest(p)
+    return est
+
+
+@pytest.mark.parametrize("method", SNAPSHOTABLE)
+def test_restored_then_fed_the_rest_equals_fed_everything_bit_for_bit(
+    method: str, three_agent_fleet: RunLog
+) -> None:
+    half = len(three_agent_fleet.packets) // 2
+    never_stopped = _fed(method, three_agent_fleet, half)
+    blob = capture(never_stopped)
+    restarted = restore(make_estimator(method, three_agent_fleet.header.meta, GPCConfig()), blob)
+    for p in three_agent_fleet.packets[half:]:
+        never_stopped.ingest(p)
+        restarted.ingest(p)
+    want, got = never_stopped.trajectories(), restarted.trajectories()
+    assert set(got) == set(want) == set(three_agent_fleet.agents)
+    for a, t in want.items():
+        np.testing.assert_array_equal(got[a].xyt, t.xyt)
+        np.testing.assert_array_equal(got[a].cov_xyt, t.cov_xyt)
+        np.testing.assert_array_equal(got[a].stamps_s, t.stamps_s)
+    assert restarted.stats() == never_stopped.stats()
+
+
+@pytest.mark.parametrize("method", REPLAY_ONLY)
+def test_methods_with_gtsam_state_are_refused_and_say_why(
+    method: str, three_agent_fleet: RunLog
+) -> None:
+    est = _fed(method, three_agent_fleet, 6)
+    with pytest.raises(NotSnapshotable, match="not plain data"):
+        capture(est)
+
+
+def test_the_decoder_builds_only_plain_data_and_gpc_types(three_agent_fleet: RunLog) -> None:
+    fresh = make_estimator("dead-reckoning", three_agent_fleet.header.meta, GPCConfig())
+    doc = msgpack.unpackb(capture(_fed("dead-reckoning", three_agent_fleet, 9)))
+    for evil in (
+        {"__dc__": "os:system", "fields": {}},
+        {"__pd__": "subprocess:Popen", "json": "{}"},
+        {"__dc__": "gpc_server.service.snapshot:__builtins__", "fields": {}},
+        {"__nd__": "|O", "shape": [1], "data": b"\0" * 8},
+        {"__map__": "defaultdict", "default": "eval", "items": []},
+    ):
+        doc["attrs"]["_tracks"] = evil
+        with pytest.raises(NotSnapshotable):
+            restore(fresh, msgpack.packb(doc, use_bin_type=True))
+    with pytest.raises(NotSnapshotable, match="extension"):
+        restore(fresh, msgpack.packb(msgpack.ExtType(1, b"x")))
+    doc["attrs"].pop("_tracks")
+    with pytest.raises(NotSnapshotable, match="lacks"):
+        restore(fresh, msgpack.packb(doc, use_bin_type=True))
+
+
+def _push(url: str, admin: str, run: RunLog, method: str, n: int) -> tuple[str, str]:
+    with GPCClient(url, admin_token=admin) as client:
+        fleet = client.create_fleet(method=method, meta=run.header.meta.model_dump(mode="json"))
+        client.register_agents(fleet.fleet_id, run.header.agents)
+        client.post_packets(fleet.fleet_id, run.packets[:n], batch_size=20)
+        client.wait_idle(fleet.fleet_id)
+        assert client.token is not None
+        return fleet.fleet_id, client.token
+
+
+@pytest.mark.slow
+def test_a_sigkilled_server_restarts_from_the_snapshot_and_ends_where_replay_ends(
+    tmp_path: Path, three_agent_fleet: RunLog, graph_method: str
+) -> None:
+    run, cut, store = three_agent_fleet, 80, tmp_path / "store"
+    server = ServerProcess(store, env={"GPC_SERVER__SNAPSHOT_EVERY": "20"})
+    server.start()
+    try:
+        dr = _push(server.url, server.admin_token, run, "dead-reckoning", cut)
+        graph = _push(server.url, server.admin_token, run, graph_method, 30)
+        with GPCClient(server.url, token=dr[1]) as client:
+            before = {a: client.trajectory(dr[0], a) for a in run.agents}
+    finally:
+        server.kill()
+    # snapshots off (in-process app on the same SQLite file): the whole log, same estimates
+    off = GPCConfig.model_validate({"server": {"snapshot_restore": False}})
+    with TestClient(create_app(off, data_dir=store)) as app:
+        auth = {"Authorization": f"Bearer {dr[1]}"}
+        assert app.get(f"/v1/fleets/{dr[0]}", headers=auth).json()["restored_from"] is None
+        for a, t in before.items():
+            got = app.get(f"/v1/fleets/{dr[0]}/agents/{a}/trajectory", headers=auth).json()
+            np.testing.assert_array_equal(np.asarray(got["xyt"]), np.asarray(t.xyt))
+    server.start()  # a real uvicorn again, same store and admin token, snapshots on
+    try:
+        with GPCClient(server.url, token=dr[1]) as client:
+            f = client.fleet(dr[0])
+            assert f.restored_from is not None and 20 <= f.restored_from <= cut + 3
+            assert f.not_snapshotable is None and f.applied == cut + 3
+            client.post_packets(dr[0], run.packets[cut:])
+            client.wait_idle(dr[0])
+            want = replay(run, "dead-reckoning", GPCConfig()).result.estimates
+            for a, t in want.items():
+                got = client.trajectory(dr[0], a)
+                np.testing.assert_array_equal(np.asarray(got.xyt), t.xyt)
+                np.testing.assert_array_equal(np.asarray(got.cov_xyt), t.cov_xyt)
+        with GPCClient(server.url, token=graph[1]) as client:
+            g = client.fleet(graph[0])
+            assert g.restored_from is None and g.applied == 33  # replayed, all of it
+            assert g.not_snapshotable is not None and "FleetGraph" in g.not_snapshotable
+    finally:
+        server.stop()
