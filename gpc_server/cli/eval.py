@@ -39,6 +39,9 @@ def eval_cmd(
     as_json: Annotated[
         bool, typer.Option("--json", help="print the written folders as JSON")
     ] = False,
+    threads: Annotated[
+        int, typer.Option(min=1, help="torch CPU threads (one scan pair at a time: 1 is fastest)")
+    ] = 1,
     config: ConfigOpt = None,
 ) -> None:
     """Run an experiment of the paper on simulated episodes; write config.yaml, metrics.json,
@@ -56,7 +59,15 @@ def eval_cmd(
     """
     import logging
 
+    import torch
+
     from gpc_server.evaluation import run_experiment, save_experiment
+
+    # The front-end encodes a few scans at a time: torch's intra-op threads only add spin-wait
+    # on such tiny tensors (measured: `gpc eval all --quick` 13 s CPU with 1 thread, 40 s with
+    # the default on 2 cores), and they would make the per-episode times of Table 2 depend on
+    # the machine's load.
+    torch.set_num_threads(threads)
 
     if experiment not in _CHOICES:
         fail(ValueError(f"unknown experiment {experiment!r}: choose one of {', '.join(_CHOICES)}"))

@@ -61,3 +61,28 @@ def test_communication_counts_the_serialised_packets() -> None:
     full = sum(len(encode_packet(p)) for p in run.packets) / 2
     assert uplink_bytes_per_agent(run, "ccm-slam") == full
     assert uplink_bytes_per_agent(run, "uwb-cl") < full / 10  # no scans sent
+
+
+def test_quick_all_runs_every_experiment_and_every_row(tmp_path: Path) -> None:
+    cfg = tmp_path / "eval.yaml"
+    cfg.write_text(
+        yaml.safe_dump({"eval": {"quick_agents": 2, "quick_steps": 30, "sensors": ["lidar2d"]}})
+    )
+    out = tmp_path / "eval"
+    res = CliRunner().invoke(
+        app, ["eval", "all", "--quick", "--out", str(out), "--config", str(cfg), "--json"]
+    )
+    assert res.exit_code == 0, res.output
+    folders = {Path(f).name for f in json.loads(res.output)["folders"]}
+    assert folders == {
+        "tables1-2",
+        "ablation",
+        "gestalt-weights",
+        "estimator-params",
+        "qualitative",
+    }
+    for folder in folders:
+        metrics = json.loads((out / folder / "metrics.json").read_text())
+        bad = [m for m in metrics["methods"] if m["status"] != "ok"]
+        bad += [c for c in metrics["curves"] if c["status"] != "ok"]
+        assert not bad, bad
