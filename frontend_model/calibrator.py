@@ -184,6 +184,7 @@ class SearchResult:
     confidence: float
     poses: np.ndarray  # (C, 3) every evaluated candidate
     logits: np.ndarray  # (C,)
+    coarse_g: float = float("nan")  # the best g of the coarse level
 
 
 class Calibrator:
@@ -247,11 +248,16 @@ class Calibrator:
         return torch.topk(noisy, min(count, len(logits))).indices.numpy()
 
     @torch.no_grad()
-    def search(self, za: torch.Tensor, obs_b: Observation) -> SearchResult:
+    def search(
+        self, za: torch.Tensor, obs_b: Observation, *, min_coarse_g: float | None = None
+    ) -> SearchResult:
         """Eq. (14) on a lidar pair: (M, E) latents of a, observation of b -> SearchResult.
 
         Every encoded move (u, n) is scored against all M sector rotations at once
         (`GPCModel.ring_logits`), so the candidates are U x M for U encodings.
+        `min_coarse_g`: stop after the coarse level when no coarse candidate reaches this g
+        (the finer levels cost about three quarters of a search); the result then holds the
+        best coarse candidate, with `coarse_g` equal to its confidence.
         """
         cfg = self.config
         per, bins, m = cfg.bins_per_sector, cfg.polar_bins, cfg.num_latents
@@ -272,6 +278,10 @@ class Calibrator:
             zc = encode_moves(self.model, obs_b, moves)  # (U, M, E)
             all_logits.append(self.model.ring_logits(za, zc))  # (U, M)
             seen.append(moves)
+            if level == 0:
+                coarse_g = float(all_logits[0].max() / self.model.log_score_scale.exp())
+                if min_coarse_g is not None and coarse_g < min_coarse_g:
+                    break
         moves_all, logits = np.concatenate(seen), torch.cat(all_logits)  # (U, 3), (U, M)
         flat = logits.reshape(-1)
         if cfg.variant == "no_gestalt":
@@ -298,7 +308,7 @@ class Calibrator:
         floor_rad = max(cfg.min_sigma_rad, yaw_step * 2 * math.pi / bins / math.sqrt(12))
         cov = spread_covariance(poses, flat.numpy(), T, floor_xy, floor_rad)
         confidence = float(flat[pick] / self.model.log_score_scale.exp())
-        return SearchResult(T, cov, confidence, poses, flat.numpy())
+        return SearchResult(T, cov, confidence, poses, flat.numpy(), coarse_g)
 
     def _neighbours(
         self, seen: list[np.ndarray], logits: list[torch.Tensor], step: float, yaw_step: int

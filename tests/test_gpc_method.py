@@ -1,16 +1,23 @@
-"""The full `gpc` method on a fleet with unknown start frames (regression: iSAM2 used to stop
-with IndeterminateLinearSystem after merges whose inter-agent factors were all down-weighted)."""
+"""The full `gpc` method on a fleet with unknown start frames.
+
+Regressions: iSAM2 used to stop with IndeterminateLinearSystem after merges whose inter-agent
+factors were all down-weighted; and on this very run the front-end used to merge on a wrong,
+self-consistent hypothesis from repeated rooms (RMSE 0.46 m), before matches had to be
+verified against time and ranges (`gpc_server/frontend/verification.py`)."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from gpc_server.config import GPCConfig
 from gpc_server.datasets import load_dataset
 from gpc_server.methods import run_method
+from gpc_server.metrics import rmse_m
 
 
-def test_gpc_runs_through_merges_of_four_unknown_frames() -> None:
+@pytest.mark.slow  # about 10-17 s: a 1200-packet replay with the learned front-end
+def test_gpc_merges_four_unknown_frames_on_true_hypotheses_only() -> None:
     cfg = GPCConfig()
     run = load_dataset("sim:agents=4,steps=300,known_start=first,seed=1001", cfg)
     res = run_method("gpc", run, cfg)
@@ -19,4 +26,8 @@ def test_gpc_runs_through_merges_of_four_unknown_frames() -> None:
     for agent, traj in res.estimates.items():
         np.testing.assert_array_equal(traj.stamps_s, truth[agent].stamps_s)
         assert np.all(np.isfinite(traj.xyt))
-    assert res.stats["counts"]["merges"] >= 1
+    assert set(res.stats["merge_state"].values()) == {"merged"}
+    per_agent = rmse_m(res.estimates, truth).per_agent_m
+    assert all(v is not None and v < 0.2 for v in per_agent.values()), per_agent
+    fe = res.stats["frontend"]
+    assert fe["verify_verified"] >= 1 and fe["emitted"] >= 3

@@ -30,7 +30,16 @@ def icp_refine(
     config: ScanMatchConfig | None = None,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """T_a_b and its ICP covariance, seeded with T_init; None when ICP rejects the match."""
-    a, b = planar(points_a), planar(points_b)
+    return icp_refine_planar(planar(points_a), planar(points_b), T_init, config)
+
+
+def icp_refine_planar(
+    a: np.ndarray,
+    b: np.ndarray,
+    T_init: np.ndarray,
+    config: ScanMatchConfig | None = None,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """`icp_refine` on points already cut to the plane, (P, 2) and (Q, 2) (cached keyframes)."""
     if len(a) < MIN_POINTS or len(b) < MIN_POINTS:
         return None
     match = match_scans(b, a, initial_xyt=np.asarray(T_init, float), config=config)

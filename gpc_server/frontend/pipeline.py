@@ -1,16 +1,25 @@
 """`GPCFrontEnd`: the learned front-end as a source of inter-agent relative poses for
 `GraphEstimator` (method `gpc`), eq. (14) per pair then eq. (18)'s x_ij^* as factors.
 
-Per agent, a scan becomes a keyframe every `keyframe_every_s`; the last `window` keyframes of
-each agent are kept with their place descriptors. A new keyframe is compared (descriptor cosine,
-sect. 4.2 place recognition) with the kept keyframes of the *other* agents; the `top_k` best above
-the checkpoint's `place_threshold` are calibrated (eq. 14), refined by ICP and emitted as
-`RelativePoseMeasurement`s when ICP accepts a pose within `icp_gate_m` / `icp_gate_rad` of the
-GPC estimate (ICP that slides elsewhere is a disagreement, not a refinement), and only when g of
-the alignment is at least `min_confidence`. Measured on 100 unseen simulated pairs (half 5 m or
-more apart): descriptor + ICP alone emit 66 % correct poses, with the g gate 81 % (recall 0.86 of
-the overlapping pairs). Repeated rooms and corridors still alias: about one emitted pose in five
-is false, which the graph's consistency checks (PCM, chi-square gates) must reject.
+Per agent, a scan becomes a keyframe every `keyframe_every_s`: it is encoded once (the latents
+and the pooled place descriptor are cached with the keyframe, as are its ICP points) and the last
+`window` keyframes are kept. A new keyframe is compared (descriptor cosine, sect. 4.2 place
+recognition) with the kept keyframes of the agents that are still in *another frame* of the graph
+(agents already merged are left to the graph's own ICP between nearby scans, which is cheaper and
+seeded by the graph); pairs that the ranges prove too far apart to overlap are dropped
+(`verification.FleetEvidence.min_distance_m`). The `top_k` best above the checkpoint's
+`place_threshold` wait in a queue (best cosine first; pairs the ranges prove within reach
+before all others), and `calibrations_per_s` of them
+are calibrated per second of fleet time (the per-step budget, a token bucket of at most one
+search per stamp; stale ones expire after `queue_max_age_s`).
+A calibration (eq. 14) is refined by ICP and kept when ICP accepts a pose within `icp_gate_m` /
+`icp_gate_rad` of the GPC estimate and g of the alignment is at least `min_confidence`.
+
+A kept match does not go to the graph at once: the graph merges two frames on two consistent
+relative poses, and aliased places give several. It waits with the other matches of its agent
+pair until `verification.verify` finds a clique of independent, mutually consistent matches that
+the inter-agent ranges confirm and no rival explains; then the clique is emitted (and merges the
+frames), and later matches of that pair go out when they agree with it.
 
 Covariance: ICP's sigma^2 H^-1 is optimistic for dense scans (`graph/scan_matching.py`), so it is
 inflated by `cov_inflation` and floored at `min_sigma_xy_m` / `min_sigma_rad`. Confidence: the
@@ -21,21 +30,38 @@ Radio: a radio pair gives the receivers' displacement in the *beacon* frame (the
 a body-frame factor with a loose yaw would still pin the direction of the translation wrongly.
 So the hook emits nothing for radio agents: the graph's own RSSI factors against the known
 beacons carry that information (fusion.use_map).
+
+`GPCEstimator` is the graph estimator with this front-end: it also hands every packet's odometry
+and ranges to the front-end (`FleetEvidence`) and reports the front-end's counts and time under
+`stats()["frontend"]`. Used with a plain `GraphEstimator` (nothing fed), the front-end cannot
+verify and emits its matches unverified, as before (counted `emitted_unverified`).
 """
 
 from __future__ import annotations
 
+import heapq
 import logging
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from api.schemas import AgentSpec, Lidar2DParams, Lidar3DParams, Scan
+from api.schemas import AgentSpec, Lidar2DParams, Lidar3DParams, MeasurementPacket, Scan
 from gpc_server.config import GPCConfig
-from gpc_server.frontend.icp import icp_refine
+from gpc_server.frontend.icp import icp_refine_planar, planar
+from gpc_server.frontend.verification import (
+    FleetEvidence,
+    PairEvidence,
+    VerifySettings,
+    agree,
+    oriented,
+    verify,
+)
+from gpc_server.methods.graph_method import GraphEstimator
 from gpc_server.runlog import RunMeta
-from graph.types import RelativePoseMeasurement
+from graph.types import RelativePoseMeasurement, own_frame
 
 log = logging.getLogger(__name__)
 
@@ -44,35 +70,51 @@ log = logging.getLogger(__name__)
 class FrontEndSettings:
     keyframe_every_s: float = 2.0
     window: int = 40  # keyframes kept per agent
-    top_k: int = 2  # pairs calibrated per new keyframe
+    top_k: int = 2  # pairs queued per new keyframe
+    calibrations_per_s: float = 5.0  # the budget of eq. (14) searches per second, whole fleet
+    queue_max_age_s: float = 10.0
     min_confidence: float = 0.85  # g of the alignment; measured: pair precision 0.66 -> 0.81
+    # stop a search after its coarse level below this g: on 292 searches of two unseen runs it
+    # cut 28 % of the searches that ended below min_confidence and lost 1 of 109 that passed
+    min_coarse_g: float = 0.72
     icp_gate_m: float = 0.5
     icp_gate_rad: float = float(np.radians(5.0))
     cov_inflation: float = 10.0
     min_sigma_xy_m: float = 0.05
     min_sigma_rad: float = float(np.radians(1.0))
+    max_pending: int = 30  # unverified matches kept per agent pair
+    verify: VerifySettings = VerifySettings()
 
 
 @dataclass
 class _Keyframe:
     agent_id: str
     stamp_s: float
-    values: np.ndarray
-    latents: Any  # torch (M, E)
+    obs: Any  # frontend_model.calibrator.Observation
+    latents: Any  # torch (M, E), cached: the search never re-encodes scan a
     descriptor: np.ndarray
+    points_xy: np.ndarray  # (P, 2) for ICP
 
 
 @dataclass
 class GPCFrontEnd:
-    """Place recognition + calibration + ICP over the recent keyframes of other agents."""
+    """Place recognition + calibration + ICP + verification over other agents' keyframes."""
 
     cfg: GPCConfig
     settings: FrontEndSettings = FrontEndSettings()
     model: Any = None  # a GPCModel; default: the shipped weights
     variant: str | None = None  # an ablation at inference: "no_gumbel" or "no_gestalt"
+    # graph frame of an agent; same frame = nothing left to associate (GPCEstimator sets it)
+    frame_of: Callable[[str], str] = own_frame
+    evidence: FleetEvidence = field(default_factory=FleetEvidence)
+    counts: dict[str, int] = field(default_factory=dict)
     _keyframes: dict[str, list[_Keyframe]] = field(default_factory=dict)
     _last_s: dict[str, float] = field(default_factory=dict)
-    counts: dict[str, int] = field(default_factory=dict)
+    _queue: list[tuple[float, int, _Keyframe, _Keyframe]] = field(default_factory=list)
+    _pending: dict[tuple[str, str], PairEvidence] = field(default_factory=dict)
+    _verified: dict[tuple[str, str], RelativePoseMeasurement] = field(default_factory=dict)
+    _budget: tuple[float, float] = (0.0, -np.inf)  # (credit in searches, stamp of the credit)
+    _busy_s: float = 0.0
 
     def __post_init__(self) -> None:
         from frontend_model.calibrator import Calibrator
@@ -82,56 +124,126 @@ class GPCFrontEnd:
         if self.variant is not None:
             model.config = model.config.model_copy(update={"variant": self.variant})
         self.calibrator = Calibrator(model=model)
+        self.evidence = FleetEvidence(self.settings.verify)
 
+    # --- fed by GPCEstimator
+    def add_agent(self, spec: AgentSpec) -> None:
+        self.evidence.add_agent(spec)
+
+    def record(self, packet: MeasurementPacket) -> None:
+        self.evidence.record(packet)
+
+    # --- the FrontEnd protocol of GraphEstimator
     def observe(
         self, agent_id: str, stamp_s: float, scan: Scan, spec: AgentSpec
     ) -> list[RelativePoseMeasurement]:
         sensor = spec.sensor
         if not isinstance(sensor, Lidar2DParams | Lidar3DParams):
             return []
-        if stamp_s - self._last_s.get(agent_id, -np.inf) < self.settings.keyframe_every_s:
-            return []
-        self._last_s[agent_id] = stamp_s
-        kf = self._keyframe(agent_id, stamp_s, scan.values(), spec)
-        out = [m for other in self._matches(kf) if (m := self._calibrate(other, kf, spec))]
-        kept = self._keyframes.setdefault(agent_id, [])
-        kept.append(kf)
-        del kept[: -self.settings.window]
+        t0 = time.perf_counter()
+        if stamp_s - self._last_s.get(agent_id, -np.inf) >= self.settings.keyframe_every_s:
+            self._last_s[agent_id] = stamp_s
+            self._add_keyframe(self._keyframe(agent_id, stamp_s, scan.values(), spec))
+        out = self._spend_budget(stamp_s)
+        self._busy_s += time.perf_counter() - t0
         return out
 
+    def stats(self) -> dict[str, Any]:
+        return {**self.counts, "busy_s": round(self._busy_s, 4), "queued": len(self._queue)}
+
+    # --- keyframes and place recognition
     def _keyframe(
         self, agent_id: str, stamp_s: float, values: np.ndarray, spec: AgentSpec
     ) -> _Keyframe:
         from frontend_model.calibrator import observe
+        from frontend_model.scan_context import points_of
 
         cal = self.calibrator
-        obs = observe(values, spec.sensor, bins=cal.config.polar_bins)
+        sensor = spec.sensor
+        assert isinstance(sensor, Lidar2DParams | Lidar3DParams)
+        obs = observe(values, sensor, bins=cal.config.polar_bins)
         z = cal.encode(obs)
         desc = cal.model.descriptor(z[None]).detach().numpy()[0]
-        return _Keyframe(agent_id, stamp_s, np.asarray(values), z, desc)
+        pts = planar(points_of(values, sensor))
+        self._count("keyframes")
+        return _Keyframe(agent_id, stamp_s, obs, z, desc, pts)
 
-    def _matches(self, kf: _Keyframe) -> list[_Keyframe]:
-        others = [k for a, ks in self._keyframes.items() if a != kf.agent_id for k in ks]
+    def _add_keyframe(self, kf: _Keyframe) -> None:
+        for other, priority in self._matches(kf):
+            heapq.heappush(self._queue, (-priority, self._seq(), other, kf))
+        kept = self._keyframes.setdefault(kf.agent_id, [])
+        kept.append(kf)
+        del kept[: -self.settings.window]
+
+    def _matches(self, kf: _Keyframe) -> list[tuple[_Keyframe, float]]:
+        """The `top_k` keyframes of agents in other frames whose descriptor passes the place
+        threshold and whose distance the ranges do not rule out, with their queue priority: the
+        cosine, plus 1 where the ranges prove the two keyframes within reach."""
+        frame = self.frame_of(kf.agent_id)
+        others = [
+            k
+            for a, ks in self._keyframes.items()
+            if a != kf.agent_id and self.frame_of(a) != frame
+            for k in ks
+        ]
         if not others:
             return []
         cos = np.stack([k.descriptor for k in others]) @ kf.descriptor
-        order = np.argsort(-cos)[: self.settings.top_k]
-        return [others[i] for i in order if cos[i] >= self.calibrator.config.place_threshold]
+        picked: list[tuple[_Keyframe, float]] = []
+        reach, threshold = self._reach_m(), self.calibrator.config.place_threshold
+        for i in np.argsort(-cos):
+            if cos[i] < threshold or len(picked) >= self.settings.top_k:
+                break
+            lo, hi = self._distance_bounds(others[i], kf)
+            if lo is not None and lo > reach:
+                self._count("ruled_out_by_ranges")
+                continue
+            picked.append((others[i], float(cos[i]) + float(hi is not None and hi <= reach)))
+        return picked
 
-    def _calibrate(
-        self, a: _Keyframe, b: _Keyframe, spec: AgentSpec
-    ) -> RelativePoseMeasurement | None:
+    def _reach_m(self) -> float:
+        """Largest keyframe distance the search can align: its translation box, plus ICP's reach."""
+        c = self.calibrator.config
+        return float(np.sqrt(2) * c.search_radius_m + self.settings.icp_gate_m + 0.5)
+
+    def _distance_bounds(self, a: _Keyframe, b: _Keyframe) -> tuple[float | None, float | None]:
+        """Lower and upper bounds of the distance of two keyframes from the ranges (None: none)."""
+        ev = self.evidence
+        if a.agent_id not in ev.tracks or b.agent_id not in ev.tracks:
+            return None, None
+        args = (a.agent_id, a.stamp_s, b.agent_id, b.stamp_s)
+        return ev.min_distance_m(*args), ev.max_distance_m(*args)
+
+    # --- the budget: calibrate the best queued pairs
+    def _spend_budget(self, stamp_s: float) -> list[RelativePoseMeasurement]:
+        credit, at = self._budget
+        rate = self.settings.calibrations_per_s
+        credit = min(credit + rate * max(stamp_s - at, 0.0), 1.0) if at > -np.inf else 1.0
+        out: list[RelativePoseMeasurement] = []
+        while self._queue and credit >= 1.0:
+            _, _, a, b = heapq.heappop(self._queue)
+            if stamp_s - b.stamp_s > self.settings.queue_max_age_s:
+                self._count("expired")
+                continue
+            if self.frame_of(a.agent_id) == self.frame_of(b.agent_id):
+                self._count("merged_meanwhile")
+                continue
+            credit -= 1.0
+            m = self._calibrate(a, b)
+            if m is not None:
+                out.extend(self.submit(m))
+        self._budget = (credit, stamp_s)
+        return out
+
+    def _calibrate(self, a: _Keyframe, b: _Keyframe) -> RelativePoseMeasurement | None:
         """T_a_b of keyframe b in keyframe a's frame, or None when ICP disagrees."""
         s = self.settings
-        rel = self.calibrator.calibrate(a.values, b.values, spec.sensor)
+        self._count("calibrations")
+        rel = self.calibrator.search(a.latents, b.obs, min_coarse_g=s.min_coarse_g)
         if rel.confidence < s.min_confidence:
             self._count("low_confidence")
             return None
-        from frontend_model.scan_context import points_of
-
-        sensor = spec.sensor
-        assert isinstance(sensor, Lidar2DParams | Lidar3DParams)
-        refined = icp_refine(points_of(a.values, sensor), points_of(b.values, sensor), rel.T_a_b)
+        refined = icp_refine_planar(a.points_xy, b.points_xy, rel.T_a_b)
         if refined is None:
             self._count("icp_rejected")
             return None
@@ -141,7 +253,7 @@ class GPCFrontEnd:
             self._count("icp_disagrees")
             return None
         floor = np.diag([s.min_sigma_xy_m**2, s.min_sigma_xy_m**2, s.min_sigma_rad**2])
-        self._count("emitted")
+        self._count("matched")
         return RelativePoseMeasurement(
             agent_a=a.agent_id,
             agent_b=b.agent_id,
@@ -150,18 +262,87 @@ class GPCFrontEnd:
             T_a_b_xyt=np.asarray(T, float),
             cov_xyt=s.cov_inflation * np.asarray(cov, float) + floor,
             confidence=float(rel.confidence),
-            provenance=rel.provenance + "+icp",
+            provenance=f"gpc:{b.obs.kind}+icp",
         )
 
-    def _count(self, key: str) -> None:
-        self.counts[key] = self.counts.get(key, 0) + 1
+    # --- verification before the graph sees a match
+    def submit(self, m: RelativePoseMeasurement) -> list[RelativePoseMeasurement]:
+        """A kept match enters verification: what may go to the graph now (the match itself, a
+        verified clique of held matches, or nothing; module docstring)."""
+        ev = self.evidence
+        if m.agent_a not in ev.tracks or m.agent_b not in ev.tracks:
+            self._count("emitted_unverified")
+            return [m]
+        pair = (m.agent_a, m.agent_b) if m.agent_a <= m.agent_b else (m.agent_b, m.agent_a)
+        proven = self._verified.get(pair)
+        if proven is not None:
+            if agree(ev, oriented(m, proven.agent_a), proven):
+                self._count("emitted")
+                return [m]
+            self._count("disagrees_with_verified")
+            return []
+        pending = self._pending.setdefault(pair, PairEvidence(pair[0], self.settings.max_pending))
+        pending.add(ev, m)
+        verdict = verify(ev, pending)
+        self._count(f"verify_{verdict.reason}")
+        if verdict.reason != "verified":
+            return []
+        self._verified[pair] = verdict.accepted[0]
+        del self._pending[pair]
+        self._count("emitted", len(verdict.accepted))
+        log.info(
+            "verified %s-%s: %d matches, range median %s m",
+            *pair,
+            len(verdict.accepted),
+            verdict.range_median_m,
+        )
+        return verdict.accepted
+
+    def _seq(self) -> int:
+        self._count("queued_total")
+        return self.counts["queued_total"]
+
+    def _count(self, key: str, n: int = 1) -> None:
+        self.counts[key] = self.counts.get(key, 0) + n
 
 
-def make_gpc_estimator(meta: RunMeta, cfg: GPCConfig, *, variant: str | None = None) -> Any:
-    """Method `gpc`: the graph estimator (odometry, ranges) fed by `GPCFrontEnd`; `variant`
-    "no_gumbel" / "no_gestalt" runs the shipped weights as those ablations (no_perceiver needs
-    weights trained with `model.variant=no_perceiver`)."""
-    from gpc_server.methods.graph_method import GraphEstimator
+class GPCEstimator(GraphEstimator):
+    """Method `gpc`: the graph estimator (odometry, ranges, ICP within a merged frame) fed by
+    `GPCFrontEnd`, which also sees every packet's odometry and ranges (for verification)."""
 
-    frontend = GPCFrontEnd(cfg, variant=variant)
-    return GraphEstimator(meta, cfg, use_ranges=True, frontend=frontend)
+    def __init__(
+        self, meta: RunMeta, cfg: GPCConfig, *, frontend: GPCFrontEnd, use_icp: bool = True
+    ) -> None:
+        super().__init__(meta, cfg, use_ranges=True, use_icp=use_icp, frontend=frontend)
+        self.frontend = frontend
+        frontend.frame_of = self._frame_of
+
+    def _frame_of(self, agent_id: str) -> str:
+        return self._graph.merge_info(agent_id).frame
+
+    def add_agent(self, spec: AgentSpec) -> None:
+        super().add_agent(spec)
+        self.frontend.add_agent(spec)
+
+    def ingest(self, packet: MeasurementPacket) -> None:
+        self.frontend.record(packet)  # ignores what ingest refuses (unknown agent, old stamp)
+        super().ingest(packet)
+
+    def stats(self) -> dict[str, Any]:
+        return {**super().stats(), "frontend": self.frontend.stats()}
+
+
+def make_gpc_estimator(
+    meta: RunMeta,
+    cfg: GPCConfig,
+    *,
+    variant: str | None = None,
+    model: Any = None,
+    settings: FrontEndSettings | None = None,
+) -> GPCEstimator:
+    """Method `gpc`; `variant` "no_gumbel" / "no_gestalt" runs the shipped weights as those
+    ablations; `model` replaces the shipped weights (e.g. the no_perceiver checkpoint)."""
+    frontend = GPCFrontEnd(
+        cfg, settings=settings or FrontEndSettings(), model=model, variant=variant
+    )
+    return GPCEstimator(meta, cfg, frontend=frontend)
