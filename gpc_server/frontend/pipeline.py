@@ -25,11 +25,11 @@ Covariance: ICP's sigma^2 H^-1 is optimistic for dense scans (`graph/scan_matchi
 inflated by `cov_inflation` and floored at `min_sigma_xy_m` / `min_sigma_rad`. Confidence: the
 gestalt similarity g of the chosen alignment.
 
-Radio: a radio pair gives the receivers' displacement in the *beacon* frame (the calibrator's
-"gpc:radio:world_xy"), not in agent a's body frame, whose heading the front-end does not know;
-a body-frame factor with a loose yaw would still pin the direction of the translation wrongly.
-So the hook emits nothing for radio agents: the graph's own RSSI factors against the known
-beacons carry that information (fusion.use_map).
+Radio: a radio keyframe is located once in the *beacon* (world) frame
+(`Calibrator.locate_radio`, cached per keyframe); with `radio_factors` on, two agents located at
+the same stamp and both merged into the world frame give a translation-only relative pose
+(`radio.radio_relative_pose`: the displacement rotated into a's body frame by a's current heading
+estimate, yaw sigma pi). Off by default: measured, it does not help (docs/frontend.md).
 
 `GPCEstimator` is the graph estimator with this front-end: it also hands every packet's odometry
 and ranges to the front-end (`FleetEvidence`) and reports the front-end's counts and time under
@@ -48,9 +48,17 @@ from typing import Any
 
 import numpy as np
 
-from api.schemas import AgentSpec, Lidar2DParams, Lidar3DParams, MeasurementPacket, Scan
+from api.schemas import (
+    AgentSpec,
+    Lidar2DParams,
+    Lidar3DParams,
+    MeasurementPacket,
+    RadioParams,
+    Scan,
+)
 from gpc_server.config import GPCConfig
 from gpc_server.frontend.icp import icp_refine_planar, planar
+from gpc_server.frontend.radio import radio_relative_pose
 from gpc_server.frontend.verification import (
     FleetEvidence,
     PairEvidence,
@@ -61,7 +69,7 @@ from gpc_server.frontend.verification import (
 )
 from gpc_server.methods.graph_method import GraphEstimator
 from gpc_server.runlog import RunMeta
-from graph.types import RelativePoseMeasurement, own_frame
+from graph.types import WORLD_FRAME, RelativePoseMeasurement, own_frame
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +91,7 @@ class FrontEndSettings:
     min_sigma_xy_m: float = 0.05
     min_sigma_rad: float = float(np.radians(1.0))
     max_pending: int = 30  # unverified matches kept per agent pair
+    radio_factors: bool = False  # translation-only radio relative poses (module docstring)
     verify: VerifySettings = VerifySettings()
 
 
@@ -106,6 +115,8 @@ class GPCFrontEnd:
     variant: str | None = None  # an ablation at inference: "no_gumbel" or "no_gestalt"
     # graph frame of an agent; same frame = nothing left to associate (GPCEstimator sets it)
     frame_of: Callable[[str], str] = own_frame
+    # agent -> current estimate (`graph.types.PoseEstimate`), for radio factors (GPCEstimator)
+    estimates: Callable[[], dict[str, Any]] = dict
     evidence: FleetEvidence = field(default_factory=FleetEvidence)
     counts: dict[str, int] = field(default_factory=dict)
     _keyframes: dict[str, list[_Keyframe]] = field(default_factory=dict)
@@ -115,6 +126,9 @@ class GPCFrontEnd:
     _verified: dict[tuple[str, str], RelativePoseMeasurement] = field(default_factory=dict)
     _budget: tuple[float, float] = (0.0, -np.inf)  # (credit in searches, stamp of the credit)
     _busy_s: float = 0.0
+    _radio_fix: dict[str, tuple[float, np.ndarray, np.ndarray, float]] = field(
+        default_factory=dict
+    )  # agent -> (stamp, position (2,), covariance (2, 2), g) of its latest radio keyframe
 
     def __post_init__(self) -> None:
         from frontend_model.calibrator import Calibrator
@@ -138,6 +152,8 @@ class GPCFrontEnd:
         self, agent_id: str, stamp_s: float, scan: Scan, spec: AgentSpec
     ) -> list[RelativePoseMeasurement]:
         sensor = spec.sensor
+        if isinstance(sensor, RadioParams):
+            return self._observe_radio(agent_id, stamp_s, scan, sensor)
         if not isinstance(sensor, Lidar2DParams | Lidar3DParams):
             return []
         t0 = time.perf_counter()
@@ -145,6 +161,45 @@ class GPCFrontEnd:
             self._last_s[agent_id] = stamp_s
             self._add_keyframe(self._keyframe(agent_id, stamp_s, scan.values(), spec))
         out = self._spend_budget(stamp_s)
+        self._busy_s += time.perf_counter() - t0
+        return out
+
+    def _observe_radio(
+        self, agent_id: str, stamp_s: float, scan: Scan, sensor: RadioParams
+    ) -> list[RelativePoseMeasurement]:
+        """Locate a radio keyframe; pair it with the other agents located at the same stamp."""
+        due = stamp_s - self._last_s.get(agent_id, -np.inf) >= self.settings.keyframe_every_s
+        if not self.settings.radio_factors or not due:
+            return []
+        from frontend_model.calibrator import observe
+
+        t0 = time.perf_counter()
+        self._last_s[agent_id] = stamp_s
+        obs = observe(scan.values(), sensor, bins=self.calibrator.config.polar_bins)
+        p, cov, g = self.calibrator.locate_radio(obs)
+        self._radio_fix[agent_id] = (stamp_s, p, cov, g)
+        self._count("radio_fixes")
+        est = self.estimates()
+        out = []
+        for other, (t, p_o, cov_o, g_o) in self._radio_fix.items():
+            if other == agent_id or abs(t - stamp_s) > 1e-6:
+                continue
+            if any(a not in est or est[a].frame != WORLD_FRAME for a in (other, agent_id)):
+                self._count("radio_unmerged")
+                continue
+            out.append(
+                radio_relative_pose(
+                    other,
+                    agent_id,
+                    stamp_s,
+                    (p_o, cov_o),
+                    (p, cov),
+                    est[other].xyt,
+                    est[agent_id].xyt,
+                    confidence=min(g, g_o),
+                )
+            )
+        self._count("radio_emitted", len(out))
         self._busy_s += time.perf_counter() - t0
         return out
 
@@ -316,9 +371,13 @@ class GPCEstimator(GraphEstimator):
         super().__init__(meta, cfg, use_ranges=True, use_icp=use_icp, frontend=frontend)
         self.frontend = frontend
         frontend.frame_of = self._frame_of
+        frontend.estimates = self._graph_estimates
 
     def _frame_of(self, agent_id: str) -> str:
         return self._graph.merge_info(agent_id).frame
+
+    def _graph_estimates(self) -> dict[str, Any]:
+        return dict(self._graph.latest_estimates())
 
     def add_agent(self, spec: AgentSpec) -> None:
         super().add_agent(spec)

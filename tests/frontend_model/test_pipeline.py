@@ -45,3 +45,43 @@ def test_radio_agents_get_no_body_frame_factors():
     spec = AgentSpec(agent_id="a", sensor=radio)
     scan = Scan(kind="radio", rssi_dbm=np.array([-50.0, -60.0], dtype=np.float32))
     assert fe.observe("a", 0.0, scan, spec) == []
+
+
+def test_radio_relative_pose_carries_translation_only():
+    from gpc_server import se2
+    from gpc_server.frontend.radio import RADIO_YAW_SIGMA_RAD, radio_relative_pose
+
+    xyt_a, xyt_b = np.array([1.0, 2.0, 0.7]), np.array([4.0, -1.0, -2.0])
+    fix_a = (xyt_a[:2] + [0.1, 0.0], np.eye(2) * 0.5)
+    fix_b = (xyt_b[:2] + [0.1, 0.0], np.diag([0.2, 0.1]))
+    m = radio_relative_pose("a", "b", 3.0, fix_a, fix_b, xyt_a, xyt_b, confidence=0.9)
+    # the same world displacement as the truth (both fixes off by the same 0.1 m), in a's frame
+    np.testing.assert_allclose(m.T_a_b_xyt, se2.between(xyt_a, xyt_b), atol=1e-12)
+    assert m.cov_xyt[2, 2] == pytest.approx(RADIO_YAW_SIGMA_RAD**2)
+    assert np.all(m.cov_xyt[2, :2] == 0) and np.all(m.cov_xyt[:2, 2] == 0)
+    # the translation covariance is the fixes' summed covariance, rotated into a's frame
+    assert np.trace(m.cov_xyt[:2, :2]) == pytest.approx(0.5 * 2 + 0.3)
+
+
+def test_radio_factors_are_emitted_only_when_switched_on_and_both_agents_merged():
+    from gpc_server.frontend.pipeline import FrontEndSettings
+    from graph.types import WORLD_FRAME, PoseEstimate
+
+    radio = RadioParams(
+        beacon_ids=["b0", "b1", "b2"], beacon_xy_m=[(0.0, 0.0), (10.0, 0.0), (0.0, 10.0)]
+    )
+    scan = Scan(kind="radio", rssi_dbm=np.array([-55.0, -60.0, -62.0], dtype=np.float32))
+
+    def estimate(agent, frame):
+        return PoseEstimate(agent, 0.0, np.array([2.0, 3.0, 0.5]), np.eye(3), frame, "merged")
+
+    fe = GPCFrontEnd(GPCConfig(), settings=FrontEndSettings(radio_factors=True))
+    specs = {a: AgentSpec(agent_id=a, sensor=radio) for a in ("a", "b")}
+    fe.estimates = lambda: {a: estimate(a, WORLD_FRAME) for a in specs}
+    assert fe.observe("a", 0.0, scan, specs["a"]) == []
+    (m,) = fe.observe("b", 0.0, scan, specs["b"])
+    assert (m.agent_a, m.agent_b) == ("a", "b") and m.cov_xyt[2, 2] == pytest.approx(np.pi**2)
+    fe.estimates = lambda: {"a": estimate("a", WORLD_FRAME), "b": estimate("b", "start:b")}
+    assert fe.observe("a", 2.0, scan, specs["a"]) == []
+    assert fe.observe("b", 2.0, scan, specs["b"]) == []  # b is not in the world frame
+    assert GPCFrontEnd(GPCConfig()).observe("a", 0.0, scan, specs["a"]) == []  # off by default
