@@ -60,3 +60,38 @@ def frontend(
     except (GPCError, ValueError) as exc:
         fail(exc)
     typer.echo(json.dumps(result) if as_json else json.dumps(result, indent=2))
+
+
+@bench_app.command("fleet")
+def fleet(
+    spec: Annotated[str, typer.Option(help="sim options")] = "agents=6,steps=600,known_start=first",
+    seeds: Annotated[str, typer.Option(help="comma-separated sim seeds")] = "3001,3002,3003,3004",
+    methods: Annotated[str, typer.Option(help="comma-separated methods")] = (
+        "odom-range,odom-range-icp,gpc"
+    ),
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    config: ConfigOpt = None,
+) -> None:
+    """Whole simulated runs through methods: RMSE, agents merged, ms per packet (one thread).
+
+    \b
+    Examples:
+      gpc bench fleet --json
+      gpc bench fleet --spec sensor=radio,agents=6,steps=300 --seeds 3001 --methods gpc --json
+    """
+    import torch
+
+    from gpc_server.frontend.bench import bench_fleet
+
+    torch.set_num_threads(1)
+    try:
+        rows = bench_fleet(
+            load(config),
+            spec,
+            tuple(int(s) for s in seeds.split(",")),
+            tuple(m.strip() for m in methods.split(",")),
+        )
+    except (GPCError, ValueError) as exc:
+        fail(exc)
+    out = {"spec": spec, "runs": rows}
+    typer.echo(json.dumps(out) if as_json else json.dumps(out, indent=2))

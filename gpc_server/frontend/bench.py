@@ -13,6 +13,12 @@ real relations of a CARMEN log, and the front-end's speed. Returns a `FrontendBe
   T_1_2); GPC + ICP; success = within `ICP_OK_M` and `ICP_OK_DEG` of the relation.
 - Speed (under `speed`, `speed_threads` torch threads): batched encoding, one pair search, all 15
   pairs of 6 agents; the same for radio.
+
+`bench_fleet` (`gpc bench fleet`) is the online side: whole simulated runs replayed through
+methods (default `gpc` beside `odom-range` and `odom-range-icp`, same runs, same process), per
+seed: RMSE (eq. 20, over the agents in the world frame), agents merged into the world frame, the
+worst agent's RMSE, ms per packet of the ingest loop (graph update included, estimator setup and
+model loading excluded) and, for `gpc`, the front-end's share.
 """
 
 from __future__ import annotations
@@ -283,3 +289,48 @@ def bench_frontend(
         log.info("real pairs done in %.0f s", time.perf_counter() - started)
     result.speed = bench_speed(cal, settings)
     return result
+
+
+def bench_fleet(
+    cfg: GPCConfig,
+    spec: str = "agents=6,steps=600,known_start=first",
+    seeds: tuple[int, ...] = (3001, 3002, 3003, 3004),
+    methods: tuple[str, ...] = ("odom-range", "odom-range-icp", "gpc"),
+) -> list[dict[str, Any]]:
+    """One row per (seed, method) on `sim:<spec>,seed=<seed>` (module docstring)."""
+    from gpc_server.datasets import load_dataset
+    from gpc_server.methods import make_estimator
+    from gpc_server.metrics import rmse_m
+
+    rows = []
+    for seed in seeds:
+        run = load_dataset(f"sim:{spec},seed={seed}", cfg)
+        truth = run.truth_trajectories()
+        for method in methods:
+            est = make_estimator(method, run.header.meta, cfg)
+            t0 = time.perf_counter()
+            for agent in run.header.agents:
+                est.add_agent(agent)
+            for packet in run.packets:
+                est.ingest(packet)
+            trajectories = est.trajectories()
+            wall_s = time.perf_counter() - t0
+            stats = est.stats()
+            rmse = rmse_m(trajectories, truth)
+            per_agent = [v for v in rmse.per_agent_m.values() if v is not None]
+            frontend = stats.get("frontend", {})
+            rows.append(
+                {
+                    "seed": seed,
+                    "method": method,
+                    "rmse_m": rmse.rmse_m,
+                    "merged": sum(v == "merged" for v in stats["merge_state"].values()),
+                    "agents": len(stats["merge_state"]),
+                    "worst_agent_rmse_m": max(per_agent, default=None),
+                    "ms_per_packet": 1000 * wall_s / len(run.packets),
+                    "frontend_ms_per_packet": 1000 * frontend.get("busy_s", 0.0) / len(run.packets),
+                    "frontend": frontend,
+                }
+            )
+            log.info("fleet bench %s", rows[-1])
+    return rows

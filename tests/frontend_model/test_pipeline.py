@@ -85,3 +85,12 @@ def test_radio_factors_are_emitted_only_when_switched_on_and_both_agents_merged(
     assert fe.observe("a", 2.0, scan, specs["a"]) == []
     assert fe.observe("b", 2.0, scan, specs["b"]) == []  # b is not in the world frame
     assert GPCFrontEnd(GPCConfig()).observe("a", 0.0, scan, specs["a"]) == []  # off by default
+
+
+def test_bench_fleet_reports_merges_and_ms_per_packet():
+    from gpc_server.frontend.bench import bench_fleet
+
+    (row,) = bench_fleet(GPCConfig(), "agents=2,steps=20,known_start=first", (3001,), ("gpc",))
+    assert row["agents"] == 2 and 1 <= row["merged"] <= 2
+    assert row["ms_per_packet"] > 0 and 0 <= row["frontend_ms_per_packet"] <= row["ms_per_packet"]
+    assert row["frontend"]["keyframes"] >= 2
