@@ -23,3 +23,20 @@ def test_gpc_train_quick_writes_a_loadable_checkpoint(tmp_path):
     assert payload["config"]["place_threshold"] == metrics["val_place_threshold"]
     model, _ = load_checkpoint(out)
     assert model.config.num_latents == 90
+
+
+def test_gpc_train_variant_trains_the_cnn_encoder(tmp_path):
+    out = tmp_path / "cnn.pt"
+    args = ["train", "--quick", "--variant", "no_perceiver", "--out", str(out), "--threads", "1"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    model, payload = load_checkpoint(out)
+    assert payload["config"]["variant"] == "no_perceiver"
+    assert type(model.encoder).__name__ == "RingCNN"
+
+
+def test_gpc_train_rejects_an_unknown_variant(tmp_path):
+    args = ["train", "--quick", "--variant", "bogus", "--out", str(tmp_path / "x.pt")]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code != 0
+    assert "no_perceiver" in result.output and not (tmp_path / "x.pt").exists()
