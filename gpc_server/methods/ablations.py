@@ -10,8 +10,12 @@
 - `gpc-no-map`: the same front-end, but "a simple averaging strategy" instead of the MAP pose
   estimator of sect. 4.3 (eq. 16-19): `NoMapAveraging`.
 
-The first three keep GPC's pose estimator (iSAM2 over odometry, ranges and the front-end's
-relative poses) and change only the front-end, so their rows isolate the front-end component.
+The first three keep GPC's pose estimator (iSAM2 over odometry, ranges, ICP within a merged
+frame and the front-end's relative poses) and change only the front-end, so their rows isolate
+the front-end component. Since the front-end only associates agents in *different* graph frames
+(`gpc_server/frontend/pipeline.py`), on episodes where every agent registers its start pose
+(the paper's eq. 4, `sim.known_start=all`, what `gpc eval` runs) it has nothing to do and the
+three rows equal GPC's.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from api.schemas import MeasurementPacket
+from api.schemas import AgentSpec, MeasurementPacket
 from gpc_server import se2
 from gpc_server.config import GPCConfig
 from gpc_server.methods.baselines.common import SyncedFleet, gate_threshold, predict_pose
@@ -42,13 +46,11 @@ def no_gumbel(meta: RunMeta, cfg: GPCConfig) -> Any:
 
 
 def no_perceiver(meta: RunMeta, cfg: GPCConfig) -> Any:
-    """GPC's graph estimator fed by the front-end on the CNN-encoder weights."""
+    """Method `gpc` with the CNN-encoder weights in place of the Perceiver's."""
     from frontend_model.train import load_default_model
-    from gpc_server.frontend.pipeline import GPCFrontEnd
-    from gpc_server.methods.graph_method import GraphEstimator
+    from gpc_server.frontend.pipeline import make_gpc_estimator
 
-    frontend = GPCFrontEnd(cfg, model=load_default_model("no_perceiver"))
-    return GraphEstimator(meta, cfg, use_ranges=True, frontend=frontend)
+    return make_gpc_estimator(meta, cfg, model=load_default_model("no_perceiver"))
 
 
 def no_map(meta: RunMeta, cfg: GPCConfig) -> NoMapAveraging:
@@ -85,7 +87,8 @@ class NoMapAveraging(SyncedFleet):
 
     Per stamp and agent i: the odometry prediction (weight 1), then one hypothesis per
     - front-end relative pose T_a_i of the GPC front-end (the same `GPCFrontEnd` as method
-      `gpc`): x_a(t_a) (+) T_a_i, x_a(t_a) being a's estimate recorded at the keyframe stamp,
+      `gpc`, fed the same way; like there, it only matches agents in different frames):
+      x_a(t_a) (+) T_a_i, x_a(t_a) being a's estimate recorded at the keyframe stamp,
       weighted by its gestalt similarity g as in eq. (15);
     - inter-agent range d_ij (eq. 3): i's predicted position projected onto the circle of
       radius d_ij around j's predicted position, heading unchanged, weight 1.
@@ -109,7 +112,18 @@ class NoMapAveraging(SyncedFleet):
     def __init__(self, meta: RunMeta, cfg: GPCConfig, *, frontend: Any) -> None:
         super().__init__(meta, cfg)
         self._frontend = frontend
+        # as in method gpc: the front-end sees every packet (its match verification needs the
+        # odometry and ranges) and knows which agents share a frame (known starts: "world")
+        frontend.frame_of = lambda a: self.tracks[a].frame
         self._history: dict[str, dict[int, tuple[np.ndarray, np.ndarray]]] = {}
+
+    def _on_agent(self, spec: AgentSpec) -> None:
+        self._frontend.add_agent(spec)
+
+    def ingest(self, packet: MeasurementPacket) -> None:
+        if packet.agent_id in self.tracks:
+            self._frontend.record(packet)
+        super().ingest(packet)
 
     def _step(self, stamp_s: float, packets: dict[str, MeasurementPacket]) -> None:
         for a, pk in packets.items():

@@ -52,6 +52,12 @@ class _OneRelativePose:
     def __init__(self, T_a_b: np.ndarray) -> None:
         self.T, self.sent = T_a_b, False
 
+    def add_agent(self, spec) -> None:
+        pass
+
+    def record(self, packet) -> None:
+        pass
+
     def observe(self, agent_id, stamp_s, scan, spec):
         if agent_id != "a1" or self.sent or stamp_s < 1.0:
             return []
