@@ -106,6 +106,32 @@ def observe(scan: np.ndarray, sensor: SensorParams, *, bins: int) -> Observation
     raise InputError(f"unknown sensor {type(sensor).__name__}")
 
 
+def observe_planar(scan: np.ndarray, sensor: Lidar3DParams, *, bins: int) -> Observation:
+    """A 3D range image seen as a planar scan: the returns of the rows within
+    `PLANAR_ELEVATION_RAD` of the horizontal, projected onto the plane (range r cos(elevation)),
+    binned like a lidar2d scan. Walls are vertical, so this slice looks like what a 2D laser at
+    the mount height sees, and the lidar2d encoder (trained on far more pairs than lidar3d) reads
+    it; `Calibrator(lidar3d_planar=True)` calibrates lidar3d pairs this way."""
+    image = np.asarray(scan, dtype=np.float64).reshape(sensor.rows, sensor.cols)
+    elev = scans.lidar3d_elevations_rad(sensor)
+    rows = np.flatnonzero(np.abs(elev) <= PLANAR_ELEVATION_RAD)
+    azim = -np.pi + 2.0 * np.pi * np.arange(sensor.cols) / sensor.cols
+    ok = (image[rows] >= sensor.range_min_m) & (image[rows] <= sensor.range_max_m)
+    r_idx, c_idx = np.nonzero(ok)
+    rho = image[rows][r_idx, c_idx] * np.cos(elev[rows][r_idx])
+    points = np.stack([rho * np.cos(azim[c_idx]), rho * np.sin(azim[c_idx]), np.zeros_like(rho)], 1)
+    zero = np.zeros(1)
+    return Observation(
+        "lidar2d",
+        polar=scans.transform_points(points, np.zeros(3), zero, bins)[0],  # (1, A)
+        elevations_rad=zero,
+        points=points,
+    )
+
+
+PLANAR_ELEVATION_RAD = math.radians(2.5)
+
+
 def hypothesis_poses(hyps: np.ndarray, bins: int) -> np.ndarray:
     """(C, 3) hypotheses (u_x, u_y, yaw_bins) -> (C, 3) T_a_b = (R(yaw) u, yaw)."""
     yaw = wrap_angle(hyps[:, 2] * (2 * np.pi / bins))
@@ -196,11 +222,18 @@ class Calibrator:
         rel.T_a_b, rel.cov_xyt, rel.confidence
     """
 
-    def __init__(self, *, model: GPCModel, seed: int = 0) -> None:
+    def __init__(self, *, model: GPCModel, seed: int = 0, lidar3d_planar: bool = False) -> None:
+        self.lidar3d_planar = lidar3d_planar
         self.model = model.eval()
         self.config = model.config
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
+
+    def observe(self, scan: np.ndarray, sensor: SensorParams) -> Observation:
+        """`observe`, or `observe_planar` for lidar3d when `lidar3d_planar`."""
+        if self.lidar3d_planar and isinstance(sensor, Lidar3DParams):
+            return observe_planar(scan, sensor, bins=self.config.polar_bins)
+        return observe(scan, sensor, bins=self.config.polar_bins)
 
     # --- encoder and place recognition
     @torch.no_grad()
@@ -394,9 +427,7 @@ class Calibrator:
         difference of the two receiver fixes in the beacon frame, theta = 0 with sigma
         `radio_yaw_sigma_rad`, provenance "gpc:radio:world_xy" (translation-only information).
         """
-        bins = self.config.polar_bins
-        obs_a = observe(scan_a, sensor, bins=bins)
-        obs_b = observe(scan_b, sensor, bins=bins)
+        obs_a, obs_b = self.observe(scan_a, sensor), self.observe(scan_b, sensor)
         meta: dict[str, Any] = dict(
             agent_a=agent_a, agent_b=agent_b, stamp_a_s=stamp_a_s, stamp_b_s=stamp_b_s
         )

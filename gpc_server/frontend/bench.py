@@ -186,11 +186,14 @@ def bench_radio(cal: Calibrator, settings: BenchSettings) -> dict[str, Any]:
 
 
 def bench_lidar3d(cal: Calibrator, settings: BenchSettings) -> dict[str, Any]:
-    """GPC on a few overlapping lidar3d pairs of one unseen indoor run."""
+    """GPC on a few overlapping lidar3d pairs of one unseen indoor run: the horizontal slice read
+    by the lidar2d encoder (`observe_planar`, what method `gpc` uses), and under `rows` the
+    16-row range image through the lidar3d encoder."""
     rng = np.random.default_rng(settings.seed + 2)
     kf = simulate_keyframes("indoor", "lidar3d", BENCH_SEEDS.start, agents=6, steps=300)
     pairs = [sample_pairs(kf, rng, positives=settings.lidar3d_pairs)]
-    return _gpc_poses(cal, pairs)
+    planar = Calibrator(model=cal.model, seed=settings.seed, lidar3d_planar=True)
+    return {**_gpc_poses(planar, pairs), "input": "planar", "rows": _gpc_poses(cal, pairs)}
 
 
 def bench_real(cal: Calibrator, name: str, cfg: GPCConfig, settings: BenchSettings) -> dict:

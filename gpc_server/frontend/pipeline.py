@@ -103,6 +103,7 @@ class _Keyframe:
     latents: Any  # torch (M, E), cached: the search never re-encodes scan a
     descriptor: np.ndarray
     points_xy: np.ndarray  # (P, 2) for ICP
+    sensor_kind: str = "lidar2d"
 
 
 @dataclass
@@ -137,7 +138,9 @@ class GPCFrontEnd:
         model = self.model or load_default_model()
         if self.variant is not None:
             model.config = model.config.model_copy(update={"variant": self.variant})
-        self.calibrator = Calibrator(model=model)
+        # lidar3d: the horizontal slice through the lidar2d encoder (`observe_planar`; measured
+        # on 40 unseen pairs: yaw median 0.5 vs 8.4 degrees with the 16-row lidar3d encoder)
+        self.calibrator = Calibrator(model=model, lidar3d_planar=True)
         self.evidence = FleetEvidence(self.settings.verify)
 
     # --- fed by GPCEstimator
@@ -210,18 +213,17 @@ class GPCFrontEnd:
     def _keyframe(
         self, agent_id: str, stamp_s: float, values: np.ndarray, spec: AgentSpec
     ) -> _Keyframe:
-        from frontend_model.calibrator import observe
         from frontend_model.scan_context import points_of
 
         cal = self.calibrator
         sensor = spec.sensor
         assert isinstance(sensor, Lidar2DParams | Lidar3DParams)
-        obs = observe(values, sensor, bins=cal.config.polar_bins)
+        obs = cal.observe(values, sensor)
         z = cal.encode(obs)
         desc = cal.model.descriptor(z[None]).detach().numpy()[0]
         pts = planar(points_of(values, sensor))
         self._count("keyframes")
-        return _Keyframe(agent_id, stamp_s, obs, z, desc, pts)
+        return _Keyframe(agent_id, stamp_s, obs, z, desc, pts, sensor.kind)
 
     def _add_keyframe(self, kf: _Keyframe) -> None:
         for other, priority in self._matches(kf):
@@ -317,7 +319,7 @@ class GPCFrontEnd:
             T_a_b_xyt=np.asarray(T, float),
             cov_xyt=s.cov_inflation * np.asarray(cov, float) + floor,
             confidence=float(rel.confidence),
-            provenance=f"gpc:{b.obs.kind}+icp",
+            provenance=f"gpc:{b.sensor_kind}+icp",
         )
 
     # --- verification before the graph sees a match

@@ -130,3 +130,22 @@ def test_quickly_trained_model_recovers_pose_on_unseen_rooms(tiny_model_config, 
         trans_err.append(np.linalg.norm(rel.T_a_b[:2] - T[i, :2]))
     assert np.degrees(np.median(yaw_err)) < 10.0
     assert np.median(trans_err) < 0.5
+
+
+def test_planar_view_of_a_3d_scan_is_its_horizontal_slice():
+    from api.schemas import Lidar3DParams
+    from frontend_model.calibrator import PLANAR_ELEVATION_RAD, observe_planar
+    from frontend_model.scans import lidar3d_elevations_rad
+
+    sensor = Lidar3DParams(rows=16, cols=256)
+    image = np.full((sensor.rows, sensor.cols), 5.0)
+    image[:, :64] = 0.0  # a sector without returns
+    obs = observe_planar(image.ravel(), sensor, bins=90)
+    elev = lidar3d_elevations_rad(sensor)
+    flat = elev[np.abs(elev) <= PLANAR_ELEVATION_RAD]
+    assert obs.kind == "lidar2d" and obs.grid.shape == (1, 90)
+    assert len(obs.points) == len(flat) * (sensor.cols - 64)
+    np.testing.assert_allclose(obs.points[:, 2], 0.0)
+    returns = obs.grid[obs.grid > 0]
+    np.testing.assert_allclose(returns, 5.0 * np.cos(flat).max(), rtol=1e-6)
+    assert (obs.grid == 0).sum() >= 90 * 64 // 256 - 1  # the empty quarter stays empty
