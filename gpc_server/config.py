@@ -92,10 +92,25 @@ class FusionConfig(_Section):
     icp_cov_inflation: float = Field(10.0, ge=1, description="ICP's covariance is optimistic")
     icp_min_sigma_xy_m: float = Field(0.02, gt=0)
     icp_min_sigma_rad: float = Field(0.005, gt=0)
+    icp_submap_scans: int = Field(
+        0, ge=0, description="loop ICP target: the old scan and this many stored scans each side"
+    )
+    icp_refresh_every: int = Field(
+        0, ge=0, description="re-read stored scans' poses from the graph every N stored scans"
+    )
+    icp_cross_frame: bool = Field(
+        False, description="lidar2d: Scan Context + ICP between scans of unmerged frames"
+    )
+    icp_cross_max_distance: float = Field(
+        0.3, gt=0, description="largest Scan Context distance of a cross-frame candidate"
+    )
+    icp_cross_min_fitness: float = Field(0.7, gt=0, le=1)
     false_factor_fraction: float = Field(0.0, ge=0, lt=1, description="robustness tests only")
     false_factor_seed: int = 0
-    odometry_source: Literal["wheel", "kiss-icp"] = Field(
-        "wheel", description="kiss-icp: lidar3d agents take odometry from their scans"
+    odometry_source: Literal["wheel", "kiss-icp", "scan-icp"] = Field(
+        "wheel",
+        description="kiss-icp: lidar3d agents take odometry from their scans; scan-icp: lidar2d "
+        "agents from scan-to-local-map ICP seeded by the wheels",
     )
     window_s: float | None = Field(
         None, gt=0, description="re-anchor the graph every window (bounded memory); None: never"
@@ -105,6 +120,12 @@ class FusionConfig(_Section):
     map_point_spacing_m: float = Field(0.05, gt=0)
     rssi_model_sigma_db: float = Field(
         2.0, ge=0, description="added to shadowing: the factor ignores wall attenuation"
+    )
+    landmark_attach_s: float = Field(
+        0.0,
+        ge=0,
+        description="a landmark sighting within this long after the agent's last sighting "
+        "keyframe attaches to it through the odometry between (0: every sighting a keyframe)",
     )
     range_bearing_sigma_range_m: float = Field(0.1, gt=0)
     range_bearing_sigma_bearing_rad: float = Field(0.05, gt=0)

@@ -1,4 +1,4 @@
-"""3D LiDAR odometry from KISS-ICP: an alternative to wheel odometry for `lidar3d` agents.
+"""LiDAR odometry: KISS-ICP for `lidar3d` agents, scan-to-local-map ICP for `lidar2d` agents.
 
 Each agent runs its own `kiss_icp.KissICP` pipeline on the points of its range images (sensor
 frame = body frame raised by the mount height; a pure z offset commutes with planar motion, so
@@ -11,11 +11,15 @@ KISS-ICP registers to a local map and its errors do not add up as a random walk.
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 
 from api.errors import MissingDependencyError
-from api.schemas import Lidar3DParams
+from api.schemas import Lidar2DParams, Lidar3DParams
 from gpc_server import se2
+from graph.config import ScanMatchConfig
+from graph.scan_matching import match_scans, ranges_to_points
 
 SIGMA_XY_M = 0.015
 SIGMA_THETA_RAD = 0.003
@@ -78,6 +82,98 @@ def _measure(steps: int = 300, seed: int = 3) -> dict[str, float]:
         "std_theta_rad": float(e[:, 2].std()),
         "frames": len(e),
     }
+
+
+# --- 2D laser odometry: scan-to-local-map ICP ---------------------------------------------------
+
+# Per-packet sigmas of the scan-to-local-map increment, measured on the Intel log against its
+# short relations (`python -m gpc_server.lidar_odometry intel` repeats it; docs/real-data.md).
+SCAN_SIGMA_XY_M = 0.01
+SCAN_SIGMA_THETA_RAD = 0.004
+
+
+class ScanOdometry:
+    """Planar increments of a 2D laser: each scan registered to a local map of recent scans.
+
+    The local map holds the points of the last `map_scans` map keyframes (a new one after
+    `keyframe_m` or `keyframe_rad` of motion) in the odometry frame. A scan is matched to it by
+    point-to-line ICP (`graph.scan_matching.match_scans`) seeded with the previous pose composed
+    with the wheel increment, so wheel odometry only has to be right to a few centimetres over one
+    scan. A refused match, or one more than `max_jump_m` / `max_jump_rad` away from the wheel's
+    prediction (on Intel ICP sometimes locks 12-19 deg off, with fitness > 0.9, onto its local
+    map), falls back to the wheel increment (counted in `fallbacks`). The
+    increment's covariance is the constant per-packet model SCAN_SIGMA_* (the fit's own
+    covariance ignores the map's errors, which dominate).
+    """
+
+    def __init__(
+        self,
+        params: Lidar2DParams,
+        *,
+        map_scans: int = 12,
+        keyframe_m: float = 0.25,
+        keyframe_rad: float = 0.2,
+        config: ScanMatchConfig | None = None,
+        max_jump_m: float = 0.3,
+        max_jump_rad: float = 0.1,
+    ) -> None:
+        self._params = params
+        self._max_jump_m, self._max_jump_rad = max_jump_m, max_jump_rad
+        self._angles = params.beam_angles_rad()
+        self._map: deque[np.ndarray] = deque(maxlen=map_scans)
+        self._keyframe_m, self._keyframe_rad = keyframe_m, keyframe_rad
+        self._config = config or ScanMatchConfig(voxel_sizes_m=(0.1, 0.05))
+        self._xyt: np.ndarray | None = None
+        self._map_xyt = np.zeros(3)
+        self.fallbacks = 0
+        self.matches = 0
+
+    def register(
+        self, ranges_m: np.ndarray, wheel_delta_xyt: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Register one scan; the increment since the previous one and its covariance (None for
+        the first scan, which starts the map)."""
+        points = ranges_to_points(
+            ranges_m,
+            self._angles,
+            range_min_m=self._params.range_min_m,
+            range_max_m=min(self._params.range_max_m, 40.0),
+        )
+        if self._xyt is None:
+            self._xyt = np.zeros(3)
+            self._add_to_map(points, self._xyt)
+            return None
+        wheel = np.zeros(3) if wheel_delta_xyt is None else np.asarray(wheel_delta_xyt, float)
+        guess = se2.compose(self._xyt, wheel)
+        new = guess
+        if len(points) >= 20:
+            res = match_scans(
+                points, np.concatenate(self._map), initial_xyt=guess, config=self._config
+            )
+            self.matches += 1
+            jump = se2.between(guess, res.T_target_source_xyt)
+            if (
+                res.accepted
+                and np.hypot(jump[0], jump[1]) < self._max_jump_m
+                and abs(jump[2]) < self._max_jump_rad
+            ):
+                new = res.T_target_source_xyt
+            else:
+                self.fallbacks += 1
+        else:
+            self.fallbacks += 1
+        step = se2.between(self._xyt, new)
+        self._xyt = new
+        moved = se2.between(self._map_xyt, new)
+        if np.hypot(moved[0], moved[1]) > self._keyframe_m or abs(moved[2]) > self._keyframe_rad:
+            self._add_to_map(points, new)
+        cov = np.diag([SCAN_SIGMA_XY_M**2, SCAN_SIGMA_XY_M**2, SCAN_SIGMA_THETA_RAD**2])
+        return step, cov
+
+    def _add_to_map(self, points: np.ndarray, xyt: np.ndarray) -> None:
+        c, s = np.cos(xyt[2]), np.sin(xyt[2])
+        self._map.append(points @ np.array([[c, s], [-s, c]]) + xyt[:2])
+        self._map_xyt = np.asarray(xyt, float).copy()
 
 
 if __name__ == "__main__":

@@ -120,3 +120,30 @@ def test_windowed_reanchoring_bounds_the_graph(six_agent_run: RunLog) -> None:
     for agent, traj in windowed.estimates.items():
         np.testing.assert_array_equal(traj.stamps_s, truth[agent].stamps_s)
     assert rmse_m(windowed.estimates, truth).rmse_m < 2 * rmse_m(full.estimates, truth).rmse_m
+
+
+def test_move_range_bearing_matches_geometry_and_monte_carlo() -> None:
+    """A sighting moved into an earlier keyframe's frame (MRCLAM: no keyframe per sighting)."""
+    from gpc_server import se2
+    from gpc_server.methods.graph_method import move_range_bearing
+
+    r, b = 3.0, 0.4
+    assert move_range_bearing(r, b, 0.1, 0.02, np.zeros(3), np.zeros((3, 3)))[:2] == (
+        pytest.approx(r),
+        pytest.approx(b),
+    )
+    T = np.array([0.5, -0.2, 0.3])
+    cov_T = np.diag([0.02, 0.01, 0.005]) ** 2
+    r_a, b_a, sr, sb = move_range_bearing(r, b, 0.1, 0.02, T, cov_T)
+    target = se2.compose(T, [r * np.cos(b), r * np.sin(b), 0.0])[:2]
+    assert r_a == pytest.approx(np.hypot(*target)) and b_a == pytest.approx(
+        np.arctan2(*target[::-1])
+    )
+    rng = np.random.default_rng(0)
+    n = 20000
+    rr, bb = r + 0.1 * rng.standard_normal(n), b + 0.02 * rng.standard_normal(n)
+    xi = rng.multivariate_normal(np.zeros(3), cov_T, n)
+    Ts = se2.compose(T, xi)  # right perturbation
+    p = se2.compose(Ts, np.c_[rr * np.cos(bb), rr * np.sin(bb), np.zeros(n)])[:, :2]
+    assert np.hypot(p[:, 0], p[:, 1]).std() == pytest.approx(sr, rel=0.05)
+    assert np.arctan2(p[:, 1], p[:, 0]).std() == pytest.approx(sb, rel=0.05)

@@ -27,3 +27,29 @@ def test_kiss_increments_match_the_truth_within_the_modelled_sigma() -> None:
     e = np.array(errors)
     assert np.all(e[:, :2].std(axis=0) < SIGMA_XY_M)
     assert e[:, 2].std() < SIGMA_THETA_RAD
+
+
+def test_scan_odometry_beats_noisy_wheels_on_a_simulated_lidar2d_run() -> None:
+    """Scan-to-local-map ICP seeded by the wheel increments drifts less than the wheels."""
+    from gpc_server.lidar_odometry import ScanOdometry
+    from gpc_server.odometry import odometry_increment
+
+    run = simulate(SimConfig(agents=1, steps=120, seed=3, sensor="lidar2d", threads=1))
+    spec = run.header.agents[0]
+    odo = ScanOdometry(spec.sensor)
+    truth = run.truth_trajectories()["a0"].xyt
+    wheel_pose, scan_pose = truth[0], truth[0]
+    for k, packet in enumerate(run.packets):
+        wheel = None
+        if packet.odometry is not None and k > 0:
+            wheel, _ = odometry_increment(packet.odometry, spec.odometry_noise)
+            wheel_pose = se2.compose(wheel_pose, wheel)
+        step = odo.register(packet.scan.values(), wheel)
+        if k == 0:
+            assert step is None
+            continue
+        scan_pose = se2.compose(scan_pose, step[0])
+    wheel_err = np.hypot(*(wheel_pose[:2] - truth[-1, :2]))
+    scan_err = np.hypot(*(scan_pose[:2] - truth[-1, :2]))
+    assert scan_err < 0.5 * wheel_err
+    assert odo.fallbacks < 0.1 * odo.matches

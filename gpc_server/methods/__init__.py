@@ -39,6 +39,7 @@ METHODS: dict[str, EstimatorFactory] = {
     "dead-reckoning": _lazy("gpc_server.methods.dead_reckoning", "DeadReckoning"),
     "odom-range": _lazy(_GRAPH, "GraphEstimator", use_ranges=True),
     "odom-range-icp": _lazy(_GRAPH, "GraphEstimator", use_ranges=True, use_icp=True),
+    "laser-slam": _lazy(_GRAPH, "laser_slam"),
     "3dma-gnss-dcl": _lazy(_BASELINES, "GnssDcl"),
     "ms-ae-cl": _lazy(_BASELINES, "MsAeCl"),
     "si-lot": _lazy(_BASELINES, "SiLot"),

@@ -44,18 +44,21 @@ from api.schemas import (
 )
 from gpc_server import se2
 from gpc_server.config import GPCConfig
-from gpc_server.lidar_odometry import KissOdometry
+from gpc_server.lidar_odometry import KissOdometry, ScanOdometry
 from gpc_server.methods.base import AgentEstimate
 from gpc_server.odometry import odometry_increment
 from gpc_server.runlog import RunMeta
 from gpc_server.trajectory import Trajectory
 from graph.batch import solve_gnc, solve_lm
+from graph.config import ScanMatchConfig
 from graph.fleet_graph import FleetGraph
 from graph.lie import as_xyt
 from graph.scan_matching import match_scans, ranges_to_points
 from graph.types import RelativePoseMeasurement, to_stamp_us
 
 _log = logging.getLogger(__name__)
+# cross-frame ICP starts from Scan Context's (0, 0, yaw): a coarser first level (1.2 m reach)
+_CROSS_FRAME_ICP = ScanMatchConfig(voxel_sizes_m=(0.4, 0.2, 0.1, 0.05))
 
 
 class FrontEnd(Protocol):
@@ -71,7 +74,9 @@ class _ScanKeyframe:
     agent_id: str
     stamp_s: float
     points_xy: np.ndarray
-    xyt_at_store: np.ndarray  # estimate when stored: the ICP initial guess later
+    xyt_at_store: np.ndarray  # estimate when stored (or refreshed): the ICP initial guess later
+    index: int = 0  # position among the agent's stored scans
+    descriptor: np.ndarray | None = None  # Scan Context, for cross-frame place recognition
 
 
 @dataclass
@@ -87,6 +92,8 @@ class _AgentLog:
     last_map_s: float = -np.inf
     kiss: KissOdometry | None = None
     kiss_ready: bool = False  # the previous packet's scan was registered
+    scan_odometry: ScanOdometry | None = None
+    sighting_anchor: int | None = None  # index into stamps_s of the last sighting keyframe
 
 
 class GraphEstimator:
@@ -109,6 +116,9 @@ class GraphEstimator:
         self._pending: dict[int, dict[str, MeasurementPacket]] = defaultdict(dict)
         self._newest_us = -1
         self._scans: list[_ScanKeyframe] = []
+        self._agent_scans: dict[str, list[_ScanKeyframe]] = defaultdict(list)
+        self._stored_since_refresh = 0
+        self._merges_at_refresh = 0
         self._counts: dict[str, int] = defaultdict(int)
         self._rng = np.random.default_rng(self._fusion.false_factor_seed)
         self._landmarks = meta.landmarks_xy_m or {}
@@ -129,6 +139,8 @@ class GraphEstimator:
         log = _AgentLog(spec)
         if self._fusion.odometry_source == "kiss-icp" and isinstance(spec.sensor, Lidar3DParams):
             log.kiss = KissOdometry(spec.sensor)
+        if self._fusion.odometry_source == "scan-icp" and isinstance(spec.sensor, Lidar2DParams):
+            log.scan_odometry = ScanOdometry(spec.sensor)
         self._agents[spec.agent_id] = log
 
     def ingest(self, packet: MeasurementPacket) -> None:
@@ -220,6 +232,7 @@ class GraphEstimator:
                 self._frozen[a].append(seg)
             log = self._agents[a]
             log.stamps_s, log.deltas, log.covs = [], [], []
+            log.sighting_anchor = None
         for k, v in self._graph.counts().items():
             self._retired_counts[k] += v
         self._graph = FleetGraph(self._cfg.graph)
@@ -232,7 +245,7 @@ class GraphEstimator:
 
     def _apply_motion(self, p: MeasurementPacket, stamp_s: float) -> None:
         log = self._agents[p.agent_id]
-        kiss_step = self._kiss_step(log, p)
+        kiss_step = self._kiss_step(log, p) or self._scan_step(log, p)
         if not log.started:
             sp = log.spec.start_pose
             start = None if sp is None else np.array([sp.x, sp.y, sp.theta])
@@ -242,7 +255,7 @@ class GraphEstimator:
         elif kiss_step is not None:
             delta, cov = kiss_step
             self._graph.add_odometry(p.agent_id, stamp_s, delta, cov)
-            self._counts["odometry_kiss_icp"] += 1
+            self._counts["odometry_kiss_icp" if log.kiss else "odometry_scan_icp"] += 1
         elif p.odometry is None:
             self._counts["packets_without_odometry"] += 1
             return
@@ -266,6 +279,17 @@ class GraphEstimator:
         step = log.kiss.register(p.scan.ranges_m)
         ready, log.kiss_ready = log.kiss_ready, True
         return step if ready else None
+
+    def _scan_step(
+        self, log: _AgentLog, p: MeasurementPacket
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Scan-to-local-map ICP increment of a lidar2d scan, seeded by the wheel increment."""
+        if log.scan_odometry is None or p.scan is None or p.scan.ranges_m is None:
+            return None
+        wheel = None
+        if p.odometry is not None:
+            wheel, _ = odometry_increment(p.odometry, log.spec.odometry_noise)
+        return log.scan_odometry.register(p.scan.values(), wheel)
 
     def _apply_inter_agent(self, p: MeasurementPacket, stamp_s: float, here: set[str]) -> None:
         if self._use_ranges:
@@ -302,12 +326,15 @@ class GraphEstimator:
             if rb.landmark_id not in self._landmarks:
                 self._counts["range_bearings_unknown_landmark"] += 1
                 return
+            at_s, r, b, sig_r, sig_b = self._sighting_frame(
+                agent_id, stamp_s, rb.range_m, rb.bearing_rad, sig_r, sig_b
+            )
             outcome = self._graph.add_landmark_range_bearing(
                 agent_id,
-                stamp_s,
+                at_s,
                 np.asarray(self._landmarks[rb.landmark_id]),
-                rb.range_m,
-                rb.bearing_rad,
+                r,
+                b,
                 sigma_range_m=sig_r,
                 sigma_bearing_rad=sig_b,
             )
@@ -324,6 +351,32 @@ class GraphEstimator:
         else:
             outcome = "unsynchronised"
         self._counts[f"range_bearing_{outcome}"] += 1
+
+    def _sighting_frame(
+        self, agent_id: str, stamp_s: float, r: float, b: float, sig_r: float, sig_b: float
+    ) -> tuple[float, float, float, float, float]:
+        """(stamp, range, bearing, sigmas) of a landmark sighting on the pose it attaches to.
+
+        With `fusion.landmark_attach_s` > 0, a sighting up to that long after the agent's last
+        sighting keyframe is moved into that keyframe's body frame through the odometry
+        composed since (`move_range_bearing`, covariance included), instead of forcing a new
+        keyframe: MRCLAM sees a landmark 3.5 times a second per robot."""
+        log = self._agents[agent_id]
+        window = self._fusion.landmark_attach_s
+        k = log.sighting_anchor
+        now = len(log.stamps_s) - 1
+        if now < 0 or to_stamp_us(log.stamps_s[now]) != to_stamp_us(stamp_s):
+            log.sighting_anchor = None  # this packet brought no odometry: no pose to attach to
+            return stamp_s, r, b, sig_r, sig_b
+        if window <= 0 or k is None or stamp_s - log.stamps_s[k] > window or k == now:
+            log.sighting_anchor = now
+            return stamp_s, r, b, sig_r, sig_b
+        T, cov = np.zeros(3), np.zeros((3, 3))
+        for d, q in zip(log.deltas[k + 1 :], log.covs[k + 1 :], strict=True):
+            ad = se2.adjoint(se2.inverse(d))
+            T, cov = se2.compose(T, d), ad @ cov @ ad.T + q
+        self._counts["landmark_sightings_attached"] += 1
+        return (log.stamps_s[k], *move_range_bearing(r, b, sig_r, sig_b, T, cov))
 
     # --- scans: ICP and the front-end ----------------------------------------------------------
 
@@ -352,10 +405,95 @@ class GraphEstimator:
             range_min_m=sensor.range_min_m,
             range_max_m=sensor.range_max_m,
         )
-        new = _ScanKeyframe(p.agent_id, stamp_s, points, est.xyt)
+        mine = self._agent_scans[p.agent_id]
+        new = _ScanKeyframe(p.agent_id, stamp_s, points, est.xyt, len(mine))
+        self._maybe_refresh_scan_poses()
         for old in self._icp_candidates(new, estimates):
             self._match(old, new)
+        if self._fusion.icp_cross_frame:
+            self._match_cross_frame(new, estimates)
         self._scans.append(new)
+        mine.append(new)
+
+    def _match_cross_frame(self, new: _ScanKeyframe, estimates: dict[str, Any]) -> None:
+        """Place recognition between frames: the stored scan of another frame nearest in Scan
+        Context (ring keys, then the column-shift distance, which gives the yaw) is refined by
+        coarse-to-fine ICP from (0, 0, yaw); an accepted match is a relative-pose candidate that
+        FleetGraph merges once `graph.merge_min_consistent` of them agree (PCM)."""
+        from frontend_model import scan_context as sc
+
+        fz = self._fusion
+        cfg = sc.ScanContextConfig()
+        pts3 = np.c_[new.points_xy, np.zeros(len(new.points_xy))]
+        new.descriptor = sc.describe(pts3, cfg, mount_height_m=None)
+        frame = estimates[new.agent_id].frame
+        others = [o for o in self._scans if estimates[o.agent_id].frame != frame]
+        if not others:
+            return
+        keys = np.stack([sc.ring_key(o.descriptor) for o in others if o.descriptor is not None])
+        others = [o for o in others if o.descriptor is not None]
+        near = np.argsort(np.linalg.norm(keys - sc.ring_key(new.descriptor), axis=1))
+        best: tuple[float, _ScanKeyframe | None, np.ndarray] = (np.inf, None, np.zeros(3))
+        for i in near[: cfg.ring_key_candidates]:
+            guess, d = sc.relative_pose(others[i].descriptor, new.descriptor)
+            if d < best[0]:
+                best = (d, others[i], guess)
+        d, old, guess = best
+        self._counts["place_queries"] += 1
+        if old is None or d > fz.icp_cross_max_distance:
+            return
+        res = match_scans(
+            new.points_xy, self._submap(old), initial_xyt=guess, config=_CROSS_FRAME_ICP
+        )
+        self._counts["place_icp_matches"] += 1
+        if not res.accepted or res.fitness < fz.icp_cross_min_fitness:
+            self._counts["place_icp_failed"] += 1
+            return
+        self._add_relative_pose(
+            RelativePoseMeasurement(
+                agent_a=old.agent_id,
+                agent_b=new.agent_id,
+                stamp_a_s=old.stamp_s,
+                stamp_b_s=new.stamp_s,
+                T_a_b_xyt=res.T_target_source_xyt,
+                cov_xyt=self._icp_cov(res.cov_xyt),
+                confidence=float(res.fitness),
+                provenance="scan-context+icp",
+            )
+        )
+
+    def _maybe_refresh_scan_poses(self) -> None:
+        """Every `fusion.icp_refresh_every` stored scans, move the stored scans' poses to the
+        graph's current estimate (loop closures move the past; proximity search needs it)."""
+        every = self._fusion.icp_refresh_every
+        self._stored_since_refresh += 1
+        merges = self._graph.counts().get("merges", 0)
+        merged_since = merges != self._merges_at_refresh
+        if every == 0 or (self._stored_since_refresh < every and not merged_since):
+            return
+        self._merges_at_refresh = merges
+        self._stored_since_refresh = 0
+        for agent_id, scans in self._agent_scans.items():
+            poses = self._packet_poses(agent_id)
+            for sc in scans:
+                xyt = poses.get(to_stamp_us(sc.stamp_s))
+                if xyt is not None:
+                    sc.xyt_at_store = xyt
+        self._counts["icp_pose_refreshes"] += 1
+
+    def _packet_poses(self, agent_id: str) -> dict[int, np.ndarray]:
+        """stamp (us) -> current pose of every applied packet of the window (no covariances)."""
+        log = self._agents[agent_id]
+        kf = self._graph.trajectory(agent_id)
+        kf_us = {to_stamp_us(s): i for i, s in enumerate(kf.stamps_s)}
+        out: dict[int, np.ndarray] = {}
+        pose = kf.xyt[0]
+        for s, d in zip(log.stamps_s, log.deltas, strict=True):
+            us = to_stamp_us(s)
+            k = kf_us.get(us)
+            pose = kf.xyt[k] if k is not None else se2.compose(pose, d)
+            out[us] = pose
+        return out
 
     def _apply_map(self, p: MeasurementPacket, stamp_s: float, xyt: np.ndarray) -> None:
         """h_i(x, M): scan-to-map ICP (lidar2d) or RSSI of known beacons (radio)."""
@@ -398,25 +536,47 @@ class GraphEstimator:
         self._counts[f"map_pose_{outcome}"] += 1
 
     def _icp_candidates(self, new: _ScanKeyframe, estimates: dict[str, Any]) -> list[_ScanKeyframe]:
+        """Stored scans in the same frame within `icp_radius_m` (newest first; nearest first when
+        poses are refreshed), intra-agent ones at least `icp_loop_min_age_s` old."""
         frame = estimates[new.agent_id].frame
         fz = self._fusion
-        picked = []
+        near = []
         for old in reversed(self._scans):
             if estimates[old.agent_id].frame != frame:
                 continue
             same = old.agent_id == new.agent_id
             if same and new.stamp_s - old.stamp_s < fz.icp_loop_min_age_s:
                 continue
-            if np.hypot(*(old.xyt_at_store[:2] - new.xyt_at_store[:2])) < fz.icp_radius_m:
-                picked.append(old)
-            if len(picked) >= fz.icp_max_matches_per_scan:
-                break
-        return picked
+            dist = float(np.hypot(*(old.xyt_at_store[:2] - new.xyt_at_store[:2])))
+            if dist < fz.icp_radius_m:
+                near.append((dist, old))
+                if fz.icp_refresh_every == 0 and len(near) >= fz.icp_max_matches_per_scan:
+                    break
+        if fz.icp_refresh_every:
+            near.sort(key=lambda pair: pair[0])
+        return [old for _, old in near[: fz.icp_max_matches_per_scan]]
+
+    def _submap(self, old: _ScanKeyframe) -> np.ndarray:
+        """The old scan's points and those of `icp_submap_scans` stored neighbours each side,
+        in the old scan's frame (through the stored poses)."""
+        n = self._fusion.icp_submap_scans
+        scans = self._agent_scans[old.agent_id]
+        if n == 0 or not scans:
+            return old.points_xy
+        parts = []
+        for nb in scans[max(0, old.index - n) : old.index + n + 1]:
+            T = se2.between(old.xyt_at_store, nb.xyt_at_store)
+            c, s = np.cos(T[2]), np.sin(T[2])
+            parts.append(nb.points_xy @ np.array([[c, s], [-s, c]]) + T[:2])
+        return np.concatenate(parts)
 
     def _match(self, old: _ScanKeyframe, new: _ScanKeyframe) -> None:
         guess = se2.between(old.xyt_at_store, new.xyt_at_store)  # T_old_new
         res = match_scans(
-            new.points_xy, old.points_xy, initial_xyt=guess, config=self._cfg.graph.scan_matching
+            new.points_xy,
+            self._submap(old),
+            initial_xyt=guess,
+            config=self._cfg.graph.scan_matching,
         )
         self._counts["icp_matches"] += 1
         if not res.accepted:
@@ -513,6 +673,71 @@ class GraphEstimator:
                 pose, p = se2.compose(pose, d), ad @ p @ ad.T + q
             xyt[i], cov[i] = pose, p
         return Trajectory(stamps_s=np.array(log.stamps_s), xyt=xyt, cov_xyt=cov, frame=kf.frame)
+
+
+# `laser-slam`: what it sets in `fusion` and `graph` unless the config sets it explicitly
+LASER_SLAM_FUSION: dict[str, Any] = {
+    "odometry_source": "scan-icp",
+    "icp_submap_scans": 2,
+    "icp_refresh_every": 10,
+    "icp_max_matches_per_scan": 3,
+}
+LASER_SLAM_GRAPH: dict[str, Any] = {
+    # loops reach back over the whole log: their old ends attach through the odometry history
+    "odometry_history_s": 1e6,
+    # chi-square gate at 99.99 % (threshold 21.1 for 3 dof, 11.3 at the default 99 %): the
+    # scan odometry's drift is correlated (corridors), not the white per-packet model, so true
+    # loops after long excursions scored 12-30 on Intel; the Cauchy kernel covers what passes
+    "gate_probability": 0.9999,
+}
+
+
+def laser_slam(meta: RunMeta, cfg: GPCConfig) -> GraphEstimator:
+    """`laser-slam`: 2D laser SLAM in the one iSAM2 graph. Odometry from scan-to-local-map ICP
+    seeded by the wheels (`ScanOdometry`), loop closures by ICP of each new scan keyframe
+    (every `icp_keyframe_distance_m`) against a submap of stored scans near it in the current,
+    refreshed estimate, gated by chi-square against the marginals and kept under the Cauchy
+    kernel (`LASER_SLAM_FUSION`, `LASER_SLAM_GRAPH`; any field the config sets explicitly
+    wins). `fusion.icp_cross_frame` adds Scan Context + ICP between unmerged frames."""
+    fusion = _defaults(cfg.fusion, LASER_SLAM_FUSION)
+    graph = _defaults(cfg.graph, LASER_SLAM_GRAPH)
+    return GraphEstimator(
+        meta,
+        cfg.model_copy(update={"fusion": fusion, "graph": graph}),
+        use_ranges=True,
+        use_icp=True,
+    )
+
+
+def _defaults(section: Any, values: dict[str, Any]) -> Any:
+    """`section` with `values` for the fields its source left unset."""
+    given = section.model_fields_set
+    return section.model_copy(update={k: v for k, v in values.items() if k not in given})
+
+
+def move_range_bearing(
+    r: float, b: float, sig_r: float, sig_b: float, T_a_s: np.ndarray, cov_T: np.ndarray
+) -> tuple[float, float, float, float]:
+    """A range-bearing taken in frame s, as seen from frame a with T_a_s (cov_T: right
+    perturbation at s): p_a = t + R p_s, its covariance from the measurement's and T's to first
+    order, then back to (range, bearing). Returns range, bearing and their sigmas (the diagonal
+    of the moved covariance; the small range-bearing correlation is dropped)."""
+    c, s = np.cos(T_a_s[2]), np.sin(T_a_s[2])
+    rot = np.array([[c, -s], [s, c]])
+    p_s = np.array([r * np.cos(b), r * np.sin(b)])
+    p_a = T_a_s[:2] + rot @ p_s
+    d_meas = rot @ np.array([[np.cos(b), -r * np.sin(b)], [np.sin(b), r * np.cos(b)]])
+    d_pose = np.c_[rot, rot @ np.array([-p_s[1], p_s[0]])]
+    cov_p = d_meas @ np.diag([sig_r**2, sig_b**2]) @ d_meas.T + d_pose @ cov_T @ d_pose.T
+    r_a = float(np.hypot(*p_a))
+    polar = np.array([[p_a[0] / r_a, p_a[1] / r_a], [-p_a[1] / r_a**2, p_a[0] / r_a**2]])
+    cov = polar @ cov_p @ polar.T
+    return (
+        r_a,
+        float(np.arctan2(p_a[1], p_a[0])),
+        float(np.sqrt(cov[0, 0])),
+        float(np.sqrt(cov[1, 1])),
+    )
 
 
 def _map_points(walls_xy_m: np.ndarray, spacing_m: float) -> np.ndarray:
