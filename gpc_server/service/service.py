@@ -103,8 +103,10 @@ class FleetService:
 
     def check_batch(self, token: str | None) -> None:
         """/v1/batch: the admin token, or the token of any fleet of this server."""
-        if token and any(token_opens(token, s.token_sha256) for s in self._fleets.values()):
-            return
+        if token:
+            digest = token_digest(token)
+            if any(hmac.compare_digest(digest, s.token_sha256) for s in self._fleets.values()):
+                return
         self.check_admin(token)
 
     def create_fleet(

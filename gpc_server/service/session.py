@@ -87,6 +87,8 @@ class FleetSession:
         self.version = self.n_stored = self.n_applied = self.apply_errors = 0
         self.rebuilding = False
         self.rebuild_s: float | None = None  # the last rebuild's wall time
+        self._rebuilt = False  # the whole log was applied (a snapshot is consistent)
+        self._snapshot_n = 0  # n_applied of the last estimator snapshot written or loaded
         self.restored_from: int | None = None  # events the estimator snapshot skipped
         self.not_snapshotable: str | None = None  # why this method's state is not captured
         try:  # a fresh estimator already shows most reasons (an iSAM2 graph ...)
@@ -122,9 +124,13 @@ class FleetSession:
         self._thread.start()
 
     def close(self, timeout_s: float = 5.0) -> None:
+        """Stop the worker; after a clean stop, snapshot what was applied since the last one
+        (a graceful restart then replays nothing)."""
         with self._accept_lock:
             self._stop.set()
         self._thread.join(timeout_s)
+        if self._rebuilt and not self._thread.is_alive() and self.n_applied > self._snapshot_n:
+            self._write_snapshots(self._latest)
 
     # --- writes ---------------------------------------------------------------------------
 
@@ -295,7 +301,7 @@ class FleetSession:
             self._estimator = make_estimator(self.method, self.meta, self._cfg)
             return todo
         self.n_applied, self.apply_errors = snap.n_applied, snap.apply_errors
-        self.restored_from = snap.n_applied
+        self.restored_from = self._snapshot_n = snap.n_applied
         with self._est_lock:
             self._latest, self._stats = self._estimator.latest(), self._estimator.stats()
         log.info("fleet %s: estimator restored at event %d", self.fleet_id, snap.n_applied)
@@ -304,7 +310,7 @@ class FleetSession:
     def _write_snapshots(self, latest: dict[str, AgentEstimate]) -> None:
         """The estimates (served during a rebuild) and, where the method's state is plain data,
         the estimator itself (a restart then replays only what follows)."""
-        now = time.time()
+        now, self._snapshot_n = time.time(), self.n_applied
         self._store.write_snapshot(
             self.fleet_id, Snapshot(self.n_applied, _estimates_to_json(latest), now)
         )
@@ -343,6 +349,7 @@ class FleetSession:
             if cut is not None and end == cut and snap is not None:
                 self._verify(snap)
             start = end
+        self._rebuilt = start >= len(todo)
         self._replay = []
         self.rebuild_s = time.perf_counter() - t0
         log.info(

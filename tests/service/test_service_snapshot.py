@@ -145,3 +145,29 @@ def test_a_sigkilled_server_restarts_from_the_snapshot_and_ends_where_replay_end
             assert g.not_snapshotable is not None and "FleetGraph" in g.not_snapshotable
     finally:
         server.stop()
+
+
+def test_a_clean_stop_snapshots_and_another_config_ignores_the_snapshot(
+    tmp_path: Path, three_agent_fleet: RunLog
+) -> None:
+    run = three_agent_fleet
+    cfg = GPCConfig.model_validate({"server": {"snapshot_every": 10}})
+    with TestClient(create_app(cfg, data_dir=tmp_path)) as app:
+        admin = {"Authorization": f"Bearer {app.app.state.service.admin_token}"}  # type: ignore[attr-defined]
+        r = app.post("/v1/fleets", json={"method": "dead-reckoning"}, headers=admin)
+        fid, auth = r.json()["fleet_id"], {"Authorization": f"Bearer {r.json()['token']}"}
+        for spec in run.header.agents:
+            app.post(f"/v1/fleets/{fid}/agents", json=spec.model_dump(mode="json"), headers=auth)
+        for part in (run.packets[:40], run.packets[40:45]):  # snapshots due at 10, 20, ... 40
+            doc = {"packets": [p.model_dump(mode="json", exclude_none=True) for p in part]}
+            url = f"/v1/fleets/{fid}/measurements?wait=true"
+            assert app.post(url, json=doc, headers=auth).json()["applied"]
+    # a clean stop snapshots the 48 events applied (3 agents + 45 packets): nothing to replay
+    with TestClient(create_app(cfg, data_dir=tmp_path)) as app:
+        assert app.get(f"/v1/fleets/{fid}", headers=auth).json()["restored_from"] == 48
+    other = GPCConfig.model_validate(
+        {"server": {"snapshot_every": 10}, "graph": {"prior_sigma_xy_m": 0.5}}
+    )
+    with TestClient(create_app(other, data_dir=tmp_path)) as app:
+        f = app.get(f"/v1/fleets/{fid}", headers=auth).json()
+        assert f["restored_from"] is None and f["applied"] == 48
