@@ -193,8 +193,8 @@ def restart_trial(
     admin = new_admin_token()
     env = {"GPC_SERVER__ADMIN_TOKEN": admin}
     first = ServerProcess(data_dir, env=env)
-    first.start(timeout_s=timeout_s)
     try:
+        first.start(timeout_s=timeout_s)
         with GPCClient(first.url, admin_token=admin, retry_deadline_s=timeout_s) as client:
             meta = run.header.meta.model_dump(mode="json")
             fleet = client.create_fleet(method=method, meta=meta)
@@ -210,9 +210,9 @@ def restart_trial(
         flag = {"GPC_SERVER__SNAPSHOT_RESTORE": "true" if use else "false"}
         server = ServerProcess(data_dir, env={**env, **flag})
         t0 = time.monotonic()
-        server.start(timeout_s=timeout_s)
-        ready_s = time.monotonic() - t0
         try:
+            server.start(timeout_s=timeout_s)
+            ready_s = time.monotonic() - t0
             with GPCClient(server.url, token=token) as client:
                 f = client.fleet(fleet.fleet_id)
                 diff = 0.0

@@ -10,6 +10,7 @@ from typing import Annotated, Any
 
 import typer
 
+from api.errors import GPCError
 from gpc_server.cli import ConfigOpt, load
 from gpc_server.cli.bench import bench_app
 from gpc_server.cli.demo import FAST_METHOD
@@ -170,10 +171,11 @@ def fuzz(
 def restart(
     methods: Annotated[
         str, typer.Option(help="comma-separated methods; each gets its own store")
-    ] = "dead-reckoning,ms-ae-cl,odom-range-icp",
+    ] = "dead-reckoning,ms-ae-cl",
     agents: Annotated[int, typer.Option(help="fleet size")] = 10,
     steps: Annotated[int, typer.Option(help="time steps (agents x (steps+1) packets)")] = 1000,
     seed: Annotated[int, typer.Option(help="random seed of the run")] = 1,
+    timeout_s: Annotated[float, typer.Option(help="limit of each ingest and restart")] = 900.0,
     as_json: JsonOpt = False,
     config: ConfigOpt = None,
 ) -> None:
@@ -182,22 +184,33 @@ def restart(
     snapshot, then again replaying the whole log (`server.snapshot_restore=false`); both must
     reach the estimates of the server that never stopped (max_diff_m <= 1e-9 where the method
     is snapshot-able). Methods whose state is not plain data (the iSAM2 graph methods) report
-    why and replay in both runs (held to the crash bench's 1e-6 m).
+    why and replay in both runs (held to the crash bench's 1e-6 m); they are slow to replay,
+    so try them on a smaller run.
 
     \b
-    Example:
+    Examples:
       gpc bench restart --json
+      gpc bench restart --methods odom-range-icp --agents 6 --steps 300 --json
     """
     run = _sim(agents, steps, seed, config)
-    results = []
+    results: list[dict[str, Any]] = []
     for method in [m.strip() for m in methods.split(",") if m.strip()]:
         with tempfile.TemporaryDirectory() as d:
-            res = http("loadtest").restart_trial(run, Path(d), method=method)
+            try:
+                res = http("loadtest").restart_trial(
+                    run, Path(d), method=method, timeout_s=timeout_s
+                )
+            except (TimeoutError, RuntimeError, GPCError) as exc:
+                results.append({"method": method, "error": f"{type(exc).__name__}: {exc}"})
+                continue
         results.append(res.to_json())
     ok = all(  # snapshot-able: bit-identical is expected; else the crash bench's 1e-6 m
-        r[k] <= (1e-9 if r["not_snapshotable"] is None else 1e-6)
+        "error" not in r
+        and all(
+            r[k] <= (1e-9 if r["not_snapshotable"] is None else 1e-6)
+            for k in ("max_diff_m_snapshot", "max_diff_m_full_replay")
+        )
         for r in results
-        for k in ("max_diff_m_snapshot", "max_diff_m_full_replay")
     )
     _emit({"packets": len(run.packets), "results": results, "ok": ok}, as_json)
     if not ok:
