@@ -20,6 +20,7 @@ import numpy as np
 
 from graph import noise, range_bearing
 from graph.lie import pose2
+from graph.odometry_chain import Increment, cov_of
 
 _TEN_OVER_LN10 = 10.0 / math.log(10.0)
 
@@ -39,6 +40,19 @@ def odometry_factor(
     return gtsam.BetweenFactorPose2(
         key_from, key_to, pose2(delta_xyt), noise.pose_covariance(cov_xyt)
     )
+
+
+def keyframe_odometry_factor(
+    key_from: int, key_to: int, delta: gtsam.Pose2, odometry: Increment
+) -> gtsam.BetweenFactorPose2:
+    """eq. (1)/(16) motion term between two keyframes: the odometry composed between them.
+
+    `odometry` comes from graph.odometry_chain (`delta` is its pose, made once by the caller,
+    who also needs it for the initial guess); its covariance is symmetric by construction, so it
+    goes to GTSAM as it is. This runs once per keyframe, on the per-packet path.
+    """
+    model = gtsam.noiseModel.Gaussian.Covariance(cov_of(odometry))
+    return gtsam.BetweenFactorPose2(key_from, key_to, delta, model)
 
 
 def range_factor(

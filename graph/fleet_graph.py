@@ -15,7 +15,8 @@ factors (merges are rare; the rebuild keeps every linearisation point sane).
 from __future__ import annotations
 
 import logging
-from collections import Counter, OrderedDict
+import math
+from collections import Counter
 from dataclasses import dataclass, field
 
 import gtsam
@@ -26,7 +27,15 @@ from graph import factors, gating, range_bearing
 from graph.batch import BatchProblem
 from graph.config import GraphConfig, RobustKernel
 from graph.keys import key_label, pose_key, split_pose_key
-from graph.lie import as_xyt, compose_with_cov, pose2, symmetric
+from graph.lie import as_xyt, pose2, symmetric
+from graph.odometry_chain import (
+    IDENTITY,
+    Increment,
+    compose_arrays,
+    compose_increments,
+    cov_of,
+    from_arrays,
+)
 from graph.types import (
     WORLD_FRAME,
     MergeInfo,
@@ -40,13 +49,12 @@ from graph.types import (
 )
 
 _log = logging.getLogger(__name__)
-_ZERO_COV = np.zeros((3, 3))
 _INLIER_KINDS = frozenset({"prior", "gauge", "anchor", "odometry", "range", "rssi"})
 # range-bearings between two frames needed (as inliers) before they can merge the frames
 RANGE_BEARING_MERGE_MIN = 4
 
 
-@dataclass
+@dataclass(slots=True)
 class _Record:
     """A committed factor; `gaussian` is the same factor without robust kernel (for GNC)."""
 
@@ -57,24 +65,21 @@ class _Record:
     removed: bool = False
 
 
-@dataclass
+@dataclass(slots=True)
 class _Agent:
     agent_id: str
     index: int
     frame: str
     keyframe_stamps_us: list[int]
     last_stamp_us: int
-    pending_delta: gtsam.Pose2 = field(default_factory=gtsam.Pose2)
-    pending_cov: np.ndarray = field(default_factory=lambda: _ZERO_COV.copy())
-    history: OrderedDict[int, tuple[int, gtsam.Pose2, np.ndarray]] = field(
-        default_factory=OrderedDict
-    )  # stamp_us -> (keyframe index, delta since that keyframe, its covariance)
+    latest_key: int  # key of the latest keyframe
+    # odometry composed since the latest keyframe (graph.odometry_chain)
+    pending: Increment = IDENTITY
+    # stamp_us -> (keyframe index, odometry since that keyframe); pruned at keyframes, and
+    # entries older than `odometry_history_s` are refused by `_attach`
+    history: dict[int, tuple[int, Increment]] = field(default_factory=dict)
     keyframe_by_stamp: dict[int, int] = field(default_factory=dict)
     merged_by: list[str] = field(default_factory=list)
-
-    @property
-    def latest_key(self) -> int:
-        return pose_key(self.index, len(self.keyframe_stamps_us) - 1)
 
 
 @dataclass
@@ -118,20 +123,29 @@ class _PendingRangeBearing:
 
 
 class FleetGraph:
-    """iSAM2 over all agents of a fleet; see the module docstring for the calling order."""
+    """iSAM2 over all agents of a fleet; see the module docstring for the calling order.
+
+    `config` is read once, here: the per-packet limits below are cached from it.
+    """
 
     def __init__(self, config: GraphConfig | None = None) -> None:
-        self.config = config or GraphConfig()
+        self.config = cfg = config or GraphConfig()
+        self._keyframe_distance_m = cfg.keyframe_distance_m
+        self._keyframe_angle_rad = cfg.keyframe_angle_rad
+        self._keyframe_max_interval_s = cfg.keyframe_max_interval_s
+        self._history_us = to_stamp_us(cfg.odometry_history_s)
+        self._range_min_interval_us = to_stamp_us(cfg.range_min_interval_s)
         self._isam = self._new_isam()
         self._agents: dict[str, _Agent] = {}
         self._records: list[_Record] = []
         self._new_records: list[_Record] = []
         self._new_values = gtsam.Values()
+        self._new_guesses: dict[int, gtsam.Pose2] = {}  # the poses in _new_values, by key
         self._rejections: list[Rejection] = []
         self._counts: Counter[str] = Counter()
         self._candidates: list[_Candidate] = []
         self._pending_ranges: list[_PendingRange] = []
-        self._last_range_us: dict[frozenset[str], int] = {}
+        self._last_range_us: dict[tuple[str, str], int] = {}  # (lower id, higher id) -> stamp
         self._pending_range_bearings: list[_PendingRangeBearing] = []
         self._last_range_bearing_us: dict[tuple[str, str], int] = {}
 
@@ -149,19 +163,21 @@ class FleetGraph:
         if agent_id in self._agents:
             raise InputError(f"agent {agent_id!r} is already registered: register each id once")
         anchored = start_xyt is not None
+        index = len(self._agents)
         agent = _Agent(
             agent_id=agent_id,
-            index=len(self._agents),
+            index=index,
             frame=WORLD_FRAME if anchored else own_frame(agent_id),
             keyframe_stamps_us=[to_stamp_us(stamp_s)],
             last_stamp_us=to_stamp_us(stamp_s),
+            latest_key=pose_key(index, 0),
         )
         agent.keyframe_by_stamp[agent.last_stamp_us] = 0
-        agent.history[agent.last_stamp_us] = (0, gtsam.Pose2(), _ZERO_COV)
+        agent.history[agent.last_stamp_us] = (0, IDENTITY)
         self._agents[agent_id] = agent
         key = agent.latest_key
         start = np.asarray(start_xyt, dtype=float) if anchored else np.zeros(3)
-        self._new_values.insert(key, pose2(start))
+        self._insert_guess(key, pose2(start))
         if anchored and start_cov_xyt is not None:
             self._commit(factors.absolute_pose_factor(key, start, start_cov_xyt), "prior")
         elif anchored:
@@ -184,59 +200,56 @@ class FleetGraph:
     def add_odometry(
         self, agent_id: str, stamp_s: float, delta_xyt: np.ndarray, cov_xyt: np.ndarray
     ) -> None:
-        """Body-frame motion since the agent's previous packet, eq. (1), with covariance Q."""
-        agent = self._agent(agent_id)
+        """Body-frame motion since the agent's previous packet, eq. (1), with covariance Q.
+
+        The per-packet path: it composes in scalars (graph.odometry_chain) and touches GTSAM
+        only when the motion since the latest keyframe closes a new one.
+        """
+        agent = self._agents.get(agent_id) or self._agent(agent_id)
         stamp_us = to_stamp_us(stamp_s)
         if stamp_us <= agent.last_stamp_us:
             raise InputError(
                 f"odometry of {agent_id!r} at {stamp_s} s is not after its previous stamp "
                 f"{agent.last_stamp_us * 1e-6} s: send packets in stamp order"
             )
-        agent.pending_delta, agent.pending_cov = compose_with_cov(
-            agent.pending_delta, agent.pending_cov, pose2(delta_xyt), np.asarray(cov_xyt)
-        )
+        pending = agent.pending = compose_arrays(agent.pending, delta_xyt, cov_xyt)
         agent.last_stamp_us = stamp_us
-        agent.history[stamp_us] = (
-            len(agent.keyframe_stamps_us) - 1,
-            agent.pending_delta,
-            agent.pending_cov,
-        )
-        self._prune_history(agent)
-        if self._is_keyframe_due(agent):
+        history = agent.history
+        history[stamp_us] = (len(agent.keyframe_stamps_us) - 1, pending)
+        if len(history) % 256 == 0:  # bounded memory even for an agent that never keyframes
+            self._prune_history(agent)
+        # a new keyframe after moving more than d or turning more than theta (or waiting long)
+        max_s = self._keyframe_max_interval_s
+        if (
+            math.hypot(pending[0], pending[1]) > self._keyframe_distance_m
+            or abs(pending[2]) > self._keyframe_angle_rad
+            or (max_s is not None and (stamp_us - agent.keyframe_stamps_us[-1]) * 1e-6 >= max_s)
+        ):
             self._add_keyframe(agent)
-
-    def _is_keyframe_due(self, agent: _Agent) -> bool:
-        cfg = self.config
-        moved_m = float(np.hypot(agent.pending_delta.x(), agent.pending_delta.y()))
-        turned_rad = abs(agent.pending_delta.theta())
-        waited_s = (agent.last_stamp_us - agent.keyframe_stamps_us[-1]) * 1e-6
-        too_long = (
-            cfg.keyframe_max_interval_s is not None and waited_s >= cfg.keyframe_max_interval_s
-        )
-        return moved_m > cfg.keyframe_distance_m or turned_rad > cfg.keyframe_angle_rad or too_long
 
     def _add_keyframe(self, agent: _Agent) -> int:
         """Close the pending odometry into a between factor to a new keyframe at the last stamp."""
-        key_prev = agent.latest_key
-        guess = self._current_guess(key_prev).compose(agent.pending_delta)
-        agent.keyframe_stamps_us.append(agent.last_stamp_us)
-        agent.keyframe_by_stamp[agent.last_stamp_us] = len(agent.keyframe_stamps_us) - 1
-        key = agent.latest_key
-        self._new_values.insert(key, guess)
-        delta, cov = as_xyt(agent.pending_delta), symmetric(agent.pending_cov)
-        self._commit(factors.odometry_factor(key_prev, key, delta, cov), "odometry")
-        agent.pending_delta, agent.pending_cov = gtsam.Pose2(), _ZERO_COV.copy()
-        agent.history[agent.last_stamp_us] = (
-            len(agent.keyframe_stamps_us) - 1,
-            agent.pending_delta,
-            _ZERO_COV,
-        )
+        key_prev, stamp_us = agent.latest_key, agent.last_stamp_us
+        agent.keyframe_stamps_us.append(stamp_us)
+        index = len(agent.keyframe_stamps_us) - 1
+        agent.keyframe_by_stamp[stamp_us] = index
+        key = agent.latest_key = pose_key(agent.index, index)
+        odometry = agent.pending
+        delta = gtsam.Pose2(odometry[0], odometry[1], odometry[2])
+        self._insert_guess(key, self._current_guess(key_prev).compose(delta))
+        self._commit(factors.keyframe_odometry_factor(key_prev, key, delta, odometry), "odometry")
+        agent.pending = IDENTITY
+        agent.history[stamp_us] = (index, IDENTITY)
         return key
 
     def _prune_history(self, agent: _Agent) -> None:
-        horizon_us = agent.last_stamp_us - to_stamp_us(self.config.odometry_history_s)
-        while agent.history and next(iter(agent.history)) < horizon_us:
-            agent.history.popitem(last=False)
+        horizon_us = agent.last_stamp_us - self._history_us
+        history = agent.history
+        while history:
+            oldest = next(iter(history))
+            if oldest >= horizon_us:
+                return
+            del history[oldest]
 
     def _key_at(self, agent: _Agent, stamp_us: int) -> int | None:
         """Keyframe key at exactly this stamp, making one at the agent's latest stamp if needed."""
@@ -246,15 +259,15 @@ class FleetGraph:
             return self._add_keyframe(agent)
         return None
 
-    def _attach(self, agent: _Agent, stamp_us: int) -> tuple[int, gtsam.Pose2, np.ndarray] | None:
-        """(keyframe key, T_keyframe_stamp, its covariance) for a stamp in the odometry history."""
+    def _attach(self, agent: _Agent, stamp_us: int) -> tuple[int, Increment] | None:
+        """(keyframe key, odometry from it to the stamp) for a stamp in the odometry history."""
         key = self._key_at(agent, stamp_us)
         if key is not None:
-            return key, gtsam.Pose2(), _ZERO_COV
-        if stamp_us not in agent.history:
+            return key, IDENTITY
+        entry = agent.history.get(stamp_us)
+        if entry is None or stamp_us < agent.last_stamp_us - self._history_us:
             return None
-        keyframe_index, delta, cov = agent.history[stamp_us]
-        return pose_key(agent.index, keyframe_index), delta, cov
+        return pose_key(agent.index, entry[0]), entry[1]
 
     # --- ranges, eq. (3) / (17) ----------------------------------------------------------------
 
@@ -269,12 +282,13 @@ class FleetGraph:
         """Range d_ab at a stamp both agents have reached; returns committed/buffered/thinned."""
         if agent_a == agent_b:
             raise InputError(f"range from {agent_a!r} to itself: ranges are between two agents")
-        a, b = self._agent(agent_a), self._agent(agent_b)
-        stamp_us, pair = to_stamp_us(stamp_s), frozenset((agent_a, agent_b))
+        agents = self._agents
+        a = agents.get(agent_a) or self._agent(agent_a)
+        b = agents.get(agent_b) or self._agent(agent_b)
+        stamp_us = to_stamp_us(stamp_s)
+        pair = (agent_a, agent_b) if agent_a < agent_b else (agent_b, agent_a)
         last_us = self._last_range_us.get(pair)
-        if last_us is not None and stamp_us - last_us < to_stamp_us(
-            self.config.range_min_interval_s
-        ):
+        if last_us is not None and stamp_us - last_us < self._range_min_interval_us:
             self._counts["ranges_thinned"] += 1
             return "thinned"
         key_a, key_b = self._key_at(a, stamp_us), self._key_at(b, stamp_us)
@@ -316,7 +330,9 @@ class FleetGraph:
         )
         if at_a is None or at_b is None:
             return self._reject(kind, m, "stamp not in the odometry history of the agent")
-        (key_a, off_a, cov_off_a), (key_b, off_b, cov_off_b) = at_a, at_b
+        (key_a, inc_a), (key_b, inc_b) = at_a, at_b
+        off_a, cov_off_a = pose2(inc_a[:3]), cov_of(inc_a)
+        off_b, cov_off_b = pose2(inc_b[:3]), cov_of(inc_b)
         if key_a == key_b:
             return self._reject(kind, m, "both ends on the same keyframe")
         # T_ka_kb = off_a * T_a_b * off_b^-1, covariance to first order (offsets independent)
@@ -842,7 +858,7 @@ class FleetGraph:
             agent.merged_by.append(reason)
         moved_ids = {agent.agent_id for agent in moved}
         self._records.extend(self._new_records)
-        self._new_records, self._new_values = [], gtsam.Values()
+        self._new_records, self._new_values, self._new_guesses = [], gtsam.Values(), {}
         for record in self._records:
             record.removed = record.removed or record.gauge_of in moved_ids
         for agent in moved:
@@ -871,7 +887,7 @@ class FleetGraph:
 
     def update(self) -> None:
         """Push the factors and values added since the last call into iSAM2 (one step)."""
-        if not self._new_records and self._new_values.size() == 0:
+        if not self._new_records and not self._new_guesses:
             return
         graph = gtsam.NonlinearFactorGraph()
         for record in self._new_records:
@@ -880,7 +896,7 @@ class FleetGraph:
         for _ in range(self.config.extra_iterations):
             self._isam.update()
         self._records.extend(self._new_records)
-        self._new_records, self._new_values = [], gtsam.Values()
+        self._new_records, self._new_values, self._new_guesses = [], gtsam.Values(), {}
 
     def latest_estimates(self) -> dict[str, PoseEstimate]:
         """Latest pose of every agent with its marginal covariance (one joint marginal call)."""
@@ -892,17 +908,15 @@ class FleetGraph:
         estimates = {}
         for agent in agents:
             key = agent.latest_key
-            T, cov = compose_with_cov(
-                self._isam.calculateEstimatePose2(key),
-                joint.at(key, key),
-                agent.pending_delta,
-                agent.pending_cov,
+            at_keyframe = from_arrays(
+                as_xyt(self._isam.calculateEstimatePose2(key)), joint.at(key, key)
             )
+            T = compose_increments(at_keyframe, agent.pending)
             estimates[agent.agent_id] = PoseEstimate(
                 agent_id=agent.agent_id,
                 stamp_s=agent.last_stamp_us * 1e-6,
-                xyt=as_xyt(T),
-                cov_xyt=symmetric(cov),
+                xyt=np.array(T[:3]),
+                cov_xyt=cov_of(T),
                 frame=agent.frame,
                 merge_state="merged" if agent.frame == WORLD_FRAME else "unmerged",
             )
@@ -984,9 +998,15 @@ class FleetGraph:
             raise GraphError(f"unknown agent {agent_id!r}: call add_agent first") from None
 
     def _current_guess(self, key: int) -> gtsam.Pose2:
-        if self._new_values.exists(key):
-            return self._new_values.atPose2(key)
-        return self._isam.calculateEstimatePose2(key)
+        guess = self._new_guesses.get(key)
+        return guess if guess is not None else self._isam.calculateEstimatePose2(key)
+
+    def _insert_guess(self, key: int, guess: gtsam.Pose2) -> None:
+        """Initial value of a new pose, for the next iSAM2 update."""
+        # keyword arguments make pybind11 pick the Pose2 overload of Values.insert at once
+        # (positional, it first tries eight others: ~40 % of the cost of the insert)
+        self._new_values.insert(j=key, pose2=guess)
+        self._new_guesses[key] = guess
 
     def _commit(
         self,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import gtsam
 import numpy as np
 
@@ -19,8 +21,12 @@ def pose_covariance(cov_xyt: np.ndarray) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T))
 
 
+@functools.lru_cache(maxsize=256)
 def scalar_sigma(*, sigma: float) -> gtsam.noiseModel.Base:
-    """One-dimensional noise (a range in metres, an RSSI in dB)."""
+    """One-dimensional noise (a range in metres, an RSSI in dB).
+
+    Cached per sigma: noise models are immutable in GTSAM, and factors may share one.
+    """
     return gtsam.noiseModel.Isotropic.Sigma(1, sigma)
 
 

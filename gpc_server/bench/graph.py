@@ -86,32 +86,99 @@ def consistency(
 
 
 class _RecordingISAM2:
-    """Forwards to an ISAM2 and keeps a copy of every (factors, values) update it is given."""
+    """Forwards to an ISAM2 and keeps the (factors, values) updates it was given since `take()`.
+
+    Graphs and values are kept by reference, not copied: FleetGraph hands iSAM2 a fresh graph and
+    Values on every update and never touches them again (`_speed` checks the totals afterwards),
+    so recording adds one list append to our timed region. Other attributes are looked up on the
+    ISAM2 once and then cached here, so reads through the wrapper cost what they cost bare.
+    """
 
     def __init__(self, inner: gtsam.ISAM2) -> None:
         self._inner = inner
-        self.calls: list[tuple[gtsam.NonlinearFactorGraph, gtsam.Values]] = []
+        self._updates: list[tuple[Any, Any]] = []
+
+    def take(self) -> list[tuple[Any, Any]]:
+        updates, self._updates = self._updates, []
+        return updates
 
     def update(self, graph: Any = None, values: Any = None) -> Any:
+        self._updates.append((graph, values))
         if graph is None:
             return self._inner.update()
-        self.calls.append((gtsam.NonlinearFactorGraph(graph), gtsam.Values(values)))
         return self._inner.update(graph, values)
 
     def __getattr__(self, name: str) -> Any:
-        return getattr(self._inner, name)
+        value = getattr(self._inner, name)
+        setattr(self, name, value)
+        return value
 
 
 def _speed_child(agents: int, steps: int, seed: int, queue: Any) -> None:
     queue.put(_speed(agents, steps, seed))
 
 
-def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
-    """Time `graph.FleetGraph` calls per stamp, then a bare iSAM2 given the same factors.
+def _speed_ops(run: RunLog) -> dict[float, list[Any]]:
+    """Per stamp: (agent, delta, cov) odometry and (agent, other, range) ranges, decoded."""
+    steps_ops: dict[float, list[Any]] = {}
+    for p in run.packets:
+        ops = steps_ops.setdefault(p.stamp_s, [])
+        if p.odometry is not None:
+            delta, cov = odometry_increment(p.odometry, run.agents[p.agent_id].odometry_noise)
+            ops.append(("odo", p.agent_id, delta, cov))
+        ops += [("range", p.agent_id, r.to_agent, r.range_m) for r in p.ranges]
+    return steps_ops
 
-    Packet decoding and odometry covariance are done before the clock starts: what is timed is
-    our graph layer (keyframing, composition, factor building, iSAM2 update) against iSAM2
-    updates alone, with the identical factor graphs and initial values recorded from ours.
+
+class _BareISAM2:
+    """The bare loop: an ISAM2 with our parameters, fed the updates our layer made, as they are."""
+
+    def __init__(self, graph_cfg: Any) -> None:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(graph_cfg.relinearize_threshold)
+        params.relinearizeSkip = graph_cfg.relinearize_skip
+        self.isam = gtsam.ISAM2(params)
+        self.factors = self.values = 0
+
+    def step(self, updates: list[tuple[Any, Any]]) -> None:
+        for graph, values in updates:
+            if graph is None:
+                self.isam.update()
+            else:
+                self.isam.update(graph, values)
+
+    def count(self, updates: list[tuple[Any, Any]]) -> None:
+        self.factors += sum(g.size() for g, _ in updates if g is not None)
+        self.values += sum(v.size() for _, v in updates if v is not None)
+
+    def readout(self, keys: list[int]) -> None:
+        """What `FleetGraph.latest_estimates` asks iSAM2 for, on the same keys."""
+        self.isam.jointMarginalCovariance(gtsam.KeyVector(keys))
+        for key in keys:
+            self.isam.calculateEstimatePose2(key)
+
+
+def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
+    """Per-stamp cost of `graph.FleetGraph` and of a bare iSAM2 given the same updates.
+
+    Timed for ours, per stamp: `add_odometry` for every agent (keyframe decision, composition of
+    the increments and their covariance, odometry history), `add_range` for every range (thinning,
+    forced keyframes with their initial guesses read from iSAM2, factor building) and `update()`
+    (graph assembly and the iSAM2 update). Not timed: simulation, packet decoding and the
+    odometry increment with its covariance (`odometry_increment`), done before the loop.
+
+    Timed for bare, per stamp: only `ISAM2.update(graph, values)` with the graphs and values our
+    layer handed its iSAM2 at that stamp (recorded by reference), so the factors, their order and
+    the linearisation points are identical; the bare side builds no factors and computes no
+    guesses. The two run interleaved, stamp by stamp (ours, then bare on what ours just made), so
+    that a shared, noisy machine slows both alike; the clock is the thread's CPU time
+    (`time.thread_time`), which leaves out time the process spends descheduled (wall-clock
+    figures are kept under `*_wall`).
+
+    After every stamp both sides read the latest pose and joint marginal of every agent, untimed
+    for the ratio (ours: `latest_estimates()`, bare: the same iSAM2 calls on the same keys), so
+    both iSAM2s run the identical call sequence: the back-substitution that reading an estimate
+    triggers then happens outside the timed region on both sides, not on one only.
     """
     from graph.fleet_graph import FleetGraph
 
@@ -128,25 +195,21 @@ def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
         )
     )
     cfg = GPCConfig()
-    specs = run.agents
-    steps_ops: dict[float, list[Any]] = {}
-    for p in run.packets:
-        ops = steps_ops.setdefault(p.stamp_s, [])
-        if p.odometry is not None:
-            delta, cov = odometry_increment(p.odometry, specs[p.agent_id].odometry_noise)
-            ops.append(("odo", p.agent_id, delta, cov))
-        ops += [("range", p.agent_id, r.to_agent, r.range_m) for r in p.ranges]
+    steps_ops = _speed_ops(run)
     fg = FleetGraph(cfg.graph)
     recorder = _RecordingISAM2(fg._isam)  # noqa: SLF001 - record what our layer hands iSAM2
     fg._isam = recorder  # type: ignore[assignment]  # noqa: SLF001
-    for a, spec in specs.items():
+    bare = _BareISAM2(cfg.graph)
+    for a, spec in run.agents.items():
         sp = spec.start_pose
         assert sp is not None
         fg.add_agent(a, np.array([sp.x, sp.y, sp.theta]), stamp_s=0.0)
-    ours_ms, marg_ms = [], []
+    ms: dict[str, list[float]] = {k: [] for k in ("ours", "bare", "ours_wall", "bare_wall")}
+    marg_ms, bare_marg_ms = [], []
+    clock, wall = time.thread_time, time.perf_counter
     for stamp in sorted(steps_ops)[1:]:
         ops = steps_ops[stamp]
-        t0 = time.perf_counter()
+        t0, w0 = clock(), wall()
         for op in ops:
             if op[0] == "odo":
                 fg.add_odometry(op[1], stamp, op[2], op[3])
@@ -154,32 +217,41 @@ def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
             if op[0] == "range":
                 fg.add_range(op[1], op[2], stamp, op[3], 0.133)
         fg.update()
-        ours_ms.append((time.perf_counter() - t0) * 1e3)
-        t1 = time.perf_counter()
+        ms["ours"].append((clock() - t0) * 1e3)
+        ms["ours_wall"].append((wall() - w0) * 1e3)
+        t1 = clock()
         fg.latest_estimates()
-        marg_ms.append((time.perf_counter() - t1) * 1e3)
-    params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(cfg.graph.relinearize_threshold)
-    params.relinearizeSkip = cfg.graph.relinearize_skip
-    bare = gtsam.ISAM2(params)
-    bare_ms = [0.0] * (len(ours_ms) - len(recorder.calls) + 1)  # stamps with nothing to add
-    for graph, values in recorder.calls:
-        t0 = time.perf_counter()
-        bare.update(graph, values)
-        bare_ms.append((time.perf_counter() - t0) * 1e3)
+        marg_ms.append((clock() - t1) * 1e3)
+
+        updates = recorder.take()
+        t0, w0 = clock(), wall()
+        bare.step(updates)
+        ms["bare"].append((clock() - t0) * 1e3)
+        ms["bare_wall"].append((wall() - w0) * 1e3)
+        t1 = clock()
+        bare.readout([fg.keyframe_keys(a)[-1] for a in run.agents])
+        bare_marg_ms.append((clock() - t1) * 1e3)
+        bare.count(updates)
+    counts = fg.counts()
+    # identical factors: every factor and initial value our layer holds went to the bare iSAM2
+    assert bare.factors == counts["factors"] and bare.values == counts["keyframes"], "mismatch"
+    total = {k: float(np.sum(v)) for k, v in ms.items()}
     return {
         "agents": agents,
-        "steps": len(ours_ms),
-        "ours_ms_median": float(np.median(ours_ms)),
-        "bare_ms_median": float(np.median(bare_ms)),
-        "ours_ms_mean": float(np.mean(ours_ms)),
-        "bare_ms_mean": float(np.mean(bare_ms)),
-        "ratio": float(np.sum(ours_ms) / np.sum(bare_ms)),
+        "steps": len(ms["ours"]),
+        "ours_ms_median": float(np.median(ms["ours"])),
+        "bare_ms_median": float(np.median(ms["bare"])),
+        "ours_ms_mean": float(np.mean(ms["ours"])),
+        "bare_ms_mean": float(np.mean(ms["bare"])),
+        "ratio": total["ours"] / total["bare"],
+        "ratio_wall": total["ours_wall"] / total["bare_wall"],
         "marginals_ms_median": float(np.median(marg_ms)),
+        "bare_marginals_ms_median": float(np.median(bare_marg_ms)),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-        "factors": int(fg.counts()["factors"]),
-        "note": "ratio = total time of our graph layer / total time of bare iSAM2 updates "
-        "given the same factors; medians include stamps where keyframing adds nothing",
+        "factors": int(counts["factors"]),
+        "note": "ratio = total thread CPU time of our graph layer / that of bare iSAM2 updates "
+        "given the same factors and values, interleaved per stamp (ratio_wall: wall clock); "
+        "medians include stamps where keyframing adds nothing",
     }
 
 
