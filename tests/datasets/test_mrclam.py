@@ -111,3 +111,44 @@ def test_dead_reckoning_replay_on_a_slice(mrclam6_slice: RunLog, data_cfg: GPCCo
     assert res["n_poses"] > 5 * 1100
     assert 0.01 < res["rmse_m"] < 1.5  # 2 minutes of wheel odometry drift
     assert res["nees_mean"] < 30.0
+
+
+@pytest.mark.slow
+def test_cora_pyfg_landmark_edges_are_in_our_loader(data_cfg: GPCConfig) -> None:
+    """Cross-check against CORA's factor graph of Dataset 6 (`mrclam/cora_pyfg`): every
+    landmark edge (EDGE_SE2_XY: robot pose -> landmark, in the body frame) is one of our loader's
+    landmark range-bearings of the same robot and landmark within 0.1 s, range within 5 cm and
+    bearing within 0.03 rad (our sightings sit on the nearest 0.1 s tick, CORA's on 5 Hz poses)."""
+    import gzip
+
+    path = data_cfg.data_dir / "mrclam" / "cora_pyfg" / "mrclam6_range_and_rpm.pyfg.gz"
+    if not path.is_file():
+        pytest.skip("no CORA pyfg of MRCLAM 6 in the data directory")
+    edges = []
+    with gzip.open(path, "rt") as f:
+        for line in f:
+            if line.startswith("EDGE_SE2_XY"):
+                _, t, pose, lm, dx, dy, *_ = line.split()
+                edges.append(
+                    (float(t), f"robot{ord(pose[0]) - ord('A') + 1}", lm, float(dx), float(dy))
+                )
+    run = load_dataset("mrclam:6,robots=0", data_cfg)
+    t0 = float(run.header.meta.config["t0_unix_s"])
+    ours: dict[tuple[str, str], list[tuple[float, float, float]]] = {}
+    for p in run.packets:
+        for rb in p.range_bearings:
+            ours.setdefault((p.agent_id, str(rb.landmark_id)), []).append(
+                (p.stamp_s, rb.range_m, rb.bearing_rad)
+            )
+    tables = {k: np.array(v) for k, v in ours.items()}
+    matched = 0
+    for t, robot, lm, dx, dy in edges:
+        table = tables.get((robot, lm))
+        if table is None:
+            continue
+        near = np.abs(table[:, 0] - (t - t0)) <= 0.1 + 1e-6
+        ok = near & (np.abs(table[:, 1] - np.hypot(dx, dy)) < 0.05)
+        ok &= np.abs(np.angle(np.exp(1j * (table[:, 2] - np.arctan2(dy, dx))))) < 0.03
+        matched += bool(ok.any())
+    assert len(edges) == 13121
+    assert matched / len(edges) > 0.97, f"{matched} of {len(edges)} CORA landmark edges matched"
