@@ -681,6 +681,7 @@ LASER_SLAM_FUSION: dict[str, Any] = {
     "icp_submap_scans": 2,
     "icp_refresh_every": 10,
     "icp_max_matches_per_scan": 3,
+    "icp_cross_frame": True,
 }
 LASER_SLAM_GRAPH: dict[str, Any] = {
     # loops reach back over the whole log: their old ends attach through the odometry history
@@ -698,7 +699,7 @@ def laser_slam(meta: RunMeta, cfg: GPCConfig) -> GraphEstimator:
     (every `icp_keyframe_distance_m`) against a submap of stored scans near it in the current,
     refreshed estimate, gated by chi-square against the marginals and kept under the Cauchy
     kernel (`LASER_SLAM_FUSION`, `LASER_SLAM_GRAPH`; any field the config sets explicitly
-    wins). `fusion.icp_cross_frame` adds Scan Context + ICP between unmerged frames."""
+    wins); between unmerged frames (a split log) Scan Context + ICP (`fusion.icp_cross_frame`)."""
     fusion = _defaults(cfg.fusion, LASER_SLAM_FUSION)
     graph = _defaults(cfg.graph, LASER_SLAM_GRAPH)
     return GraphEstimator(
