@@ -173,6 +173,7 @@ class RestartResult:
             out[f"rebuild_s_{name}"] = round(r.rebuild_s, 4)
             out[f"ready_s_{name}"] = round(r.ready_s, 3)
             out[f"restored_from_{name}"] = r.restored_from
+            out[f"replayed_{name}"] = self.events - (r.restored_from or 0)
             out[f"max_diff_m_{name}"] = r.max_diff_m
         if len(by) == 2:
             out["rebuild_ratio_full_over_snapshot"] = round(
@@ -185,13 +186,30 @@ class RestartResult:
 
 
 def restart_trial(
-    run: RunLog, data_dir: Path, *, method: str, batch: int = 500, timeout_s: float = 600.0
+    run: RunLog,
+    data_dir: Path,
+    *,
+    method: str,
+    snapshot_every: int = 500,
+    tail: int = 250,
+    batch: int = 500,
+    timeout_s: float = 600.0,
 ) -> RestartResult:
     """Stream `run` into `gpc serve`, read the final trajectories, SIGKILL it, then restart it
     twice on the same store: once from the estimator snapshot (`server.snapshot_restore`), once
-    replaying the whole log; each time time the rebuild and compare the trajectories."""
+    replaying the whole log; each time time the rebuild and compare the trajectories.
+
+    The run is cut so that the last snapshot lies `tail` events before the end (a crash lands
+    on average half a snapshot interval after one): the first part ends one event after a
+    multiple of `snapshot_every` and is applied before the last `tail - 1` packets are sent."""
     admin = new_admin_token()
-    env = {"GPC_SERVER__ADMIN_TOKEN": admin}
+    env = {"GPC_SERVER__ADMIN_TOKEN": admin, "GPC_SERVER__SNAPSHOT_EVERY": str(snapshot_every)}
+    n_agents = len(run.header.agents)
+    m = (n_agents + len(run.packets) - tail) // snapshot_every
+    head = m * snapshot_every + 1 - n_agents
+    if m < 1 or head <= 0:
+        raise ValueError(f"a run of {len(run.packets)} packets is too short for the trial")
+    packets = run.packets[: head + tail - 1]
     first = ServerProcess(data_dir, env=env)
     try:
         first.start(timeout_s=timeout_s)
@@ -199,8 +217,9 @@ def restart_trial(
             meta = run.header.meta.model_dump(mode="json")
             fleet = client.create_fleet(method=method, meta=meta)
             client.register_agents(fleet.fleet_id, run.header.agents)
-            client.post_packets(fleet.fleet_id, run.packets, batch_size=batch)
-            state = client.wait_idle(fleet.fleet_id, timeout_s=timeout_s)
+            for part in (packets[:head], packets[head:]):
+                client.post_packets(fleet.fleet_id, part, batch_size=batch)
+                state = client.wait_idle(fleet.fleet_id, timeout_s=timeout_s)
             token = client.token
             before = {a: client.trajectory(fleet.fleet_id, a) for a in run.agents}
     finally:

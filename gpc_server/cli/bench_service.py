@@ -171,7 +171,7 @@ def fuzz(
 def restart(
     methods: Annotated[
         str, typer.Option(help="comma-separated methods; each gets its own store")
-    ] = "dead-reckoning,ms-ae-cl",
+    ] = "dead-reckoning",
     agents: Annotated[int, typer.Option(help="fleet size")] = 10,
     steps: Annotated[int, typer.Option(help="time steps (agents x (steps+1) packets)")] = 1000,
     seed: Annotated[int, typer.Option(help="random seed of the run")] = 1,
@@ -180,8 +180,10 @@ def restart(
     config: ConfigOpt = None,
 ) -> None:
     """Restart time of a fleet with and without the estimator snapshot, in the same run: stream
-    a simulated run (10k packets by default) into `gpc serve`, SIGKILL it, restart it from the
-    snapshot, then again replaying the whole log (`server.snapshot_restore=false`); both must
+    a simulated run (10k packets by default) into `gpc serve`, the last 250 events after the
+    last snapshot (half an interval of `server.snapshot_every` 500), SIGKILL it, restart it
+    from the snapshot, then again replaying the whole log (`server.snapshot_restore=false`);
+    both must
     reach the estimates of the server that never stopped (max_diff_m <= 1e-9 where the method
     is snapshot-able). Methods whose state is not plain data (the iSAM2 graph methods) report
     why and replay in both runs (held to the crash bench's 1e-6 m); they are slow to replay,
