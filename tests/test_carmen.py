@@ -114,3 +114,37 @@ def test_intel_odometry_chain_stays_solvable_in_isam2():
     res = run_method("odom-range", to_run_log(log), cfg)
     assert len(res.estimates["robot"].stamps_s) == len(log.scan_stamps_s)
     assert res.stats["counts"]["keyframes"] > 1700
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (REAL / "intel").is_dir(), reason="no Intel log in the data directory")
+def test_laser_slam_on_the_first_2000_intel_scans_beats_its_wheels_and_scan_matching():
+    """laser-slam on a slice (2000 scans, 246 relations inside it): relation error a fraction of
+    dead reckoning's and below the published scan-matching error (0.220 m)."""
+    import dataclasses
+
+    from gpc_server.datasets.carmen import scan_keys
+    from gpc_server.evaluation.relations import relation_errors
+
+    cfg = GPCConfig(data_dir=REAL)
+    full = load_carmen_log("intel", cfg)
+    rel = load_carmen_relations("intel", cfg, full)
+    n = 2000
+    log = dataclasses.replace(
+        full,
+        scan_stamps_s=full.scan_stamps_s[:n],
+        ranges_m=full.ranges_m[:n],
+        odom_xyt=full.odom_xyt[:n],
+    )
+    inside = rel.index_b < n
+    run = to_run_log(log)
+    keys = scan_keys(log)
+
+    def error(method: str) -> float:
+        est = run_method(method, run, cfg).estimates
+        e = relation_errors(est, keys, rel.index_a[inside], rel.index_b[inside], rel.T_a_b[inside])
+        return float(e.trans_err_m.mean())
+
+    slam, dr = error("laser-slam"), error("dead-reckoning")
+    assert inside.sum() > 200
+    assert slam < 0.2 * dr and slam < 0.1
