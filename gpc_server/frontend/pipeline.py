@@ -79,7 +79,9 @@ class FrontEndSettings:
     keyframe_every_s: float = 2.0
     window: int = 40  # keyframes kept per agent
     top_k: int = 2  # pairs queued per new keyframe
-    calibrations_per_s: float = 5.0  # the budget of eq. (14) searches per second, whole fleet
+    # the budget of eq. (14) searches per second, whole fleet; on dev seeds 2001-2003 (6 agents,
+    # 60 s) 3/s merged as many agents as 5/s with a third fewer searches
+    calibrations_per_s: float = 3.0
     queue_max_age_s: float = 10.0
     min_confidence: float = 0.85  # g of the alignment; measured: pair precision 0.66 -> 0.81
     # stop a search after its coarse level below this g: on 292 searches of two unseen runs it
