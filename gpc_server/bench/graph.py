@@ -118,15 +118,15 @@ def _speed_child(agents: int, steps: int, seed: int, queue: Any) -> None:
     queue.put(_speed(agents, steps, seed))
 
 
-def _speed_ops(run: RunLog) -> dict[float, list[Any]]:
-    """Per stamp: (agent, delta, cov) odometry and (agent, other, range) ranges, decoded."""
-    steps_ops: dict[float, list[Any]] = {}
+def _speed_ops(run: RunLog) -> dict[float, tuple[list[Any], list[Any]]]:
+    """Per stamp: [(agent, delta, cov)] odometry and [(agent, other, range)] ranges, decoded."""
+    steps_ops: dict[float, tuple[list[Any], list[Any]]] = {}
     for p in run.packets:
-        ops = steps_ops.setdefault(p.stamp_s, [])
+        odometry, ranges = steps_ops.setdefault(p.stamp_s, ([], []))
         if p.odometry is not None:
             delta, cov = odometry_increment(p.odometry, run.agents[p.agent_id].odometry_noise)
-            ops.append(("odo", p.agent_id, delta, cov))
-        ops += [("range", p.agent_id, r.to_agent, r.range_m) for r in p.ranges]
+            odometry.append((p.agent_id, delta, cov))
+        ranges += [(p.agent_id, r.to_agent, r.range_m) for r in p.ranges]
     return steps_ops
 
 
@@ -208,14 +208,12 @@ def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
     marg_ms, bare_marg_ms = [], []
     clock, wall = time.thread_time, time.perf_counter
     for stamp in sorted(steps_ops)[1:]:
-        ops = steps_ops[stamp]
+        odometry, ranges = steps_ops[stamp]
         t0, w0 = clock(), wall()
-        for op in ops:
-            if op[0] == "odo":
-                fg.add_odometry(op[1], stamp, op[2], op[3])
-        for op in ops:
-            if op[0] == "range":
-                fg.add_range(op[1], op[2], stamp, op[3], 0.133)
+        for agent, delta, cov in odometry:
+            fg.add_odometry(agent, stamp, delta, cov)
+        for agent, other, range_m in ranges:
+            fg.add_range(agent, other, stamp, range_m, 0.133)
         fg.update()
         ms["ours"].append((clock() - t0) * 1e3)
         ms["ours_wall"].append((wall() - w0) * 1e3)
