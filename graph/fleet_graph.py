@@ -5,6 +5,8 @@ One Pose2 variable per agent per keyframe. Measurements arrive per agent and sta
 stamp, then `update()` once. A range needs a variable for both agents at its stamp, so it forces
 a keyframe on both (ranges of a pair closer than `range_min_interval_s` are thinned); a relative
 pose at an older stamp is attached to the keyframe before it through the odometry composed since.
+Odometry between keyframes is composed in scalars (graph.odometry_chain), so a packet that closes
+no keyframe touches no GTSAM object; `gpc bench graph` measures this layer against bare iSAM2.
 
 Agents without a start pose live in their own frame, pinned by a gauge prior on their first
 pose, until inter-agent factors connect them to another component: then the absorbed component is

@@ -180,3 +180,56 @@ def test_input_errors_say_how_to_fix_them(two_agent_square: Scenario) -> None:
         graph.add_odometry("a", 0.1, np.zeros(3), TINY_COV)
     with pytest.raises(InputError, match="odometry up to"):
         graph.add_range("a", "b", 0.1, 1.0, 0.1)
+
+
+def test_relative_pose_older_than_the_odometry_history_is_refused() -> None:
+    """Stamps within `odometry_history_s` of the agent's latest attach; older ones are refused."""
+    graph = FleetGraph(GraphConfig(odometry_history_s=2.0, keyframe_distance_m=0.5))
+    graph.add_agent("a", np.zeros(3))
+    step = np.array([0.03, 0.0, 0.0])  # 0.3 m/s: a keyframe every ~17 packets
+    for k in range(1, 101):
+        graph.add_odometry("a", 0.1 * k, step, TINY_COV)
+    graph.update()
+
+    def loop(stamp_a_s: float) -> RelativePoseMeasurement:
+        dx = (10.0 - stamp_a_s) * 0.3
+        return RelativePoseMeasurement(
+            "a", "a", stamp_a_s, 10.0, np.array([dx, 0.0, 0.0]), TINY_COV, provenance="test"
+        )
+
+    assert graph.add_relative_pose(loop(8.3)) == "committed"  # 1.7 s back, between keyframes
+    assert graph.add_relative_pose(loop(7.7)) == "rejected"  # 2.3 s back
+    assert graph.rejections[-1].reason == "stamp not in the odometry history of the agent"
+
+
+def test_odometry_history_stays_bounded_without_keyframes() -> None:
+    """An agent that never moves far enough for a keyframe keeps a bounded history."""
+    graph = FleetGraph(GraphConfig(odometry_history_s=1.0))
+    graph.add_agent("a", np.zeros(3))
+    for k in range(1, 3001):
+        graph.add_odometry("a", 0.01 * k, np.zeros(3), TINY_COV)
+    history = graph._agents["a"].history  # noqa: SLF001 - memory is what is asserted
+    assert len(history) <= 101 + 256
+    assert graph.counts()["keyframes"] == 1
+
+
+def test_latest_estimate_between_keyframes_is_keyframe_composed_with_odometry() -> None:
+    """latest_estimates = iSAM2 keyframe pose (x) the pending odometry, covariance to first order
+    with Pose2.compose's Jacobians, as gtsam computes it."""
+    rng = np.random.default_rng(4)
+    graph = FleetGraph(GraphConfig(keyframe_distance_m=100.0, keyframe_angle_rad=100.0))
+    start = np.array([1.0, -2.0, 0.4])
+    graph.add_agent("a", start)
+    prior = graph.latest_estimates()["a"]
+    T, P = gtsam.Pose2(*prior.xyt), prior.cov_xyt
+    for k in range(1, 21):
+        delta = np.array([0.1, 0.01, 0.05]) + rng.normal(scale=0.01, size=3)
+        q = np.diag(rng.uniform(1e-5, 1e-3, size=3))
+        graph.add_odometry("a", 0.1 * k, delta, q)
+        H1, H2 = np.zeros((3, 3), order="F"), np.zeros((3, 3), order="F")
+        T = T.compose(gtsam.Pose2(*delta), H1, H2)
+        P = H1 @ P @ H1.T + H2 @ q @ H2.T
+    estimate = graph.latest_estimates()["a"]
+    assert graph.counts()["keyframes"] == 1
+    assert_poses_close(estimate.xyt, np.array([T.x(), T.y(), T.theta()]), atol=1e-12)
+    np.testing.assert_allclose(estimate.cov_xyt, P, rtol=1e-9, atol=1e-15)
