@@ -151,4 +151,4 @@ def test_cora_pyfg_landmark_edges_are_in_our_loader(data_cfg: GPCConfig) -> None
         ok &= np.abs(np.angle(np.exp(1j * (table[:, 2] - np.arctan2(dy, dx))))) < 0.03
         matched += bool(ok.any())
     assert len(edges) == 13121
-    assert matched / len(edges) > 0.97, f"{matched} of {len(edges)} CORA landmark edges matched"
+    assert matched == len(edges), f"{matched} of {len(edges)} CORA landmark edges matched"
