@@ -21,12 +21,16 @@ def pose_covariance(cov_xyt: np.ndarray) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T))
 
 
-@functools.lru_cache(maxsize=256)
 def scalar_sigma(*, sigma: float) -> gtsam.noiseModel.Base:
     """One-dimensional noise (a range in metres, an RSSI in dB).
 
     Cached per sigma: noise models are immutable in GTSAM, and factors may share one.
     """
+    return _scalar_sigma(float(sigma))
+
+
+@functools.lru_cache(maxsize=256)
+def _scalar_sigma(sigma: float) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Isotropic.Sigma(1, sigma)
 
 

@@ -82,3 +82,12 @@ def test_landmark_range_jacobian_matches_central_differences() -> None:
             lo = landmark_range_prediction(pose.retract(-d), landmark)[0]
             num[0, k] = (hi - lo) / (2 * eps)
         np.testing.assert_allclose(jac, num, atol=1e-6)
+
+
+def test_scalar_noise_is_shared_per_sigma_and_takes_numpy_scalars() -> None:
+    from graph import noise
+
+    a, b = noise.scalar_sigma(sigma=0.25), noise.scalar_sigma(sigma=np.float64(0.25))
+    assert a is b
+    np.testing.assert_allclose(a.sigmas(), [0.25])
+    assert noise.scalar_sigma(sigma=0.5) is not a
