@@ -1,4 +1,4 @@
-"""SE(2) helpers on top of gtsam.Pose2: conversions and first-order covariance propagation.
+"""SE(2) helpers on top of gtsam.Pose2: conversions and Jacobians (composition: odometry_chain).
 
 Covariances live in the tangent space at the pose (right perturbation, GTSAM's convention).
 """
@@ -16,14 +16,6 @@ def pose2(xyt: np.ndarray | tuple[float, float, float]) -> gtsam.Pose2:
 
 def as_xyt(pose: gtsam.Pose2) -> np.ndarray:
     return np.array([pose.x(), pose.y(), pose.theta()])
-
-
-def compose_with_cov(
-    T_a_b: gtsam.Pose2, cov_a_b: np.ndarray, T_b_c: gtsam.Pose2, cov_b_c: np.ndarray
-) -> tuple[gtsam.Pose2, np.ndarray]:
-    """T_a_c = T_a_b * T_b_c for independent increments: cov = Ad(T_b_c^-1) P_ab Ad^T + P_bc."""
-    ad = T_b_c.inverse().AdjointMap()
-    return T_a_b.compose(T_b_c), ad @ cov_a_b @ ad.T + cov_b_c
 
 
 def between_jacobians(T_w_a: gtsam.Pose2, T_w_b: gtsam.Pose2) -> tuple[np.ndarray, np.ndarray]:

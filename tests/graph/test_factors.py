@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from graph import factors
-from graph.lie import compose_with_cov
+from graph.odometry_chain import compose_arrays, cov_of, from_arrays
 
 
 def _numerical_jacobian(factor: gtsam.NonlinearFactor, key: int, pose: gtsam.Pose2) -> np.ndarray:
@@ -56,7 +56,8 @@ def test_composed_covariance_matches_monte_carlo(seed: int) -> None:
     rng = np.random.default_rng(seed)
     T_ab, T_bc = gtsam.Pose2(1.0, 0.2, 0.4), gtsam.Pose2(0.8, -0.1, -0.3)
     cov_ab, cov_bc = np.diag([0.01, 0.004, 0.002]), np.diag([0.003, 0.006, 0.004])
-    _, cov = compose_with_cov(T_ab, cov_ab, T_bc, cov_bc)
+    xyt_bc = np.array([T_bc.x(), T_bc.y(), T_bc.theta()])
+    cov = cov_of(compose_arrays(from_arrays(np.array([1.0, 0.2, 0.4]), cov_ab), xyt_bc, cov_bc))
     T_ac = T_ab.compose(T_bc)
     samples = []
     for _ in range(4000):
