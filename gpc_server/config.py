@@ -105,6 +105,9 @@ class FusionConfig(_Section):
         0.3, gt=0, description="largest Scan Context distance of a cross-frame candidate"
     )
     icp_cross_min_fitness: float = Field(0.7, gt=0, le=1)
+    batch_rejected_loops: bool = Field(
+        False, description="the final batch also gets the loops the online gate rejected"
+    )
     false_factor_fraction: float = Field(0.0, ge=0, lt=1, description="robustness tests only")
     false_factor_seed: int = 0
     odometry_source: Literal["wheel", "kiss-icp", "scan-icp"] = Field(

@@ -147,3 +147,17 @@ def test_move_range_bearing_matches_geometry_and_monte_carlo() -> None:
     p = se2.compose(Ts, np.c_[rr * np.cos(bb), rr * np.sin(bb), np.zeros(n)])[:, :2]
     assert np.hypot(p[:, 0], p[:, 1]).std() == pytest.approx(sr, rel=0.05)
     assert np.arctan2(p[:, 1], p[:, 0]).std() == pytest.approx(sb, rel=0.05)
+
+
+@pytest.mark.slow
+def test_gate_rejected_factors_handed_to_the_final_gnc_stay_rejected(six_agent_run: RunLog) -> None:
+    """`fusion.batch_rejected_loops`: the false relative poses the online gate refused go into
+    the final GNC batch too; GNC must still drop them (the estimate stays near the clean one)."""
+    clean = _rmse(six_agent_run, "odom-range", _with_fusion(batch="gnc"))
+    cfg = _with_fusion(
+        batch="gnc", batch_rejected_loops=True, false_factor_fraction=0.3, false_factor_seed=4
+    )
+    res = run_method("odom-range", six_agent_run, cfg)
+    dirty = rmse_m(res.estimates, six_agent_run.truth_trajectories()).rmse_m
+    assert res.stats["counts"]["batch_rejected_loops_added"] > 50
+    assert dirty <= 1.10 * clean

@@ -49,6 +49,7 @@ from gpc_server.methods.base import AgentEstimate
 from gpc_server.odometry import odometry_increment
 from gpc_server.runlog import RunMeta
 from gpc_server.trajectory import Trajectory
+from graph import factors
 from graph.batch import solve_gnc, solve_lm
 from graph.config import ScanMatchConfig
 from graph.fleet_graph import FleetGraph
@@ -117,6 +118,7 @@ class GraphEstimator:
         self._newest_us = -1
         self._scans: list[_ScanKeyframe] = []
         self._agent_scans: dict[str, list[_ScanKeyframe]] = defaultdict(list)
+        self._rejected: list[RelativePoseMeasurement] = []
         self._stored_since_refresh = 0
         self._merges_at_refresh = 0
         self._counts: dict[str, int] = defaultdict(int)
@@ -608,6 +610,8 @@ class GraphEstimator:
     def _add_relative_pose(self, m: RelativePoseMeasurement) -> None:
         outcome = self._graph.add_relative_pose(m)
         self._counts[f"relative_pose_{outcome}"] += 1
+        if outcome == "rejected" and self._fusion.batch_rejected_loops:
+            self._rejected.append(m)
         if m.agent_a != m.agent_b:
             here = {a for a, log in self._agents.items() if log.started}
             self._inject_false_factors(m.stamp_b_s, here)
@@ -637,13 +641,17 @@ class GraphEstimator:
                 provenance="injected-false",
             )
             self._counts["false_factors_injected"] += 1
-            self._counts[f"false_factor_{self._graph.add_relative_pose(m)}"] += 1
+            outcome = self._graph.add_relative_pose(m)
+            self._counts[f"false_factor_{outcome}"] += 1
+            if outcome == "rejected" and self._fusion.batch_rejected_loops:
+                self._rejected.append(m)
 
     # --- read-out -----------------------------------------------------------------------------
 
     def _batch_solution(self) -> dict[str, np.ndarray]:
         """Keyframe poses of the batch solve (LM, or GNC with known inliers) of all factors."""
         problem = self._graph.batch_problem()
+        self._add_rejected_to(problem)
         result = solve_gnc(problem) if self._fusion.batch == "gnc" else solve_lm(problem)
         self._counts["batch_iterations"] = int(result.iterations or 0)
         return {
@@ -651,6 +659,52 @@ class GraphEstimator:
             for a, log in self._agents.items()
             if log.started
         }
+
+    def _add_rejected_to(self, problem: Any) -> None:
+        """`fusion.batch_rejected_loops`: the relative poses the online chi-square gate refused
+        (against marginals that a wrong factor may have bent) go into the final batch as well,
+        robust and not known inliers, so that GNC decides on all of them together."""
+        if not self._rejected:
+            return
+        anchors = {a: self._keyframe_index(a) for a, log in self._agents.items() if log.started}
+        for m in self._rejected:
+            at_a = self._keyframe_offset(m.agent_a, m.stamp_a_s, anchors)
+            at_b = self._keyframe_offset(m.agent_b, m.stamp_b_s, anchors)
+            if at_a is None or at_b is None or at_a[0] == at_b[0]:
+                continue
+            T = se2.compose(se2.compose(at_a[1], m.T_a_b_xyt), se2.inverse(at_b[1]))
+            cov = np.asarray(m.cov_xyt)
+            gcfg = self._cfg.graph
+            robust = factors.relative_pose_factor(
+                at_a[0], at_b[0], T, cov, kernel=gcfg.robust_kernel, width=gcfg.robust_kernel_width
+            )
+            problem.graph.add(robust)
+            if problem.gaussian_graph is not None:
+                problem.gaussian_graph.add(factors.relative_pose_factor(at_a[0], at_b[0], T, cov))
+            self._counts["batch_rejected_loops_added"] += 1
+
+    def _keyframe_index(self, agent_id: str) -> tuple[np.ndarray, list[int]]:
+        kf = self._graph.trajectory(agent_id)
+        return np.array([to_stamp_us(s) for s in kf.stamps_s]), self._graph.keyframe_keys(agent_id)
+
+    def _keyframe_offset(
+        self, agent_id: str, stamp_s: float, anchors: dict[str, tuple[np.ndarray, list[int]]]
+    ) -> tuple[int, np.ndarray] | None:
+        """(key of the keyframe at or before the stamp, pose of the stamp in its frame)."""
+        log = self._agents[agent_id]
+        kf_us, keys = anchors[agent_id]
+        us = to_stamp_us(stamp_s)
+        k = int(np.searchsorted(kf_us, us, side="right")) - 1
+        if k < 0:
+            return None
+        stamps_us = np.array([to_stamp_us(s) for s in log.stamps_s])
+        i0, i1 = np.searchsorted(stamps_us, [kf_us[k], us])
+        if i1 >= len(stamps_us) or stamps_us[i1] != us or stamps_us[i0] != kf_us[k]:
+            return None
+        T = np.zeros(3)
+        for d in log.deltas[i0 + 1 : i1 + 1]:
+            T = se2.compose(T, d)
+        return keys[k], T
 
     def _trajectory(self, agent_id: str, solved: dict[str, np.ndarray] | None) -> Trajectory | None:
         """Per-packet poses of the current window: keyframes composed with the odometry since."""
@@ -682,6 +736,10 @@ LASER_SLAM_FUSION: dict[str, Any] = {
     "icp_refresh_every": 10,
     "icp_max_matches_per_scan": 3,
     "icp_cross_frame": True,
+    # final GNC over every loop, the ones the online gate refused included (split Intel: 0.103
+    # -> 0.025 m; a wrong early factor had bent an agent and the gate then kept it bent)
+    "batch": "gnc",
+    "batch_rejected_loops": True,
 }
 LASER_SLAM_GRAPH: dict[str, Any] = {
     # loops reach back over the whole log: their old ends attach through the odometry history
@@ -698,8 +756,10 @@ def laser_slam(meta: RunMeta, cfg: GPCConfig) -> GraphEstimator:
     seeded by the wheels (`ScanOdometry`), loop closures by ICP of each new scan keyframe
     (every `icp_keyframe_distance_m`) against a submap of stored scans near it in the current,
     refreshed estimate, gated by chi-square against the marginals and kept under the Cauchy
-    kernel (`LASER_SLAM_FUSION`, `LASER_SLAM_GRAPH`; any field the config sets explicitly
-    wins); between unmerged frames (a split log) Scan Context + ICP (`fusion.icp_cross_frame`)."""
+    kernel; between unmerged frames (a split log) Scan Context + ICP (`fusion.icp_cross_frame`).
+    The final estimate is a GNC batch over all factors plus the loops the gate refused
+    (`fusion.batch_rejected_loops`). `LASER_SLAM_FUSION`, `LASER_SLAM_GRAPH`; any field the
+    config sets explicitly wins."""
     fusion = _defaults(cfg.fusion, LASER_SLAM_FUSION)
     graph = _defaults(cfg.graph, LASER_SLAM_GRAPH)
     return GraphEstimator(
