@@ -39,7 +39,8 @@ def solve_lm(
 ) -> BatchResult:
     """Levenberg-Marquardt from the problem's initial guess."""
     params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(max_iterations)
+    if max_iterations != params.maxIterations:  # GTSAM prints a warning to stdout on every call
+        params.setMaxIterations(max_iterations)
     params.setRelativeErrorTol(relative_error_tol)
     start = time.perf_counter()
     optimizer = gtsam.LevenbergMarquardtOptimizer(problem.graph, problem.initial, params)
@@ -61,7 +62,8 @@ def solve_gnc(
     graph = problem.gaussian_graph if problem.gaussian_graph is not None else problem.graph
     params = gtsam.GncLMParams()
     params.setLossType(gtsam.GncLossType.TLS if loss == "tls" else gtsam.GncLossType.GM)
-    params.setMaxIterations(max_iterations)
+    if max_iterations != params.maxIterations:  # GTSAM prints a warning to stdout on every call
+        params.setMaxIterations(max_iterations)
     params.setKnownInliers(problem.known_inliers)
     start = time.perf_counter()
     optimizer = gtsam.GncLMOptimizer(graph, problem.initial, params)
