@@ -39,8 +39,7 @@ def solve_lm(
 ) -> BatchResult:
     """Levenberg-Marquardt from the problem's initial guess."""
     params = gtsam.LevenbergMarquardtParams()
-    if max_iterations != params.maxIterations:  # GTSAM prints a warning to stdout on every call
-        params.setMaxIterations(max_iterations)
+    params.setMaxIterations(max_iterations)
     params.setRelativeErrorTol(relative_error_tol)
     start = time.perf_counter()
     optimizer = gtsam.LevenbergMarquardtOptimizer(problem.graph, problem.initial, params)
