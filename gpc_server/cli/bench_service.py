@@ -13,12 +13,12 @@ import typer
 from api.errors import GPCError
 from gpc_server.cli import ConfigOpt, load
 from gpc_server.cli.bench import bench_app
-from gpc_server.cli.demo import FAST_METHOD
+from gpc_server.cli.demo import DEFAULT_METHOD, FAST_METHOD
 from gpc_server.cli.serve import http
 
 JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON object")]
 MethodOpt = Annotated[
-    str, typer.Option(help="the fleets' method; `gpc` (learned front-end) is ~0.4 s per packet")
+    str, typer.Option(help="the fleets' method (`gpc`: the full pipeline with the front-end)")
 ]
 
 
@@ -40,7 +40,7 @@ def _sim(agents: int, steps: int, seed: int, config: Path | None) -> Any:
 def service(
     seconds: Annotated[float, typer.Option(help="length of each load step")] = 5.0,
     max_agents: Annotated[int, typer.Option(help="largest fleet tried for max_agents_10hz")] = 96,
-    method: MethodOpt = FAST_METHOD,
+    method: MethodOpt = DEFAULT_METHOD,
     as_json: JsonOpt = False,
     config: ConfigOpt = None,
 ) -> None:
@@ -49,8 +49,10 @@ def service(
     ...); bytes per agent per 100-step episode of the 6-agent demo fleet.
 
     \b
-    Example:
+    Examples:
       gpc bench service --json
+      gpc bench service --method odom-range-icp --json
+      GPC_SIM__KNOWN_START=first gpc bench service --json   # the front-end merges frames
     """
     from gpc_server.service.wire import encode_batch
 

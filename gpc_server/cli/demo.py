@@ -19,8 +19,10 @@ from api.errors import GPCError
 from gpc_server.cli import ConfigOpt, app, fail, load
 from gpc_server.cli.serve import http
 
-# The fast graph method keeps the demo well under a minute on two CPU cores; the server's own
-# default (server.method_preference) is the full `gpc` pipeline.
+# The demo runs the server's default method, the full `gpc` pipeline: on the demo's fleet
+# (known starts) it kept 8 agents at 10 Hz in `gpc bench service` (docs/service.md). Benches
+# that replay whole logs many times (crash, fuzz) keep the cheaper graph method.
+DEFAULT_METHOD = "gpc"
 FAST_METHOD = "odom-range-icp"
 
 if TYPE_CHECKING:
@@ -35,8 +37,8 @@ def demo(
     seed: Annotated[int, typer.Option(help="random seed")] = 1,
     method: Annotated[
         str,
-        typer.Option(help="a registered method; `gpc` (learned front-end) is ~0.4 s per packet"),
-    ] = FAST_METHOD,
+        typer.Option(help="a registered method (`odom-range-icp`: the graph without front-end)"),
+    ] = DEFAULT_METHOD,
     out: Annotated[Path, typer.Option(help="PNG of true and estimated trajectories")] = Path(
         "demo.png"
     ),

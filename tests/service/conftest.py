@@ -18,8 +18,9 @@ from gpc_server.sim import simulate
 
 @pytest.fixture(scope="session")
 def graph_method() -> str:
-    """The fast graph method (odometry, ranges, ICP scan matching): `gpc` (the learned
-    front-end) is the server default but takes ~0.4 s per packet here, too slow for these."""
+    """The graph method without front-end (odometry, ranges, ICP scan matching): `gpc` is the
+    server default, but these compare against `gpc replay` and restart many times, and the
+    front-end's torch inference would only add time."""
     return "odom-range-icp"
 
 
