@@ -191,4 +191,6 @@ def anova_p(reference: MethodSummary, other: MethodSummary, metric: str = "rmse_
     b = [v for v in other.per_episode.get(metric, []) if v is not None]
     if len(a) < 2 or len(b) < 2 or (np.ptp(a + b) == 0):
         return None
+    if sorted(a) == sorted(b):  # identical samples: f_oneway's F rounds to -1e-32, p to nan
+        return 1.0
     return float(f_oneway(a, b).pvalue)

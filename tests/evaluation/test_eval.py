@@ -86,3 +86,23 @@ def test_quick_all_runs_every_experiment_and_every_row(tmp_path: Path) -> None:
         bad = [m for m in metrics["methods"] if m["status"] != "ok"]
         bad += [c for c in metrics["curves"] if c["status"] != "ok"]
         assert not bad, bad
+
+
+def test_anova_of_identical_samples_is_one_not_nan() -> None:
+    from gpc_server.evaluation.runner import MethodSummary, anova_p
+
+    # per-episode RMSE of gpc = odom-range on radio (gpc eval table1 --runs 3): f_oneway -> nan
+    vals = [
+        0.05204345363326991,
+        0.0511652717687163,
+        0.06077284490273341,
+        0.0857089926331317,
+        0.10388773687908014,
+        0.14053435246088508,
+        0.0380813329668545,
+        0.08811161904209033,
+        0.10303486026992441,
+    ]
+    ref = MethodSummary("gpc", "radio", 9, {}, {}, per_episode={"rmse_m": vals})
+    same = MethodSummary("odom-range", "radio", 9, {}, {}, per_episode={"rmse_m": list(vals)})
+    assert anova_p(ref, same) == 1.0
