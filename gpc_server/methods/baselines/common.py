@@ -291,7 +291,8 @@ def split_ci_update(
     H P H^T + r_ind + r_dep.
 
     The plain EKF update, used before for such measurements, counts the neighbour's error as
-    fresh noise at every stamp: the decentralised baselines reached ANEES 5-12 (consistent: 3).
+    fresh noise at every stamp: the decentralised baselines reached ANEES 4-12, MS/AE-CL up to
+    103 (consistent: 3; `docs/evaluation.md`).
     """
     r_all = r_ind if r_dep is None else r_ind + r_dep
     if gate is not None:

@@ -11,7 +11,7 @@ u^T P_j u possibly correlated), the beacons' RSSI by the plain EKF update (fresh
 noise). The plain EKF update used before for the ranges treated the neighbour's error
 u^T P_j u as fresh noise at every stamp, although it is the same error re-sent ten times a
 second and is itself correlated with ours (the neighbour ranged us): information counted many
-times over, and ANEES 5-12 on 300-step episodes where the centralised UWB-CL, which keeps
+times over, and ANEES 4.6-12.3 on 300-step episodes where the centralised UWB-CL, which keeps
 the cross-correlations, scores about 2 (`docs/evaluation.md`, before and after).
 Adapted: we simulate no GNSS. The radio sensor's fixed beacons (`RadioParams.beacon_xy_m`)
 play the satellites: each RSSI is a pseudo-range-like measurement through the log-distance
