@@ -18,7 +18,9 @@ real relations of a CARMEN log, and the front-end's speed. Returns a `FrontendBe
 methods (default `gpc` beside `odom-range` and `odom-range-icp`, same runs, same process), per
 seed: RMSE (eq. 20, over the agents in the world frame), agents merged into the world frame, the
 worst agent's RMSE, ms per packet of the ingest loop (graph update included, estimator setup and
-model loading excluded) and, for `gpc`, the front-end's share.
+model loading excluded) and, for `gpc`, the front-end's share. `reachable` is the data's upper
+bound of "merged" for a scan front-end (`reachable_agents`): the agents joined to a known-start
+agent by a chain of keyframes (one per 2 s) that came within `OVERLAP_M` of each other in truth.
 """
 
 from __future__ import annotations
@@ -294,6 +296,38 @@ def bench_frontend(
     return result
 
 
+OVERLAP_M = 5.2  # the pair search's reach (`GPCFrontEnd._reach_m`): no match is found farther
+
+
+def reachable_agents(
+    truth: dict[str, Any],
+    known: list[str],
+    *,
+    overlap_m: float = OVERLAP_M,
+    every_s: float = 2.0,
+) -> list[str]:
+    """The agents a scan front-end could merge at all: joined to an agent of `known` by a chain
+    of agent pairs whose keyframes (one per `every_s` of each truth trajectory) came within
+    `overlap_m` of each other at any two times. An agent outside it never saw what another saw
+    from near enough: a limit of the run, not of the method."""
+    pts = {}
+    for agent, traj in truth.items():
+        stamps = np.asarray(traj.stamps_s)
+        keep = np.searchsorted(stamps, np.arange(stamps[0], stamps[-1] + 1e-9, every_s))
+        pts[agent] = np.asarray(traj.xyt)[np.clip(keep, 0, len(stamps) - 1), :2]
+    reached, frontier = set(known) & set(truth), list(set(known) & set(truth))
+    while frontier:
+        a = frontier.pop()
+        for b in truth:
+            if b in reached:
+                continue
+            gap = np.linalg.norm(pts[a][:, None] - pts[b][None], axis=2)
+            if float(gap.min()) <= overlap_m:
+                reached.add(b)
+                frontier.append(b)
+    return sorted(reached)
+
+
 def bench_fleet(
     cfg: GPCConfig,
     spec: str = "agents=6,steps=600,known_start=first",
@@ -309,6 +343,8 @@ def bench_fleet(
     for seed in seeds:
         run = load_dataset(f"sim:{spec},seed={seed}", cfg)
         truth = run.truth_trajectories()
+        known = [a.agent_id for a in run.header.agents if a.start_pose is not None]
+        reachable = len(reachable_agents(truth, known))
         for method in methods:
             est = make_estimator(method, run.header.meta, cfg)
             t0 = time.perf_counter()
@@ -329,6 +365,7 @@ def bench_fleet(
                     "rmse_m": rmse.rmse_m,
                     "merged": sum(v == "merged" for v in stats["merge_state"].values()),
                     "agents": len(stats["merge_state"]),
+                    "reachable": reachable,
                     "worst_agent_rmse_m": max(per_agent, default=None),
                     "ms_per_packet": 1000 * wall_s / len(run.packets),
                     "frontend_ms_per_packet": 1000 * frontend.get("busy_s", 0.0) / len(run.packets),

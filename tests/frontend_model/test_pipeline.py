@@ -94,3 +94,25 @@ def test_bench_fleet_reports_merges_and_ms_per_packet():
     assert row["agents"] == 2 and 1 <= row["merged"] <= 2
     assert row["ms_per_packet"] > 0 and 0 <= row["frontend_ms_per_packet"] <= row["ms_per_packet"]
     assert row["frontend"]["keyframes"] >= 2
+    assert 1 <= row["reachable"] <= 2
+
+
+def test_reachable_agents_follow_chains_of_keyframes_that_came_close():
+    from gpc_server.frontend.bench import reachable_agents
+    from gpc_server.trajectory import Trajectory
+
+    stamps = np.arange(0.0, 10.01, 0.1)
+
+    def line(x0: float, y0: float, vx: float) -> Trajectory:
+        xyt = np.stack([x0 + vx * stamps, np.full_like(stamps, y0), np.zeros_like(stamps)], 1)
+        return Trajectory(stamps, xyt)
+
+    truth = {
+        "a": line(0.0, 0.0, 1.0),  # x 0 -> 10 along y = 0
+        "b": line(10.0, 4.0, 1.0),  # starts 4 m from where a ends, later: a chain by time
+        "c": line(20.0, 8.0, 0.0),  # standing 4 m from where b ends
+        "d": line(0.0, 30.0, 1.0),  # never near anyone
+    }
+    assert reachable_agents(truth, ["a"], overlap_m=5.0) == ["a", "b", "c"]
+    assert reachable_agents(truth, ["a"], overlap_m=3.0) == ["a"]
+    assert reachable_agents(truth, ["d"], overlap_m=5.0) == ["d"]
