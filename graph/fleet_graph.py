@@ -16,10 +16,13 @@ factors (merges are rare; the rebuild keeps every linearisation point sane).
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections import Counter
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import Any, TypeVar
 
 import gtsam
 import numpy as np
@@ -54,6 +57,39 @@ _log = logging.getLogger(__name__)
 _INLIER_KINDS = frozenset({"prior", "gauge", "anchor", "odometry", "range", "rssi"})
 # range-bearings between two frames needed (as inliers) before they can merge the frames
 RANGE_BEARING_MERGE_MIN = 4
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+# a journal entry: (method name, positional args, keyword args), plus "raised" if the call raised
+JournalEntry = tuple[Any, ...]
+
+
+def _journaled(method: _F) -> _F:
+    """Append the call (name + arguments, by reference) to the graph's journal, outermost only.
+
+    Every state change and every iSAM2 readout of a FleetGraph happens inside one of these
+    public calls, and each is a deterministic function of the calls before it, so re-issuing the
+    journal on a fresh graph (`FleetGraph.from_journal`) rebuilds the same iSAM2, bit for bit.
+    Calls made from inside another journaled call (the `update()` of a gate) are not recorded:
+    the outer call repeats them. Cost: one tuple and one list append per call.
+    """
+    name = method.__name__
+
+    @functools.wraps(method)
+    def wrapper(self: FleetGraph, *args: Any, **kwargs: Any) -> Any:
+        if self._journal_depth:
+            return method(self, *args, **kwargs)
+        journal = self._journal
+        journal.append((name, args, kwargs or None))
+        self._journal_depth = 1
+        try:
+            return method(self, *args, **kwargs)
+        except BaseException:
+            journal[-1] = (name, args, kwargs or None, "raised")
+            raise
+        finally:
+            self._journal_depth = 0
+
+    return wrapper  # type: ignore[return-value]
 
 
 @dataclass(slots=True)
@@ -150,9 +186,12 @@ class FleetGraph:
         self._last_range_us: dict[tuple[str, str], int] = {}  # (lower id, higher id) -> stamp
         self._pending_range_bearings: list[_PendingRangeBearing] = []
         self._last_range_bearing_us: dict[tuple[str, str], int] = {}
+        self._journal: list[JournalEntry] = []  # see `_journaled`
+        self._journal_depth = 0
 
     # --- agents and odometry -----------------------------------------------------------------
 
+    @_journaled
     def add_agent(
         self,
         agent_id: str,
@@ -207,6 +246,8 @@ class FleetGraph:
         The per-packet path: it composes in scalars (graph.odometry_chain) and touches GTSAM
         only when the motion since the latest keyframe closes a new one.
         """
+        # journaled inline (it never nests, and a decorator costs ~0.5 us a packet)
+        self._journal.append(("add_odometry", (agent_id, stamp_s, delta_xyt, cov_xyt), None))
         agent = self._agents.get(agent_id) or self._agent(agent_id)
         stamp_us = to_stamp_us(stamp_s)
         if stamp_us <= agent.last_stamp_us:
@@ -273,6 +314,7 @@ class FleetGraph:
 
     # --- ranges, eq. (3) / (17) ----------------------------------------------------------------
 
+    @_journaled
     def add_range(
         self,
         agent_a: str,
@@ -315,6 +357,7 @@ class FleetGraph:
 
     # --- relative poses, eq. (18) --------------------------------------------------------------
 
+    @_journaled
     def add_relative_pose(self, measurement: RelativePoseMeasurement) -> str:
         """Gate and commit a relative pose (front-end or scan matching); returns its outcome.
 
@@ -389,6 +432,7 @@ class FleetGraph:
 
     # --- map measurements, eq. (17) h_i(x, M) ---------------------------------------------------
 
+    @_journaled
     def add_absolute_pose(
         self, agent_id: str, stamp_s: float, T_world_body_xyt: np.ndarray, cov_xyt: np.ndarray
     ) -> str:
@@ -440,6 +484,7 @@ class FleetGraph:
             )
         return key
 
+    @_journaled
     def add_rssi(
         self,
         agent_id: str,
@@ -469,6 +514,7 @@ class FleetGraph:
 
     # --- range and bearing: to known landmarks (eq. (17) h_i(x, M)) and between agents ---------
 
+    @_journaled
     def add_landmark_range(
         self,
         agent_id: str,
@@ -492,6 +538,7 @@ class FleetGraph:
         self._counts["landmark_ranges"] += 1
         return "committed"
 
+    @_journaled
     def add_landmark_range_bearing(
         self,
         agent_id: str,
@@ -532,6 +579,7 @@ class FleetGraph:
             return self._gate_range_bearing(m)
         return self._buffer_range_bearing(m, WORLD_FRAME, agent.frame)
 
+    @_journaled
     def add_range_bearing(
         self,
         agent_a: str,
@@ -887,6 +935,7 @@ class FleetGraph:
 
     # --- solving and reading out -----------------------------------------------------------------
 
+    @_journaled
     def update(self) -> None:
         """Push the factors and values added since the last call into iSAM2 (one step)."""
         if not self._new_records and not self._new_guesses:
@@ -900,6 +949,7 @@ class FleetGraph:
         self._records.extend(self._new_records)
         self._new_records, self._new_values, self._new_guesses = [], gtsam.Values(), {}
 
+    @_journaled
     def latest_estimates(self) -> dict[str, PoseEstimate]:
         """Latest pose of every agent with its marginal covariance (one joint marginal call)."""
         self.update()
@@ -924,6 +974,7 @@ class FleetGraph:
             )
         return estimates
 
+    @_journaled
     def trajectory(self, agent_id: str) -> Trajectory:
         """Smoothed keyframe poses of one agent (per-key reads, never the whole estimate)."""
         agent = self._agent(agent_id)
@@ -942,6 +993,7 @@ class FleetGraph:
         agent = self._agent(agent_id)
         return [pose_key(agent.index, k) for k in range(len(agent.keyframe_stamps_us))]
 
+    @_journaled
     def keyframe_covariances(self, agent_id: str) -> np.ndarray:
         """(K, 3, 3) smoothed marginal covariance of every keyframe of one agent (iSAM2)."""
         agent = self._agent(agent_id)
@@ -969,6 +1021,7 @@ class FleetGraph:
         counts["factors"] = sum(not r.removed for r in self._records) + len(self._new_records)
         return counts
 
+    @_journaled
     def batch_problem(self) -> BatchProblem:
         """The committed factors (robust kernels stripped for GNC) and the current estimate."""
         self.update()
@@ -984,6 +1037,41 @@ class FleetGraph:
             initial=self._isam.calculateEstimate(),
             known_inliers=inliers,
         )
+
+    # --- journal (estimator snapshots) ------------------------------------------------------------
+
+    def journal(self) -> list[JournalEntry]:
+        """Every outermost public call so far, in order (see `_journaled`); arrays by reference,
+        so callers must not mutate an array after passing it in."""
+        return list(self._journal)
+
+    def replay_journal(self, entries: Iterable[JournalEntry]) -> None:
+        """Re-issue journaled calls in order (on a fresh graph: the same iSAM2, bit for bit).
+
+        A call that raised when it was recorded must raise again (and is then passed over); one
+        that did not must not: a difference means the journal does not fit this code.
+        """
+        for entry in entries:
+            name, args, kwargs = entry[0], entry[1], entry[2] or {}
+            if name not in JOURNALED_METHODS:
+                raise GraphError(f"journal entry {name!r} is not a journaled FleetGraph method")
+            call = getattr(self, name)
+            if len(entry) > 3:
+                try:
+                    call(*args, **kwargs)
+                except Exception:  # noqa: BLE001 - it raised when recorded, too
+                    continue
+                raise GraphError(f"journal entry {name!r} raised when recorded, not on replay")
+            call(*args, **kwargs)
+
+    @classmethod
+    def from_journal(
+        cls, entries: Iterable[JournalEntry], config: GraphConfig | None = None
+    ) -> FleetGraph:
+        """A fresh graph with `entries` replayed: equal to the graph that recorded them."""
+        graph = cls(config)
+        graph.replay_journal(entries)
+        return graph
 
     # --- helpers ---------------------------------------------------------------------------------
 
@@ -1044,3 +1132,23 @@ class FleetGraph:
         self._counts["rejected"] += 1
         _log.debug("rejected %s: %s", kind, rejection)
         return "rejected"
+
+
+JOURNALED_METHODS = frozenset(
+    {
+        "add_agent",
+        "add_odometry",
+        "add_range",
+        "add_relative_pose",
+        "add_absolute_pose",
+        "add_rssi",
+        "add_landmark_range",
+        "add_landmark_range_bearing",
+        "add_range_bearing",
+        "update",
+        "latest_estimates",
+        "trajectory",
+        "keyframe_covariances",
+        "batch_problem",
+    }
+)
