@@ -163,6 +163,11 @@ class EvalConfig(_Section):
     steps: int = Field(300, gt=0, description="packets per agent per episode")
     quick_agents: int = Field(3, gt=0)
     quick_steps: int = Field(60, gt=0)
+    frontend_known_start: Literal["all", "first", "none"] = Field(
+        "first",
+        description="sim.known_start of the front-end experiments (ablation, gestalt-weights): "
+        "first = one anchored agent, the others start in unknown frames",
+    )
     baselines: BaselineConfig = BaselineConfig()
 
 

@@ -3,8 +3,12 @@
 - table1: accuracy (RMSE eq. 20, NEES eq. 21) of GPC, the eight comparison methods and the
   field baselines, per sensor, with one-way ANOVA p-values against GPC (Table 1);
 - table2: average time per episode and communication per agent (Table 2);
-- ablation: GPC and its four variants (Tables 3-4);
-- gestalt-weights: alpha_1..alpha_5 from 0 to 1, the others at 0.2 (Fig. 3);
+- ablation: GPC and its four variants (Tables 3-4), on episodes with unknown start frames
+  (`eval.frontend_known_start`, default "first": one anchored agent), the only episodes where
+  the front-end has work (it associates agents in different frames); scored also by
+  `merged_frac` and the all-agents RMSE (`runner.py`);
+- gestalt-weights: alpha_1..alpha_5 from 0 to 1, the others at 0.2 (Fig. 3), on the same
+  unknown-start episodes;
 - estimator-params: Q, R, S from 0.1 to 1, the others at 0.5 (Fig. 4), for GPC, MAS-RDI and
   VIO-UWB-CLSR. A value v scales the sigma the estimator assumes by v / 0.5 (0.5 = the noise
   the agents declare); the simulated data are unchanged. Q: odometry noise, R: the scan
@@ -99,6 +103,7 @@ class Curve:
     rmse_mean: list[float | None]
     rmse_std: list[float | None]
     status: str = "ok"
+    extra: dict[str, list[float | None]] = field(default_factory=dict)  # metric -> mean per value
 
 
 @dataclass
@@ -123,9 +128,9 @@ class ExperimentResult:
 
 
 def comparison(
-    cfg: GPCConfig, plan: EvalPlan, methods: list[str]
+    cfg: GPCConfig, plan: EvalPlan, methods: list[str], known_start: str = "all"
 ) -> dict[tuple[str, str], MethodSummary]:
-    eps = episodes(cfg, plan.runs, plan.sensors, plan.worlds)
+    eps = episodes(cfg, plan.runs, plan.sensors, plan.worlds, known_start)
     summaries, _ = run_methods(methods, eps, cfg, agents=plan.agents, steps=plan.steps)
     return summaries
 
@@ -148,16 +153,23 @@ def ablation(cfg: GPCConfig, plan: EvalPlan) -> ExperimentResult:
     from gpc_server.evaluation import tables
 
     methods = [GPC, *ABLATIONS]
-    res = ExperimentResult("ablation", plan, comparison(cfg, plan, methods))
+    start = cfg.eval.frontend_known_start
+    res = ExperimentResult("ablation", plan, comparison(cfg, plan, methods, start))
     res.tables["table3"] = tables.accuracy_table(res.summaries, methods, plan.sensors)
+    res.tables["table3_merging"] = tables.merging_table(res.summaries, methods, plan.sensors)
     res.tables["table4"] = tables.efficiency_table(res.summaries, methods, plan.sensors)
+    res.notes.append(
+        f"sim.known_start={start} (eval.frontend_known_start): RMSE and NEES over merged agents"
+        " only; merged_frac and rmse_all_m (own-frame estimates read as world poses) in"
+        " table3_merging"
+    )
     return res
 
 
 def _sweep_point(
-    cfg: GPCConfig, plan: EvalPlan, method: str, transform: Any = None
+    cfg: GPCConfig, plan: EvalPlan, method: str, transform: Any = None, known_start: str = "all"
 ) -> MethodSummary:
-    eps = episodes(cfg, plan.runs, plan.sensors[:1], plan.worlds[:1])
+    eps = episodes(cfg, plan.runs, plan.sensors[:1], plan.worlds[:1], known_start)
     s, _ = run_methods(
         [method], eps, cfg, agents=plan.agents, steps=plan.steps, transform=transform
     )
@@ -173,6 +185,7 @@ def _curve(method: str, parameter: str, grid: list[float], points: list[MethodSu
         [p.mean.get("rmse_m") for p in points],
         [p.std.get("rmse_m") for p in points],
         status,
+        {k: [p.mean.get(k) for p in points] for k in ("merged_frac", "rmse_all_m")},
     )
 
 
@@ -180,17 +193,24 @@ def gestalt_weights(cfg: GPCConfig, plan: EvalPlan) -> ExperimentResult:
     from gpc_server.evaluation import tables
 
     res = ExperimentResult("gestalt-weights", plan)
+    start = cfg.eval.frontend_known_start
     for i in plan.alphas:
         points = []
         for v in plan.grid:
             alpha = tuple(v if k == i else 0.2 for k in range(5))
             c = cfg.model_copy(update={"model": cfg.model.model_copy(update={"alpha_init": alpha})})
-            points.append(_sweep_point(c, plan, GPC))
+            points.append(_sweep_point(c, plan, GPC, known_start=start))
             if GPC not in METHODS:
                 break
         res.curves.append(_curve(GPC, f"alpha_{i + 1}", plan.grid, points))
     res.tables["fig3_gestalt_weights"] = tables.curve_table(res.curves)
+    res.tables["fig3_merged_frac"] = tables.curve_table(res.curves, "merged_frac")
+    res.tables["fig3_rmse_all"] = tables.curve_table(res.curves, "rmse_all_m")
     res.notes.append("alpha_init is the calibrator's initial weights (trained ones override)")
+    res.notes.append(
+        f"sim.known_start={start} (eval.frontend_known_start); fig3_gestalt_weights: RMSE over"
+        " merged agents, fig3_rmse_all: every agent, own-frame estimates read as world poses"
+    )
     return res
 
 

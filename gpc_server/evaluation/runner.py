@@ -7,6 +7,15 @@ whole episode, and the communication per agent in bytes counted from the message
 each packet the method consumes, serialised as the service stores it (`encode_packet`: msgpack
 of `model_dump`, scans as raw float32), plus the peer-to-peer messages the method reports in
 `stats()["peer_bytes"]`. A method that reads no scan is sent packets without their scan.
+
+Episodes with unknown start frames (`Episode.known_start` "first": one anchored agent, the
+others start in their own frames, `sim.known_start`) add the merging scores: `merged_frac`, the
+fraction of the fleet's agents whose final estimate is in the world frame (a method that cannot
+merge frames gets 1/6 on six agents); `rmse_m` and the NEES stay over the merged agents only (as
+`metrics.evaluate` scores them); `rmse_all_m` is eq. (20) over every agent, an unmerged agent's
+own-frame estimate read as its world pose, unaligned (what a client reading the estimate as the
+world pose gets); and the front-end's own counters (`frontend_calibrations`: pairs searched,
+`frontend_emitted`: relative poses it passed on), None for methods without that front-end.
 """
 
 from __future__ import annotations
@@ -23,7 +32,7 @@ from scipy.stats import f_oneway
 from api.schemas import MeasurementPacket
 from gpc_server.config import GPCConfig, SimConfig
 from gpc_server.methods import METHODS, run_method
-from gpc_server.metrics import NEES_DOF, evaluate
+from gpc_server.metrics import NEES_DOF, WORLD_FRAME, evaluate
 from gpc_server.runlog import RunLog
 from gpc_server.service.wire import encode_packet
 from gpc_server.sim import simulate
@@ -34,7 +43,18 @@ _log = logging.getLogger(__name__)
 NOT_REGISTERED = "not available (method not registered)"
 # methods that read no scan: their agents send odometry and ranges only
 SCAN_FREE = {"dead-reckoning", "odom-range", "uwb-cl", "cdc-cl", "vio-uwb-clsr"}
-METRICS = ("rmse_m", "nees_paper", "anees", "inside_7815_frac", "time_s", "comm_mb_per_agent")
+METRICS = (
+    "rmse_m",
+    "nees_paper",
+    "anees",
+    "inside_7815_frac",
+    "time_s",
+    "comm_mb_per_agent",
+    "merged_frac",
+    "rmse_all_m",
+    "frontend_calibrations",
+    "frontend_emitted",
+)
 
 RunTransform = Callable[[RunLog], RunLog]
 
@@ -44,10 +64,12 @@ class Episode:
     world: str
     sensor: str
     seed: int
+    known_start: str = "all"  # sim.known_start: all, first (one anchored agent) or none
 
     @property
     def label(self) -> str:
-        return f"{self.sensor}/{self.world}/seed{self.seed}"
+        suffix = "" if self.known_start == "all" else f"/start-{self.known_start}"
+        return f"{self.sensor}/{self.world}/seed{self.seed}{suffix}"
 
 
 @dataclass
@@ -82,8 +104,12 @@ class MethodSummary:
         }
 
 
-def episodes(cfg: GPCConfig, runs: int, sensors: list[str], worlds: list[str]) -> list[Episode]:
-    return [Episode(w, s, seed) for s in sensors for w in worlds for seed in range(runs)]
+def episodes(
+    cfg: GPCConfig, runs: int, sensors: list[str], worlds: list[str], known_start: str = "all"
+) -> list[Episode]:
+    return [
+        Episode(w, s, seed, known_start) for s in sensors for w in worlds for seed in range(runs)
+    ]
 
 
 def simulate_episode(ep: Episode, cfg: GPCConfig, *, agents: int, steps: int) -> RunLog:
@@ -94,6 +120,7 @@ def simulate_episode(ep: Episode, cfg: GPCConfig, *, agents: int, steps: int) ->
             "seed": ep.seed,
             "agents": agents,
             "steps": steps,
+            "known_start": ep.known_start,
         }
     )
     return simulate(SimConfig.model_validate(sim.model_dump()))
@@ -117,6 +144,17 @@ def score_episode(method: str, run: RunLog, ep: Episode, cfg: GPCConfig) -> Epis
     peer = result.stats.get("peer_bytes", {}) if isinstance(result.stats, dict) else {}
     peer_per_agent = sum(peer.values()) / max(len(run.agents), 1) if peer else 0.0
     anees = m.nees.nees_mean
+    n_agents = max(len(run.agents), 1)
+    merged = sum(1 for t in result.estimates.values() if t.frame == WORLD_FRAME)
+    # every agent, an own-frame estimate read as its world pose, no alignment
+    sq = np.concatenate(
+        [np.zeros(0)]
+        + [np.sum((p.est_xyt[:, :2] - p.gt_xyt[:, :2]) ** 2, axis=1) for p in m.matched.values()]
+    )
+    fe = result.stats.get("frontend") if isinstance(result.stats, dict) else None
+    fe_emitted = (
+        None if fe is None else float(fe.get("emitted", 0) + fe.get("emitted_unverified", 0))
+    )
     values: dict[str, float | None] = {
         "rmse_m": m.rmse.rmse_m,
         "nees_paper": None if anees is None else anees / NEES_DOF,
@@ -124,6 +162,10 @@ def score_episode(method: str, run: RunLog, ep: Episode, cfg: GPCConfig) -> Epis
         "inside_7815_frac": m.nees.inside_7815_frac,
         "time_s": wall_s,
         "comm_mb_per_agent": (uplink_bytes_per_agent(run, method) + peer_per_agent) / 1e6,
+        "merged_frac": merged / n_agents,
+        "rmse_all_m": float(np.sqrt(sq.mean())) if sq.size else None,
+        "frontend_calibrations": float(fe.get("calibrations", 0)) if fe is not None else None,
+        "frontend_emitted": fe_emitted,
     }
     return EpisodeScore(method, ep, values, result.estimates)
 

@@ -72,8 +72,36 @@ def efficiency_table(
     return "\n".join(lines) + "\n"
 
 
-def curve_table(curves: list) -> str:
-    """Sweep figures as a table: method, parameter, then RMSE (m) per value."""
+def merging_table(
+    summaries: dict[tuple[str, str], MethodSummary], methods: list[str], sensors: list[str]
+) -> str:
+    """Unknown start frames: how much of the fleet each method merged into the world frame."""
+    lines = [
+        "| Sensor | Method | Merged fraction | RMSE merged agents (m) | RMSE all agents, "
+        "own frame read as world (m) | ANOVA p vs GPC (all-agents RMSE) | Front-end searches "
+        "| Relative poses emitted |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for sensor in sensors:
+        ref = summaries.get((REFERENCE, sensor))
+        for method in methods:
+            s = summaries[(method, sensor)]
+            name = f"**{_label(method)}**" if method == REFERENCE else _label(method)
+            if s.status != "ok":
+                lines.append(f"| {sensor} | {name} | {s.status} | | | | | |")
+                continue
+            p = anova_p(ref, s, "rmse_all_m") if ref is not None else None
+            lines.append(
+                f"| {sensor} | {name} | {_pm(s, 'merged_frac', nd=2)} | {_pm(s, 'rmse_m')} | "
+                f"{_pm(s, 'rmse_all_m')} | {_p(p)} | {_pm(s, 'frontend_calibrations', nd=1)} | "
+                f"{_pm(s, 'frontend_emitted', nd=1)} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def curve_table(curves: list, metric: str = "rmse_m") -> str:
+    """Sweep figures as a table: method, parameter, then the metric's mean per value (default
+    RMSE in m; `merged_frac` or `rmse_all_m` from the curves' extras)."""
     if not curves:
         return ""
     values = curves[0].values
@@ -85,6 +113,7 @@ def curve_table(curves: list) -> str:
                 f"| {_label(c.method)} | {c.parameter} | {c.status} |" + " |" * (len(values) - 1)
             )
             continue
-        cells = ["-" if m is None else f"{m:.3f}" for m in c.rmse_mean]
+        means = c.rmse_mean if metric == "rmse_m" else c.extra.get(metric, [])
+        cells = ["-" if m is None else f"{m:.3f}" for m in means]
         lines.append(f"| {_label(c.method)} | {c.parameter} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

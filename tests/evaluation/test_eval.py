@@ -106,3 +106,36 @@ def test_anova_of_identical_samples_is_one_not_nan() -> None:
     ref = MethodSummary("gpc", "radio", 9, {}, {}, per_episode={"rmse_m": vals})
     same = MethodSummary("odom-range", "radio", 9, {}, {}, per_episode={"rmse_m": list(vals)})
     assert anova_p(ref, same) == 1.0
+
+
+def test_unknown_start_scores_merging_and_the_naive_world_read() -> None:
+    from gpc_server.evaluation.runner import Episode, score_episode, simulate_episode
+
+    cfg = GPCConfig()
+    ep = Episode("indoor", "radio", 0, known_start="first")
+    run = simulate_episode(ep, cfg, agents=3, steps=40)
+    assert sum(t.frame == "world" for t in run.truth_trajectories().values()) == 3
+    s = score_episode("dead-reckoning", run, ep, cfg)
+    assert s.values["merged_frac"] == pytest.approx(1 / 3)  # cannot merge: the anchor only
+    # the unmerged agents' own-frame poses read as world poses are metres off; the anchor is not
+    assert s.values["rmse_all_m"] is not None and s.values["rmse_m"] is not None
+    assert s.values["rmse_all_m"] > 5 * s.values["rmse_m"]
+    assert s.values["frontend_calibrations"] is None  # no GPC front-end
+
+
+@pytest.mark.slow
+def test_ablation_on_unknown_starts_exercises_the_front_end() -> None:
+    """With one anchored agent (eval.frontend_known_start=first, the default) the front-end
+    searches pairs in every variant that has it; with known starts it would search none."""
+    cfg = GPCConfig()
+    assert cfg.eval.frontend_known_start == "first"
+    plan = EvalPlan(1, 3, 120, ["indoor"], ["lidar2d"], [1.0], [1], ["Q"])
+    res = ablation(cfg, plan)
+    for method in ("gpc", "gpc-no-gestalt", "gpc-no-perceiver", "gpc-no-gumbel"):
+        s = res.summaries[(method, "lidar2d")]
+        assert s.status == "ok", s.status
+        assert s.mean["frontend_calibrations"] > 0, method
+        assert 1 / 3 <= s.mean["merged_frac"] <= 1
+        assert s.mean["rmse_all_m"] is not None
+    assert "| lidar2d | **GPC (Ours)** |" in res.tables["table3_merging"]
+    assert any("known_start=first" in n for n in res.notes)
