@@ -167,11 +167,22 @@ def ablation(cfg: GPCConfig, plan: EvalPlan) -> ExperimentResult:
 
 
 def _sweep_point(
-    cfg: GPCConfig, plan: EvalPlan, method: str, transform: Any = None, known_start: str = "all"
+    cfg: GPCConfig,
+    plan: EvalPlan,
+    method: str,
+    transform: Any = None,
+    known_start: str = "all",
+    factory: Any = None,
 ) -> MethodSummary:
     eps = episodes(cfg, plan.runs, plan.sensors[:1], plan.worlds[:1], known_start)
     s, _ = run_methods(
-        [method], eps, cfg, agents=plan.agents, steps=plan.steps, transform=transform
+        [method],
+        eps,
+        cfg,
+        agents=plan.agents,
+        steps=plan.steps,
+        transform=transform,
+        factories={method: factory} if factory is not None else None,
     )
     return s[(method, plan.sensors[0])]
 
@@ -191,22 +202,24 @@ def _curve(method: str, parameter: str, grid: list[float], points: list[MethodSu
 
 def gestalt_weights(cfg: GPCConfig, plan: EvalPlan) -> ExperimentResult:
     from gpc_server.evaluation import tables
+    from gpc_server.methods.ablations import fixed_gestalt_weights
 
     res = ExperimentResult("gestalt-weights", plan)
     start = cfg.eval.frontend_known_start
+    factory = fixed_gestalt_weights if GPC in METHODS else None
     for i in plan.alphas:
         points = []
         for v in plan.grid:
             alpha = tuple(v if k == i else 0.2 for k in range(5))
             c = cfg.model_copy(update={"model": cfg.model.model_copy(update={"alpha_init": alpha})})
-            points.append(_sweep_point(c, plan, GPC, known_start=start))
+            points.append(_sweep_point(c, plan, GPC, known_start=start, factory=factory))
             if GPC not in METHODS:
                 break
         res.curves.append(_curve(GPC, f"alpha_{i + 1}", plan.grid, points))
     res.tables["fig3_gestalt_weights"] = tables.curve_table(res.curves)
     res.tables["fig3_merged_frac"] = tables.curve_table(res.curves, "merged_frac")
     res.tables["fig3_rmse_all"] = tables.curve_table(res.curves, "rmse_all_m")
-    res.notes.append("alpha_init is the calibrator's initial weights (trained ones override)")
+    res.notes.append("alpha set at inference in the shipped weights (`fixed_gestalt_weights`)")
     res.notes.append(
         f"sim.known_start={start} (eval.frontend_known_start); fig3_gestalt_weights: RMSE over"
         " merged agents, fig3_rmse_all: every agent, own-frame estimates read as world poses"

@@ -32,6 +32,7 @@ from scipy.stats import f_oneway
 from api.schemas import MeasurementPacket
 from gpc_server.config import GPCConfig, SimConfig
 from gpc_server.methods import METHODS, run_method
+from gpc_server.methods.base import EstimatorFactory, run_estimator
 from gpc_server.metrics import NEES_DOF, WORLD_FRAME, evaluate
 from gpc_server.runlog import RunLog
 from gpc_server.service.wire import encode_packet
@@ -135,10 +136,16 @@ def uplink_bytes_per_agent(run: RunLog, method: str) -> float:
     return total / max(len(run.agents), 1)
 
 
-def score_episode(method: str, run: RunLog, ep: Episode, cfg: GPCConfig) -> EpisodeScore:
-    """Run one method on one episode; raises whatever the method raises."""
+def score_episode(
+    method: str, run: RunLog, ep: Episode, cfg: GPCConfig, factory: EstimatorFactory | None = None
+) -> EpisodeScore:
+    """Run one method (`factory` in place of the registry's, if given) on one episode; raises
+    whatever the method raises."""
     t0 = time.perf_counter()
-    result = run_method(method, run, cfg)
+    if factory is None:
+        result = run_method(method, run, cfg)
+    else:
+        result = run_estimator(factory(run.header.meta, cfg), run)
     wall_s = time.perf_counter() - t0
     m = evaluate(result.estimates, run.truth_trajectories(), alignment=cfg.eval.alignment)
     peer = result.stats.get("peer_bytes", {}) if isinstance(result.stats, dict) else {}
@@ -190,10 +197,13 @@ def run_methods(
     steps: int,
     transform: RunTransform | None = None,
     keep: Callable[[Episode], bool] | None = None,
+    factories: dict[str, EstimatorFactory] | None = None,
 ) -> tuple[dict[tuple[str, str], MethodSummary], list[EpisodeScore]]:
-    """Every method on every episode; unregistered or failing methods are marked, not raised."""
+    """Every method on every episode; unregistered or failing methods are marked, not raised.
+    `factories` builds the named methods instead of the registry (the Fig. 3 sweep)."""
+    factories = factories or {}
     scores: dict[tuple[str, str], list[EpisodeScore]] = {}
-    status: dict[str, str] = {m: "ok" for m in methods if m in METHODS}
+    status: dict[str, str] = {m: "ok" for m in methods if m in METHODS or m in factories}
     kept: list[EpisodeScore] = []
     for ep in eps:
         run = simulate_episode(ep, cfg, agents=agents, steps=steps)
@@ -203,7 +213,7 @@ def run_methods(
             if status[method] != "ok":
                 continue
             try:
-                s = score_episode(method, run, ep, cfg)
+                s = score_episode(method, run, ep, cfg, factories.get(method))
             except Exception as exc:  # a method that fails is a table row, not a crash
                 _log.warning("%s failed on %s: %s", method, ep.label, exc)
                 status[method] = f"failed: {type(exc).__name__}: {exc}"[:200]
@@ -217,8 +227,8 @@ def run_methods(
     out: dict[tuple[str, str], MethodSummary] = {}
     for method in methods:
         for sensor in sensors:
-            if method not in METHODS or status[method] != "ok":
-                why = NOT_REGISTERED if method not in METHODS else status[method]
+            if method not in status or status[method] != "ok":
+                why = status.get(method, NOT_REGISTERED)
                 out[(method, sensor)] = MethodSummary(method, sensor, 0, {}, {}, status=why)
             else:
                 out[(method, sensor)] = summarise(method, sensor, scores.get((method, sensor), []))

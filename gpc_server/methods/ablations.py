@@ -53,6 +53,22 @@ def no_perceiver(meta: RunMeta, cfg: GPCConfig) -> Any:
     return make_gpc_estimator(meta, cfg, model=load_default_model("no_perceiver"))
 
 
+def fixed_gestalt_weights(meta: RunMeta, cfg: GPCConfig) -> Any:
+    """Method `gpc` with the gestalt weights alpha_1..alpha_5 of eq. (8) set to
+    `cfg.model.alpha_init` at inference (the Fig. 3 sweep). The shipped weights carry their own
+    trained alpha, which would override `alpha_init`; here it is overwritten after loading."""
+    import torch
+
+    from frontend_model.train import load_default_model
+    from gpc_server.frontend.pipeline import make_gpc_estimator
+
+    model = load_default_model()
+    alpha = torch.tensor(cfg.model.alpha_init, dtype=torch.float32).clamp_min(1e-6)
+    with torch.no_grad():  # softplus^-1, as GestaltSimilarity stores alpha
+        model.gestalt.alpha_raw.copy_(alpha + torch.log(-torch.expm1(-alpha)))
+    return make_gpc_estimator(meta, cfg, model=model)
+
+
 def no_map(meta: RunMeta, cfg: GPCConfig) -> NoMapAveraging:
     from gpc_server.frontend.pipeline import GPCFrontEnd
 

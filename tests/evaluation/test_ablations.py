@@ -107,3 +107,18 @@ def test_no_map_on_ranges_runs_and_is_not_overconfident() -> None:
     m = evaluate(res.estimates, run.truth_trajectories(), alignment="fleet")
     assert res.stats["counts"].get("ranges_averaged", 0) > 0
     assert m.nees.nees_mean is not None and m.nees.nees_mean < 7.815
+
+
+def test_gestalt_sweep_sets_alpha_in_the_shipped_weights() -> None:
+    """Fig. 3 varies alpha at inference: the trained alpha of gpc.pt must not override it."""
+    from frontend_model.train import load_default_model
+    from gpc_server.methods.ablations import fixed_gestalt_weights
+
+    alpha = (0.0, 1.0, 0.2, 0.2, 0.2)
+    cfg = GPCConfig(model={"alpha_init": alpha})
+    run = simulate(cfg.sim.model_copy(update={"agents": 1, "steps": 2, "threads": 1}))
+    est = fixed_gestalt_weights(run.header.meta, cfg)
+    got = est.frontend.calibrator.model.gestalt.alpha.detach().numpy()
+    np.testing.assert_allclose(got, alpha, atol=1e-5)
+    shipped = load_default_model().gestalt.alpha.detach().numpy()
+    assert np.abs(shipped - np.array(alpha)).max() > 0.05  # the override changed something
