@@ -14,8 +14,10 @@ The first three keep GPC's pose estimator (iSAM2 over odometry, ranges, ICP with
 frame and the front-end's relative poses) and change only the front-end, so their rows isolate
 the front-end component. Since the front-end only associates agents in *different* graph frames
 (`gpc_server/frontend/pipeline.py`), on episodes where every agent registers its start pose
-(the paper's eq. 4, `sim.known_start=all`, what `gpc eval` runs) it has nothing to do and the
-three rows equal GPC's.
+(the paper's eq. 4, `sim.known_start=all`, what `gpc eval table1` runs) it has nothing to do
+and the three rows equal GPC's; `gpc eval ablation` therefore runs them on unknown start frames
+(`eval.frontend_known_start`, default one anchored agent) and scores the merged fraction
+(`gpc_server/evaluation/runner.py`, docs/evaluation.md).
 """
 
 from __future__ import annotations
