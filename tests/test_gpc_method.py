@@ -31,3 +31,8 @@ def test_gpc_merges_four_unknown_frames_on_true_hypotheses_only() -> None:
     assert all(v is not None and v < 0.2 for v in per_agent.values()), per_agent
     fe = res.stats["frontend"]
     assert fe["verify_verified"] >= 1 and fe["emitted"] >= 3
+    # per agent pair, the same counts: they add up to the fleet's
+    pairs = fe["pairs"]
+    assert sum(p.get("calibrations", 0) for p in pairs.values()) == fe["calibrations"]
+    assert sum(p.get("verify_verified", 0) for p in pairs.values()) == fe["verify_verified"]
+    assert all(a < b for a, b in (k.split("-") for k in pairs))

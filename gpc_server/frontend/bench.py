@@ -20,7 +20,8 @@ seed: RMSE (eq. 20, over the agents in the world frame), agents merged into the 
 worst agent's RMSE, ms per packet of the ingest loop (graph update included, estimator setup and
 model loading excluded) and, for `gpc`, the front-end's share. `reachable` is the data's upper
 bound of "merged" for a scan front-end (`reachable_agents`): the agents joined to a known-start
-agent by a chain of keyframes (one per 2 s) that came within `OVERLAP_M` of each other in truth.
+agent by a chain of keyframes (one per 2 s) that came within `OVERLAP_M` of each other in truth,
+in line of sight.
 """
 
 from __future__ import annotations
@@ -305,11 +306,18 @@ def reachable_agents(
     *,
     overlap_m: float = OVERLAP_M,
     every_s: float = 2.0,
+    walls_xy_m: Any = None,
 ) -> list[str]:
     """The agents a scan front-end could merge at all: joined to an agent of `known` by a chain
     of agent pairs whose keyframes (one per `every_s` of each truth trajectory) came within
-    `overlap_m` of each other at any two times. An agent outside it never saw what another saw
-    from near enough: a limit of the run, not of the method."""
+    `overlap_m` of each other at any two times (and, given the world's walls, saw each other:
+    no wall between them). An agent outside it never saw what another saw from near enough: a
+    limit of the run, not of the method (the graph may still merge it on ranges alone)."""
+    from gpc_server.sim.sensors import walls_crossed
+    from gpc_server.sim.worlds import World
+
+    walls = np.asarray(walls_xy_m if walls_xy_m is not None else np.zeros((0, 4)), float)
+    world = World("truth", walls.reshape(-1, 4), (0.0, 0.0, 0.0, 0.0), np.zeros((0, 4)))
     pts = {}
     for agent, traj in truth.items():
         stamps = np.asarray(traj.stamps_s)
@@ -322,7 +330,11 @@ def reachable_agents(
             if b in reached:
                 continue
             gap = np.linalg.norm(pts[a][:, None] - pts[b][None], axis=2)
-            if float(gap.min()) <= overlap_m:
+            i, j = np.nonzero(gap <= overlap_m)
+            if len(i) and len(walls):
+                seen = walls_crossed(world, pts[a][i], pts[b][j]) == 0
+                i = i[seen]
+            if len(i):
                 reached.add(b)
                 frontier.append(b)
     return sorted(reached)
@@ -344,7 +356,8 @@ def bench_fleet(
         run = load_dataset(f"sim:{spec},seed={seed}", cfg)
         truth = run.truth_trajectories()
         known = [a.agent_id for a in run.header.agents if a.start_pose is not None]
-        reachable = len(reachable_agents(truth, known))
+        walls = run.header.meta.map_walls_xy_m
+        reachable = len(reachable_agents(truth, known, walls_xy_m=walls))
         for method in methods:
             est = make_estimator(method, run.header.meta, cfg)
             t0 = time.perf_counter()

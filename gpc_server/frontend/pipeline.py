@@ -78,7 +78,9 @@ log = logging.getLogger(__name__)
 class FrontEndSettings:
     keyframe_every_s: float = 2.0
     window: int = 40  # keyframes kept per agent
-    top_k: int = 2  # pairs queued per new keyframe
+    top_k: int = 2  # pairs queued per new keyframe, best cosine first
+    # and beyond those, the best-cosine pairs that the ranges prove within reach (`_matches`)
+    in_reach_k: int = 2
     # the budget of eq. (14) searches per second, whole fleet; on dev seeds 2001-2003 (6 agents,
     # 60 s) 3/s merged as many agents as 5/s with a third fewer searches
     calibrations_per_s: float = 3.0
@@ -127,6 +129,8 @@ class GPCFrontEnd:
     _queue: list[tuple[float, int, _Keyframe, _Keyframe]] = field(default_factory=list)
     _pending: dict[tuple[str, str], PairEvidence] = field(default_factory=dict)
     _verified: dict[tuple[str, str], RelativePoseMeasurement] = field(default_factory=dict)
+    # "a-b" -> counts of one agent pair: searches, outcomes, verdicts (`stats()["pairs"]`)
+    _pair_counts: dict[str, dict[str, int]] = field(default_factory=dict)
     _budget: tuple[float, float] = (0.0, -np.inf)  # (credit in searches, stamp of the credit)
     _busy_s: float = 0.0
     _radio_fix: dict[str, tuple[float, np.ndarray, np.ndarray, float]] = field(
@@ -209,7 +213,14 @@ class GPCFrontEnd:
         return out
 
     def stats(self) -> dict[str, Any]:
-        return {**self.counts, "busy_s": round(self._busy_s, 4), "queued": len(self._queue)}
+        """Fleet counts, plus `pairs`: per agent pair ("a0-a3"), its searches and what became of
+        them (the same keys as the fleet counts), to read why an agent did not merge."""
+        return {
+            **self.counts,
+            "busy_s": round(self._busy_s, 4),
+            "queued": len(self._queue),
+            "pairs": {k: dict(v) for k, v in sorted(self._pair_counts.items())},
+        }
 
     # --- keyframes and place recognition
     def _keyframe(
@@ -236,8 +247,14 @@ class GPCFrontEnd:
 
     def _matches(self, kf: _Keyframe) -> list[tuple[_Keyframe, float]]:
         """The `top_k` keyframes of agents in other frames whose descriptor passes the place
-        threshold and whose distance the ranges do not rule out, with their queue priority: the
-        cosine, plus 1 where the ranges prove the two keyframes within reach."""
+        threshold and whose distance the ranges do not rule out, plus the `in_reach_k` best of
+        the others that the ranges prove within the search's reach, with their queue priority:
+        the cosine, plus 1 where the ranges prove the two keyframes within reach.
+
+        Why the second list: in repeated rooms the descriptor ranks the keyframes of aliased
+        rooms above the true neighbour (dev seed 2001: keyframes within 3 m ranked 16th-98th of
+        75-107 by cosine), so the top `top_k` alone rarely hold it; a range that bounds the
+        distance within reach is the better evidence of overlap."""
         frame = self.frame_of(kf.agent_id)
         others = [
             k
@@ -249,16 +266,23 @@ class GPCFrontEnd:
             return []
         cos = np.stack([k.descriptor for k in others]) @ kf.descriptor
         picked: list[tuple[_Keyframe, float]] = []
+        in_reach: list[tuple[_Keyframe, float]] = []
         reach, threshold = self._reach_m(), self.calibrator.config.place_threshold
+        k_top, k_reach = self.settings.top_k, self.settings.in_reach_k
         for i in np.argsort(-cos):
-            if cos[i] < threshold or len(picked) >= self.settings.top_k:
+            if cos[i] < threshold or (len(picked) >= k_top and len(in_reach) >= k_reach):
                 break
             lo, hi = self._distance_bounds(others[i], kf)
             if lo is not None and lo > reach:
                 self._count("ruled_out_by_ranges")
                 continue
-            picked.append((others[i], float(cos[i]) + float(hi is not None and hi <= reach)))
-        return picked
+            proven = hi is not None and hi <= reach
+            if len(picked) < k_top:
+                picked.append((others[i], float(cos[i]) + float(proven)))
+            elif proven and len(in_reach) < k_reach:
+                self._count("queued_in_reach")
+                in_reach.append((others[i], float(cos[i]) + 1.0))
+        return picked + in_reach
 
     def _reach_m(self) -> float:
         """Largest keyframe distance the search can align: its translation box, plus ICP's reach."""
@@ -297,22 +321,23 @@ class GPCFrontEnd:
     def _calibrate(self, a: _Keyframe, b: _Keyframe) -> RelativePoseMeasurement | None:
         """T_a_b of keyframe b in keyframe a's frame, or None when ICP disagrees."""
         s = self.settings
-        self._count("calibrations")
+        pair = (a.agent_id, b.agent_id)
+        self._count("calibrations", pair=pair)
         rel = self.calibrator.search(a.latents, b.obs, min_coarse_g=s.min_coarse_g)
         if rel.confidence < s.min_confidence:
-            self._count("low_confidence")
+            self._count("low_confidence", pair=pair)
             return None
         refined = icp_refine_planar(a.points_xy, b.points_xy, rel.T_a_b)
         if refined is None:
-            self._count("icp_rejected")
+            self._count("icp_rejected", pair=pair)
             return None
         T, cov = refined
         dyaw = abs((T[2] - rel.T_a_b[2] + np.pi) % (2 * np.pi) - np.pi)
         if np.hypot(*(T[:2] - rel.T_a_b[:2])) > s.icp_gate_m or dyaw > s.icp_gate_rad:
-            self._count("icp_disagrees")
+            self._count("icp_disagrees", pair=pair)
             return None
         floor = np.diag([s.min_sigma_xy_m**2, s.min_sigma_xy_m**2, s.min_sigma_rad**2])
-        self._count("matched")
+        self._count("matched", pair=pair)
         return RelativePoseMeasurement(
             agent_a=a.agent_id,
             agent_b=b.agent_id,
@@ -336,19 +361,19 @@ class GPCFrontEnd:
         proven = self._verified.get(pair)
         if proven is not None:
             if agree(ev, oriented(m, proven.agent_a), proven):
-                self._count("emitted")
+                self._count("emitted", pair=pair)
                 return [m]
-            self._count("disagrees_with_verified")
+            self._count("disagrees_with_verified", pair=pair)
             return []
         pending = self._pending.setdefault(pair, PairEvidence(pair[0], self.settings.max_pending))
         pending.add(ev, m)
         verdict = verify(ev, pending)
-        self._count(f"verify_{verdict.reason}")
+        self._count(f"verify_{verdict.reason}", pair=pair)
         if verdict.reason != "verified":
             return []
         self._verified[pair] = verdict.accepted[0]
         del self._pending[pair]
-        self._count("emitted", len(verdict.accepted))
+        self._count("emitted", len(verdict.accepted), pair=pair)
         log.info(
             "verified %s-%s: %d matches, range median %s m",
             *pair,
@@ -361,8 +386,11 @@ class GPCFrontEnd:
         self._count("queued_total")
         return self.counts["queued_total"]
 
-    def _count(self, key: str, n: int = 1) -> None:
+    def _count(self, key: str, n: int = 1, *, pair: tuple[str, str] | None = None) -> None:
         self.counts[key] = self.counts.get(key, 0) + n
+        if pair is not None:
+            per = self._pair_counts.setdefault("-".join(sorted(pair)), {})
+            per[key] = per.get(key, 0) + n
 
 
 class GPCEstimator(GraphEstimator):

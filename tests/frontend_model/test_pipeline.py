@@ -116,3 +116,37 @@ def test_reachable_agents_follow_chains_of_keyframes_that_came_close():
     assert reachable_agents(truth, ["a"], overlap_m=5.0) == ["a", "b", "c"]
     assert reachable_agents(truth, ["a"], overlap_m=3.0) == ["a"]
     assert reachable_agents(truth, ["d"], overlap_m=5.0) == ["d"]
+    # a wall between b's path and c's spot (x 15-25 at y = 6) breaks the chain
+    assert reachable_agents(truth, ["a"], overlap_m=5.0, walls_xy_m=[[15.0, 6.0, 25.0, 6.0]]) == [
+        "a",
+        "b",
+    ]
+
+
+def _bounds_near_4s(a, b):
+    """(lower, upper) distance bounds from the ranges: only the keyframe at 4 s is proven near."""
+    return (0.5, 2.0) if a.stamp_s == 4.0 else (None, None)
+
+
+def test_range_proven_neighbours_are_queued_beyond_the_top_cosines():
+    """In repeated rooms the descriptor ranks aliased rooms first; a keyframe that the ranges
+    prove within the search's reach is queued too (`in_reach_k`), first in the queue."""
+    import dataclasses
+
+    from gpc_server.frontend.pipeline import FrontEndSettings, _Keyframe
+
+    def unit(cos: float) -> np.ndarray:
+        return np.array([cos, np.sqrt(1 - cos**2)])
+
+    def kf(agent: str, t: float, cos: float) -> _Keyframe:
+        return _Keyframe(agent, t, None, None, unit(cos), np.zeros((0, 2)))
+
+    for k_reach in (2, 0):
+        settings = dataclasses.replace(FrontEndSettings(), top_k=2, in_reach_k=k_reach)
+        fe = GPCFrontEnd(GPCConfig(), settings=settings)
+        fe._keyframes = {"b": [kf("b", t, c) for t, c in ((1, 0.99), (2, 0.95), (3, 0.9))]}
+        fe._keyframes["b"].append(kf("b", 4.0, 0.85))  # the true neighbour, ranked last
+        fe._distance_bounds = _bounds_near_4s  # type: ignore[method-assign]
+        picked = fe._matches(kf("a", 5.0, 1.0))
+        assert [k.stamp_s for k, _ in picked] == [1.0, 2.0] + ([4.0] if k_reach else [])
+        np.testing.assert_allclose([p for _, p in picked][2:], [1.85][: int(k_reach > 0)])
