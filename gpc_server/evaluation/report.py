@@ -74,13 +74,18 @@ def _plot_qualitative(res: ExperimentResult, out: Path) -> None:
         for gt in truth.values():
             ax.plot(gt.xyt[:, 0], gt.xyt[:, 1], color="green", lw=1)
             ax.plot(*gt.xyt[-1, :2], "o", color="green", mfc="none")
-        for method, agents in res.trajectories.get(episode, {}).items():
-            label = LABELS.get(method, method)
-            for k, traj in enumerate(agents.values()):
-                (line,) = ax.plot(
-                    traj.xyt[:, 0], traj.xyt[:, 1], lw=0.8, label=label if k == 0 else None
+        palette = ["tab:blue", "tab:red", "tab:purple", "tab:orange", "tab:brown"]  # no green
+        for i, (method, agents) in enumerate(res.trajectories.get(episode, {}).items()):
+            label, color = LABELS.get(method, method), palette[i % len(palette)]
+            for k, traj in enumerate(agents.values()):  # one colour per method, not per agent
+                ax.plot(
+                    traj.xyt[:, 0],
+                    traj.xyt[:, 1],
+                    lw=0.8,
+                    color=color,
+                    label=label if k == 0 else None,
                 )
-                ax.plot(*traj.xyt[-1, :2], "^", color=line.get_color())
+                ax.plot(*traj.xyt[-1, :2], "^", color=color)
         ax.set_title(f"{episode} (green: ground truth)", fontsize=9)
         ax.set_aspect("equal")
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=3)
