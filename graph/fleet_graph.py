@@ -246,8 +246,6 @@ class FleetGraph:
         The per-packet path: it composes in scalars (graph.odometry_chain) and touches GTSAM
         only when the motion since the latest keyframe closes a new one.
         """
-        # journaled inline (it never nests, and a decorator costs ~0.5 us a packet)
-        self._journal.append(("add_odometry", (agent_id, stamp_s, delta_xyt, cov_xyt), None))
         agent = self._agents.get(agent_id) or self._agent(agent_id)
         stamp_us = to_stamp_us(stamp_s)
         if stamp_us <= agent.last_stamp_us:
@@ -256,6 +254,8 @@ class FleetGraph:
                 f"{agent.last_stamp_us * 1e-6} s: send packets in stamp order"
             )
         pending = agent.pending = compose_arrays(agent.pending, delta_xyt, cov_xyt)
+        # journaled inline, once it cannot raise (it never nests; a decorator costs ~0.5 us)
+        self._journal.append(("add_odometry", (agent_id, stamp_s, delta_xyt, cov_xyt), None))
         agent.last_stamp_us = stamp_us
         history = agent.history
         history[stamp_us] = (len(agent.keyframe_stamps_us) - 1, pending)

@@ -37,6 +37,7 @@ import dataclasses
 import hashlib
 import importlib
 import json
+import threading
 from collections import Counter, OrderedDict, defaultdict
 from importlib.metadata import PackageNotFoundError, version
 from typing import Any
@@ -47,9 +48,28 @@ from pydantic import BaseModel
 
 from api.errors import GPCError
 from gpc_server.config import GPCConfig
+from graph.config import GraphConfig
+from graph.fleet_graph import FleetGraph
 
 FORMAT = 1
-_PACKAGES = ("gpc_server.", "graph.", "api.")
+_PACKAGES = ("gpc_server.", "graph.", "api.", "frontend_model.")
+# Objects restored IN PLACE into the fresh estimator's own instance: these attributes are not
+# stored but kept from it (a torch model, callables bound to the fresh estimator, the config the
+# fresh one was built with); the rest is stored like a dataclass's fields.
+_IN_PLACE: dict[str, frozenset[str]] = {
+    "gpc_server.frontend.pipeline:GPCFrontEnd": frozenset(
+        {"cfg", "settings", "model", "variant", "frame_of", "estimates", "calibrator"}
+    ),
+}
+# ... but the random generators of such a kept attribute advance: stored, and set on the fresh
+# one's (the calibrator's Gumbel noise of eq. (8): a fresh generator would draw other noise)
+_KEPT_GENERATORS: dict[str, dict[str, tuple[str, ...]]] = {
+    "gpc_server.frontend.pipeline:GPCFrontEnd": {"calibrator": ("generator", "rng")},
+}
+_TENSOR_DTYPES = frozenset({"float16", "float32", "float64", "int32", "int64", "bool"})
+# per capture / restore: id(object) -> number of the dataclass instances seen, so an instance
+# held in two places (one scan keyframe in two lists) is one instance again after the restore
+_memo = threading.local()
 _FACTORIES: dict[str, Any] = {
     "int": int,
     "float": float,
@@ -85,11 +105,18 @@ def fingerprint(method: str, meta_json: str, cfg: GPCConfig) -> str:
 def capture(estimator: Any) -> bytes:
     """The estimator's state as msgpack bytes; raises NotSnapshotable."""
     attrs: dict[str, Any] = {}
-    for name, value in vars(estimator).items():
-        if isinstance(value, BaseModel):
-            attrs[name] = {"__fresh__": True}
-        else:
-            attrs[name] = _encode(value, name)
+    _memo.encoded = {}
+    _memo.keep = []  # the memo holds ids: keep the objects alive until the capture ends
+    try:
+        for name, value in vars(estimator).items():
+            if isinstance(value, BaseModel):
+                attrs[name] = {"__fresh__": True}
+            elif _qualname(type(value)) in _IN_PLACE:
+                attrs[name] = _encode_in_place(value, name)
+            else:
+                attrs[name] = _encode(value, name)
+    finally:
+        _memo.encoded, _memo.keep = {}, []
     doc = {"format": FORMAT, "class": _qualname(type(estimator)), "attrs": attrs}
     return msgpack.packb(doc, use_bin_type=True)
 
@@ -109,9 +136,12 @@ def restore(fresh: Any, blob: bytes) -> Any:
             f"the snapshot lacks the estimator's attributes {sorted(missing)}: the code changed "
             "since it was taken"
         )
+    _memo.decoded = {}
     try:
         state = {
-            name: _decode(value)
+            name: _decode_in_place(getattr(fresh, name, None), value)
+            if isinstance(value, dict) and "__inplace__" in value
+            else _decode(value)
             for name, value in attrs.items()
             if not (isinstance(value, dict) and value.get("__fresh__") is True)
         }
@@ -119,6 +149,8 @@ def restore(fresh: Any, blob: bytes) -> Any:
         raise NotSnapshotable(
             f"the snapshot does not decode ({type(exc).__name__}: {exc})"
         ) from None
+    finally:
+        _memo.decoded = {}
     for name, value in state.items():
         setattr(fresh, name, value)
     return fresh
@@ -150,16 +182,25 @@ def _encode(obj: Any, path: str) -> Any:
         return {"__rng__": _encode(state, path)}
     if isinstance(obj, BaseModel):
         return _encode_model(obj, path)
+    if type(obj) is FleetGraph:
+        return _encode_graph(obj, path)
+    if type(obj).__module__ == "torch" and type(obj).__name__ == "Tensor":
+        return _encode_tensor(obj, path)
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         cls = type(obj)
         _check_own(cls, path)
+        seen = _memo.encoded.get(id(obj))
+        if seen is not None:
+            return {"__ref__": seen}
+        _memo.encoded[id(obj)] = number = len(_memo.encoded)
+        _memo.keep.append(obj)
         values = (
             vars(obj)
             if hasattr(obj, "__dict__")
             else {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
         )
         fields = {k: _encode(v, f"{path}.{k}") for k, v in values.items()}
-        return {"__dc__": _qualname(cls), "fields": fields}
+        return {"__dc__": _qualname(cls), "id": number, "fields": fields}
     raise NotSnapshotable(f"{path} is a {_qualname(type(obj))}, which is not plain data")
 
 
@@ -200,6 +241,52 @@ def _encode_map(obj: dict[Any, Any], path: str) -> dict[str, Any]:
     if kind is None:
         raise NotSnapshotable(f"{path} is a {_qualname(type(obj))}")
     return {"__map__": kind, "items": items}
+
+
+def _encode_in_place(obj: Any, path: str) -> dict[str, Any]:
+    """A top-level object of `_IN_PLACE`: its stored fields, restored into the fresh one's."""
+    seen = _memo.encoded.get(id(obj))
+    if seen is not None:  # `GPCEstimator.frontend` is `GraphEstimator._frontend`
+        return {"__ref__": seen}
+    _memo.encoded[id(obj)] = number = len(_memo.encoded)
+    _memo.keep.append(obj)
+    name = _qualname(type(obj))
+    fields = {
+        k: _encode(v, f"{path}.{k}") for k, v in vars(obj).items() if k not in _IN_PLACE[name]
+    }
+    generators = {
+        f"{attr}.{g}": _encode_generator(getattr(getattr(obj, attr), g), f"{path}.{attr}.{g}")
+        for attr, names in _KEPT_GENERATORS.get(name, {}).items()
+        for g in names
+    }
+    return {"__inplace__": name, "id": number, "fields": fields, "generators": generators}
+
+
+def _encode_generator(gen: Any, path: str) -> Any:
+    """A numpy PCG64 generator's or a torch CPU generator's state (the exact stream position)."""
+    if isinstance(gen, np.random.Generator):
+        return _encode(gen, path)
+    if type(gen).__module__ in ("torch", "torch._C") and type(gen).__name__ == "Generator":
+        if gen.device.type != "cpu":
+            raise NotSnapshotable(f"{path}: a torch generator on {gen.device}")
+        return {"__torch_generator__": gen.get_state().numpy().tobytes()}
+    raise NotSnapshotable(f"{path} is a {_qualname(type(gen))}, not a random generator")
+
+
+def _encode_tensor(obj: Any, path: str) -> dict[str, Any]:
+    """A CPU torch tensor without autograd as its raw bytes (bit-exact, like an array)."""
+    dtype = str(obj.dtype).removeprefix("torch.")
+    if dtype not in _TENSOR_DTYPES or obj.device.type != "cpu" or obj.requires_grad:
+        raise NotSnapshotable(
+            f"{path}: a {dtype} tensor on {obj.device} (grad {obj.requires_grad})"
+        )
+    return {"__tensor__": _encode_array(obj.detach().numpy(), path)}
+
+
+def _encode_graph(graph: FleetGraph, path: str) -> dict[str, Any]:
+    """An iSAM2 fleet graph as its config and journal: the calls that built it, in order."""
+    journal = [_encode(entry, f"{path}.journal[{i}]") for i, entry in enumerate(graph.journal())]
+    return {"__graph__": _encode_model(graph.config, f"{path}.config"), "journal": journal}
 
 
 def _encode_model(obj: BaseModel, path: str) -> dict[str, Any]:
@@ -249,6 +336,15 @@ def _decode(obj: Any) -> Any:
         rng = np.random.Generator(np.random.PCG64())
         rng.bit_generator.state = _decode(obj["__rng__"])
         return rng
+    if "__graph__" in obj:
+        return _decode_graph(obj)
+    if "__ref__" in obj:
+        return _memo.decoded[obj["__ref__"]]
+    if "__tensor__" in obj:
+        import torch  # only a `gpc` front-end's snapshot holds tensors
+
+        # cloned: torch's own allocation (its alignment), as the tensor that was stored
+        return torch.from_numpy(_decode_array(obj["__tensor__"])).clone()
     if "__pd__" in obj:
         model = _own_class(obj["__pd__"])
         if not (isinstance(model, type) and issubclass(model, BaseModel)):
@@ -259,10 +355,56 @@ def _decode(obj: Any) -> Any:
         if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
             raise NotSnapshotable(f"{obj['__dc__']} is not a dataclass")
         inst = object.__new__(cls)
+        _memo.decoded[obj["id"]] = inst
         for k, v in obj["fields"].items():
             object.__setattr__(inst, k, _decode(v))
         return inst
     raise NotSnapshotable(f"unknown snapshot node with keys {sorted(obj)[:5]}")
+
+
+def _decode_in_place(target: Any, obj: dict[str, Any]) -> Any:
+    """Write the stored fields into the fresh estimator's own instance of an `_IN_PLACE` type."""
+    name = obj["__inplace__"]
+    if name not in _IN_PLACE or _qualname(type(target)) != name:
+        raise NotSnapshotable(f"a stored {name} where the fresh estimator has a {type(target)}")
+    _memo.decoded[obj["id"]] = target
+    for k, v in obj["fields"].items():
+        if k in _IN_PLACE[name] or k.startswith("__"):
+            raise NotSnapshotable(f"{name}.{k} may not be restored from a snapshot")
+        setattr(target, k, _decode(v))
+    kept = _KEPT_GENERATORS.get(name, {})
+    for key, state in obj["generators"].items():
+        attr, _, g = key.partition(".")
+        if g not in kept.get(attr, ()):
+            raise NotSnapshotable(f"{name}.{key} is not a generator kept from a fresh estimator")
+        gen = getattr(getattr(target, attr), g)
+        if isinstance(gen, np.random.Generator):
+            gen.bit_generator.state = _decode(state).bit_generator.state
+        else:
+            import torch
+
+            gen.set_state(
+                torch.frombuffer(bytearray(state["__torch_generator__"]), dtype=torch.uint8)
+            )
+    return target
+
+
+def _decode_graph(obj: dict[str, Any]) -> FleetGraph:
+    """Replay the journal on a fresh graph: the same calls in the same order, the same iSAM2."""
+    config = _decode(obj["__graph__"])
+    if not isinstance(config, GraphConfig):
+        raise NotSnapshotable("a fleet graph whose config is not a GraphConfig")
+    entries = _decode(obj["journal"])
+    if not isinstance(entries, list) or not all(
+        isinstance(e, tuple) and len(e) in (3, 4) and isinstance(e[1], tuple) for e in entries
+    ):
+        raise NotSnapshotable("a fleet graph journal that is not a list of call entries")
+    try:
+        return FleetGraph.from_journal(entries, config)
+    except Exception as exc:  # noqa: BLE001 - any failure: the journal does not fit this code
+        raise NotSnapshotable(
+            f"the fleet graph journal does not replay ({type(exc).__name__}: {exc})"
+        ) from None
 
 
 def _decode_array(obj: dict[str, Any]) -> Any:

@@ -1,7 +1,7 @@
 """Estimator snapshots: a restart from one reaches exactly the estimates of never stopping.
 
 The codec round trip on each snapshot-able method (state after N packets, restored into a fresh
-estimator, fed the rest == fed everything), the explicit refusal for the iSAM2 graph methods,
+estimator, fed the rest == fed everything), the explicit refusal for methods with other GTSAM state,
 the decoder's refusals, and a SIGKILLed real `gpc serve` on a real SQLite file that restarts
 from the snapshot and replays only the events after it.
 """
@@ -32,8 +32,10 @@ SNAPSHOTABLE = [
     "ms-ae-cl",
     "si-lot",
     "uwb-cl",
+    "odom-range",  # the iSAM2 graph methods: as the graph's journal (test_service_journal.py)
+    "odom-range-icp",
 ]
-REPLAY_ONLY = ["odom-range", "odom-range-icp", "gpc", "ccm-slam", "vio-uwb-clsr"]
+REPLAY_ONLY = ["ccm-slam", "vio-uwb-clsr"]
 
 
 def _fed(method: str, run: RunLog, n: int):  # type: ignore[no-untyped-def]
@@ -116,6 +118,8 @@ def test_a_sigkilled_server_restarts_from_the_snapshot_and_ends_where_replay_end
         graph = _push(server.url, server.admin_token, run, graph_method, 30)
         with GPCClient(server.url, token=dr[1]) as client:
             before = {a: client.trajectory(dr[0], a) for a in run.agents}
+        with GPCClient(server.url, token=graph[1]) as client:
+            graph_before = {a: client.trajectory(graph[0], a) for a in run.agents}
     finally:
         server.kill()
     # snapshots off (in-process app on the same SQLite file): the whole log, same estimates
@@ -141,8 +145,13 @@ def test_a_sigkilled_server_restarts_from_the_snapshot_and_ends_where_replay_end
                 np.testing.assert_array_equal(np.asarray(got.cov_xyt), t.cov_xyt)
         with GPCClient(server.url, token=graph[1]) as client:
             g = client.fleet(graph[0])
-            assert g.restored_from is None and g.applied == 33  # replayed, all of it
-            assert g.not_snapshotable is not None and "FleetGraph" in g.not_snapshotable
+            # the graph fleet, too, restarts from its snapshot (the FleetGraph journal)
+            assert g.restored_from is not None and 20 <= g.restored_from <= 33
+            assert g.not_snapshotable is None and g.applied == 33
+            for a, t in graph_before.items():
+                got = client.trajectory(graph[0], a)
+                np.testing.assert_array_equal(np.asarray(got.xyt), np.asarray(t.xyt))
+                np.testing.assert_array_equal(np.asarray(got.cov_xyt), np.asarray(t.cov_xyt))
     finally:
         server.stop()
 
