@@ -48,7 +48,9 @@ def eval_cmd(
     Markdown tables, PNG figures and TUM trajectories.
 
     Methods that are not registered (the GPC variants until their module lands) get a row
-    "not available (method not registered)"; everything else runs.
+    "not available (method not registered)"; everything else runs. `ablation` and
+    `gestalt-weights` run on unknown start frames (`eval.frontend_known_start`, default one
+    anchored agent) and add the merged fraction and the all-agents RMSE (docs/evaluation.md).
 
     \b
     Examples:
