@@ -36,6 +36,12 @@ def _sim(agents: int, steps: int, seed: int, config: Path | None) -> Any:
     return simulate(sim_cfg)
 
 
+def _uses_icp(method: str) -> bool:
+    """open3d's multi-threaded ICP sums in scheduling order: any replay of these methods (the
+    whole log, or the events after a snapshot) may differ from the live run by ~1e-8 m."""
+    return method == "odom-range-icp" or method.startswith("gpc")
+
+
 @bench_app.command("service")
 def service(
     seconds: Annotated[float, typer.Option(help="length of each load step")] = 5.0,
@@ -187,14 +193,16 @@ def restart(
     from the snapshot, then again replaying the whole log (`server.snapshot_restore=false`);
     both must
     reach the estimates of the server that never stopped (max_diff_m <= 1e-9 where the method
-    is snapshot-able). Methods whose state is not plain data (the iSAM2 graph methods) report
-    why and replay in both runs (held to the crash bench's 1e-6 m); they are slow to replay,
-    so try them on a smaller run.
+    is snapshot-able and has no ICP). The iSAM2 graph methods snapshot their FleetGraph as its
+    journal (the calls that built it, re-issued on restore); with ICP (`odom-range-icp`, `gpc`)
+    any replay may differ by ~1e-8 m (open3d's threaded reductions), so they are held to the
+    crash bench's 1e-6 m, as are methods whose state is not plain data (they report why and
+    replay in both runs). Graph methods are slow to ingest: try them on a smaller run.
 
     \b
     Examples:
       gpc bench restart --json
-      gpc bench restart --methods odom-range-icp --agents 6 --steps 300 --json
+      gpc bench restart --methods odom-range-icp,gpc --agents 4 --steps 1250 --json
     """
     run = _sim(agents, steps, seed, config)
     results: list[dict[str, Any]] = []
@@ -208,10 +216,10 @@ def restart(
                 results.append({"method": method, "error": f"{type(exc).__name__}: {exc}"})
                 continue
         results.append(res.to_json())
-    ok = all(  # snapshot-able: bit-identical is expected; else the crash bench's 1e-6 m
+    ok = all(  # snapshot-able without ICP: bit-identical expected; else the crash bench's 1e-6 m
         "error" not in r
         and all(
-            r[k] <= (1e-9 if r["not_snapshotable"] is None else 1e-6)
+            r[k] <= (1e-9 if r["not_snapshotable"] is None and not _uses_icp(r["method"]) else 1e-6)
             for k in ("max_diff_m_snapshot", "max_diff_m_full_replay")
         )
         for r in results

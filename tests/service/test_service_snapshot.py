@@ -8,6 +8,7 @@ from the snapshot and replays only the events after it.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import msgpack
@@ -148,10 +149,12 @@ def test_a_sigkilled_server_restarts_from_the_snapshot_and_ends_where_replay_end
             # the graph fleet, too, restarts from its snapshot (the FleetGraph journal)
             assert g.restored_from is not None and 20 <= g.restored_from <= 33
             assert g.not_snapshotable is None and g.applied == 33
-            for a, t in graph_before.items():
+            for a, t in graph_before.items():  # to 1e-9 m: see ICP_ATOL_M there
                 got = client.trajectory(graph[0], a)
-                np.testing.assert_array_equal(np.asarray(got.xyt), np.asarray(t.xyt))
-                np.testing.assert_array_equal(np.asarray(got.cov_xyt), np.asarray(t.cov_xyt))
+                np.testing.assert_allclose(np.asarray(got.xyt), np.asarray(t.xyt), atol=1e-9)
+                np.testing.assert_allclose(
+                    np.asarray(got.cov_xyt), np.asarray(t.cov_xyt), rtol=1e-9
+                )
     finally:
         server.stop()
 
@@ -178,5 +181,9 @@ def test_a_clean_stop_snapshots_and_another_config_ignores_the_snapshot(
         {"server": {"snapshot_every": 10}, "graph": {"prior_sigma_xy_m": 0.5}}
     )
     with TestClient(create_app(other, data_dir=tmp_path)) as app:
+        deadline = time.monotonic() + 30  # the replay runs in the fleet's worker thread
         f = app.get(f"/v1/fleets/{fid}", headers=auth).json()
+        while f["applied"] < 48 and time.monotonic() < deadline:
+            time.sleep(0.05)
+            f = app.get(f"/v1/fleets/{fid}", headers=auth).json()
         assert f["restored_from"] is None and f["applied"] == 48
