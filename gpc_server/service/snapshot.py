@@ -23,12 +23,24 @@ arrays round-trip bit for bit and containers keep their order, an estimator rest
 snapshot taken after N events and fed events N+1... reaches bit-identical estimates to one that
 was fed all of them (tests/service/test_service_snapshot.py).
 
-What is not plain data, so not snapshot-able (full replay, said in the fleet's status):
-GTSAM objects (the iSAM2 graph methods `odom-range`, `odom-range-icp`, `gpc`, and the
-`vio-uwb-clsr` baseline's fixed-lag smoother: the Python binding of gtsam 4.3 has no
-serialisation of ISAM2, and a batch rebuild from factors and linearisation point does not
-reproduce iSAM2's partial (wildfire) updates and relinearisation history), torch modules,
-KISS-ICP maps, open3d scenes.
+Beyond plain data, three things are handled explicitly:
+
+- a `graph.fleet_graph.FleetGraph` (the iSAM2 graph methods `odom-range`, `odom-range-icp`,
+  `gpc`) is stored as its config and journal, the public calls that built it, and rebuilt on
+  restore by re-issuing them (`FleetGraph.from_journal`: the same iSAM2, bit for bit; gtsam
+  4.3's Python binding has no serialisation of ISAM2, and a batch rebuild from factors does not
+  reproduce iSAM2's partial (wildfire) updates and relinearisation history);
+- objects of `_IN_PLACE` (the `gpc` front-end) are restored into the fresh estimator's own
+  instance: the attributes listed there (torch model, callables bound to the estimator) are
+  the fresh one's, the random generators of `_KEPT_GENERATORS` get the stored stream position;
+  CPU torch tensors (keyframe latents) are stored as raw bytes;
+- a dataclass instance (or in-place object) held in two places is stored once and is one
+  object again after the restore.
+
+What is still not snapshot-able (full replay, said in the fleet's status): other GTSAM objects
+(the `vio-uwb-clsr` baseline's fixed-lag smoother), `ccm-slam`'s place recognition server,
+KISS-ICP and scan-odometry pipelines (`fusion.odometry_source` `kiss-icp` / `scan-icp`), open3d
+scenes.
 """
 
 from __future__ import annotations

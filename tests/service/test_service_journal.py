@@ -179,7 +179,7 @@ def test_one_frontend_object_is_one_object_after_restore(three_agent_fleet: RunL
     # the calibrator is the fresh one's, but its generators' stream positions are stored
     generators = doc["attrs"]["_frontend"]["generators"]
     assert set(generators) == {"calibrator.generator", "calibrator.rng"}
-    fresh = make_estimator("gpc", three_agent_fleet.header.meta, GPCConfig())
+    fresh: Any = make_estimator("gpc", three_agent_fleet.header.meta, GPCConfig())
     model = fresh.frontend.calibrator
     restored = restore(fresh, blob)
     assert restored.frontend is restored._frontend and restored.frontend.calibrator is model
