@@ -114,6 +114,11 @@ class _RecordingISAM2:
         return value
 
 
+def _xyt(isam: gtsam.ISAM2, key: int) -> np.ndarray:
+    p = isam.calculateEstimatePose2(key)
+    return np.array([p.x(), p.y(), p.theta()])
+
+
 def _speed_child(agents: int, steps: int, seed: int, queue: Any) -> None:
     queue.put(_speed(agents, steps, seed))
 
@@ -151,11 +156,71 @@ class _BareISAM2:
         self.factors += sum(g.size() for g, _ in updates if g is not None)
         self.values += sum(v.size() for _, v in updates if v is not None)
 
+    def build_step(self, plain: list[tuple[list[Any], list[Any]] | None]) -> None:
+        """The hand-written GTSAM loop: build the same factors and initial values from their
+        plain numbers (see `plain_updates`), then update, as a user would without our layer."""
+        for update in plain:
+            if update is None:
+                self.isam.update()
+                continue
+            factors, values = update
+            graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
+            for kind, k1, k2, measured, noise in factors:
+                if kind == "prior":
+                    model = gtsam.noiseModel.Gaussian.Covariance(noise)
+                    graph.add(gtsam.PriorFactorPose2(k1, gtsam.Pose2(*measured), model))
+                elif kind == "between":
+                    model = gtsam.noiseModel.Gaussian.Covariance(noise)
+                    graph.add(gtsam.BetweenFactorPose2(k1, k2, gtsam.Pose2(*measured), model))
+                else:
+                    model = gtsam.noiseModel.Isotropic.Sigma(1, noise)
+                    graph.add(gtsam.RangeFactorPose2(k1, k2, measured, model))
+            for key, x, y, theta in values:
+                initial.insert(key, gtsam.Pose2(x, y, theta))
+            self.isam.update(graph, initial)
+
     def readout(self, keys: list[int]) -> None:
         """What `FleetGraph.latest_estimates` asks iSAM2 for, on the same keys."""
         self.isam.jointMarginalCovariance(gtsam.KeyVector(keys))
         for key in keys:
             self.isam.calculateEstimatePose2(key)
+
+
+def _cov(factor: Any) -> np.ndarray:
+    model = factor.noiseModel()
+    if not isinstance(model, gtsam.noiseModel.Gaussian):  # e.g. a robust kernel
+        raise TypeError(f"bench graph: no plain form for noise {type(model).__name__}")
+    return np.asarray(model.covariance())
+
+
+def plain_updates(updates: list[tuple[Any, Any]]) -> list[tuple[list[Any], list[Any]] | None]:
+    """The numbers behind recorded iSAM2 updates: per factor (kind, key, key, measurement,
+    covariance or sigma), per initial value (key, x, y, theta). Only the factor types the speed
+    scenario makes (keyframe odometry, UWB ranges); anything else is an error, not a skip."""
+    out: list[tuple[list[Any], list[Any]] | None] = []
+    for graph, values in updates:
+        if graph is None:
+            out.append(None)
+            continue
+        factors: list[Any] = []
+        for i in range(graph.size()):
+            f = graph.at(i)
+            keys = list(f.keys())
+            k1, k2 = keys[0], keys[-1]
+            if isinstance(f, gtsam.PriorFactorPose2):
+                m = f.prior()
+                factors.append(("prior", k1, k1, (m.x(), m.y(), m.theta()), _cov(f)))
+            elif isinstance(f, gtsam.BetweenFactorPose2):
+                m = f.measured()
+                factors.append(("between", k1, k2, (m.x(), m.y(), m.theta()), _cov(f)))
+            elif isinstance(f, gtsam.RangeFactorPose2):
+                factors.append(("range", k1, k2, f.measured(), f.noiseModel().sigmas()[0]))
+            else:
+                raise TypeError(f"bench graph: no plain form for {type(f).__name__}")
+        keys = list(values.keys())  # gtsam.Values is not iterable
+        poses = [(k, values.atPose2(k)) for k in keys]
+        out.append((factors, [(k, p.x(), p.y(), p.theta()) for k, p in poses]))
+    return out
 
 
 def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
@@ -167,15 +232,24 @@ def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
     (graph assembly and the iSAM2 update). Not timed: simulation, packet decoding and the
     odometry increment with its covariance (`odometry_increment`), done before the loop.
 
-    Timed for bare, per stamp: only `ISAM2.update(graph, values)` with the graphs and values our
-    layer handed its iSAM2 at that stamp (recorded by reference), so the factors, their order and
-    the linearisation points are identical; the bare side builds no factors and computes no
-    guesses. The two run interleaved, stamp by stamp (ours, then bare on what ours just made), so
-    that a shared, noisy machine slows both alike; the clock is the thread's CPU time
+    Two bare sides, each its own iSAM2 with our parameters, fed what our layer handed its iSAM2
+    at that stamp (recorded by reference), so the factors, their order and the linearisation
+    points are identical:
+    - the bare GTSAM loop (`bare_*`, `ratio`: the issue's baseline): timed, it builds the same
+      `BetweenFactorPose2` / `RangeFactorPose2` factors, noise models and initial `Values` from
+      their plain numbers (measurement, covariance or sigma, key, x, y, theta; read off the
+      recorded graph untimed by `plain_updates`) and calls `ISAM2.update`: what a user writes
+      by hand given the keyframed measurements. It does not decide keyframes, compose
+      odometry, thin ranges or compute guesses: that is the work of our layer it measures.
+    - update only (`update_only_*`, `ratio_update_only`): timed, only `ISAM2.update(graph,
+      values)` with the recorded objects themselves; a stricter floor that charges factor
+      construction to our layer too.
+    The sides run interleaved, stamp by stamp (ours, then the bare ones on what ours just
+    made), so that a shared, noisy machine slows all alike; the clock is the thread's CPU time
     (`time.thread_time`), which leaves out time the process spends descheduled (wall-clock
     figures are kept under `*_wall`).
 
-    After every stamp both sides read the latest pose and joint marginal of every agent, untimed
+    After every stamp all sides read the latest pose and joint marginal of every agent, untimed
     for the ratio (ours: `latest_estimates()`, bare: the same iSAM2 calls on the same keys), so
     both iSAM2s run the identical call sequence: the back-substitution that reading an estimate
     triggers then happens outside the timed region on both sides, not on one only.
@@ -200,11 +274,13 @@ def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
     recorder = _RecordingISAM2(fg._isam)  # noqa: SLF001 - record what our layer hands iSAM2
     fg._isam = recorder  # type: ignore[assignment]  # noqa: SLF001
     bare = _BareISAM2(cfg.graph)
+    loop = _BareISAM2(cfg.graph)
     for a, spec in run.agents.items():
         sp = spec.start_pose
         assert sp is not None
         fg.add_agent(a, np.array([sp.x, sp.y, sp.theta]), stamp_s=0.0)
-    ms: dict[str, list[float]] = {k: [] for k in ("ours", "bare", "ours_wall", "bare_wall")}
+    sides = ("ours", "bare", "loop")
+    ms: dict[str, list[float]] = {k: [] for s in sides for k in (s, f"{s}_wall")}
     marg_ms, bare_marg_ms = [], []
     clock, wall = time.thread_time, time.perf_counter
     for stamp in sorted(steps_ops)[1:]:
@@ -230,26 +306,50 @@ def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
         bare.readout([fg.keyframe_keys(a)[-1] for a in run.agents])
         bare_marg_ms.append((clock() - t1) * 1e3)
         bare.count(updates)
+
+        plain = plain_updates(updates)
+        t0, w0 = clock(), wall()
+        loop.build_step(plain)
+        ms["loop"].append((clock() - t0) * 1e3)
+        ms["loop_wall"].append((wall() - w0) * 1e3)
+        loop.readout([fg.keyframe_keys(a)[-1] for a in run.agents])
+        loop.count(updates)
     counts = fg.counts()
     # identical factors: every factor and initial value our layer holds went to the bare iSAM2
-    assert bare.factors == counts["factors"] and bare.values == counts["keyframes"], "mismatch"
+    for side in (bare, loop):
+        assert side.factors == counts["factors"] and side.values == counts["keyframes"], "mismatch"
+    # the rebuilt factors are the recorded ones: both bare iSAM2s reach the same estimate (not
+    # bit for bit: a covariance read back from a noise model is its square-root information
+    # inverted again, a few ulp off)
+    last = [fg.keyframe_keys(a)[-1] for a in run.agents]
+    gap = max(
+        float(np.abs(se2.log(se2.between(_xyt(bare.isam, k), _xyt(loop.isam, k)))).max())
+        for k in last
+    )
+    assert gap < 1e-6, f"bare loop diverged from the recorded updates by {gap}"
     total = {k: float(np.sum(v)) for k, v in ms.items()}
     return {
         "agents": agents,
         "steps": len(ms["ours"]),
         "ours_ms_median": float(np.median(ms["ours"])),
-        "bare_ms_median": float(np.median(ms["bare"])),
+        "bare_ms_median": float(np.median(ms["loop"])),
         "ours_ms_mean": float(np.mean(ms["ours"])),
-        "bare_ms_mean": float(np.mean(ms["bare"])),
-        "ratio": total["ours"] / total["bare"],
-        "ratio_wall": total["ours_wall"] / total["bare_wall"],
+        "bare_ms_mean": float(np.mean(ms["loop"])),
+        "ratio": total["ours"] / total["loop"],
+        "ratio_wall": total["ours_wall"] / total["loop_wall"],
+        "update_only_ms_median": float(np.median(ms["bare"])),
+        "update_only_ms_mean": float(np.mean(ms["bare"])),
+        "ratio_update_only": total["ours"] / total["bare"],
+        "ratio_update_only_wall": total["ours_wall"] / total["bare_wall"],
         "marginals_ms_median": float(np.median(marg_ms)),
         "bare_marginals_ms_median": float(np.median(bare_marg_ms)),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "factors": int(counts["factors"]),
-        "note": "ratio = total thread CPU time of our graph layer / that of bare iSAM2 updates "
-        "given the same factors and values, interleaved per stamp (ratio_wall: wall clock); "
-        "medians include stamps where keyframing adds nothing",
+        "note": "ratio = total thread CPU time of our graph layer / that of a bare GTSAM loop "
+        "building the identical factors and values from their numbers and updating iSAM2; "
+        "ratio_update_only = ours / bare ISAM2.update calls on the recorded objects; "
+        "interleaved per stamp (*_wall: wall clock); medians include stamps where keyframing "
+        "adds nothing",
     }
 
 
