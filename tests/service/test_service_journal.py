@@ -97,12 +97,13 @@ def test_a_journal_entry_naming_anything_else_is_refused() -> None:
         FleetGraph.from_journal(raised_then_fine)
 
 
-# Methods with ICP: bit-identical in most processes, but open3d's multi-threaded ICP reductions
-# sum in scheduling order (docs/service.md: 1.1e-8 m in 1 of 7 loaded processes for a plain
-# replay); seen here: up to 3.1e-10 m for `gpc` in 2 of ~8 sessions, with every count equal.
-# 1e-9 m (covariances: 1e-9 relative) is the bench's bound for snapshot-able methods.
-# Without ICP: bit for bit.
-ICP_ATOL_M = 1e-9
+# Methods with ICP: often bit-identical, but open3d's multi-threaded ICP reductions sum in
+# scheduling order, so two feeds of one run differ on a loaded machine (docs/service.md: 1.1e-8
+# m for a plain replay; seen here: 3.1e-10 m and, with the machine loaded, 2.9e-8 m for `gpc`,
+# every count equal). Held to test_service_crash.py's 1e-6 m (covariances: 1e-6 relative or
+# 1e-12 absolute: off-diagonals are ~1e-14), as
+# `gpc bench restart` holds them. Without ICP (`odom-range`): bit for bit.
+ICP_ATOL_M = 1e-6
 
 
 def _fed(method: str, run: RunLog, n: int) -> Any:
@@ -139,7 +140,7 @@ def _restart_equals_never_stopped(
             np.testing.assert_array_equal(got[a].cov_xyt, t.cov_xyt)
         else:
             np.testing.assert_allclose(got[a].xyt, t.xyt, rtol=0, atol=atol_m)
-            np.testing.assert_allclose(got[a].cov_xyt, t.cov_xyt, rtol=1e-9)
+            np.testing.assert_allclose(got[a].cov_xyt, t.cov_xyt, rtol=ICP_ATOL_M, atol=1e-12)
         np.testing.assert_array_equal(got[a].stamps_s, t.stamps_s)
     assert _without_timing(restarted.stats()) == _without_timing(never_stopped.stats())
     return never_stopped, restarted
@@ -249,4 +250,6 @@ def test_a_graph_fleet_restarts_from_its_snapshot_to_the_never_stopped_estimates
     for a in run.agents:
         np.testing.assert_array_equal(got[a]["stamps_s"], want[a]["stamps_s"])
         np.testing.assert_allclose(got[a]["xyt"], want[a]["xyt"], rtol=0, atol=ICP_ATOL_M)
-        np.testing.assert_allclose(got[a]["cov_xyt"], want[a]["cov_xyt"], rtol=1e-9)
+        np.testing.assert_allclose(
+            got[a]["cov_xyt"], want[a]["cov_xyt"], rtol=ICP_ATOL_M, atol=1e-12
+        )

@@ -149,11 +149,11 @@ def test_a_sigkilled_server_restarts_from_the_snapshot_and_ends_where_replay_end
             # the graph fleet, too, restarts from its snapshot (the FleetGraph journal)
             assert g.restored_from is not None and 20 <= g.restored_from <= 33
             assert g.not_snapshotable is None and g.applied == 33
-            for a, t in graph_before.items():  # to 1e-9 m: see ICP_ATOL_M there
+            for a, t in graph_before.items():  # to 1e-6 m: ICP_ATOL_M, test_service_journal
                 got = client.trajectory(graph[0], a)
-                np.testing.assert_allclose(np.asarray(got.xyt), np.asarray(t.xyt), atol=1e-9)
+                np.testing.assert_allclose(np.asarray(got.xyt), np.asarray(t.xyt), atol=1e-6)
                 np.testing.assert_allclose(
-                    np.asarray(got.cov_xyt), np.asarray(t.cov_xyt), rtol=1e-9
+                    np.asarray(got.cov_xyt), np.asarray(t.cov_xyt), rtol=1e-6, atol=1e-12
                 )
     finally:
         server.stop()
