@@ -98,11 +98,11 @@ def test_a_journal_entry_naming_anything_else_is_refused() -> None:
 
 
 # Methods with ICP: often bit-identical, but open3d's multi-threaded ICP reductions sum in
-# scheduling order, so two feeds of one run differ on a loaded machine (docs/service.md: 1.1e-8
-# m for a plain replay; seen here: 3.1e-10 m and, with the machine loaded, 2.9e-8 m for `gpc`,
-# every count equal). Held to test_service_crash.py's 1e-6 m (covariances: 1e-6 relative or
-# 1e-12 absolute: off-diagonals are ~1e-14), as
-# `gpc bench restart` holds them. Without ICP (`odom-range`): bit for bit.
+# scheduling order, so two feeds of one run can differ on a loaded machine (docs/service.md:
+# 1.1e-8 m for a plain replay; seen here: two never-stopped `gpc` feeds 1.4e-8 m apart, a
+# restored one up to 2.9e-8 m and covariances 2.2e-10 apart, every count equal). Held to the
+# crash tests' 1e-6 m (covariances 1e-6 relative or 1e-9 absolute), as `gpc bench restart`
+# holds them. Without ICP (`odom-range`), and the rebuilt graph itself: bit for bit.
 ICP_ATOL_M = 1e-6
 
 
@@ -140,7 +140,7 @@ def _restart_equals_never_stopped(
             np.testing.assert_array_equal(got[a].cov_xyt, t.cov_xyt)
         else:
             np.testing.assert_allclose(got[a].xyt, t.xyt, rtol=0, atol=atol_m)
-            np.testing.assert_allclose(got[a].cov_xyt, t.cov_xyt, rtol=ICP_ATOL_M, atol=1e-12)
+            np.testing.assert_allclose(got[a].cov_xyt, t.cov_xyt, rtol=ICP_ATOL_M, atol=1e-9)
         np.testing.assert_array_equal(got[a].stamps_s, t.stamps_s)
     assert _without_timing(restarted.stats()) == _without_timing(never_stopped.stats())
     return never_stopped, restarted
@@ -253,3 +253,16 @@ def test_a_graph_fleet_restarts_from_its_snapshot_to_the_never_stopped_estimates
         np.testing.assert_allclose(
             got[a]["cov_xyt"], want[a]["cov_xyt"], rtol=ICP_ATOL_M, atol=1e-12
         )
+
+
+def test_the_graph_of_an_icp_fleet_rebuilt_from_its_journal_is_the_live_graph_bit_for_bit(
+    three_agent_fleet: RunLog,
+) -> None:
+    """No ICP runs in the rebuild (its outcomes are in the journal), so here equality is exact;
+    readouts replay in full, marginals included."""
+    est = _fed("odom-range-icp", three_agent_fleet, len(three_agent_fleet.packets))
+    journal = est._graph.journal()
+    assert {"latest_estimates", "add_range", "update"} <= {e[0] for e in journal}
+    rebuilt = FleetGraph.from_journal(journal, est._graph.config)
+    assert [e[0] for e in rebuilt.journal()] == [e[0] for e in journal]
+    _assert_same_graph(rebuilt, est._graph, list(three_agent_fleet.agents))

@@ -153,7 +153,7 @@ def test_a_sigkilled_server_restarts_from_the_snapshot_and_ends_where_replay_end
                 got = client.trajectory(graph[0], a)
                 np.testing.assert_allclose(np.asarray(got.xyt), np.asarray(t.xyt), atol=1e-6)
                 np.testing.assert_allclose(
-                    np.asarray(got.cov_xyt), np.asarray(t.cov_xyt), rtol=1e-6, atol=1e-12
+                    np.asarray(got.cov_xyt), np.asarray(t.cov_xyt), rtol=1e-6, atol=1e-9
                 )
     finally:
         server.stop()
