@@ -54,7 +54,7 @@ from graph.batch import solve_gnc, solve_lm
 from graph.config import ScanMatchConfig
 from graph.fleet_graph import FleetGraph
 from graph.lie import as_xyt
-from graph.scan_matching import match_scans, ranges_to_points
+from graph.scan_matching import ScanMatch, match_scans, ranges_to_points
 from graph.types import RelativePoseMeasurement, to_stamp_us
 
 _log = logging.getLogger(__name__)
@@ -451,18 +451,7 @@ class GraphEstimator:
         if not res.accepted or res.fitness < fz.icp_cross_min_fitness:
             self._counts["place_icp_failed"] += 1
             return
-        self._add_relative_pose(
-            RelativePoseMeasurement(
-                agent_a=old.agent_id,
-                agent_b=new.agent_id,
-                stamp_a_s=old.stamp_s,
-                stamp_b_s=new.stamp_s,
-                T_a_b_xyt=res.T_target_source_xyt,
-                cov_xyt=self._icp_cov(res.cov_xyt),
-                confidence=float(res.fitness),
-                provenance="scan-context+icp",
-            )
-        )
+        self._add_icp_match(old, new, res, provenance="scan-context+icp")
 
     def _maybe_refresh_scan_poses(self) -> None:
         """Every `fusion.icp_refresh_every` stored scans, move the stored scans' poses to the
@@ -584,6 +573,12 @@ class GraphEstimator:
         if not res.accepted:
             self._counts["icp_failed"] += 1
             return
+        self._add_icp_match(old, new, res, provenance="icp")
+
+    def _add_icp_match(
+        self, old: _ScanKeyframe, new: _ScanKeyframe, res: ScanMatch, *, provenance: str
+    ) -> None:
+        """An accepted ICP fit of `new` onto `old` as a relative-pose factor (eq. 18)."""
         self._add_relative_pose(
             RelativePoseMeasurement(
                 agent_a=old.agent_id,
@@ -593,7 +588,7 @@ class GraphEstimator:
                 T_a_b_xyt=res.T_target_source_xyt,
                 cov_xyt=self._icp_cov(res.cov_xyt),
                 confidence=float(res.fitness),
-                provenance="icp",
+                provenance=provenance,
             )
         )
 
