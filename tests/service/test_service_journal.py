@@ -19,6 +19,7 @@ import msgpack
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from service_feeds import fed
 
 from api.app import create_app
 from api.errors import GraphError, InputError
@@ -106,13 +107,15 @@ def test_a_journal_entry_naming_anything_else_is_refused() -> None:
 ICP_ATOL_M = 1e-6
 
 
-def _fed(method: str, run: RunLog, n: int) -> Any:
-    est = make_estimator(method, run.header.meta, GPCConfig())
+def _new_fleet(app: TestClient, method: str, run: RunLog) -> tuple[str, dict[str, str]]:
+    """Create a fleet of `method` with the run's agents; its id and auth header."""
+    admin = {"Authorization": f"Bearer {app.app.state.service.admin_token}"}  # type: ignore[attr-defined]
+    meta = run.header.meta.model_dump(mode="json")
+    r = app.post("/v1/fleets", json={"method": method, "meta": meta}, headers=admin)
+    fid, auth = r.json()["fleet_id"], {"Authorization": f"Bearer {r.json()['token']}"}
     for spec in run.header.agents:
-        est.add_agent(spec)
-    for p in run.packets[:n]:
-        est.ingest(p)
-    return est
+        app.post(f"/v1/fleets/{fid}/agents", json=spec.model_dump(mode="json"), headers=auth)
+    return fid, auth
 
 
 def _without_timing(stats: dict[str, Any]) -> dict[str, Any]:
@@ -126,7 +129,7 @@ def _without_timing(stats: dict[str, Any]) -> dict[str, Any]:
 def _restart_equals_never_stopped(
     method: str, run: RunLog, cut: int, atol_m: float = 0.0
 ) -> tuple[Any, Any]:
-    never_stopped = _fed(method, run, cut)
+    never_stopped = fed(method, run, cut)
     fresh = make_estimator(method, run.header.meta, GPCConfig())
     restarted = restore(fresh, capture(never_stopped))
     for p in run.packets[cut:]:
@@ -163,7 +166,7 @@ def test_gpc_with_frontend_searches_restored_equals_never_stopped() -> None:
     cfg = GPCConfig()
     run = load_dataset("sim:agents=4,steps=300,known_start=first,seed=1001", cfg)
     cut = len(run.packets) // 2
-    half = _fed("gpc", run, cut).stats()
+    half = fed("gpc", run, cut).stats()
     assert half["frontend"]["keyframes"] > 0 and half["frontend"].get("calibrations", 0) > 0
     never_stopped, _ = _restart_equals_never_stopped("gpc", run, cut, atol_m=ICP_ATOL_M)
     assert set(never_stopped.stats()["merge_state"].values()) == {"merged"}
@@ -172,7 +175,7 @@ def test_gpc_with_frontend_searches_restored_equals_never_stopped() -> None:
 def test_one_frontend_object_is_one_object_after_restore(three_agent_fleet: RunLog) -> None:
     """`GPCEstimator.frontend` is `GraphEstimator._frontend`; its model and callables are the
     fresh estimator's, not stored."""
-    est = _fed("gpc", three_agent_fleet, 30)
+    est = fed("gpc", three_agent_fleet, 30)
     blob = capture(est)
     doc = msgpack.unpackb(blob)
     assert "model" not in doc["attrs"]["_frontend"]["fields"]
@@ -190,7 +193,7 @@ def test_one_frontend_object_is_one_object_after_restore(three_agent_fleet: RunL
 def test_a_journal_that_does_not_replay_falls_back_with_the_reason(
     three_agent_fleet: RunLog,
 ) -> None:
-    doc = msgpack.unpackb(capture(_fed("odom-range", three_agent_fleet, 30)))
+    doc = msgpack.unpackb(capture(fed("odom-range", three_agent_fleet, 30)))
     journal = doc["attrs"]["_graph"]["journal"]
     journal.insert(1, journal[0])  # the first agent registered twice
     fresh = make_estimator("odom-range", three_agent_fleet.header.meta, GPCConfig())
@@ -221,14 +224,9 @@ def test_a_graph_fleet_restarts_from_its_snapshot_to_the_never_stopped_estimates
     and restarts from the snapshot; fleet N, fed the same batches, never stops."""
     run, cut = three_agent_fleet, 60
     cfg = GPCConfig.model_validate({"server": {"snapshot_every": 25}})
-    meta = run.header.meta.model_dump(mode="json")
     fleets: dict[str, tuple[str, dict[str, str]]] = {}
     with TestClient(create_app(cfg, data_dir=tmp_path / "r")) as app:
-        admin = {"Authorization": f"Bearer {app.app.state.service.admin_token}"}  # type: ignore[attr-defined]
-        r = app.post("/v1/fleets", json={"method": method, "meta": meta}, headers=admin)
-        fid, auth = r.json()["fleet_id"], {"Authorization": f"Bearer {r.json()['token']}"}
-        for spec in run.header.agents:
-            app.post(f"/v1/fleets/{fid}/agents", json=spec.model_dump(mode="json"), headers=auth)
+        fid, auth = _new_fleet(app, method, run)
         _post(app, fid, auth, run.packets[:cut])
         fleets["restarted"] = (fid, auth)
     with TestClient(create_app(cfg, data_dir=tmp_path / "r")) as app:
@@ -239,11 +237,7 @@ def test_a_graph_fleet_restarts_from_its_snapshot_to_the_never_stopped_estimates
         _post(app, fid, auth, run.packets[cut:])
         got = _trajectories(app, fid, auth, run)
     with TestClient(create_app(cfg, data_dir=tmp_path / "n")) as app:
-        admin = {"Authorization": f"Bearer {app.app.state.service.admin_token}"}  # type: ignore[attr-defined]
-        r = app.post("/v1/fleets", json={"method": method, "meta": meta}, headers=admin)
-        fid, auth = r.json()["fleet_id"], {"Authorization": f"Bearer {r.json()['token']}"}
-        for spec in run.header.agents:
-            app.post(f"/v1/fleets/{fid}/agents", json=spec.model_dump(mode="json"), headers=auth)
+        fid, auth = _new_fleet(app, method, run)
         _post(app, fid, auth, run.packets[:cut])
         _post(app, fid, auth, run.packets[cut:])
         want = _trajectories(app, fid, auth, run)
@@ -260,7 +254,7 @@ def test_the_graph_of_an_icp_fleet_rebuilt_from_its_journal_is_the_live_graph_bi
 ) -> None:
     """No ICP runs in the rebuild (its outcomes are in the journal), so here equality is exact;
     readouts replay in full, marginals included."""
-    est = _fed("odom-range-icp", three_agent_fleet, len(three_agent_fleet.packets))
+    est = fed("odom-range-icp", three_agent_fleet, len(three_agent_fleet.packets))
     journal = est._graph.journal()
     assert {"latest_estimates", "add_range", "update"} <= {e[0] for e in journal}
     rebuilt = FleetGraph.from_journal(journal, est._graph.config)

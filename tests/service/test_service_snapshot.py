@@ -15,6 +15,7 @@ import msgpack
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from service_feeds import fed
 
 from api.app import create_app
 from api.client import GPCClient
@@ -39,21 +40,12 @@ SNAPSHOTABLE = [
 REPLAY_ONLY = ["ccm-slam", "vio-uwb-clsr"]
 
 
-def _fed(method: str, run: RunLog, n: int):  # type: ignore[no-untyped-def]
-    est = make_estimator(method, run.header.meta, GPCConfig())
-    for spec in run.header.agents:
-        est.add_agent(spec)
-    for p in run.packets[:n]:
-        est.ingest(p)
-    return est
-
-
 @pytest.mark.parametrize("method", SNAPSHOTABLE)
 def test_restored_then_fed_the_rest_equals_fed_everything_bit_for_bit(
     method: str, three_agent_fleet: RunLog
 ) -> None:
     half = len(three_agent_fleet.packets) // 2
-    never_stopped = _fed(method, three_agent_fleet, half)
+    never_stopped = fed(method, three_agent_fleet, half)
     blob = capture(never_stopped)
     restarted = restore(make_estimator(method, three_agent_fleet.header.meta, GPCConfig()), blob)
     for p in three_agent_fleet.packets[half:]:
@@ -72,14 +64,14 @@ def test_restored_then_fed_the_rest_equals_fed_everything_bit_for_bit(
 def test_methods_with_gtsam_state_are_refused_and_say_why(
     method: str, three_agent_fleet: RunLog
 ) -> None:
-    est = _fed(method, three_agent_fleet, 6)
+    est = fed(method, three_agent_fleet, 6)
     with pytest.raises(NotSnapshotable, match="not plain data"):
         capture(est)
 
 
 def test_the_decoder_builds_only_plain_data_and_gpc_types(three_agent_fleet: RunLog) -> None:
     fresh = make_estimator("dead-reckoning", three_agent_fleet.header.meta, GPCConfig())
-    doc = msgpack.unpackb(capture(_fed("dead-reckoning", three_agent_fleet, 9)))
+    doc = msgpack.unpackb(capture(fed("dead-reckoning", three_agent_fleet, 9)))
     for evil in (
         {"__dc__": "os:system", "fields": {}},
         {"__pd__": "subprocess:Popen", "json": "{}"},
