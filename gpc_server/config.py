@@ -168,6 +168,12 @@ class EvalConfig(_Section):
         description="sim.known_start of the front-end experiments (ablation, gestalt-weights): "
         "first = one anchored agent, the others start in unknown frames",
     )
+    frontend_steps: int = Field(
+        600,
+        gt=0,
+        description="packets per agent of the front-end experiments (ablation, gestalt-weights):"
+        " long enough for unknown-frame agents to meet and merge (300 merged none)",
+    )
     baselines: BaselineConfig = BaselineConfig()
 
 

@@ -5,10 +5,14 @@
 - table2: average time per episode and communication per agent (Table 2);
 - ablation: GPC and its four variants (Tables 3-4), on episodes with unknown start frames
   (`eval.frontend_known_start`, default "first": one anchored agent), the only episodes where
-  the front-end has work (it associates agents in different frames); scored also by
-  `merged_frac` and the all-agents RMSE (`runner.py`);
+  the front-end has work (it associates agents in different frames), `eval.frontend_steps`
+  long (default 600 packets: on 300 nothing merged); scored also by the merged fractions, the
+  mean time to merge and the all-agents RMSE (`runner.py`); the iSAM2 field baselines that can
+  merge frames (range alignment; Scan Context + ICP) are reference rows;
 - gestalt-weights: alpha_1..alpha_5 from 0 to 1, the others at 0.2 (Fig. 3), on the same
   unknown-start episodes;
+- table1 and table2 keep known start poses (eq. 4 conditions on them, and the eight
+  comparison methods cannot calibrate unknown frames); docs/evaluation.md says why;
 - estimator-params: Q, R, S from 0.1 to 1, the others at 0.5 (Fig. 4), for GPC, MAS-RDI and
   VIO-UWB-CLSR. A value v scales the sigma the estimator assumes by v / 0.5 (0.5 = the noise
   the agents declare); the simulated data are unchanged. Q: odometry noise, R: the scan
@@ -37,6 +41,8 @@ from gpc_server.trajectory import Trajectory
 GPC = "gpc"
 FIELD_BASELINES = ["dead-reckoning", "odom-range", "odom-range-icp"]
 ABLATIONS = ["gpc-no-gestalt", "gpc-no-perceiver", "gpc-no-gumbel", "gpc-no-map"]
+# the field baselines that can merge unknown frames: reference rows of the ablation tables
+MERGING_BASELINES = ["odom-range-icp", "odom-range"]
 LABELS = {
     **{v: k for k, v in PAPER_NAMES.items()},
     GPC: "GPC (Ours)",
@@ -71,6 +77,12 @@ class EvalPlan:
     grid: list[float]  # sweep values
     alphas: list[int]  # which gestalt weights (0-based) the Fig. 3 sweep varies
     params: list[str]  # which of Q, R, S the Fig. 4 sweep varies
+    frontend_steps: int = 0  # packets per agent of the unknown-start episodes (0: `steps`)
+
+    @property
+    def merge_steps(self) -> int:
+        """Episode length of the front-end experiments (ablation, gestalt-weights)."""
+        return self.frontend_steps or self.steps
 
     @classmethod
     def of(cls, cfg: GPCConfig, runs: int, quick: bool) -> EvalPlan:
@@ -79,7 +91,7 @@ class EvalPlan:
         if quick:
             return cls(
                 1, e.quick_agents, e.quick_steps, ["indoor"], list(e.sensors), [1.0], [1], ["Q"]
-            )
+            )  # frontend_steps 0: the quick front-end episodes are quick_steps long too
         grid = [round(0.1 * i, 1) for i in range(11)]
         return cls(
             runs,
@@ -90,6 +102,7 @@ class EvalPlan:
             grid,
             list(range(5)),
             ["Q", "R", "S"],
+            e.frontend_steps,
         )
 
 
@@ -128,10 +141,14 @@ class ExperimentResult:
 
 
 def comparison(
-    cfg: GPCConfig, plan: EvalPlan, methods: list[str], known_start: str = "all"
+    cfg: GPCConfig,
+    plan: EvalPlan,
+    methods: list[str],
+    known_start: str = "all",
+    steps: int | None = None,
 ) -> dict[tuple[str, str], MethodSummary]:
     eps = episodes(cfg, plan.runs, plan.sensors, plan.worlds, known_start)
-    summaries, _ = run_methods(methods, eps, cfg, agents=plan.agents, steps=plan.steps)
+    summaries, _ = run_methods(methods, eps, cfg, agents=plan.agents, steps=steps or plan.steps)
     return summaries
 
 
@@ -152,16 +169,19 @@ def accuracy_and_efficiency(cfg: GPCConfig, plan: EvalPlan, name: str) -> Experi
 def ablation(cfg: GPCConfig, plan: EvalPlan) -> ExperimentResult:
     from gpc_server.evaluation import tables
 
-    methods = [GPC, *ABLATIONS]
+    methods = [GPC, *ABLATIONS, *MERGING_BASELINES]
     start = cfg.eval.frontend_known_start
-    res = ExperimentResult("ablation", plan, comparison(cfg, plan, methods, start))
+    steps = plan.merge_steps
+    res = ExperimentResult("ablation", plan, comparison(cfg, plan, methods, start, steps))
     res.tables["table3"] = tables.accuracy_table(res.summaries, methods, plan.sensors)
     res.tables["table3_merging"] = tables.merging_table(res.summaries, methods, plan.sensors)
     res.tables["table4"] = tables.efficiency_table(res.summaries, methods, plan.sensors)
     res.notes.append(
-        f"sim.known_start={start} (eval.frontend_known_start): RMSE and NEES over merged agents"
-        " only; merged_frac and rmse_all_m (own-frame estimates read as world poses) in"
-        " table3_merging"
+        f"sim.known_start={start} (eval.frontend_known_start), {steps} packets per agent"
+        " (eval.frontend_steps): RMSE and NEES over merged agents only; merged_frac,"
+        " merged_unknown_frac, merge_time_s and rmse_all_m (own-frame estimates read as world"
+        " poses) in table3_merging; the iSAM2 field baselines are reference rows (they merge"
+        " frames by range alignment, odom-range-icp also by Scan Context + ICP)"
     )
     return res
 
@@ -173,6 +193,7 @@ def _sweep_point(
     transform: Any = None,
     known_start: str = "all",
     factory: Any = None,
+    steps: int | None = None,
 ) -> MethodSummary:
     eps = episodes(cfg, plan.runs, plan.sensors[:1], plan.worlds[:1], known_start)
     s, _ = run_methods(
@@ -180,7 +201,7 @@ def _sweep_point(
         eps,
         cfg,
         agents=plan.agents,
-        steps=plan.steps,
+        steps=steps or plan.steps,
         transform=transform,
         factories={method: factory} if factory is not None else None,
     )
@@ -196,7 +217,10 @@ def _curve(method: str, parameter: str, grid: list[float], points: list[MethodSu
         [p.mean.get("rmse_m") for p in points],
         [p.std.get("rmse_m") for p in points],
         status,
-        {k: [p.mean.get(k) for p in points] for k in ("merged_frac", "rmse_all_m")},
+        {
+            k: [p.mean.get(k) for p in points]
+            for k in ("merged_frac", "merged_unknown_frac", "merge_time_s", "rmse_all_m")
+        },
     )
 
 
@@ -207,22 +231,31 @@ def gestalt_weights(cfg: GPCConfig, plan: EvalPlan) -> ExperimentResult:
     res = ExperimentResult("gestalt-weights", plan)
     start = cfg.eval.frontend_known_start
     factory = fixed_gestalt_weights if GPC in METHODS else None
+    done: dict[tuple[float, ...], MethodSummary] = {}  # all-0.2 is a point of every curve
     for i in plan.alphas:
         points = []
         for v in plan.grid:
             alpha = tuple(v if k == i else 0.2 for k in range(5))
-            c = cfg.model_copy(update={"model": cfg.model.model_copy(update={"alpha_init": alpha})})
-            points.append(_sweep_point(c, plan, GPC, known_start=start, factory=factory))
+            if alpha not in done:
+                model = cfg.model.model_copy(update={"alpha_init": alpha})
+                c = cfg.model_copy(update={"model": model})
+                done[alpha] = _sweep_point(
+                    c, plan, GPC, known_start=start, factory=factory, steps=plan.merge_steps
+                )
+            points.append(done[alpha])
             if GPC not in METHODS:
                 break
         res.curves.append(_curve(GPC, f"alpha_{i + 1}", plan.grid, points))
     res.tables["fig3_gestalt_weights"] = tables.curve_table(res.curves)
     res.tables["fig3_merged_frac"] = tables.curve_table(res.curves, "merged_frac")
+    res.tables["fig3_merge_time"] = tables.curve_table(res.curves, "merge_time_s")
     res.tables["fig3_rmse_all"] = tables.curve_table(res.curves, "rmse_all_m")
     res.notes.append("alpha set at inference in the shipped weights (`fixed_gestalt_weights`)")
     res.notes.append(
-        f"sim.known_start={start} (eval.frontend_known_start); fig3_gestalt_weights: RMSE over"
-        " merged agents, fig3_rmse_all: every agent, own-frame estimates read as world poses"
+        f"sim.known_start={start} (eval.frontend_known_start), {plan.merge_steps} packets per"
+        " agent (eval.frontend_steps); fig3_gestalt_weights: RMSE over merged agents,"
+        " fig3_merge_time: mean time to merge (s) of the merged unknown-frame agents,"
+        " fig3_rmse_all: every agent, own-frame estimates read as world poses"
     )
     return res
 

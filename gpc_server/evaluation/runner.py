@@ -14,7 +14,12 @@ fraction of the fleet's agents whose final estimate is in the world frame (a met
 merge frames gets 1/6 on six agents); `rmse_m` and the NEES stay over the merged agents only (as
 `metrics.evaluate` scores them); `rmse_all_m` is eq. (20) over every agent, an unmerged agent's
 own-frame estimate read as its world pose, unaligned (what a client reading the estimate as the
-world pose gets); and the front-end's own counters (`frontend_calibrations`: pairs searched,
+world pose gets); `merge_time_s`, the mean over the agents that started in unknown frames and
+were merged of the episode time (s since the first packet) at which the estimator first reported
+the agent in the world frame (its `stats()["merge_state"]`, read once per stamp group, a pure
+read for the graph methods; methods without that key cannot merge and get None), and
+`merged_unknown_frac`, the fraction of those unknown-frame agents merged by the end; and the
+front-end's own counters (`frontend_calibrations`: pairs searched,
 `frontend_emitted`: relative poses it passed on), None for methods without that front-end.
 """
 
@@ -31,8 +36,8 @@ from scipy.stats import f_oneway
 
 from api.schemas import MeasurementPacket
 from gpc_server.config import GPCConfig, SimConfig
-from gpc_server.methods import METHODS, run_method
-from gpc_server.methods.base import EstimatorFactory, run_estimator
+from gpc_server.methods import METHODS, make_estimator
+from gpc_server.methods.base import Estimator, EstimatorFactory, MethodResult
 from gpc_server.metrics import NEES_DOF, WORLD_FRAME, evaluate
 from gpc_server.runlog import RunLog
 from gpc_server.service.wire import encode_packet
@@ -52,6 +57,8 @@ METRICS = (
     "time_s",
     "comm_mb_per_agent",
     "merged_frac",
+    "merged_unknown_frac",
+    "merge_time_s",
     "rmse_all_m",
     "frontend_calibrations",
     "frontend_emitted",
@@ -136,16 +143,53 @@ def uplink_bytes_per_agent(run: RunLog, method: str) -> float:
     return total / max(len(run.agents), 1)
 
 
+def run_polling_merges(estimator: Estimator, run: RunLog) -> tuple[MethodResult, dict[str, float]]:
+    """`run_estimator` that also records, per agent, the episode time (s since the first
+    packet) at which `stats()["merge_state"]` first says "merged". It is read when a packet of
+    a new stamp arrives (once per stamp group, so at the simulation's 10 Hz); an estimator
+    without that key reports no merges."""
+    for spec in run.header.agents:
+        estimator.add_agent(spec)
+    merged_at: dict[str, float] = {}
+    t0: float | None = None
+    last: float | None = None
+    pollable = True
+
+    def poll(stamp_s: float) -> None:
+        nonlocal pollable
+        states = estimator.stats().get("merge_state")
+        if not isinstance(states, dict):
+            pollable = False
+            return
+        for agent, state in states.items():
+            if state == "merged" and agent not in merged_at:
+                merged_at[agent] = stamp_s
+
+    for packet in run.packets:
+        if t0 is None:
+            t0 = packet.stamp_s
+        if pollable and last is not None and packet.stamp_s != last:
+            poll(last - t0)
+        last = packet.stamp_s
+        estimator.ingest(packet)
+    result = MethodResult(estimates=estimator.trajectories(), stats=estimator.stats())
+    if pollable and last is not None and t0 is not None:
+        poll(last - t0)  # after the final flush of `trajectories()`
+    return result, merged_at
+
+
 def score_episode(
     method: str, run: RunLog, ep: Episode, cfg: GPCConfig, factory: EstimatorFactory | None = None
 ) -> EpisodeScore:
     """Run one method (`factory` in place of the registry's, if given) on one episode; raises
     whatever the method raises."""
     t0 = time.perf_counter()
-    if factory is None:
-        result = run_method(method, run, cfg)
-    else:
-        result = run_estimator(factory(run.header.meta, cfg), run)
+    est = (
+        make_estimator(method, run.header.meta, cfg)
+        if factory is None
+        else factory(run.header.meta, cfg)
+    )
+    result, merged_at = run_polling_merges(est, run)
     wall_s = time.perf_counter() - t0
     m = evaluate(result.estimates, run.truth_trajectories(), alignment=cfg.eval.alignment)
     peer = result.stats.get("peer_bytes", {}) if isinstance(result.stats, dict) else {}
@@ -162,6 +206,11 @@ def score_episode(
     fe_emitted = (
         None if fe is None else float(fe.get("emitted", 0) + fe.get("emitted_unverified", 0))
     )
+    unknown = [a.agent_id for a in run.header.agents if a.start_pose is None]
+    unknown_merged = [
+        a for a in unknown if a in result.estimates and result.estimates[a].frame == WORLD_FRAME
+    ]
+    times = [merged_at[a] for a in unknown_merged if a in merged_at]
     values: dict[str, float | None] = {
         "rmse_m": m.rmse.rmse_m,
         "nees_paper": None if anees is None else anees / NEES_DOF,
@@ -170,6 +219,8 @@ def score_episode(
         "time_s": wall_s,
         "comm_mb_per_agent": (uplink_bytes_per_agent(run, method) + peer_per_agent) / 1e6,
         "merged_frac": merged / n_agents,
+        "merged_unknown_frac": len(unknown_merged) / len(unknown) if unknown else None,
+        "merge_time_s": float(np.mean(times)) if times else None,
         "rmse_all_m": float(np.sqrt(sq.mean())) if sq.size else None,
         "frontend_calibrations": float(fe.get("calibrations", 0)) if fe is not None else None,
         "frontend_emitted": fe_emitted,

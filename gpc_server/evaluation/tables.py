@@ -77,10 +77,11 @@ def merging_table(
 ) -> str:
     """Unknown start frames: how much of the fleet each method merged into the world frame."""
     lines = [
-        "| Sensor | Method | Merged fraction | RMSE merged agents (m) | RMSE all agents, "
+        "| Sensor | Method | Merged fraction (fleet) | Unknown-frame agents merged "
+        "| Mean time to merge (s) | RMSE merged agents (m) | RMSE all agents, "
         "own frame read as world (m) | ANOVA p vs GPC (all-agents RMSE) | Front-end searches "
         "| Relative poses emitted |",
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for sensor in sensors:
         ref = summaries.get((REFERENCE, sensor))
@@ -88,20 +89,30 @@ def merging_table(
             s = summaries[(method, sensor)]
             name = f"**{_label(method)}**" if method == REFERENCE else _label(method)
             if s.status != "ok":
-                lines.append(f"| {sensor} | {name} | {s.status} | | | | | |")
+                lines.append(f"| {sensor} | {name} | {s.status} | | | | | | | |")
                 continue
             p = anova_p(ref, s, "rmse_all_m") if ref is not None else None
             lines.append(
-                f"| {sensor} | {name} | {_pm(s, 'merged_frac', nd=2)} | {_pm(s, 'rmse_m')} | "
+                f"| {sensor} | {name} | {_pm(s, 'merged_frac', nd=2)} | "
+                f"{_pm(s, 'merged_unknown_frac', nd=2)} | {_merge_time(s)} | {_pm(s, 'rmse_m')} | "
                 f"{_pm(s, 'rmse_all_m')} | {_p(p)} | {_pm(s, 'frontend_calibrations', nd=1)} | "
                 f"{_pm(s, 'frontend_emitted', nd=1)} |"
             )
     return "\n".join(lines) + "\n"
 
 
+def _merge_time(s: MethodSummary) -> str:
+    """Mean +- std over the episodes where anything merged, and in how many of them."""
+    times = [v for v in s.per_episode.get("merge_time_s", []) if v is not None]
+    if not times:
+        return "-"
+    return f"{_pm(s, 'merge_time_s', nd=1)} ({len(times)}/{s.n_episodes} ep.)"
+
+
 def curve_table(curves: list, metric: str = "rmse_m") -> str:
     """Sweep figures as a table: method, parameter, then the metric's mean per value (default
-    RMSE in m; `merged_frac` or `rmse_all_m` from the curves' extras)."""
+    RMSE in m; `merged_frac`, `merged_unknown_frac`, `merge_time_s` or `rmse_all_m` from the
+    curves' extras)."""
     if not curves:
         return ""
     values = curves[0].values

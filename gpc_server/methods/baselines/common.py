@@ -301,6 +301,26 @@ def split_ci_update(
             return x, p, p_ind, False
     if r_dep is None:
         return (*_kalman(x, p, p_ind, residual, h, r_ind, r_ind), True)
+    w = split_ci_weight(p, p_ind, h, r_ind, r_dep, block=block)
+    if w is None:  # w = 1: the measurement adds nothing
+        return x, p, p_ind, True
+    p_dep = p - p_ind
+    r_w = r_dep / (1.0 - w) + r_ind
+    return (*_kalman(x, p_dep / w + p_ind, p_ind, residual, h, r_w, r_ind), True)
+
+
+def split_ci_weight(
+    p: np.ndarray,
+    p_ind: np.ndarray,
+    h: np.ndarray,
+    r_ind: np.ndarray,
+    r_dep: np.ndarray,
+    *,
+    block: int = 3,
+) -> float | None:
+    """The split-CI weight w of `split_ci_update`: the w in (0, 1) minimising det of the own-pose
+    block of the updated covariance (golden-section search), None when no w beats w = 1 (the
+    measurement unused). SI-LoT applies it to the moments of its particle clouds."""
     p_dep = p - p_ind
 
     def det_at(w: float) -> float:
@@ -325,10 +345,9 @@ def split_ci_update(
             b = lo + _GOLDEN * (hi - lo)
             fb = det_at(b)
     w, det = (a, fa) if fa < fb else (b, fb)
-    if det >= float(np.linalg.det(p[:block, :block])):  # w = 1: the measurement adds nothing
-        return x, p, p_ind, True
-    r_w = r_dep / (1.0 - w) + r_ind
-    return (*_kalman(x, p_dep / w + p_ind, p_ind, residual, h, r_w, r_ind), True)
+    if det >= float(np.linalg.det(p[:block, :block])):
+        return None
+    return w
 
 
 def _kalman(
