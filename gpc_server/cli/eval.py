@@ -50,7 +50,9 @@ def eval_cmd(
     Methods that are not registered (the GPC variants until their module lands) get a row
     "not available (method not registered)"; everything else runs. `ablation` and
     `gestalt-weights` run on unknown start frames (`eval.frontend_known_start`, default one
-    anchored agent) and add the merged fraction and the all-agents RMSE (docs/evaluation.md).
+    anchored agent) of `eval.frontend_steps` packets (default 600) and add the merged
+    fractions, the mean time to merge and the all-agents RMSE; `table1`/`table2` keep known
+    starts (docs/evaluation.md says why).
 
     \b
     Examples:
