@@ -103,3 +103,10 @@ class GraphConfig(BaseModel):
     extra_iterations: int = Field(
         default=0, ge=0, description="extra iSAM2 update() calls per step (0: one update per step)"
     )
+    rebase_every_factors: int | None = Field(
+        default=250,
+        ge=1,
+        description="rebuild iSAM2 fresh from the factors as plain data every this many new "
+        "factors (at least 1/8 of those committed): a snapshot is that state plus the calls "
+        "since (graph/graph_state.py); None: never",
+    )

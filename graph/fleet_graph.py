@@ -188,6 +188,12 @@ class FleetGraph:
         self._last_range_bearing_us: dict[tuple[str, str], int] = {}
         self._journal: list[JournalEntry] = []  # see `_journaled`
         self._journal_depth = 0
+        # rebases (graph/graph_state.py): the plain-data state of the last one (None: none yet),
+        # how many records were built from it, the record count of the next one
+        self._base: dict[str, Any] | None = None
+        self._base_records = 0
+        self._rebase_at: int | None = cfg.rebase_every_factors
+        self._rebase_blocked: str | None = None  # why this graph cannot rebase
 
     # --- agents and odometry -----------------------------------------------------------------
 
@@ -948,6 +954,9 @@ class FleetGraph:
             self._isam.update()
         self._records.extend(self._new_records)
         self._new_records, self._new_values, self._new_guesses = [], gtsam.Values(), {}
+        at = self._rebase_at
+        if at is not None and len(self._records) >= at and self._journal[-1][0] == "update":
+            self._rebase()  # only in an outermost update(): the journal restarts after it
 
     @_journaled
     def latest_estimates(self) -> dict[str, PoseEstimate]:
@@ -1041,8 +1050,9 @@ class FleetGraph:
     # --- journal (estimator snapshots) ------------------------------------------------------------
 
     def journal(self) -> list[JournalEntry]:
-        """Every outermost public call so far, in order (see `_journaled`); arrays by reference,
-        so callers must not mutate an array after passing it in."""
+        """Every outermost public call since the last rebase (all, if none), in order (see
+        `_journaled`); arrays by reference, so callers must not mutate an array after passing
+        it in."""
         return list(self._journal)
 
     def replay_journal(self, entries: Iterable[JournalEntry]) -> None:
@@ -1070,6 +1080,57 @@ class FleetGraph:
     ) -> FleetGraph:
         """A fresh graph with `entries` replayed: equal to the graph that recorded them."""
         graph = cls(config)
+        graph.replay_journal(entries)
+        return graph
+
+    # --- rebase: the state as plain data (graph/graph_state.py) -----------------------------------
+
+    def rebase(self) -> bool:
+        """Rebuild iSAM2 fresh from this graph's plain-data state now (an outermost call); the
+        journal restarts. False (and nothing changes) if a factor has no plain form."""
+        if self._journal_depth:
+            raise GraphError("rebase() from inside another FleetGraph call")
+        self.update()
+        return self._rebase()
+
+    def _rebase(self) -> bool:
+        from graph import graph_state
+
+        try:
+            state = graph_state.export_state(self)
+        except graph_state.GraphStateError as exc:
+            self._rebase_blocked, self._rebase_at = str(exc), None
+            _log.info("fleet graph keeps its journal: %s", exc)
+            return False
+        graph_state.import_state(self, state, reuse=self._base_records)
+        self._schedule_rebase()
+        return True
+
+    def _schedule_rebase(self) -> None:
+        every = self.config.rebase_every_factors
+        if every is not None and self._rebase_blocked is None:
+            n = len(self._records)
+            self._rebase_at = n + max(every, n // 8)  # bounded amortised cost as the graph grows
+
+    def base_state(self) -> dict[str, Any] | None:
+        """The plain-data state of the last rebase (do not mutate it); `journal()` holds the
+        calls since. None: no rebase yet, the journal holds every call."""
+        return self._base
+
+    @classmethod
+    def from_state(
+        cls,
+        state: dict[str, Any],
+        entries: Iterable[JournalEntry] = (),
+        config: GraphConfig | None = None,
+    ) -> FleetGraph:
+        """A graph rebuilt from a rebase's state, then `entries` (the journal since) replayed:
+        equal, bit for bit, to the graph that recorded them."""
+        from graph import graph_state
+
+        graph = cls(config)
+        graph_state.import_state(graph, state)
+        graph._schedule_rebase()
         graph.replay_journal(entries)
         return graph
 

@@ -184,6 +184,10 @@ def restart(
     steps: Annotated[int, typer.Option(help="time steps (agents x (steps+1) packets)")] = 1000,
     seed: Annotated[int, typer.Option(help="random seed of the run")] = 1,
     timeout_s: Annotated[float, typer.Option(help="limit of each ingest and restart")] = 900.0,
+    rebase_cost: Annotated[
+        bool,
+        typer.Option(help="graph methods: also measure what the rebases cost (in process)"),
+    ] = True,
     as_json: JsonOpt = False,
     config: ConfigOpt = None,
 ) -> None:
@@ -198,6 +202,14 @@ def restart(
     any replay may differ by ~1e-8 m (open3d's threaded reductions), so they are held to the
     crash bench's 1e-6 m, as are methods whose state is not plain data (they report why and
     replay in both runs). Graph methods are slow to ingest: try them on a smaller run.
+
+    The graph methods' snapshot is the FleetGraph's state at its last rebase (iSAM2 rebuilt
+    fresh from the factors as plain data every `graph.rebase_every_factors`) plus the journal
+    since. `rebase` (with `--rebase-cost`) says what that costs the live estimator: the run fed
+    in this process to two estimators, with and without rebases, packet by packet, on the
+    process CPU clock: the rebases, their mean and largest cost (the packets that rebased, less
+    the same packets without), the whole feed's cost per packet both ways, and how far the
+    final trajectories of the two lie apart (a rebase changes how iSAM2 was built).
 
     \b
     Examples:
@@ -215,7 +227,10 @@ def restart(
             except (TimeoutError, RuntimeError, GPCError) as exc:
                 results.append({"method": method, "error": f"{type(exc).__name__}: {exc}"})
                 continue
-        results.append(res.to_json())
+        out = res.to_json()
+        if rebase_cost and method in _REBASING:
+            out["rebase"] = _rebase_cost(run, method)
+        results.append(out)
     ok = all(  # snapshot-able without ICP: bit-identical expected; else the crash bench's 1e-6 m
         "error" not in r
         and all(
@@ -227,3 +242,58 @@ def restart(
     _emit({"packets": len(run.packets), "results": results, "ok": ok}, as_json)
     if not ok:
         raise typer.Exit(1)
+
+
+_REBASING = frozenset({"odom-range", "odom-range-icp", "gpc"})
+
+
+def _rebase_cost(run: Any, method: str) -> dict[str, Any]:
+    """What the FleetGraph rebases cost the live estimator (see `gpc bench restart --help`)."""
+    import time
+
+    import numpy as np
+
+    from gpc_server.config import GPCConfig
+    from gpc_server.methods import make_estimator
+
+    on_cfg = GPCConfig()
+    every = on_cfg.graph.rebase_every_factors
+    off_cfg = on_cfg.model_copy(
+        update={"graph": on_cfg.graph.model_copy(update={"rebase_every_factors": None})}
+    )
+    on: Any = make_estimator(method, run.header.meta, on_cfg)
+    off = make_estimator(method, run.header.meta, off_cfg)
+    for spec in run.header.agents:
+        on.add_agent(spec)
+        off.add_agent(spec)
+    total_on = total_off = 0.0
+    spikes: list[float] = []
+    base = None
+    for p in run.packets:
+        t0 = time.process_time()
+        on.ingest(p)
+        t1 = time.process_time()
+        off.ingest(p)
+        t2 = time.process_time()
+        total_on, total_off = total_on + t1 - t0, total_off + t2 - t1
+        now = on._graph.base_state()
+        if now is not base:
+            base = now
+            spikes.append((t1 - t0) - (t2 - t1))
+    want, got = off.trajectories(), on.trajectories()
+    apart = max(
+        (float(np.abs(got[a].xyt[:, :2] - want[a].xyt[:, :2]).max()) for a in want if a in got),
+        default=0.0,
+    )
+    n = max(len(run.packets), 1)
+    return {
+        "rebase_every_factors": every,
+        "rebases": len(spikes),
+        "factors": on._graph.counts()["factors"],
+        "rebase_ms_mean": round(1e3 * float(np.mean(spikes)), 2) if spikes else None,
+        "rebase_ms_max": round(1e3 * max(spikes), 2) if spikes else None,
+        "feed_ms_per_packet_rebasing": round(1e3 * total_on / n, 3),
+        "feed_ms_per_packet_never": round(1e3 * total_off / n, 3),
+        "overhead_ms_per_packet": round(1e3 * (total_on - total_off) / n, 3),
+        "max_diff_m_rebasing_vs_never": apart,
+    }

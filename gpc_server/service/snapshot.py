@@ -296,9 +296,15 @@ def _encode_tensor(obj: Any, path: str) -> dict[str, Any]:
 
 
 def _encode_graph(graph: FleetGraph, path: str) -> dict[str, Any]:
-    """An iSAM2 fleet graph as its config and journal: the calls that built it, in order."""
+    """An iSAM2 fleet graph as its config, the plain-data state of its last rebase (if any) and
+    the journal since: the calls made after that state, in order."""
     journal = [_encode(entry, f"{path}.journal[{i}]") for i, entry in enumerate(graph.journal())]
-    return {"__graph__": _encode_model(graph.config, f"{path}.config"), "journal": journal}
+    base = graph.base_state()
+    return {
+        "__graph__": _encode_model(graph.config, f"{path}.config"),
+        "base": None if base is None else _encode(base, f"{path}.base"),
+        "journal": journal,
+    }
 
 
 def _encode_model(obj: BaseModel, path: str) -> dict[str, Any]:
@@ -411,11 +417,17 @@ def _decode_graph(obj: dict[str, Any]) -> FleetGraph:
         isinstance(e, tuple) and len(e) in (3, 4) and isinstance(e[1], tuple) for e in entries
     ):
         raise NotSnapshotable("a fleet graph journal that is not a list of call entries")
+    base = _decode(obj.get("base"))
+    if base is not None and not isinstance(base, dict):
+        raise NotSnapshotable("a fleet graph whose base state is not a map")
     try:
-        return FleetGraph.from_journal(entries, config)
+        if base is None:
+            return FleetGraph.from_journal(entries, config)
+        return FleetGraph.from_state(base, entries, config)
     except Exception as exc:  # noqa: BLE001 - any failure: the journal does not fit this code
+        what = "journal" if base is None else "state and journal"
         raise NotSnapshotable(
-            f"the fleet graph journal does not replay ({type(exc).__name__}: {exc})"
+            f"the fleet graph {what} does not replay ({type(exc).__name__}: {exc})"
         ) from None
 
 

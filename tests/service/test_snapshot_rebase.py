@@ -1,0 +1,199 @@
+"""Snapshots of the iSAM2 graph methods through rebases (graph/graph_state.py).
+
+Every `graph.rebase_every_factors` new factors the live FleetGraph rebuilds itself, with a fresh
+iSAM2, from its own state as plain data; a snapshot stores that state and the journal since.
+Shown here: a graph rebuilt from the state and the journal is the live graph bit for bit (with
+pending cross-frame ranges and a merge among the calls); estimators restored from a snapshot
+and fed the rest equal the never-stopped ones; a rebase moves the estimate by less than a few
+millimetres (it changes how iSAM2 was built, not the problem); a graph with a factor that has no
+plain form (RSSI, a Python closure) keeps its whole journal and still restores; and the session
+layer on a real SQLite file restarts a rebased fleet from its snapshot to the never-stopped
+estimates.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from api.app import create_app
+from gpc_server.config import GPCConfig
+from gpc_server.datasets import load_dataset
+from gpc_server.methods import make_estimator
+from gpc_server.runlog import RunLog
+from gpc_server.service.snapshot import capture, restore
+from graph.config import GraphConfig
+from graph.fleet_graph import FleetGraph
+
+# small, so that the 123-packet test fleets rebase several times
+REBASING = GPCConfig.model_validate({"graph": {"rebase_every_factors": 12}})
+
+
+def _fed(method: str, run: RunLog, n: int, cfg: GPCConfig = REBASING) -> Any:
+    est = make_estimator(method, run.header.meta, cfg)
+    for spec in run.header.agents:
+        est.add_agent(spec)
+    for p in run.packets[:n]:
+        est.ingest(p)
+    return est
+
+
+def _assert_same_graph(got: FleetGraph, want: FleetGraph) -> None:
+    est_got, est_want = got.latest_estimates(), want.latest_estimates()
+    assert set(est_got) == set(est_want)
+    for a in est_want:
+        np.testing.assert_array_equal(est_got[a].xyt, est_want[a].xyt)
+        np.testing.assert_array_equal(est_got[a].cov_xyt, est_want[a].cov_xyt)
+        np.testing.assert_array_equal(got.trajectory(a).xyt, want.trajectory(a).xyt)
+        np.testing.assert_array_equal(got.keyframe_covariances(a), want.keyframe_covariances(a))
+        assert got.merge_info(a) == want.merge_info(a)
+    assert got.counts() == want.counts()
+    assert got.rejections == want.rejections
+
+
+@pytest.fixture(scope="module")
+def unknown_frames() -> RunLog:
+    """3 agents (603 packets), 2 in their own frames: ranges are buffered (37 at packet 527),
+    then the frames merge by range alignment at packets 527 and 557."""
+    return load_dataset("sim:agents=3,steps=200,known_start=first,seed=2", GPCConfig())
+
+
+def test_a_rebased_graph_rebuilt_from_state_and_journal_is_the_live_graph(
+    unknown_frames: RunLog,
+) -> None:
+    est = _fed("odom-range", unknown_frames, len(unknown_frames.packets) // 2)
+    live = est._graph
+    base = live.base_state()
+    assert base is not None and live.counts()["factors"] > 3 * 12  # rebased more than once
+    rebuilt = FleetGraph.from_state(base, live.journal(), live.config)
+    _assert_same_graph(rebuilt, live)
+
+
+def test_estimators_restored_from_a_rebased_snapshot_equal_the_never_stopped(
+    unknown_frames: RunLog,
+) -> None:
+    run = unknown_frames
+    for method in ("odom-range", "odom-range-icp"):
+        for cut in (400, 540):  # ranges buffered; one frame merged, the other's buffered
+            never_stopped = _fed(method, run, cut)
+            assert never_stopped._graph.base_state() is not None
+            assert never_stopped._graph._pending_ranges
+            blob = capture(never_stopped)
+            doc = msgpack.unpackb(blob)
+            assert doc["attrs"]["_graph"]["base"] is not None
+            restarted = restore(make_estimator(method, run.header.meta, REBASING), blob)
+            _assert_same_graph(restarted._graph, never_stopped._graph)
+            for p in run.packets[cut:]:
+                never_stopped.ingest(p)
+                restarted.ingest(p)
+            want, got = never_stopped.trajectories(), restarted.trajectories()
+            assert set(got) == set(want) == set(run.agents)
+            for a, t in want.items():
+                np.testing.assert_array_equal(got[a].stamps_s, t.stamps_s)
+                if method == "odom-range":
+                    np.testing.assert_array_equal(got[a].xyt, t.xyt)
+                    np.testing.assert_array_equal(got[a].cov_xyt, t.cov_xyt)
+                else:  # ICP runs again after the restore: open3d's threaded sums (~1e-8 m seen)
+                    np.testing.assert_allclose(got[a].xyt, t.xyt, rtol=0, atol=1e-6)
+            assert restarted.stats() == never_stopped.stats()
+            merged = set(never_stopped.stats()["merge_state"].values())
+            assert merged == {"merged"}, merged
+
+
+def test_a_rebase_changes_the_estimate_by_millimetres_only(unknown_frames: RunLog) -> None:
+    never = GPCConfig.model_validate({"graph": {"rebase_every_factors": None}})
+    plain = _fed("odom-range", unknown_frames, len(unknown_frames.packets), never)
+    rebased = _fed("odom-range", unknown_frames, len(unknown_frames.packets))
+    assert plain._graph.base_state() is None and rebased._graph.base_state() is not None
+    want, got = plain.trajectories(), rebased.trajectories()
+    worst = max(float(np.abs(got[a].xyt[:, :2] - want[a].xyt[:, :2]).max()) for a in want)
+    assert worst < 5e-3, worst
+
+
+def test_a_graph_with_a_closure_factor_keeps_its_journal_and_restores() -> None:
+    g = FleetGraph(GraphConfig(rebase_every_factors=4))
+    g.add_agent("a", np.zeros(3))
+    cov = np.diag([1e-4, 1e-4, 1e-5])
+    for k in range(1, 80):
+        g.add_odometry("a", 0.1 * k, np.array([0.1, 0.0, 0.02]), cov)
+        if k == 40:
+            assert g.base_state() is not None  # rebased on the odometry factors
+            g.add_rssi(
+                "a",
+                0.1 * k,
+                np.array([3.0, 1.0]),
+                -50.0,
+                sigma_db=4.0,
+                tx_power_dbm=-40.0,
+                path_loss_exponent=2.0,
+            )
+        g.update()
+    assert g._rebase_blocked is not None and "CustomFactor" in g._rebase_blocked
+    assert [e for e in g.journal() if e[0] == "add_rssi"]  # the journal since the last base
+    base = g.base_state()
+    assert base is not None
+    _assert_same_graph(FleetGraph.from_state(base, g.journal(), g.config), g)
+
+
+def _post(app: TestClient, fid: str, auth: dict[str, str], packets: list[Any]) -> None:
+    doc = {"packets": [p.model_dump(mode="json", exclude_none=True) for p in packets]}
+    r = app.post(f"/v1/fleets/{fid}/measurements?wait=true", json=doc, headers=auth)
+    assert r.status_code == 200, r.text
+
+
+def _new_fleet(app: TestClient, method: str, run: RunLog) -> tuple[str, dict[str, str]]:
+    admin = {"Authorization": f"Bearer {app.app.state.service.admin_token}"}  # type: ignore[attr-defined]
+    meta = run.header.meta.model_dump(mode="json")
+    r = app.post("/v1/fleets", json={"method": method, "meta": meta}, headers=admin)
+    assert r.status_code == 201, r.text
+    fid, auth = r.json()["fleet_id"], {"Authorization": f"Bearer {r.json()['token']}"}
+    for spec in run.header.agents:
+        r = app.post(f"/v1/fleets/{fid}/agents", json=spec.model_dump(mode="json"), headers=auth)
+        assert r.status_code == 201, r.text
+    return fid, auth
+
+
+def _trajectories(app: TestClient, fid: str, auth: dict[str, str], run: RunLog) -> dict[str, Any]:
+    out = {}
+    for a in run.agents:
+        r = app.get(f"/v1/fleets/{fid}/agents/{a}/trajectory", headers=auth)
+        assert r.status_code == 200, r.text
+        out[a] = r.json()
+    return out
+
+
+def test_a_rebased_fleet_restarts_from_its_snapshot_to_the_never_stopped_estimates(
+    tmp_path: Path, unknown_frames: RunLog
+) -> None:
+    """Session layer, real SQLite file, `odom-range`: fleet R stops after `cut` packets (a clean
+    stop snapshots) and restarts from the snapshot; fleet N, fed the same batches, never stops."""
+    run, cut = unknown_frames, len(unknown_frames.packets) // 2
+    cfg = REBASING.model_copy(
+        update={"server": REBASING.server.model_copy(update={"snapshot_every": 50})}
+    )
+    fleets: dict[str, tuple[str, dict[str, str]]] = {}
+    with TestClient(create_app(cfg, data_dir=tmp_path / "r")) as app:
+        fid, auth = _new_fleet(app, "odom-range", run)
+        _post(app, fid, auth, run.packets[:cut])
+        fleets["restarted"] = (fid, auth)
+    with TestClient(create_app(cfg, data_dir=tmp_path / "r")) as app:
+        fid, auth = fleets["restarted"]
+        f = app.get(f"/v1/fleets/{fid}", headers=auth).json()
+        assert f["not_snapshotable"] is None
+        assert f["restored_from"] == cut + len(run.agents)  # nothing replayed
+        _post(app, fid, auth, run.packets[cut:])
+        got = _trajectories(app, fid, auth, run)
+    with TestClient(create_app(cfg, data_dir=tmp_path / "n")) as app:
+        fid, auth = _new_fleet(app, "odom-range", run)
+        _post(app, fid, auth, run.packets[:cut])
+        _post(app, fid, auth, run.packets[cut:])
+        want = _trajectories(app, fid, auth, run)
+    for a in run.agents:
+        assert got[a]["stamps_s"] == want[a]["stamps_s"]
+        assert got[a]["xyt"] == want[a]["xyt"]
+        assert got[a]["cov_xyt"] == want[a]["cov_xyt"]
