@@ -30,6 +30,7 @@ import gtsam
 import numpy as np
 
 from api.errors import GraphError
+from graph.odometry_chain import Increment
 
 if TYPE_CHECKING:  # pragma: no cover
     from graph.fleet_graph import FleetGraph
@@ -78,93 +79,112 @@ class GraphStateError(GraphError):
     """The graph holds something that has no plain-data form (the message says what)."""
 
 
-# --- noise models and factors ----------------------------------------------------------------
+# --- noise models and factors, as rows of numbers ------------------------------------------------
+#
+# A factor is one int row (type, key 1, key 2, noise type, noise dim, robust kernel) and one float
+# row (measurement x, y, theta or range, kernel width, 9 noise parameters: a sigma, the sigmas,
+# or the square-root information R row by row). Tables of rows encode in one piece (raw bytes).
+
+INT_COLS, FLOAT_COLS = 6, 13
+_NONE, _PRIOR, _BETWEEN, _RANGE = 0, 1, 2, 3
+_UNIT, _ISO, _DIAG, _GAUSS = 1, 2, 3, 4
+_KERNELS = {0: None, 1: "huber", 2: "cauchy"}
 
 
-def noise_to_plain(model: gtsam.noiseModel.Base, config_width: float) -> tuple[Any, ...]:
-    """A noise model as numbers (robust kernels: their type; the width is the graph's)."""
+def _noise_row(model: gtsam.noiseModel.Base, width: float) -> tuple[list[int], list[float]]:
+    """(noise type, dim, kernel), (width, 9 parameters) of a noise model."""
     nm = gtsam.noiseModel
+    kernel = 0
     if isinstance(model, nm.Robust):
         estimator = model.robust()
-        kind = (
-            "huber"
-            if isinstance(estimator, nm.mEstimator.Huber)
-            else "cauchy"
-            if isinstance(estimator, nm.mEstimator.Cauchy)
-            else None
-        )
-        if kind is None:
+        if isinstance(estimator, nm.mEstimator.Huber):
+            kernel = 1
+        elif isinstance(estimator, nm.mEstimator.Cauchy):
+            kernel = 2
+        else:
             raise GraphStateError(f"a robust kernel {type(estimator).__name__}")
-        return ("robust", kind, float(config_width), noise_to_plain(model.noise(), config_width))
-    if isinstance(model, nm.Constrained):
-        raise GraphStateError("a constrained noise model")
+        model = model.noise()
+    params = [0.0] * 9
+    dim = int(model.dim())
+    if isinstance(model, nm.Constrained | nm.Robust) or dim > 3:
+        raise GraphStateError(f"a noise model {type(model).__name__} of dimension {dim}")
     if isinstance(model, nm.Unit):
-        return ("unit", int(model.dim()))
-    if isinstance(model, nm.Isotropic):
-        return ("iso", int(model.dim()), float(model.sigmas()[0]))
-    if isinstance(model, nm.Diagonal):
-        return ("diag", np.array(model.sigmas(), dtype=float))
-    if isinstance(model, nm.Gaussian):
-        return ("gauss", np.array(model.R(), dtype=float))
-    raise GraphStateError(f"a noise model {type(model).__name__}")
+        tag = _UNIT
+    elif isinstance(model, nm.Isotropic):
+        tag, params[0] = _ISO, float(model.sigmas()[0])
+    elif isinstance(model, nm.Diagonal):
+        tag = _DIAG
+        params[:dim] = [float(v) for v in model.sigmas()]
+    elif isinstance(model, nm.Gaussian):
+        tag = _GAUSS
+        params[: dim * dim] = [float(v) for v in np.asarray(model.R(), dtype=float).ravel()]
+    else:
+        raise GraphStateError(f"a noise model {type(model).__name__}")
+    return [tag, dim, kernel], [float(width) if kernel else 0.0, *params]
 
 
-def noise_from_plain(p: tuple[Any, ...]) -> gtsam.noiseModel.Base:
+def _noise_from_row(ints: Any, floats: Any) -> gtsam.noiseModel.Base:
     nm = gtsam.noiseModel
-    tag = p[0]
-    if tag == "robust":
-        _, kind, width, base = p
-        make = nm.mEstimator.Huber if kind == "huber" else nm.mEstimator.Cauchy
-        if kind not in ("huber", "cauchy"):
-            raise GraphStateError(f"a robust kernel {kind!r}")
-        return nm.Robust.Create(make.Create(float(width)), noise_from_plain(base))
-    if tag == "unit":
-        return nm.Unit.Create(int(p[1]))
-    if tag == "iso":
-        return nm.Isotropic.Sigma(int(p[1]), float(p[2]))
-    if tag == "diag":
-        return nm.Diagonal.Sigmas(np.asarray(p[1], dtype=float))
-    if tag == "gauss":
-        return nm.Gaussian.SqrtInformation(np.asarray(p[1], dtype=float), False)
-    raise GraphStateError(f"a noise model {tag!r}")
+    tag, dim, kernel = int(ints[0]), int(ints[1]), int(ints[2])
+    p = floats[1:]
+    base: gtsam.noiseModel.Base
+    if tag == _UNIT:
+        base = nm.Unit.Create(dim)
+    elif tag == _ISO:
+        base = nm.Isotropic.Sigma(dim, float(p[0]))
+    elif tag == _DIAG:
+        base = nm.Diagonal.Sigmas(np.array(p[:dim], dtype=float))
+    elif tag == _GAUSS:
+        base = nm.Gaussian.SqrtInformation(np.array(p[: dim * dim]).reshape(dim, dim), False)
+    else:
+        raise GraphStateError(f"a noise model of type {tag}")
+    if kernel == 0:
+        return base
+    name = _KERNELS.get(kernel)
+    if name is None:
+        raise GraphStateError(f"a robust kernel of type {kernel}")
+    make = nm.mEstimator.Huber if name == "huber" else nm.mEstimator.Cauchy
+    return nm.Robust.Create(make.Create(float(floats[0])), base)
 
 
 def _xyt(pose: gtsam.Pose2) -> tuple[float, float, float]:
     return (float(pose.x()), float(pose.y()), float(pose.theta()))
 
 
-def factor_to_plain(factor: gtsam.NonlinearFactor, config_width: float) -> tuple[Any, ...]:
-    """A factor as (type, keys..., measurement, noise); `GraphStateError` for a custom one."""
-    keys = list(map(int, factor.keys()))
+def factor_row(factor: gtsam.NonlinearFactor | None, width: float) -> tuple[list[int], list[float]]:
+    """A factor as one int row and one float row (None: a row of zeros); `GraphStateError` for
+    a factor without a plain form (a `CustomFactor`)."""
+    if factor is None:
+        return [_NONE] * INT_COLS, [0.0] * FLOAT_COLS
+    keys = list(map(int, factor.keys())) + [0]
     if isinstance(factor, gtsam.PriorFactorPose2):
-        noise = noise_to_plain(factor.noiseModel(), config_width)
-        return ("prior", keys[0], _xyt(factor.prior()), noise)
-    if isinstance(factor, gtsam.BetweenFactorPose2):
-        noise = noise_to_plain(factor.noiseModel(), config_width)
-        return ("between", keys[0], keys[1], _xyt(factor.measured()), noise)
-    if isinstance(factor, gtsam.RangeFactorPose2):
-        noise = noise_to_plain(factor.noiseModel(), config_width)
-        return ("range", keys[0], keys[1], float(factor.measured()), noise)
-    raise GraphStateError(
-        f"a {type(factor).__name__} (RSSI, landmark and range-bearing factors are Python "
-        "closures): this graph keeps its journal instead"
-    )
-
-
-def factor_from_plain(p: tuple[Any, ...]) -> gtsam.NonlinearFactor:
-    tag = p[0]
-    if tag == "prior":
-        _, key, xyt, noise = p
-        return gtsam.PriorFactorPose2(int(key), gtsam.Pose2(*xyt), noise_from_plain(noise))
-    if tag == "between":
-        _, k1, k2, xyt, noise = p
-        return gtsam.BetweenFactorPose2(
-            int(k1), int(k2), gtsam.Pose2(*xyt), noise_from_plain(noise)
+        tag, measurement = _PRIOR, list(_xyt(factor.prior()))
+    elif isinstance(factor, gtsam.BetweenFactorPose2):
+        tag, measurement = _BETWEEN, list(_xyt(factor.measured()))
+    elif isinstance(factor, gtsam.RangeFactorPose2):
+        tag, measurement = _RANGE, [float(factor.measured()), 0.0, 0.0]
+    else:
+        raise GraphStateError(
+            f"a {type(factor).__name__} (RSSI, landmark and range-bearing factors are Python "
+            "closures): this graph keeps its journal instead"
         )
-    if tag == "range":
-        _, k1, k2, range_m, noise = p
-        return gtsam.RangeFactorPose2(int(k1), int(k2), float(range_m), noise_from_plain(noise))
-    raise GraphStateError(f"a factor {tag!r}")
+    noise_ints, noise_floats = _noise_row(factor.noiseModel(), width)
+    return [tag, keys[0], keys[1], *noise_ints], [*measurement, *noise_floats]
+
+
+def factor_from_row(ints: Any, floats: Any) -> gtsam.NonlinearFactor | None:
+    tag = int(ints[0])
+    if tag == _NONE:
+        return None
+    k1, k2 = int(ints[1]), int(ints[2])
+    noise = _noise_from_row(ints[3:], floats[3:])
+    if tag == _PRIOR:
+        return gtsam.PriorFactorPose2(k1, gtsam.Pose2(*map(float, floats[:3])), noise)
+    if tag == _BETWEEN:
+        return gtsam.BetweenFactorPose2(k1, k2, gtsam.Pose2(*map(float, floats[:3])), noise)
+    if tag == _RANGE:
+        return gtsam.RangeFactorPose2(k1, k2, float(floats[0]), noise)
+    raise GraphStateError(f"a factor of type {tag}")
 
 
 # --- the whole graph -----------------------------------------------------------------------------
@@ -179,44 +199,58 @@ def _check_attributes(graph: FleetGraph) -> None:
         )
 
 
+def _table(old: np.ndarray | None, done: int, rows: list[list[Any]], cols: int, dtype: Any) -> Any:
+    new = np.array(rows, dtype=dtype).reshape(-1, cols)
+    return new if old is None else np.concatenate([old[:done], new])
+
+
 def export_state(graph: FleetGraph) -> dict[str, Any]:
     """The graph's state as plain data, after an `update()` (nothing pending).
 
-    Records up to `graph._base_records` are taken from the graph's base (they were built from
-    it); only the newer ones are converted. Nothing returned aliases the live graph's mutable
+    Records up to `graph._base_records` come from the graph's base (they were built from it);
+    only the newer ones are converted. Nothing returned aliases the live graph's mutable
     containers. Raises `GraphStateError` for a factor without a plain form.
     """
     if graph._new_records or graph._new_guesses:
         raise GraphError("export_state needs an update() first: factors are pending")
     _check_attributes(graph)
     width = graph.config.robust_kernel_width
-    base = graph._base
-    done = graph._base_records
-    old = base["records"] if base is not None else []
-    records: list[tuple[Any, ...]] = list(old[:done])
+    base, done = graph._base, graph._base_records
+    f_ints, f_floats, g_ints, g_floats = [], [], [], []
     for record in graph._records[done:]:
-        gaussian = None if record.gaussian is None else factor_to_plain(record.gaussian, width)
-        records.append(
-            (factor_to_plain(record.factor, width), record.kind, gaussian, record.gauge_of)
-        )
+        fi, ff = factor_row(record.factor, width)
+        gi, gf = factor_row(record.gaussian, width)
+        f_ints.append(fi)
+        f_floats.append(ff)
+        g_ints.append(gi)
+        g_floats.append(gf)
+    new = graph._records[done:]
+
+    def old(name: str) -> Any:
+        return None if base is None else base[name]
+
     theta = graph._isam.getLinearizationPoint()
     keys = np.array(sorted(map(int, theta.keys())), dtype=np.int64)
     values = np.array([_xyt(theta.atPose2(int(k))) for k in keys], dtype=float).reshape(-1, 3)
-    agents = [
-        (
-            a.agent_id,
-            a.index,
-            a.frame,
-            list(a.keyframe_stamps_us),
-            a.last_stamp_us,
-            a.latest_key,
-            tuple(a.pending),
-            [(s, k, tuple(inc)) for s, (k, inc) in a.history.items()],
-            list(a.keyframe_by_stamp.items()),
-            list(a.merged_by),
+    agents = []
+    for a in graph._agents.values():
+        hist = a.history
+        agents.append(
+            (
+                a.agent_id,
+                a.index,
+                a.frame,
+                np.array(a.keyframe_stamps_us, dtype=np.int64),
+                a.last_stamp_us,
+                a.latest_key,
+                np.array(a.pending, dtype=float),
+                np.array(list(hist), dtype=np.int64),
+                np.array([k for k, _ in hist.values()], dtype=np.int64),
+                np.array([inc for _, inc in hist.values()], dtype=float).reshape(-1, 9),
+                np.array(list(a.keyframe_by_stamp.items()), dtype=np.int64).reshape(-1, 2),
+                list(a.merged_by),
+            )
         )
-        for a in graph._agents.values()
-    ]
     candidates = [
         (
             c.agent_a,
@@ -249,10 +283,17 @@ def export_state(graph: FleetGraph) -> dict[str, Any]:
         )
         for m in graph._pending_range_bearings
     ]
+    kinds = [] if base is None else base["kinds"][:done]
+    gauges = [] if base is None else base["gauge_of"][:done]
     return {
         "version": STATE_VERSION,
-        "records": records,
-        "removed": [bool(r.removed) for r in graph._records],
+        "factor_ints": _table(old("factor_ints"), done, f_ints, INT_COLS, np.int64),
+        "factor_floats": _table(old("factor_floats"), done, f_floats, FLOAT_COLS, float),
+        "gaussian_ints": _table(old("gaussian_ints"), done, g_ints, INT_COLS, np.int64),
+        "gaussian_floats": _table(old("gaussian_floats"), done, g_floats, FLOAT_COLS, float),
+        "kinds": kinds + [r.kind for r in new],
+        "gauge_of": gauges + [r.gauge_of for r in new],
+        "removed": np.array([r.removed for r in graph._records], dtype=bool),
         "keys": keys,
         "values": values,
         "agents": agents,
@@ -282,23 +323,28 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
 
     if state.get("version") != STATE_VERSION:
         raise GraphStateError(f"graph state version {state.get('version')} (this code reads 1)")
-    plain = state["records"]
-    removed = state["removed"]
-    if len(removed) != len(plain) or reuse > len(graph._records):
-        raise GraphStateError("a graph state whose records and removed flags disagree")
+    f_ints, f_floats = state["factor_ints"], state["factor_floats"]
+    g_ints, g_floats = state["gaussian_ints"], state["gaussian_floats"]
+    kinds, gauges, removed = state["kinds"], state["gauge_of"], state["removed"]
+    n = len(kinds)
+    if not all(
+        len(t) == n for t in (f_ints, f_floats, g_ints, g_floats, gauges, removed)
+    ) or reuse > min(n, len(graph._records)):
+        raise GraphStateError("a graph state whose record tables disagree in length")
     records = graph._records[:reuse]
     for record, flag in zip(records, removed, strict=False):
-        record.removed = flag
-    for (factor, kind, gaussian, gauge_of), flag in zip(
-        plain[reuse:], removed[reuse:], strict=True
-    ):
+        record.removed = bool(flag)
+    for i in range(reuse, n):
+        factor = factor_from_row(f_ints[i], f_floats[i])
+        if factor is None:
+            raise GraphStateError(f"record {i} of a graph state has no factor")
         records.append(
             _Record(
-                factor_from_plain(factor),
-                kind,
-                gaussian=None if gaussian is None else factor_from_plain(gaussian),
-                gauge_of=gauge_of,
-                removed=flag,
+                factor,
+                str(kinds[i]),
+                gaussian=factor_from_row(g_ints[i], g_floats[i]),
+                gauge_of=gauges[i],
+                removed=bool(removed[i]),
             )
         )
     graph._records = records
@@ -311,7 +357,9 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
         last_us,
         latest_key,
         pending,
-        history,
+        hist_stamps,
+        hist_keyframes,
+        hist_increments,
         by_stamp,
         merged_by,
     ) in state["agents"]:
@@ -319,11 +367,14 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
             agent_id=agent_id,
             index=int(index),
             frame=frame,
-            keyframe_stamps_us=list(stamps),
+            keyframe_stamps_us=[int(v) for v in stamps],
             last_stamp_us=int(last_us),
             latest_key=int(latest_key),
-            pending=tuple(pending),
-            history={int(s): (int(k), tuple(inc)) for s, k, inc in history},
+            pending=_increment(pending),
+            history={
+                int(s): (int(k), _increment(inc))
+                for s, k, inc in zip(hist_stamps, hist_keyframes, hist_increments, strict=True)
+            },
             keyframe_by_stamp={int(s): int(k) for s, k in by_stamp},
             merged_by=list(merged_by),
         )
@@ -368,3 +419,11 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
     graph._base = state
     graph._base_records = len(records)
     graph._journal = []
+
+
+def _increment(values: Any) -> Increment:
+    """An odometry_chain Increment (a 9-tuple of Python floats) from a stored row."""
+    inc = tuple(float(v) for v in values)
+    if len(inc) != 9:
+        raise GraphStateError(f"an odometry increment of {len(inc)} numbers (9 expected)")
+    return inc  # type: ignore[return-value]

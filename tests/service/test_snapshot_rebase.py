@@ -74,35 +74,37 @@ def test_a_rebased_graph_rebuilt_from_state_and_journal_is_the_live_graph(
     _assert_same_graph(rebuilt, live)
 
 
+@pytest.mark.parametrize(
+    "method", ["odom-range", pytest.param("odom-range-icp", marks=pytest.mark.slow)]
+)
 def test_estimators_restored_from_a_rebased_snapshot_equal_the_never_stopped(
-    unknown_frames: RunLog,
+    unknown_frames: RunLog, method: str
 ) -> None:
     run = unknown_frames
-    for method in ("odom-range", "odom-range-icp"):
-        for cut in (400, 540):  # ranges buffered; one frame merged, the other's buffered
-            never_stopped = _fed(method, run, cut)
-            assert never_stopped._graph.base_state() is not None
-            assert never_stopped._graph._pending_ranges
-            blob = capture(never_stopped)
-            doc = msgpack.unpackb(blob)
-            assert doc["attrs"]["_graph"]["base"] is not None
-            restarted = restore(make_estimator(method, run.header.meta, REBASING), blob)
-            _assert_same_graph(restarted._graph, never_stopped._graph)
-            for p in run.packets[cut:]:
-                never_stopped.ingest(p)
-                restarted.ingest(p)
-            want, got = never_stopped.trajectories(), restarted.trajectories()
-            assert set(got) == set(want) == set(run.agents)
-            for a, t in want.items():
-                np.testing.assert_array_equal(got[a].stamps_s, t.stamps_s)
-                if method == "odom-range":
-                    np.testing.assert_array_equal(got[a].xyt, t.xyt)
-                    np.testing.assert_array_equal(got[a].cov_xyt, t.cov_xyt)
-                else:  # ICP runs again after the restore: open3d's threaded sums (~1e-8 m seen)
-                    np.testing.assert_allclose(got[a].xyt, t.xyt, rtol=0, atol=1e-6)
-            assert restarted.stats() == never_stopped.stats()
-            merged = set(never_stopped.stats()["merge_state"].values())
-            assert merged == {"merged"}, merged
+    for cut in (400, 540):  # ranges buffered; one frame merged, the other's buffered
+        never_stopped = _fed(method, run, cut)
+        assert never_stopped._graph.base_state() is not None
+        assert never_stopped._graph._pending_ranges
+        blob = capture(never_stopped)
+        doc = msgpack.unpackb(blob)
+        assert doc["attrs"]["_graph"]["base"] is not None
+        restarted = restore(make_estimator(method, run.header.meta, REBASING), blob)
+        _assert_same_graph(restarted._graph, never_stopped._graph)
+        for p in run.packets[cut:]:
+            never_stopped.ingest(p)
+            restarted.ingest(p)
+        want, got = never_stopped.trajectories(), restarted.trajectories()
+        assert set(got) == set(want) == set(run.agents)
+        for a, t in want.items():
+            np.testing.assert_array_equal(got[a].stamps_s, t.stamps_s)
+            if method == "odom-range":
+                np.testing.assert_array_equal(got[a].xyt, t.xyt)
+                np.testing.assert_array_equal(got[a].cov_xyt, t.cov_xyt)
+            else:  # ICP runs again after the restore: open3d's threaded sums (~1e-8 m seen)
+                np.testing.assert_allclose(got[a].xyt, t.xyt, rtol=0, atol=1e-6)
+        assert restarted.stats() == never_stopped.stats()
+        merged = set(never_stopped.stats()["merge_state"].values())
+        assert merged == {"merged"}, merged
 
 
 def test_a_rebase_changes_the_estimate_by_millimetres_only(unknown_frames: RunLog) -> None:
