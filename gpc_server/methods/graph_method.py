@@ -133,6 +133,12 @@ class GraphEstimator:
             else None
         )
 
+    @property
+    def graph(self) -> FleetGraph:
+        """The current FleetGraph (read access for front-ends: frames, merges, estimates); a
+        window restart (`fusion.window_s`) replaces it, so read it anew each time."""
+        return self._graph
+
     # --- Estimator protocol ------------------------------------------------------------------
 
     def add_agent(self, spec: AgentSpec) -> None:
