@@ -36,3 +36,20 @@ def test_gpc_merges_four_unknown_frames_on_true_hypotheses_only() -> None:
     assert sum(p.get("calibrations", 0) for p in pairs.values()) == fe["calibrations"]
     assert sum(p.get("verify_verified", 0) for p in pairs.values()) == fe["verify_verified"]
     assert all(a < b for a, b in (k.split("-") for k in pairs))
+
+
+@pytest.mark.slow  # about 8-12 s: a 600-packet outdoor replay with the learned front-end
+def test_gpc_merges_an_outdoor_agent_seen_from_7_to_10_m_by_the_range_ring_search() -> None:
+    """Outdoors the two agents stay 7.2-10.1 m apart (beyond the learned search's ~5 m reach):
+    the range ring search (`wide_search.py`) finds matches, verification passes them, and they
+    merge the unknown agent (measured: before the graph's range-only alignment would, which
+    alone gives a1 0.055 m, with the ring 0.048 m)."""
+    cfg = GPCConfig()
+    run = load_dataset("sim:world=outdoor,agents=2,steps=300,known_start=first,seed=5042", cfg)
+    truth = run.truth_trajectories()
+    res = run_method("gpc", run, cfg)
+    assert res.stats["merge_state"] == {"a0": "merged", "a1": "merged"}
+    fe = res.stats["frontend"]
+    assert fe["ring_matched"] >= 3 and fe["pairs"]["a0-a1"]["verify_verified"] == 1
+    per_agent = rmse_m(res.estimates, truth).per_agent_m
+    assert all(v is not None and v < 0.1 for v in per_agent.values()), per_agent

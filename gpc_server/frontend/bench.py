@@ -19,9 +19,11 @@ methods (default `gpc` beside `odom-range` and `odom-range-icp`, same runs, same
 seed: RMSE (eq. 20, over the agents in the world frame), agents merged into the world frame, the
 worst agent's RMSE, ms per packet of the ingest loop (graph update included, estimator setup and
 model loading excluded) and, for `gpc`, the front-end's share. `reachable` is the data's upper
-bound of "merged" for a scan front-end (`reachable_agents`): the agents joined to a known-start
-agent by a chain of keyframes (one per 2 s) that came within `OVERLAP_M` of each other in truth,
-in line of sight.
+bound of "merged" (`reachable_agents`): the agents joined to a known-start agent by a chain of
+agent pairs that either saw the same place from near enough (keyframes, one per 2 s, within
+`OVERLAP_M` of each other in truth, in line of sight) or exchanged at least
+`graph.range_merge_min_count` UWB ranges (`ranged_pairs`); `reachable_scan` counts the first kind
+of link only. An agent outside `reachable` cannot be merged by any method from this run's data.
 """
 
 from __future__ import annotations
@@ -307,12 +309,16 @@ def reachable_agents(
     overlap_m: float = OVERLAP_M,
     every_s: float = 2.0,
     walls_xy_m: Any = None,
+    ranged_pairs: set[frozenset[str]] | None = None,
 ) -> list[str]:
     """The agents a scan front-end could merge at all: joined to an agent of `known` by a chain
     of agent pairs whose keyframes (one per `every_s` of each truth trajectory) came within
     `overlap_m` of each other at any two times (and, given the world's walls, saw each other:
-    no wall between them). An agent outside it never saw what another saw from near enough: a
-    limit of the run, not of the method (the graph may still merge it on ranges alone)."""
+    no wall between them), or, given `ranged_pairs`, that exchanged enough UWB ranges
+    (`ranged_pairs`): those the ranges can align (the graph's range alignment; the front-end's
+    range ring search where the scans also overlap). An agent outside it never saw what another
+    saw from near enough and never ranged with a reachable one: a limit of the run, not of the
+    method."""
     from gpc_server.sim.sensors import walls_crossed
     from gpc_server.sim.worlds import World
 
@@ -329,6 +335,10 @@ def reachable_agents(
         for b in truth:
             if b in reached:
                 continue
+            if ranged_pairs is not None and frozenset((a, b)) in ranged_pairs:
+                reached.add(b)
+                frontier.append(b)
+                continue
             gap = np.linalg.norm(pts[a][:, None] - pts[b][None], axis=2)
             i, j = np.nonzero(gap <= overlap_m)
             if len(i) and len(walls):
@@ -338,6 +348,21 @@ def reachable_agents(
                 reached.add(b)
                 frontier.append(b)
     return sorted(reached)
+
+
+def ranged_pairs(packets: Any, min_interval_s: float, min_count: int) -> set[frozenset[str]]:
+    """Agent pairs with at least `min_count` ranges at least `min_interval_s` apart (the graph's
+    thinning), the least a range alignment of two frames is tried on
+    (`graph.range_merge_min_count`)."""
+    last: dict[frozenset[str], float] = {}
+    count: dict[frozenset[str], int] = {}
+    for p in packets:
+        for r in p.ranges:
+            key = frozenset((p.agent_id, r.to_agent))
+            if p.stamp_s - last.get(key, -math.inf) >= min_interval_s:
+                last[key] = p.stamp_s
+                count[key] = count.get(key, 0) + 1
+    return {k for k, n in count.items() if n >= min_count}
 
 
 def bench_fleet(
@@ -357,7 +382,11 @@ def bench_fleet(
         truth = run.truth_trajectories()
         known = [a.agent_id for a in run.header.agents if a.start_pose is not None]
         walls = run.header.meta.map_walls_xy_m
-        reachable = len(reachable_agents(truth, known, walls_xy_m=walls))
+        reachable_scan = len(reachable_agents(truth, known, walls_xy_m=walls))
+        ranged = ranged_pairs(
+            run.packets, cfg.graph.range_min_interval_s, cfg.graph.range_merge_min_count
+        )
+        reachable = len(reachable_agents(truth, known, walls_xy_m=walls, ranged_pairs=ranged))
         for method in methods:
             est = make_estimator(method, run.header.meta, cfg)
             t0 = time.perf_counter()
@@ -379,6 +408,7 @@ def bench_fleet(
                     "merged": sum(v == "merged" for v in stats["merge_state"].values()),
                     "agents": len(stats["merge_state"]),
                     "reachable": reachable,
+                    "reachable_scan": reachable_scan,
                     "worst_agent_rmse_m": max(per_agent, default=None),
                     "ms_per_packet": 1000 * wall_s / len(run.packets),
                     "frontend_ms_per_packet": 1000 * frontend.get("busy_s", 0.0) / len(run.packets),

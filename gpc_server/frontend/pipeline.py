@@ -67,6 +67,7 @@ from gpc_server.frontend.verification import (
     oriented,
     verify,
 )
+from gpc_server.frontend.wide_search import RingSearchSettings, ring_search
 from gpc_server.methods.graph_method import GraphEstimator
 from gpc_server.runlog import RunMeta
 from graph.types import WORLD_FRAME, RelativePoseMeasurement, own_frame
@@ -96,6 +97,22 @@ class FrontEndSettings:
     min_sigma_rad: float = float(np.radians(1.0))
     max_pending: int = 30  # unverified matches kept per agent pair
     radio_factors: bool = False  # translation-only radio relative poses (module docstring)
+    # Beyond the learned search's reach: the range ring search (`wide_search.py`) for keyframe
+    # pairs whose distance the ranges bound to a band of at most `ring_max_band_m`, up to a
+    # reach that scales with the sensor and the place: `ring_reach_frac` of the sensor's
+    # range_max_m, and no farther than what both scans see (the `ring_extent_q` quantile of
+    # their returns' ranges). Indoors (rooms of 4-8 m) that is about the learned reach; outdoors
+    # with a 30 m lidar, 18 m.
+    ring_reach_frac: float = 0.6
+    ring_extent_q: float = 0.75
+    ring_max_band_m: float = 3.0
+    ring_max_dt_s: float = 2.0  # keyframes at most this far apart in time (ranges are local)
+    ring_k: int = 1  # ring candidates queued per new keyframe (nearest upper bound first)
+    ring_min_overlap: float = 0.4  # of b's points on a's cells after ICP (the match confidence)
+    ring: RingSearchSettings = RingSearchSettings()
+    # keep searching agent pairs that the graph put into one frame without a verified scan
+    # match between them (its range-only alignments): their verified matches then refine it
+    refine_range_merges: bool = True
     verify: VerifySettings = VerifySettings()
 
 
@@ -108,6 +125,7 @@ class _Keyframe:
     descriptor: np.ndarray
     points_xy: np.ndarray  # (P, 2) for ICP
     sensor_kind: str = "lidar2d"
+    ring_reach_m: float = 0.0  # how far the ring search may look from here (`FrontEndSettings`)
 
 
 @dataclass
@@ -126,7 +144,13 @@ class GPCFrontEnd:
     counts: dict[str, int] = field(default_factory=dict)
     _keyframes: dict[str, list[_Keyframe]] = field(default_factory=dict)
     _last_s: dict[str, float] = field(default_factory=dict)
-    _queue: list[tuple[float, int, _Keyframe, _Keyframe]] = field(default_factory=list)
+    # (-priority, seq, a, b, band): band (lo, hi) m for the ring search, None for the learned one
+    _queue: list[tuple[float, int, _Keyframe, _Keyframe, tuple[float, float] | None]] = field(
+        default_factory=list
+    )
+    # union-find over agents joined by a verified scan match (or both known-start): a pair not
+    # joined stays open to searches even when the graph aligned their frames on ranges alone
+    _joined: dict[str, str] = field(default_factory=dict)
     _pending: dict[tuple[str, str], PairEvidence] = field(default_factory=dict)
     _verified: dict[tuple[str, str], RelativePoseMeasurement] = field(default_factory=dict)
     # "a-b" -> counts of one agent pair: searches, outcomes, verdicts (`stats()["pairs"]`)
@@ -152,6 +176,27 @@ class GPCFrontEnd:
     # --- fed by GPCEstimator
     def add_agent(self, spec: AgentSpec) -> None:
         self.evidence.add_agent(spec)
+        self._joined.setdefault(spec.agent_id, spec.agent_id)
+        if spec.start_pose is not None:  # known starts share the world frame exactly
+            self._join(spec.agent_id, WORLD_FRAME)
+
+    def _root(self, agent_id: str) -> str:
+        j = self._joined
+        j.setdefault(agent_id, agent_id)
+        while j[agent_id] != agent_id:
+            j[agent_id] = j[j[agent_id]]
+            agent_id = j[agent_id]
+        return agent_id
+
+    def _join(self, a: str, b: str) -> None:
+        self._joined[self._root(a)] = self._root(b)
+
+    def _open(self, a: str, b: str) -> bool:
+        """Is the agent pair still worth a search: other graph frames, or (with
+        `refine_range_merges`) one frame that no verified scan match joins?"""
+        if self.frame_of(a) != self.frame_of(b):
+            return True
+        return self.settings.refine_range_merges and self._root(a) != self._root(b)
 
     def record(self, packet: MeasurementPacket) -> None:
         self.evidence.record(packet)
@@ -236,11 +281,18 @@ class GPCFrontEnd:
         desc = cal.model.descriptor(z[None]).detach().numpy()[0]
         pts = planar(points_of(values, sensor))
         self._count("keyframes")
-        return _Keyframe(agent_id, stamp_s, obs, z, desc, pts, sensor.kind)
+        s = self.settings
+        seen = np.hypot(pts[:, 0], pts[:, 1])
+        extent = float(np.quantile(seen, s.ring_extent_q)) if len(seen) else 0.0
+        reach = min(s.ring_reach_frac * sensor.range_max_m, extent)
+        return _Keyframe(agent_id, stamp_s, obs, z, desc, pts, sensor.kind, reach)
 
     def _add_keyframe(self, kf: _Keyframe) -> None:
-        for other, priority in self._matches(kf):
-            heapq.heappush(self._queue, (-priority, self._seq(), other, kf))
+        learned = self._matches(kf)
+        for other, priority in learned:
+            heapq.heappush(self._queue, (-priority, self._seq(), other, kf, None))
+        for other, band in self._ring_matches(kf, {id(o) for o, _ in learned}):
+            heapq.heappush(self._queue, (-1.5, self._seq(), other, kf, band))
         kept = self._keyframes.setdefault(kf.agent_id, [])
         kept.append(kf)
         del kept[: -self.settings.window]
@@ -255,11 +307,10 @@ class GPCFrontEnd:
         rooms above the true neighbour (dev seed 2001: keyframes within 3 m ranked 16th-98th of
         75-107 by cosine), so the top `top_k` alone rarely hold it; a range that bounds the
         distance within reach is the better evidence of overlap."""
-        frame = self.frame_of(kf.agent_id)
         others = [
             k
             for a, ks in self._keyframes.items()
-            if a != kf.agent_id and self.frame_of(a) != frame
+            if a != kf.agent_id and self._open(a, kf.agent_id)
             for k in ks
         ]
         if not others:
@@ -284,6 +335,33 @@ class GPCFrontEnd:
                 in_reach.append((others[i], float(cos[i]) + 1.0))
         return picked + in_reach
 
+    def _ring_matches(
+        self, kf: _Keyframe, taken: set[int]
+    ) -> list[tuple[_Keyframe, tuple[float, float]]]:
+        """Up to `ring_k` keyframes of open agent pairs, near in time, whose distance from `kf`
+        the ranges bound to a band [lo, hi] with hi within both keyframes' ring reach (beyond the
+        learned search's reach, or not picked by it), nearest first."""
+        s = self.settings
+        if s.ring_k <= 0 or kf.sensor_kind != "lidar2d":
+            return []
+        out: list[tuple[float, _Keyframe, tuple[float, float]]] = []
+        sigma = 0.3  # about 2 x the UWB range sigma (0.13 m)
+        for a, ks in self._keyframes.items():
+            if a == kf.agent_id or not self._open(a, kf.agent_id):
+                continue
+            for other in ks:
+                if id(other) in taken or abs(other.stamp_s - kf.stamp_s) > s.ring_max_dt_s:
+                    continue
+                lo, hi = self._distance_bounds(other, kf)
+                if lo is None or hi is None or hi - lo > s.ring_max_band_m:
+                    continue
+                if hi > min(kf.ring_reach_m, other.ring_reach_m):
+                    continue
+                out.append((hi, other, (max(lo - sigma, 0.0), hi + sigma)))
+        out.sort(key=lambda t: t[0])
+        self._count("queued_ring", min(len(out), s.ring_k))
+        return [(o, band) for _, o, band in out[: s.ring_k]]
+
     def _reach_m(self) -> float:
         """Largest keyframe distance the search can align: its translation box, plus ICP's reach."""
         c = self.calibrator.config
@@ -304,15 +382,15 @@ class GPCFrontEnd:
         credit = min(credit + rate * max(stamp_s - at, 0.0), 1.0) if at > -np.inf else 1.0
         out: list[RelativePoseMeasurement] = []
         while self._queue and credit >= 1.0:
-            _, _, a, b = heapq.heappop(self._queue)
+            _, _, a, b, band = heapq.heappop(self._queue)
             if stamp_s - b.stamp_s > self.settings.queue_max_age_s:
                 self._count("expired")
                 continue
-            if self.frame_of(a.agent_id) == self.frame_of(b.agent_id):
+            if not self._open(a.agent_id, b.agent_id):
                 self._count("merged_meanwhile")
                 continue
             credit -= 1.0
-            m = self._calibrate(a, b)
+            m = self._calibrate(a, b) if band is None else self._ring_calibrate(a, b, band)
             if m is not None:
                 out.extend(self.submit(m))
         self._budget = (credit, stamp_s)
@@ -349,6 +427,30 @@ class GPCFrontEnd:
             provenance=f"gpc:{b.sensor_kind}+icp",
         )
 
+    def _ring_calibrate(
+        self, a: _Keyframe, b: _Keyframe, band: tuple[float, float]
+    ) -> RelativePoseMeasurement | None:
+        """T_a_b from the range ring search (`wide_search.ring_search`), or None."""
+        s = self.settings
+        pair = (a.agent_id, b.agent_id)
+        self._count("ring_searches", pair=pair)
+        found = ring_search(a.points_xy, b.points_xy, *band, s.ring)
+        if found is None or found.overlap < s.ring_min_overlap:
+            self._count("ring_no_match", pair=pair)
+            return None
+        floor = np.diag([s.min_sigma_xy_m**2, s.min_sigma_xy_m**2, s.min_sigma_rad**2])
+        self._count("ring_matched", pair=pair)
+        return RelativePoseMeasurement(
+            agent_a=a.agent_id,
+            agent_b=b.agent_id,
+            stamp_a_s=a.stamp_s,
+            stamp_b_s=b.stamp_s,
+            T_a_b_xyt=found.T_a_b,
+            cov_xyt=s.cov_inflation * found.cov_xyt + floor,
+            confidence=found.overlap,
+            provenance=f"gpc:ring:{b.sensor_kind}+icp",
+        )
+
     # --- verification before the graph sees a match
     def submit(self, m: RelativePoseMeasurement) -> list[RelativePoseMeasurement]:
         """A kept match enters verification: what may go to the graph now (the match itself, a
@@ -372,6 +474,7 @@ class GPCFrontEnd:
         if verdict.reason != "verified":
             return []
         self._verified[pair] = verdict.accepted[0]
+        self._join(*pair)
         del self._pending[pair]
         self._count("emitted", len(verdict.accepted), pair=pair)
         log.info(
@@ -406,10 +509,10 @@ class GPCEstimator(GraphEstimator):
         frontend.estimates = self._graph_estimates
 
     def _frame_of(self, agent_id: str) -> str:
-        return self._graph.merge_info(agent_id).frame
+        return self.graph.merge_info(agent_id).frame
 
     def _graph_estimates(self) -> dict[str, Any]:
-        return dict(self._graph.latest_estimates())
+        return dict(self.graph.latest_estimates())
 
     def add_agent(self, spec: AgentSpec) -> None:
         super().add_agent(spec)

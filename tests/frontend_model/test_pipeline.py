@@ -150,3 +150,31 @@ def test_range_proven_neighbours_are_queued_beyond_the_top_cosines():
         picked = fe._matches(kf("a", 5.0, 1.0))
         assert [k.stamp_s for k, _ in picked] == [1.0, 2.0] + ([4.0] if k_reach else [])
         np.testing.assert_allclose([p for _, p in picked][2:], [1.85][: int(k_reach > 0)])
+
+
+def test_range_aligned_agents_stay_open_to_searches_until_a_verified_match_joins_them():
+    """The graph may put two agents in one frame on ranges alone; the front-end keeps searching
+    that pair (`refine_range_merges`) until a verified scan match joins them; agents with known
+    starts are joined from the start."""
+    import dataclasses
+
+    from api.schemas import Lidar2DParams, Pose2D
+    from gpc_server.frontend.pipeline import FrontEndSettings
+
+    def spec(agent: str, known: bool) -> AgentSpec:
+        start = Pose2D(x=0.0, y=0.0, theta=0.0) if known else None
+        return AgentSpec(agent_id=agent, sensor=Lidar2DParams(), start_pose=start)
+
+    for refine in (True, False):
+        settings = dataclasses.replace(FrontEndSettings(), refine_range_merges=refine)
+        fe = GPCFrontEnd(GPCConfig(), settings=settings)
+        for agent, known in (("k1", True), ("k2", True), ("u", False), ("v", False)):
+            fe.add_agent(spec(agent, known))
+        fe.frame_of = lambda agent: "world"  # everyone aligned, e.g. by ranges
+        assert not fe._open("k1", "k2")
+        assert fe._open("k1", "u") is refine and fe._open("u", "v") is refine
+        fe._join("u", "k2")  # what a verified match of u-k2 does
+        assert not fe._open("k1", "u")
+        assert fe._open("v", "u") is refine
+        fe.frame_of = lambda agent: "world" if agent != "v" else "frame:v"
+        assert fe._open("v", "k1")  # other graph frames are always open
