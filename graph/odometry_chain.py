@@ -26,6 +26,7 @@ import numpy as np
 Increment = tuple[float, float, float, float, float, float, float, float, float]
 IDENTITY: Increment = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 _PI, _TAU = math.pi, 2.0 * math.pi
+_cos, _sin = math.cos, math.sin
 
 
 def compose(T: Increment, d: Sequence[float], q: Sequence[Sequence[float]]) -> Increment:
@@ -35,14 +36,33 @@ def compose(T: Increment, d: Sequence[float], q: Sequence[Sequence[float]]) -> I
     P = [[M, p], [p^T, t]]: A P A^T = [[R^T M R + r u^T + u r^T + t u u^T, r + t u], [., t]],
     where r = R^T p. Q's off-diagonals are averaged (its symmetric part counts).
     """
-    x, y, th, a, b, p0, d_, p1, t = T
-    dx, dy, dth = d
     (qxx, qxy, qxt), (qyx, qyy, qyt), (qtx, qty, qtt) = q
-    c, s = math.cos(th), math.sin(th)
+    dx, dy, dth = d
+    return _compose(T, dx, dy, dth, qxx, qxy, qxt, qyx, qyy, qyt, qtx, qty, qtt)
+
+
+def _compose(
+    T: Increment,
+    dx: float,
+    dy: float,
+    dth: float,
+    qxx: float,
+    qxy: float,
+    qxt: float,
+    qyx: float,
+    qyy: float,
+    qyt: float,
+    qtx: float,
+    qty: float,
+    qtt: float,
+) -> Increment:
+    """`compose` on plain floats (D, then Q row by row): the per-packet arithmetic."""
+    x, y, th, a, b, p0, d_, p1, t = T
+    c, s = _cos(th), _sin(th)
     nth = th + dth
     if nth > _PI or nth <= -_PI:
-        nth = math.atan2(math.sin(nth), math.cos(nth))
-    cd, sd = math.cos(dth), math.sin(dth)
+        nth = math.atan2(_sin(nth), _cos(nth))
+    cd, sd = _cos(dth), _sin(dth)
     ux, uy = sd * dx - cd * dy, cd * dx + sd * dy
     r0, r1 = cd * p0 + sd * p1, cd * p1 - sd * p0
     cc, ss, cs = cd * cd, sd * sd, cd * sd
@@ -61,18 +81,23 @@ def compose(T: Increment, d: Sequence[float], q: Sequence[Sequence[float]]) -> I
 
 
 def compose_arrays(T: Increment, delta_xyt: np.ndarray, cov_xyt: np.ndarray) -> Increment:
-    """`compose` with D and Q given as arrays (3,) and (3, 3) (or anything that reshapes so)."""
-    d = (
-        delta_xyt.tolist()
-        if type(delta_xyt) is np.ndarray and delta_xyt.shape == (3,)
-        else np.asarray(delta_xyt, dtype=float).reshape(3).tolist()
-    )
-    q = (
-        cov_xyt.tolist()
-        if type(cov_xyt) is np.ndarray and cov_xyt.shape == (3, 3)
-        else np.asarray(cov_xyt, dtype=float).reshape(3, 3).tolist()
-    )
-    return compose(T, d, q)
+    """`compose` with D and Q given as arrays (3,) and (3, 3) (or anything that reshapes so).
+
+    The per-packet path: numpy arrays go to floats by one flat `tolist()` each (a wrong size
+    fails the unpacking, as it would fail a reshape); anything else through `np.asarray`.
+    """
+    if type(delta_xyt) is not np.ndarray or type(cov_xyt) is not np.ndarray:
+        delta_xyt = np.asarray(delta_xyt, dtype=float)
+        cov_xyt = np.asarray(cov_xyt, dtype=float)
+    try:
+        dx, dy, dth = delta_xyt.ravel().tolist()
+        qxx, qxy, qxt, qyx, qyy, qyt, qtx, qty, qtt = cov_xyt.ravel().tolist()
+    except ValueError:
+        raise ValueError(
+            f"odometry needs a delta of 3 and a covariance of 3x3 values, got shapes "
+            f"{delta_xyt.shape} and {cov_xyt.shape}"
+        ) from None
+    return _compose(T, dx, dy, dth, qxx, qxy, qxt, qyx, qyy, qyt, qtx, qty, qtt)
 
 
 def compose_increments(T: Increment, D: Increment) -> Increment:
