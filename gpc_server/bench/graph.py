@@ -6,6 +6,7 @@ only parses options and prints. Every ratio compares two things measured in the 
 
 from __future__ import annotations
 
+import gc
 import gzip
 import multiprocessing as mp
 import resource
@@ -144,6 +145,7 @@ class _BareISAM2:
         params.relinearizeSkip = graph_cfg.relinearize_skip
         self.isam = gtsam.ISAM2(params)
         self.factors = self.values = 0
+        self._range_models: dict[float, Any] = {}
 
     def step(self, updates: list[tuple[Any, Any]]) -> None:
         for graph, values in updates:
@@ -172,11 +174,14 @@ class _BareISAM2:
                 elif kind == "between":
                     model = gtsam.noiseModel.Gaussian.Covariance(noise)
                     graph.add(gtsam.BetweenFactorPose2(k1, k2, gtsam.Pose2(*measured), model))
-                else:
-                    model = gtsam.noiseModel.Isotropic.Sigma(1, noise)
-                    graph.add(gtsam.RangeFactorPose2(k1, k2, measured, model))
+                else:  # one model per sigma, as our layer shares them (noise.scalar_sigma)
+                    iso = self._range_models.get(noise)
+                    if iso is None:
+                        iso = self._range_models[noise] = gtsam.noiseModel.Isotropic.Sigma(1, noise)
+                    graph.add(gtsam.RangeFactorPose2(k1, k2, measured, iso))
             for key, x, y, theta in values:
-                initial.insert(key, gtsam.Pose2(x, y, theta))
+                # the keyword picks the Pose2 overload at once, as in our layer
+                initial.insert(j=key, pose2=gtsam.Pose2(x, y, theta))
             self.isam.update(graph, initial)
 
     def readout(self, keys: list[int]) -> None:
@@ -253,6 +258,16 @@ def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
     for the ratio (ours: `latest_estimates()`, bare: the same iSAM2 calls on the same keys), so
     both iSAM2s run the identical call sequence: the back-substitution that reading an estimate
     triggers then happens outside the timed region on both sides, not on one only.
+
+    Everything made before the timed loop (the simulated run, its decoded packets, imported
+    modules: ~2e5 objects) is frozen out of the garbage collector (`gc.freeze`): a full
+    collection is triggered by whichever side allocates when it comes due (mostly ours, it
+    allocates most), and walking those objects cost 20-30 ms each, ~3 per 20-agent run, which
+    measured the bench's heap, not either side. Collections of what the sides allocate in the
+    loop still count where they happen.
+
+    Rebases (`graph.rebase_every_factors`, snapshots) are off in the interleaved loop; with the
+    default config on, ours runs once more alone afterwards (`*_default_config`).
     """
     from graph.fleet_graph import FleetGraph
 
@@ -269,6 +284,10 @@ def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
         )
     )
     cfg = GPCConfig()
+    default_graph = cfg.graph
+    # a rebase swaps in a fresh iSAM2 (snapshots, graph/graph_state.py): off here, so that all
+    # sides keep one iSAM2 fed the identical updates; with it, measured apart (`*_default_*`)
+    cfg.graph = cfg.graph.model_copy(update={"rebase_every_factors": None})
     steps_ops = _speed_ops(run)
     fg = FleetGraph(cfg.graph)
     recorder = _RecordingISAM2(fg._isam)  # noqa: SLF001 - record what our layer hands iSAM2
@@ -279,6 +298,13 @@ def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
         sp = spec.start_pose
         assert sp is not None
         fg.add_agent(a, np.array([sp.x, sp.y, sp.theta]), stamp_s=0.0)
+    # The simulated run, its decoded packets and the imported modules (~2e5 objects) belong to
+    # neither side: frozen out of the garbage collector, so that a full collection triggered
+    # inside a timed region does not walk them (before: ~3 per 20-agent run, mostly charged
+    # to ours, the side that allocates most). The collector stays on for everything the sides
+    # allocate from here on.
+    gc.collect()
+    gc.freeze()
     sides = ("ours", "bare", "loop")
     ms: dict[str, list[float]] = {k: [] for s in sides for k in (s, f"{s}_wall")}
     marg_ms, bare_marg_ms = [], []
@@ -314,6 +340,7 @@ def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
         ms["loop_wall"].append((wall() - w0) * 1e3)
         loop.readout([fg.keyframe_keys(a)[-1] for a in run.agents])
         loop.count(updates)
+    gc.unfreeze()
     counts = fg.counts()
     # identical factors: every factor and initial value our layer holds went to the bare iSAM2
     for side in (bare, loop):
@@ -328,7 +355,7 @@ def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
     )
     assert gap < 1e-6, f"bare loop diverged from the recorded updates by {gap}"
     total = {k: float(np.sum(v)) for k, v in ms.items()}
-    return {
+    result = {
         "agents": agents,
         "steps": len(ms["ours"]),
         "ours_ms_median": float(np.median(ms["ours"])),
@@ -349,8 +376,48 @@ def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
         "building the identical factors and values from their numbers and updating iSAM2; "
         "ratio_update_only = ours / bare ISAM2.update calls on the recorded objects; "
         "interleaved per stamp (*_wall: wall clock); medians include stamps where keyframing "
-        "adds nothing",
+        "adds nothing; objects made before the timed loop are frozen out of the garbage "
+        "collector (gc.freeze); *_default_config: ours alone with the default config (rebases "
+        "on), run after the interleaved loop, against the same bare loop total",
     }
+    if default_graph.rebase_every_factors is not None:
+        ours_default_ms, rebases = _ours_alone(run, steps_ops, default_graph)
+        result["ours_default_config_ms_mean"] = float(np.mean(ours_default_ms))
+        result["ratio_default_config"] = float(np.sum(ours_default_ms)) / total["loop"]
+        result["rebases_default_config"] = rebases
+    return result
+
+
+def _ours_alone(
+    run: RunLog, steps_ops: dict[float, tuple[list[Any], list[Any]]], graph_cfg: Any
+) -> tuple[list[float], int]:
+    """Per-stamp thread CPU time (ms) of FleetGraph alone, as timed in `_speed` (same readout
+    after each stamp, untimed), and how many rebases it made."""
+    from graph.fleet_graph import FleetGraph
+
+    fg = FleetGraph(graph_cfg)
+    for a, spec in run.agents.items():
+        sp = spec.start_pose
+        assert sp is not None
+        fg.add_agent(a, np.array([sp.x, sp.y, sp.theta]), stamp_s=0.0)
+    isam, rebases, out = fg._isam, 0, []  # noqa: SLF001 - a rebase swaps in a fresh iSAM2
+    clock = time.thread_time
+    gc.collect()
+    gc.freeze()  # as in `_speed`
+    for stamp in sorted(steps_ops)[1:]:
+        odometry, ranges = steps_ops[stamp]
+        t0 = clock()
+        for agent, delta, cov in odometry:
+            fg.add_odometry(agent, stamp, delta, cov)
+        for agent, other, range_m in ranges:
+            fg.add_range(agent, other, stamp, range_m, 0.133)
+        fg.update()
+        out.append((clock() - t0) * 1e3)
+        fg.latest_estimates()
+        if fg._isam is not isam:  # noqa: SLF001
+            isam, rebases = fg._isam, rebases + 1  # noqa: SLF001
+    gc.unfreeze()
+    return out, rebases
 
 
 def speed(agent_counts: list[int], *, steps: int = 200, seed: int = 5) -> list[dict[str, Any]]:
