@@ -24,6 +24,7 @@ base (a restore then replays that, as before the rebase existed).
 
 from __future__ import annotations
 
+from collections import Counter
 from typing import TYPE_CHECKING, Any
 
 import gtsam
@@ -333,7 +334,7 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
         raise GraphStateError("a graph state whose record tables disagree in length")
     records = graph._records[:reuse]
     for record, flag in zip(records, removed, strict=False):
-        record.removed = bool(flag)
+        record.removed = bool(flag)  # the live graph's own flags (export read them)
     for i in range(reuse, n):
         factor = factor_from_row(f_ints[i], f_floats[i])
         if factor is None:
@@ -347,7 +348,6 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
                 removed=bool(removed[i]),
             )
         )
-    graph._records = records
     agents = {}
     for (
         agent_id,
@@ -378,20 +378,18 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
             keyframe_by_stamp={int(s): int(k) for s, k in by_stamp},
             merged_by=list(merged_by),
         )
-    graph._agents = agents
-    graph._rejections = list(state["rejections"])
-    graph._counts.clear()
-    graph._counts.update(dict(state["counts"]))
-    graph._candidates = [
+    rejections = list(state["rejections"])
+    counts = Counter(dict(state["counts"]))
+    candidates = [
         _Candidate(a, b, int(ka), int(kb), gtsam.Pose2(*xyt), np.array(cov), kind, label, m)
         for a, b, ka, kb, xyt, cov, kind, label, m in state["candidates"]
     ]
-    graph._pending_ranges = [
+    pending_ranges = [
         _PendingRange(a, b, int(ka), int(kb), float(r), float(s))
         for a, b, ka, kb, r, s in state["pending_ranges"]
     ]
-    graph._last_range_us = {(a, b): int(s) for a, b, s in state["last_range_us"]}
-    graph._pending_range_bearings = [
+    last_range_us = {(a, b): int(s) for a, b, s in state["last_range_us"]}
+    pending_range_bearings = [
         _PendingRangeBearing(
             obs,
             int(k_obs),
@@ -405,7 +403,7 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
         )
         for obs, k_obs, target, k_t, lm, r, b, sr, sb in state["pending_range_bearings"]
     ]
-    graph._last_range_bearing_us = {(a, b): int(s) for a, b, s in state["last_range_bearing_us"]}
+    last_range_bearing_us = {(a, b): int(s) for a, b, s in state["last_range_bearing_us"]}
     values = gtsam.Values()
     for key, (x, y, theta) in zip(state["keys"], state["values"], strict=True):
         values.insert(j=int(key), pose2=gtsam.Pose2(float(x), float(y), float(theta)))
@@ -413,9 +411,16 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
     for record in records:
         if not record.removed:
             factors.add(record.factor)
+    isam = graph._new_isam()
+    isam.update(factors, values)  # may raise: then nothing of the graph has changed
+    graph._records, graph._agents, graph._rejections = records, agents, rejections
+    graph._counts.clear()
+    graph._counts.update(counts)
+    graph._candidates, graph._pending_ranges = candidates, pending_ranges
+    graph._pending_range_bearings = pending_range_bearings
+    graph._last_range_us, graph._last_range_bearing_us = last_range_us, last_range_bearing_us
     graph._new_records, graph._new_values, graph._new_guesses = [], gtsam.Values(), {}
-    graph._isam = graph._new_isam()
-    graph._isam.update(factors, values)
+    graph._isam = isam
     graph._base = state
     graph._base_records = len(records)
     graph._journal = []

@@ -26,10 +26,14 @@ was fed all of them (tests/service/test_service_snapshot.py).
 Beyond plain data, three things are handled explicitly:
 
 - a `graph.fleet_graph.FleetGraph` (the iSAM2 graph methods `odom-range`, `odom-range-icp`,
-  `gpc`) is stored as its config and journal, the public calls that built it, and rebuilt on
-  restore by re-issuing them (`FleetGraph.from_journal`: the same iSAM2, bit for bit; gtsam
-  4.3's Python binding has no serialisation of ISAM2, and a batch rebuild from factors does not
-  reproduce iSAM2's partial (wildfire) updates and relinearisation history);
+  `gpc`) is stored as its config, the plain-data state of its last *rebase* and the journal of
+  the public calls since (`graph/graph_state.py`): every `graph.rebase_every_factors` new
+  factors the live graph rebuilds its iSAM2 fresh from that state, so `FleetGraph.from_state`
+  rebuilds the same graph, bit for bit, and a restore re-issues only the calls since (gtsam
+  4.3's Python binding has no serialisation of ISAM2, and a batch rebuild of a graph that grew
+  incrementally does not reproduce its partial (wildfire) updates and relinearisation history:
+  the rebase makes the live graph one that a batch rebuild reproduces). A graph that never
+  rebased (a factor without a plain form, e.g. RSSI) is stored as its whole journal;
 - objects of `_IN_PLACE` (the `gpc` front-end) are restored into the fresh estimator's own
   instance: the attributes listed there (torch model, callables bound to the estimator) are
   the fresh one's, the random generators of `_KEPT_GENERATORS` get the stored stream position;
