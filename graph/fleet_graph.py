@@ -72,8 +72,15 @@ def _journaled(method: _F) -> _F:
     Calls made from inside another journaled call (the `update()` of a gate) are not recorded:
     the outer call repeats them. Cost: one tuple and one list append per call.
     """
-    name = method.__name__
+    return _journaled_as(method.__name__)(method)
 
+
+def _journaled_as(name: str) -> Callable[[_F], _F]:
+    """`_journaled`, recorded under the public `name` (for the slow half of a split method)."""
+    return functools.partial(_journal_wrapper, name)
+
+
+def _journal_wrapper(name: str, method: _F) -> _F:
     @functools.wraps(method)
     def wrapper(self: FleetGraph, *args: Any, **kwargs: Any) -> Any:
         if self._journal_depth:
@@ -188,6 +195,8 @@ class FleetGraph:
         self._last_range_bearing_us: dict[tuple[str, str], int] = {}
         self._journal: list[JournalEntry] = []  # see `_journaled`
         self._journal_depth = 0
+        self._estimates: dict[int, gtsam.Pose2] = {}  # see `_estimate`
+        self._estimates_of: Any = None  # the iSAM2 they were read from
         # rebases (graph/graph_state.py): the plain-data state of the last one (None: none yet),
         # how many records were built from it, the record count of the next one
         self._base: dict[str, Any] | None = None
@@ -253,7 +262,7 @@ class FleetGraph:
         only when the motion since the latest keyframe closes a new one.
         """
         agent = self._agents.get(agent_id) or self._agent(agent_id)
-        stamp_us = to_stamp_us(stamp_s)
+        stamp_us = round(stamp_s * 1e6)  # to_stamp_us, inlined
         if stamp_us <= agent.last_stamp_us:
             raise InputError(
                 f"odometry of {agent_id!r} at {stamp_s} s is not after its previous stamp "
@@ -279,14 +288,21 @@ class FleetGraph:
     def _add_keyframe(self, agent: _Agent) -> int:
         """Close the pending odometry into a between factor to a new keyframe at the last stamp."""
         key_prev, stamp_us = agent.latest_key, agent.last_stamp_us
-        agent.keyframe_stamps_us.append(stamp_us)
-        index = len(agent.keyframe_stamps_us) - 1
+        stamps = agent.keyframe_stamps_us
+        index = len(stamps)
+        stamps.append(stamp_us)
         agent.keyframe_by_stamp[stamp_us] = index
         key = agent.latest_key = pose_key(agent.index, index)
         odometry = agent.pending
         delta = gtsam.Pose2(odometry[0], odometry[1], odometry[2])
-        self._insert_guess(key, self._current_guess(key_prev).compose(delta))
-        self._commit(factors.keyframe_odometry_factor(key_prev, key, delta, odometry), "odometry")
+        guess = self._new_guesses.get(key_prev)
+        if guess is None:
+            guess = self._estimate(key_prev)
+        guess = guess.compose(delta)
+        self._new_values.insert(j=key, pose2=guess)  # `_insert_guess`, inlined
+        self._new_guesses[key] = guess
+        factor = factors.keyframe_odometry_factor(key_prev, key, delta, odometry)
+        self._new_records.append(_Record(factor, "odometry"))  # `_commit`, inlined
         agent.pending = IDENTITY
         agent.history[stamp_us] = (index, IDENTITY)
         return key
@@ -320,7 +336,6 @@ class FleetGraph:
 
     # --- ranges, eq. (3) / (17) ----------------------------------------------------------------
 
-    @_journaled
     def add_range(
         self,
         agent_a: str,
@@ -329,7 +344,28 @@ class FleetGraph:
         range_m: float,
         sigma_m: float | None = None,
     ) -> str:
-        """Range d_ab at a stamp both agents have reached; returns committed/buffered/thinned."""
+        """Range d_ab at a stamp both agents have reached; returns committed/buffered/thinned.
+
+        The per-packet path: most ranges are thinned (a pair's previous range is younger than
+        `range_min_interval_s`); that case is decided first and journaled inline (a pair has a
+        previous range only if both agents exist and differ, so nothing below could raise).
+        """
+        last_us = self._last_range_us.get(
+            (agent_a, agent_b) if agent_a < agent_b else (agent_b, agent_a)
+        )
+        if last_us is not None and round(stamp_s * 1e6) - last_us < self._range_min_interval_us:
+            if not self._journal_depth:  # round(...): to_stamp_us, inlined
+                self._journal.append(
+                    ("add_range", (agent_a, agent_b, stamp_s, range_m, sigma_m), None)
+                )
+            self._counts["ranges_thinned"] += 1
+            return "thinned"
+        return self._add_range(agent_a, agent_b, stamp_s, range_m, sigma_m)
+
+    @_journaled_as("add_range")
+    def _add_range(
+        self, agent_a: str, agent_b: str, stamp_s: float, range_m: float, sigma_m: float | None
+    ) -> str:
         if agent_a == agent_b:
             raise InputError(f"range from {agent_a!r} to itself: ranges are between two agents")
         agents = self._agents
@@ -337,10 +373,6 @@ class FleetGraph:
         b = agents.get(agent_b) or self._agent(agent_b)
         stamp_us = to_stamp_us(stamp_s)
         pair = (agent_a, agent_b) if agent_a < agent_b else (agent_b, agent_a)
-        last_us = self._last_range_us.get(pair)
-        if last_us is not None and stamp_us - last_us < self._range_min_interval_us:
-            self._counts["ranges_thinned"] += 1
-            return "thinned"
         key_a, key_b = self._key_at(a, stamp_us), self._key_at(b, stamp_us)
         if key_a is None or key_b is None:
             raise InputError(
@@ -935,20 +967,27 @@ class FleetGraph:
             if not record.removed:
                 graph.add(record.factor)
         self._isam = self._new_isam()
+        self._estimates.clear()
         self._isam.update(graph, values)
         self._counts["merges"] += 1
         _log.info("merged %s into %s via %s", sorted(moved_ids), frame_a, reason)
 
     # --- solving and reading out -----------------------------------------------------------------
 
-    @_journaled
     def update(self) -> None:
-        """Push the factors and values added since the last call into iSAM2 (one step)."""
-        if not self._new_records and not self._new_guesses:
-            return
+        """Push the factors and values added since the last call into iSAM2 (one step).
+
+        With nothing new it returns at once, unjournaled (on a replay it would do nothing).
+        """
+        if self._new_records or self._new_guesses:
+            self._update()
+
+    @_journaled_as("update")
+    def _update(self) -> None:
         graph = gtsam.NonlinearFactorGraph()
         for record in self._new_records:
             graph.add(record.factor)
+        self._estimates.clear()
         self._isam.update(graph, self._new_values)
         for _ in range(self.config.extra_iterations):
             self._isam.update()
@@ -969,9 +1008,7 @@ class FleetGraph:
         estimates = {}
         for agent in agents:
             key = agent.latest_key
-            at_keyframe = from_arrays(
-                as_xyt(self._isam.calculateEstimatePose2(key)), joint.at(key, key)
-            )
+            at_keyframe = from_arrays(as_xyt(self._estimate(key)), joint.at(key, key))
             T = compose_increments(at_keyframe, agent.pending)
             estimates[agent.agent_id] = PoseEstimate(
                 agent_id=agent.agent_id,
@@ -1152,7 +1189,23 @@ class FleetGraph:
 
     def _current_guess(self, key: int) -> gtsam.Pose2:
         guess = self._new_guesses.get(key)
-        return guess if guess is not None else self._isam.calculateEstimatePose2(key)
+        return guess if guess is not None else self._estimate(key)
+
+    def _estimate(self, key: int) -> gtsam.Pose2:
+        """`calculateEstimatePose2(key)`, remembered until the next iSAM2 update.
+
+        Between two updates a second read returns the same pose and changes nothing in iSAM2
+        (the first read already brought its lazy delta up to date), so it is skipped: a new
+        keyframe's initial guess then reuses the pose `latest_estimates` read. The memo belongs
+        to one iSAM2 object and is emptied by every update of it.
+        """
+        if self._estimates_of is not self._isam:
+            self._estimates.clear()
+            self._estimates_of = self._isam
+        pose = self._estimates.get(key)
+        if pose is None:
+            pose = self._estimates[key] = self._isam.calculateEstimatePose2(key)
+        return pose
 
     def _insert_guess(self, key: int, guess: gtsam.Pose2) -> None:
         """Initial value of a new pose, for the next iSAM2 update."""
