@@ -42,6 +42,13 @@ def eval_cmd(
     threads: Annotated[
         int, typer.Option(min=1, help="torch CPU threads (one scan pair at a time: 1 is fastest)")
     ] = 1,
+    grid: Annotated[
+        str | None,
+        typer.Option(
+            help="sweeps only: comma-separated values in [0, 1] replacing 0, 0.1, ..., 1 "
+            "(a reduced Fig. 3 / Fig. 4; the folder's metrics.json records the grid)"
+        ),
+    ] = None,
     config: ConfigOpt = None,
 ) -> None:
     """Run an experiment of the paper on simulated episodes; write config.yaml, metrics.json,
@@ -59,6 +66,7 @@ def eval_cmd(
       gpc eval table1 --runs 3 --out /tmp/eval_table1
       gpc eval all --quick --out /tmp/eval_quick
       gpc eval estimator-params --runs 2 --out results/fig4
+      gpc eval gestalt-weights --runs 1 --grid 0,0.2,0.5,0.8,1 --out results/fig3
       gpc eval relations --dataset carmen:intel --split 4 --method gpc --json
     """
     import logging
@@ -76,12 +84,13 @@ def eval_cmd(
     if experiment not in _CHOICES:
         fail(ValueError(f"unknown experiment {experiment!r}: choose one of {', '.join(_CHOICES)}"))
     logging.basicConfig(level=logging.WARNING)
+    values = _grid(grid) if grid is not None else None
     cfg = load(config)
     if experiment == "relations":
         _relations(dataset, split, method, cfg, as_json)
         return
     try:
-        results = run_experiment(experiment, cfg, runs, quick)
+        results = run_experiment(experiment, cfg, runs, quick, values)
         folders = [save_experiment(r, out, cfg) for r in results]
     except GPCError as exc:
         fail(exc)
@@ -92,6 +101,18 @@ def eval_cmd(
         typer.echo(f"{res.name}: {folder}")
         for stem, md in res.tables.items():
             typer.echo(f"\n{stem}\n{md}")
+
+
+def _grid(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        fail(ValueError(f"--grid takes comma-separated numbers such as 0,0.2,0.5,1, got {text!r}"))
+    if not values or any(not 0.0 <= v <= 1.0 for v in values):
+        fail(
+            ValueError(f"--grid values must lie in [0, 1] (the paper's sweep range), got {text!r}")
+        )
+    return values
 
 
 def _relations(dataset: str, split: int, method: str, cfg: Any, as_json: bool) -> None:

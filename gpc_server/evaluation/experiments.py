@@ -22,6 +22,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -321,12 +322,17 @@ def qualitative(cfg: GPCConfig, plan: EvalPlan) -> ExperimentResult:
     return res
 
 
-def run_experiment(name: str, cfg: GPCConfig, runs: int, quick: bool) -> list[ExperimentResult]:
-    """One experiment by name, or all of them (`all`: tables 1 and 2 from one set of runs)."""
+def run_experiment(
+    name: str, cfg: GPCConfig, runs: int, quick: bool, grid: list[float] | None = None
+) -> list[ExperimentResult]:
+    """One experiment by name, or all of them (`all`: tables 1 and 2 from one set of runs).
+    `grid` replaces the sweeps' values (0, 0.1, ..., 1; Fig. 4 skips 0): a reduced sweep."""
     plan = EvalPlan.of(cfg, runs, quick)
+    if grid is not None:
+        plan = dataclasses.replace(plan, grid=sorted(grid))
     if name == "all":
         out = [accuracy_and_efficiency(cfg, plan, "tables1-2")]
-        return out + [run_experiment(n, cfg, runs, quick)[0] for n in EXPERIMENTS[2:]]
+        return out + [run_experiment(n, cfg, runs, quick, grid)[0] for n in EXPERIMENTS[2:]]
     if name in ("table1", "table2"):
         return [accuracy_and_efficiency(cfg, plan, name)]
     fn = {

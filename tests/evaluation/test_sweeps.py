@@ -3,10 +3,15 @@ the front-end experiments' episode length."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
+from typer.testing import CliRunner
 
+from gpc_server.cli import app
 from gpc_server.config import GPCConfig
 from gpc_server.evaluation import experiments
 from gpc_server.evaluation.experiments import EvalPlan, gestalt_weights
@@ -33,3 +38,25 @@ def test_gestalt_sweep_runs_each_alpha_once_on_frontend_steps(
     assert len(res.curves) == 5
     for c in res.curves:  # each curve still has every grid point, the shared one included
         assert c.rmse_mean[1] == pytest.approx(1.0)
+
+
+def test_grid_option_reduces_the_sweep_and_is_recorded(tmp_path: Path) -> None:
+    cfg = tmp_path / "eval.yaml"
+    cfg.write_text(
+        yaml.safe_dump({"eval": {"quick_agents": 2, "quick_steps": 20, "sensors": ["radio"]}})
+    )
+    args = ["eval", "estimator-params", "--quick", "--config", str(cfg), "--out", str(tmp_path)]
+    res = CliRunner().invoke(app, [*args, "--grid", "0.5,1"])
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((tmp_path / "estimator-params" / "metrics.json").read_text())
+    assert metrics["plan"]["grid"] == [0.5, 1.0]
+    assert all(c["values"] == [0.5, 1.0] for c in metrics["curves"])
+
+
+@pytest.mark.parametrize("grid", ["0.5,x", "0,1.5", ","])
+def test_bad_grid_is_a_clear_error(grid: str, tmp_path: Path) -> None:
+    res = CliRunner().invoke(
+        app, ["eval", "gestalt-weights", "--grid", grid, "--out", str(tmp_path)]
+    )
+    assert res.exit_code == 2
+    assert "--grid" in res.output
