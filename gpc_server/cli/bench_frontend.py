@@ -74,9 +74,14 @@ def fleet(
 ) -> None:
     """Whole simulated runs through methods: RMSE, agents merged, ms per packet (one thread).
 
+    Each row also says how many agents the run's data can merge at all: `reachable` (linked to
+    the known-start agent by shared views within 5.2 m or by >= 12 UWB ranges) and
+    `reachable_scan` (shared views only).
+
     \b
     Examples:
       gpc bench fleet --json
+      gpc bench fleet --spec world=outdoor,agents=6,steps=600,known_start=first --methods gpc --json
       gpc bench fleet --spec sensor=radio,agents=6,steps=300 --seeds 3001 --methods gpc --json
     """
     import torch

@@ -92,6 +92,7 @@ def test_bench_fleet_reports_merges_and_ms_per_packet():
 
     (row,) = bench_fleet(GPCConfig(), "agents=2,steps=20,known_start=first", (3001,), ("gpc",))
     assert row["agents"] == 2 and 1 <= row["merged"] <= 2
+    assert 1 <= row["reachable_scan"] <= row["reachable"] <= row["agents"]
     assert row["ms_per_packet"] > 0 and 0 <= row["frontend_ms_per_packet"] <= row["ms_per_packet"]
     assert row["frontend"]["keyframes"] >= 2
     assert 1 <= row["reachable"] <= 2
@@ -178,3 +179,19 @@ def test_range_aligned_agents_stay_open_to_searches_until_a_verified_match_joins
         assert fe._open("v", "u") is refine
         fe.frame_of = lambda agent: "world" if agent != "v" else "frame:v"
         assert fe._open("v", "k1")  # other graph frames are always open
+
+
+def test_ranged_pairs_count_thinned_ranges_of_unordered_pairs():
+    from types import SimpleNamespace
+
+    from gpc_server.frontend.bench import ranged_pairs
+
+    def packet(agent: str, t: float, to: str) -> SimpleNamespace:
+        return SimpleNamespace(agent_id=agent, stamp_s=t, ranges=[SimpleNamespace(to_agent=to)])
+
+    # a-b ranges every 0.1 s for 1.5 s, both directions: 4 of them 0.5 s apart; a-c: 2
+    packets = [packet("a", 0.1 * k, "b") for k in range(16)]
+    packets += [packet("b", 0.1 * k, "a") for k in range(16)]
+    packets += [packet("c", 0.0, "a"), packet("c", 0.6, "a")]
+    assert ranged_pairs(packets, 0.5, 4) == {frozenset(("a", "b"))}
+    assert ranged_pairs(packets, 0.5, 2) == {frozenset(("a", "b")), frozenset(("a", "c"))}
