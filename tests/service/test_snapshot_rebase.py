@@ -8,7 +8,7 @@ and fed the rest equal the never-stopped ones; a rebase moves the estimate by le
 millimetres (it changes how iSAM2 was built, not the problem); a graph with a factor that has no
 plain form (RSSI, a Python closure) keeps its whole journal and still restores; and the session
 layer on a real SQLite file restarts a rebased fleet from its snapshot to the never-stopped
-estimates.
+estimates; a rebasing fleet fed over HTTP ends where `replay` with the same config ends.
 """
 
 from __future__ import annotations
@@ -199,3 +199,24 @@ def test_a_rebased_fleet_restarts_from_its_snapshot_to_the_never_stopped_estimat
         assert got[a]["stamps_s"] == want[a]["stamps_s"]
         assert got[a]["xyt"] == want[a]["xyt"]
         assert got[a]["cov_xyt"] == want[a]["cov_xyt"]
+
+
+@pytest.mark.slow  # 29 s / 43 s on the loaded 2-core machine
+@pytest.mark.parametrize("method", ["odom-range", "odom-range-icp"])
+def test_a_rebasing_fleet_fed_over_http_ends_where_replay_ends(
+    tmp_path: Path, unknown_frames: RunLog, method: str
+) -> None:
+    """Rebases are the estimator's, not the service's: `replay` with the same config rebases at
+    the same points, so the fleet (fed in batches, read in between) ends at its estimates."""
+    from gpc_server.replay import replay
+
+    run = unknown_frames
+    with TestClient(create_app(REBASING, data_dir=tmp_path)) as app:
+        fid, auth = _new_fleet(app, method, run)
+        for start in range(0, len(run.packets), 97):
+            _post(app, fid, auth, run.packets[start : start + 97])
+        got = _trajectories(app, fid, auth, run)
+    expected = replay(run, method, REBASING).result.estimates
+    for a, traj in expected.items():
+        np.testing.assert_array_equal(got[a]["stamps_s"], traj.stamps_s)
+        np.testing.assert_allclose(got[a]["xyt"], traj.xyt, rtol=0, atol=1e-9)
