@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -50,6 +51,7 @@ from gpc_server.datasets.common import (
     parse_options,
     tick_twists,
 )
+from gpc_server.datasets.mrclam_calibration import CameraModel
 from gpc_server.runlog import RunHeader, RunLog, RunMeta
 
 _log = logging.getLogger(__name__)
@@ -62,16 +64,29 @@ DEFAULTS: dict[str, Any] = {
     "robots": True,
     "begin": 0.0,
     "duration": 0.0,
+    "camera": True,
+    "odo_timing": True,
 }
-# Measurement noise, 1 sigma, measured on Dataset 6 against Vicon at the ticks (robust std,
-# 1.4826 MAD; docs/real-data.md gives the script): the range error grows with the range, about
-# 0.06 m at 1 m, 0.12 m at 3 m and 0.19 m at 5.5 m, for robots and landmarks alike, so
-# sigma = 0.02 m + 3.5 % of the range; bearing 0.008-0.012 rad, rounded up to 0.015 rad. Tails
-# are heavy (2 % of landmark ranges are off by more than 0.5 m): the back-end's robust kernel
-# takes them. Leung et al. 2011 give no sensor sigmas.
-SIGMA_RANGE_FLOOR_M = 0.02
-SIGMA_RANGE_FRAC = 0.035
-SIGMA_BEARING_RAD = 0.015
+# `camera=0`: the session-2 model, measured on Dataset 6 against Vicon at the ticks (robust std):
+# sigma = 0.02 m + 3.5 % of the range, bearing 0.015 rad, every sighting independent.
+RAW_CAMERA = CameraModel(sigma_range_floor_m=0.02, sigma_range_frac=0.035, sigma_bearing_rad=0.015)
+# `camera=1` (default): self-calibrated without truth on Datasets 1 and 2 (`mrclam_calibration`,
+# docs/real-data.md): range scale 1 + c0 + c2 b^2 of the image position, the residual spread
+# after it, and the correlation times of consecutive sightings (AR(1) sigma inflation).
+CAMERA = CameraModel(
+    range_c0=(0.0262, 0.0517, 0.0256, 0.0511, 0.0197),
+    range_c2=-0.4646,
+    sigma_range_floor_m=0.0171,
+    sigma_range_frac=0.0075,
+    sigma_bearing_rad=0.0103,
+    tau_range_s=7.91,
+    tau_bearing_s=0.43,
+)
+SIGMA_BEARING_RAD = RAW_CAMERA.sigma_bearing_rad
+# `odo_timing=1` (default): the logged (v, omega) describe the motion ODOMETRY_LAG_S after their
+# stamps; self-calibrated without truth on Datasets 1 and 2 from the bearing change of
+# landmarks seen twice during steady in-place turns (`mrclam_calibration.fit_odometry_timing`).
+ODOMETRY_LAG_S = 0.34
 # Odometry noise of the robots' (v, omega), as `OdometryNoise` per tick: fitted on Dataset 6
 # against Vicon over 1 s windows, assuming white noise per tick (std of the 1 s error: 0.012 m
 # at 0.07 m/s, 0.014 rad standing, 0.068 rad at 0.2 rad/s). The logged velocities lag the real
@@ -113,12 +128,13 @@ def load_mrclam(arg: str, cfg: GPCConfig) -> RunLog:
 
     tracks, truth, rbs = [], [], []
     for i, odo_table in enumerate(odometry, start=1):
-        track = TwistTrack(odo_table[:, 0], odo_table[:, 1], odo_table[:, 2])
+        lag_s = ODOMETRY_LAG_S if opt["odo_timing"] else 0.0
+        track = TwistTrack(odo_table[:, 0] + lag_s, odo_table[:, 1], odo_table[:, 2])
         tracks.append(track.poses_at(t0 + ticks))
         gt_file = folder / f"Robot{i}_Groundtruth.dat.gz"
         truth.append(_truth(gt_file, t0, ticks) if gt_file.exists() else None)
         meas = load_table(folder / f"Robot{i}_Measurement.dat.gz", 4)
-        rbs.append(_range_bearings(meas, track, t0, ticks, subject_of, opt, counts))
+        rbs.append(_range_bearings(i, meas, track, t0, ticks, subject_of, opt, counts))
 
     agents = [_agent(i, truth[i - 1], opt["start"]) for i in range(1, 6)]
     run = RunLog(
@@ -132,8 +148,7 @@ def load_mrclam(arg: str, cfg: GPCConfig) -> RunLog:
                 config={
                     "t0_unix_s": t0,
                     "options": opt,
-                    "sigma_range_m": f"{SIGMA_RANGE_FLOOR_M} + {SIGMA_RANGE_FRAC} * range_m",
-                    "sigma_bearing_rad": SIGMA_BEARING_RAD,
+                    "camera_model": asdict(_camera(opt)),
                     "dropped": dict(counts),
                 },
             ),
@@ -188,12 +203,13 @@ def _agent(i: int, truth: tuple[np.ndarray, np.ndarray] | None, start: str) -> A
         agent_id=robot_id(i),
         sensor=_NO_SCANS,
         odometry_noise=ODOMETRY_NOISE,
-        range_sigma_m=SIGMA_RANGE_FLOOR_M + SIGMA_RANGE_FRAC * 3.0,
+        range_sigma_m=CAMERA.sigma_range_floor_m + CAMERA.sigma_range_frac * 3.0,
         start_pose=pose,
     )
 
 
 def _range_bearings(
+    robot: int,
     meas: np.ndarray,
     track: TwistTrack,
     t0: float,
@@ -211,9 +227,11 @@ def _range_bearings(
     meas, t_rel, k = meas[inside], t_rel[inside], k[inside]
     # body frame at the measurement -> body frame at the tick, from the observer's odometry
     T_tick_meas = se2.between(track.poses_at(t0 + ticks[k]), track.poses_at(t0 + t_rel))
-    r, b = meas[:, 2], meas[:, 3]
+    cam = _camera(opt)
+    b = meas[:, 3]
+    r = cam.true_range(robot, meas[:, 2], b)
     p = se2.compose(T_tick_meas, np.column_stack([r * np.cos(b), r * np.sin(b), np.zeros_like(r)]))
-    best: dict[tuple[int, int], tuple[float, RangeBearing]] = {}
+    best: dict[tuple[int, int], tuple[float, float, float]] = {}  # (tick, subject) -> off, p
     for row, kk, px, py, t in zip(meas, k, p[:, 0], p[:, 1], t_rel, strict=True):
         subject = subject_of.get(int(row[1]))
         if subject is None:
@@ -223,23 +241,48 @@ def _range_bearings(
         if (is_robot and not opt["robots"]) or (not is_robot and not opt["landmarks"]):
             counts["filtered_by_option"] += 1
             continue
-        range_m = float(np.hypot(px, py))
-        rb = RangeBearing(
-            to_agent=robot_id(subject) if is_robot else None,
-            landmark_id=None if is_robot else landmark_id(subject),
-            range_m=range_m,
-            bearing_rad=float(np.arctan2(py, px)),
-            sigma_range_m=SIGMA_RANGE_FLOOR_M + SIGMA_RANGE_FRAC * range_m,
-            sigma_bearing_rad=SIGMA_BEARING_RAD,
-        )
         off_s = abs(t - ticks[kk])
         key = (int(kk), subject)
         if key in best:
             counts["same_tick_duplicate"] += 1
             if best[key][0] <= off_s:
                 continue
-        best[key] = (off_s, rb)
+        best[key] = (off_s, float(px), float(py))
     out: dict[int, list[RangeBearing]] = {}
-    for (kk, _), (_, rb) in sorted(best.items()):
+    last_tick: dict[int, int] = {}
+    for (kk, subject), (_, px, py) in sorted(best.items()):
+        # consecutive sightings of one target share most of their error: AR(1) inflation
+        prev = last_tick.get(subject)
+        last_tick[subject] = kk
+        gap_s = (kk - prev) * dt if prev is not None else np.inf
+        range_m = float(np.hypot(px, py))
+        is_robot = subject <= N_ROBOTS
+        sigma_range = cam.sigma_range_floor_m + cam.sigma_range_frac * range_m
+        rb = RangeBearing(
+            to_agent=robot_id(subject) if is_robot else None,
+            landmark_id=None if is_robot else landmark_id(subject),
+            range_m=range_m,
+            bearing_rad=float(np.arctan2(py, px)),
+            sigma_range_m=sigma_range * ar1_inflation(gap_s, cam.tau_range_s),
+            sigma_bearing_rad=cam.sigma_bearing_rad * ar1_inflation(gap_s, cam.tau_bearing_s),
+        )
         out.setdefault(kk, []).append(rb)
     return out
+
+
+def _camera(opt: dict[str, Any]) -> CameraModel:
+    return CAMERA if opt["camera"] else RAW_CAMERA
+
+
+def ar1_inflation(gap_s: float, tau_s: float) -> float:
+    """Sigma factor sqrt((1 + rho) / (1 - rho)), rho = exp(-gap / tau), of a measurement whose
+    error is AR(1) with correlation time tau and follows the previous one of its series by gap.
+
+    Weighting each of n such measurements as independent with the inflated sigma gives their
+    mean the information the correlated series really carries (1 + (n - 1)(1 - rho)/(1 + rho)
+    independent ones); tau <= 0 or no previous measurement (gap = inf): factor 1.
+    """
+    if tau_s <= 0 or not np.isfinite(gap_s):
+        return 1.0
+    rho = float(np.exp(-gap_s / tau_s))
+    return float(np.sqrt((1.0 + rho) / (1.0 - rho)))

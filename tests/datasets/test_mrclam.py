@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -9,7 +11,8 @@ from api.errors import DatasetError
 from gpc_server import se2
 from gpc_server.config import GPCConfig
 from gpc_server.datasets import load_dataset
-from gpc_server.datasets.mrclam import SIGMA_BEARING_RAD
+from gpc_server.datasets.mrclam import CAMERA, ODOMETRY_LAG_S, ar1_inflation
+from gpc_server.datasets.mrclam_calibration import fit_odometry_timing, turn_pairs
 from gpc_server.replay import replay
 from gpc_server.runlog import RunLog
 
@@ -63,26 +66,92 @@ def test_truth_starts_at_the_registered_start_pose(mrclam6_slice: RunLog) -> Non
         np.testing.assert_allclose(first.xyt[0], start, atol=1e-9)
 
 
-def test_measurement_sigmas_match_the_vicon_residuals(mrclam6_slice: RunLog) -> None:
-    """Robust std of the bearing residual against Vicon is within the sigma the loader writes."""
+def _landmark_residuals(run: RunLog) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(range error, bearing error, true range, sigma_range written) of every landmark
+    range-bearing against Vicon at its tick."""
     truth = {
         a: dict(zip(t.stamps_s.round(6), t.xyt, strict=True))
-        for a, t in mrclam6_slice.truth_trajectories().items()
+        for a, t in run.truth_trajectories().items()
     }
-    marks = mrclam6_slice.header.meta.landmarks_xy_m
+    marks = run.header.meta.landmarks_xy_m
     assert marks is not None
-    errors, normalised = [], []
-    for p in mrclam6_slice.packets:
+    rows = []
+    for p in run.packets:
         pose = truth[p.agent_id].get(round(p.stamp_s, 6))
         for rb in p.range_bearings:
             if rb.landmark_id is None or pose is None:
                 continue
             d = np.asarray(marks[rb.landmark_id]) - pose[:2]
-            errors.append(se2.wrap_angle(rb.bearing_rad - np.arctan2(d[1], d[0]) + pose[2]))
-            normalised.append((rb.range_m - np.hypot(*d)) / rb.sigma_range_m)
-    mad = 1.4826 * np.median(np.abs(errors))
-    assert 0.3 * SIGMA_BEARING_RAD < mad < SIGMA_BEARING_RAD
-    assert 0.5 < 1.4826 * np.median(np.abs(normalised)) < 1.5
+            bearing_error = se2.wrap_angle(rb.bearing_rad - np.arctan2(d[1], d[0]) + pose[2])
+            rows.append((rb.range_m - np.hypot(*d), bearing_error, np.hypot(*d), rb.sigma_range_m))
+    out = np.array(rows)
+    return out[:, 0], out[:, 1], out[:, 2], out[:, 3]
+
+
+def _robust_std(x: np.ndarray) -> float:
+    return float(1.4826 * np.median(np.abs(x - np.median(x))))
+
+
+def test_camera_model_calibrated_elsewhere_explains_the_vicon_range_error(
+    mrclam6_slice: RunLog, data_cfg: GPCConfig
+) -> None:
+    """The range model self-calibrated on Dataset 1 (no truth) removes most of Dataset 6's
+    range error against Vicon, and the sigmas it writes (before the AR(1) inflation) match."""
+    raw = load_dataset("mrclam:6,duration=120,camera=0", data_cfg)
+    raw_range, raw_bearing, _, raw_sigma = _landmark_residuals(raw)
+    range_error, bearing_error, true_range, sigma = _landmark_residuals(mrclam6_slice)
+    inlier = np.abs(range_error) < 0.5
+    assert _robust_std(raw_range) > 0.08
+    assert _robust_std(range_error[inlier]) < 0.6 * _robust_std(raw_range)
+    single = CAMERA.sigma_range_floor_m + CAMERA.sigma_range_frac * true_range
+    assert 0.5 < _robust_std(range_error[inlier] / single[inlier]) < 1.5
+    assert np.all(sigma >= single * 0.95)  # inflated for correlated sightings, never shrunk
+    # bearings are not rescaled; their robust std is within the sigma written
+    assert 0.4 * CAMERA.sigma_bearing_rad < _robust_std(bearing_error) < CAMERA.sigma_bearing_rad
+    np.testing.assert_allclose(raw_bearing, bearing_error, atol=0.05)
+    assert 0.5 < _robust_std(raw_range / raw_sigma) < 1.5  # the session-2 model, camera=0
+
+
+def test_correlated_sightings_are_inflated_by_the_ar1_factor(mrclam6_slice: RunLog) -> None:
+    """A sighting of a landmark `gap` s after the previous one of the same landmark by the same
+    robot has its sigmas multiplied by sqrt((1 + rho) / (1 - rho)), rho = exp(-gap / tau)."""
+    last: dict[tuple[str, str], float] = {}
+    factors = []
+    for p in mrclam6_slice.packets:
+        for rb in p.range_bearings:
+            if rb.landmark_id is None:
+                continue
+            key = (p.agent_id, rb.landmark_id)
+            single = CAMERA.sigma_range_floor_m + CAMERA.sigma_range_frac * rb.range_m
+            if key in last:
+                gap_s = round(p.stamp_s - last[key], 1)
+                factor = ar1_inflation(gap_s, CAMERA.tau_range_s)
+                assert rb.sigma_range_m == pytest.approx(single * factor, rel=1e-6)
+                assert rb.sigma_bearing_rad == pytest.approx(
+                    CAMERA.sigma_bearing_rad * ar1_inflation(gap_s, CAMERA.tau_bearing_s), rel=1e-6
+                )
+                factors.append(factor)
+            else:
+                assert rb.sigma_range_m == pytest.approx(single, rel=1e-9)
+            last[key] = p.stamp_s
+    assert len(factors) > 500
+    assert np.median(factors) > 3.0  # tau of seconds, sightings every few tenths: correlated
+
+
+@pytest.mark.slow
+def test_odometry_lag_self_calibrates_the_same_on_datasets_1_2_and_6(data_cfg: GPCConfig) -> None:
+    """Bearing changes during in-place turns put the odometry's lag at ~0.3 s in every data set
+    (no truth used), and the lag halves the heading-change residual."""
+    root = Path(data_cfg.data_dir) / "mrclam"
+    fits = {}
+    for sets in (("1", "2"), ("6",)):
+        pairs = [turn_pairs(root / f"MRCLAM_Dataset{d}", i) for d in sets for i in range(1, 6)]
+        fits[sets] = fit_odometry_timing(pairs)
+    calibration = fits[("1", "2")]
+    assert calibration.lag_s == pytest.approx(ODOMETRY_LAG_S, abs=0.021)
+    assert calibration.rms_rad < 0.6 * calibration.rms_unfitted_rad
+    assert calibration.pairs > 1000
+    assert abs(fits[("6",)].lag_s - calibration.lag_s) < 0.1
 
 
 def test_options_slice_and_filter(data_cfg: GPCConfig) -> None:
