@@ -56,6 +56,7 @@ from api.schemas import (
     RadioParams,
     Scan,
 )
+from gpc_server import se2
 from gpc_server.config import GPCConfig
 from gpc_server.frontend.icp import icp_refine_planar, planar
 from gpc_server.frontend.radio import radio_relative_pose
@@ -111,8 +112,15 @@ class FrontEndSettings:
     ring_min_overlap: float = 0.4  # of b's points on a's cells after ICP (the match confidence)
     ring: RingSearchSettings = RingSearchSettings()
     # keep searching agent pairs that the graph put into one frame without a verified scan
-    # match between them (its range-only alignments): their verified matches then refine it
+    # match between them (its range-only alignments): their verified matches then refine it.
+    # Optionally, `prior_k` more per new keyframe searched in a box (+-`prior_box_m`,
+    # +-`prior_yaw_rad`) around the graph's current estimate of the pair (`_prior_matches`);
+    # off: on dev seeds it changed nothing (indoor 2003 0.067 -> 0.066 m, mixed 2003 / 2004 never
+    # queued one: range-aligned agents were farther apart than the scans reach)
     refine_range_merges: bool = True
+    prior_k: int = 0
+    prior_box_m: float = 2.0
+    prior_yaw_rad: float = float(np.radians(20.0))
     verify: VerifySettings = VerifySettings()
 
 
@@ -144,8 +152,9 @@ class GPCFrontEnd:
     counts: dict[str, int] = field(default_factory=dict)
     _keyframes: dict[str, list[_Keyframe]] = field(default_factory=dict)
     _last_s: dict[str, float] = field(default_factory=dict)
-    # (-priority, seq, a, b, band): band (lo, hi) m for the ring search, None for the learned one
-    _queue: list[tuple[float, int, _Keyframe, _Keyframe, tuple[float, float] | None]] = field(
+    # (-priority, seq, a, b, how): how = None (the learned search), ("ring", lo_m, hi_m) or
+    # ("prior", T_a_b) (`_ring_calibrate`)
+    _queue: list[tuple[float, int, _Keyframe, _Keyframe, tuple[Any, ...] | None]] = field(
         default_factory=list
     )
     # union-find over agents joined by a verified scan match (or both known-start): a pair not
@@ -292,7 +301,9 @@ class GPCFrontEnd:
         for other, priority in learned:
             heapq.heappush(self._queue, (-priority, self._seq(), other, kf, None))
         for other, band in self._ring_matches(kf, {id(o) for o, _ in learned}):
-            heapq.heappush(self._queue, (-1.5, self._seq(), other, kf, band))
+            heapq.heappush(self._queue, (-1.5, self._seq(), other, kf, ("ring", *band)))
+        for other, prior in self._prior_matches(kf):
+            heapq.heappush(self._queue, (-1.6, self._seq(), other, kf, ("prior", prior)))
         kept = self._keyframes.setdefault(kf.agent_id, [])
         kept.append(kf)
         del kept[: -self.settings.window]
@@ -362,6 +373,48 @@ class GPCFrontEnd:
         self._count("queued_ring", min(len(out), s.ring_k))
         return [(o, band) for _, o, band in out[: s.ring_k]]
 
+    def _prior_matches(self, kf: _Keyframe) -> list[tuple[_Keyframe, np.ndarray]]:
+        """For agents in kf's graph frame that no verified match joins to it (aligned on ranges
+        alone): their latest keyframe near kf in time, with the graph's current T_a_b between the
+        two keyframes (latest estimates moved to the keyframe stamps by own-frame odometry), when
+        within both keyframes' ring reach; up to `prior_k`, nearest first."""
+        s, ev = self.settings, self.evidence
+        b = kf.agent_id
+        if not s.refine_range_merges or s.prior_k <= 0 or kf.sensor_kind != "lidar2d":
+            return []
+        open_same = [
+            a
+            for a, ks in self._keyframes.items()
+            if a != b
+            and ks
+            and self.frame_of(a) == self.frame_of(b)
+            and self._root(a) != self._root(b)
+        ]
+        if not open_same or b not in ev.tracks:
+            return []
+        est = self.estimates()
+        if b not in est:
+            return []
+        out: list[tuple[float, _Keyframe, np.ndarray]] = []
+        for a in open_same:
+            ka = self._keyframes[a][-1]
+            if a not in est or a not in ev.tracks or abs(ka.stamp_s - kf.stamp_s) > s.ring_max_dt_s:
+                continue
+            T_w_a = self._moved(est[a].xyt, a, est[a].stamp_s, ka.stamp_s)
+            T_w_b = self._moved(est[b].xyt, b, est[b].stamp_s, kf.stamp_s)
+            T = se2.between(T_w_a, T_w_b)
+            d = float(np.hypot(T[0], T[1]))
+            if d <= min(ka.ring_reach_m, kf.ring_reach_m):
+                out.append((d, ka, T))
+        out.sort(key=lambda t: t[0])
+        self._count("queued_prior", min(len(out), s.prior_k))
+        return [(k, T) for _, k, T in out[: s.prior_k]]
+
+    def _moved(self, xyt: np.ndarray, agent: str, from_s: float, to_s: float) -> np.ndarray:
+        """An estimate at from_s carried to to_s by the agent's own-frame odometry."""
+        ev = self.evidence
+        return se2.compose(xyt, se2.between(ev.pose(agent, from_s), ev.pose(agent, to_s)))
+
     def _reach_m(self) -> float:
         """Largest keyframe distance the search can align: its translation box, plus ICP's reach."""
         c = self.calibrator.config
@@ -382,7 +435,7 @@ class GPCFrontEnd:
         credit = min(credit + rate * max(stamp_s - at, 0.0), 1.0) if at > -np.inf else 1.0
         out: list[RelativePoseMeasurement] = []
         while self._queue and credit >= 1.0:
-            _, _, a, b, band = heapq.heappop(self._queue)
+            _, _, a, b, how = heapq.heappop(self._queue)
             if stamp_s - b.stamp_s > self.settings.queue_max_age_s:
                 self._count("expired")
                 continue
@@ -390,7 +443,7 @@ class GPCFrontEnd:
                 self._count("merged_meanwhile")
                 continue
             credit -= 1.0
-            m = self._calibrate(a, b) if band is None else self._ring_calibrate(a, b, band)
+            m = self._calibrate(a, b) if how is None else self._ring_calibrate(a, b, how)
             if m is not None:
                 out.extend(self.submit(m))
         self._budget = (credit, stamp_s)
@@ -428,18 +481,24 @@ class GPCFrontEnd:
         )
 
     def _ring_calibrate(
-        self, a: _Keyframe, b: _Keyframe, band: tuple[float, float]
+        self, a: _Keyframe, b: _Keyframe, how: tuple[Any, ...]
     ) -> RelativePoseMeasurement | None:
-        """T_a_b from the range ring search (`wide_search.ring_search`), or None."""
+        """T_a_b from the range ring search (`wide_search.ring_search`) on ("ring", lo, hi), or
+        from its box around a prior on ("prior", T_a_b); None when nothing is accepted."""
         s = self.settings
         pair = (a.agent_id, b.agent_id)
-        self._count("ring_searches", pair=pair)
-        found = ring_search(a.points_xy, b.points_xy, *band, s.ring)
+        kind = how[0]
+        self._count(f"{kind}_searches", pair=pair)
+        if kind == "ring":
+            found = ring_search(a.points_xy, b.points_xy, how[1], how[2], s.ring)
+        else:
+            box = (np.asarray(how[1], float), s.prior_box_m, s.prior_yaw_rad)
+            found = ring_search(a.points_xy, b.points_xy, 0.0, 0.0, s.ring, around=box)
         if found is None or found.overlap < s.ring_min_overlap:
-            self._count("ring_no_match", pair=pair)
+            self._count(f"{kind}_no_match", pair=pair)
             return None
         floor = np.diag([s.min_sigma_xy_m**2, s.min_sigma_xy_m**2, s.min_sigma_rad**2])
-        self._count("ring_matched", pair=pair)
+        self._count(f"{kind}_matched", pair=pair)
         return RelativePoseMeasurement(
             agent_a=a.agent_id,
             agent_b=b.agent_id,
@@ -448,7 +507,7 @@ class GPCFrontEnd:
             T_a_b_xyt=found.T_a_b,
             cov_xyt=s.cov_inflation * found.cov_xyt + floor,
             confidence=found.overlap,
-            provenance=f"gpc:ring:{b.sensor_kind}+icp",
+            provenance=f"gpc:{kind}:{b.sensor_kind}+icp",
         )
 
     # --- verification before the graph sees a match

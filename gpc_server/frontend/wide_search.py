@@ -98,8 +98,14 @@ def ring_search(
     hi_m: float,
     settings: RingSearchSettings = RingSearchSettings(),
     icp: ScanMatchConfig | None = None,
+    *,
+    around: tuple[np.ndarray, float, float] | None = None,
 ) -> RingMatch | None:
-    """T_a_b of scan b in scan a's frame with |t| in [lo_m, hi_m] (module docstring)."""
+    """T_a_b of scan b in scan a's frame with |t| in [lo_m, hi_m] (module docstring).
+
+    `around` = (T_prior, half_width_m, half_yaw_rad) replaces the ring by a box around a prior
+    pose (the graph's current estimate of an agent pair aligned on ranges alone): translations
+    every `cell_m` within +-half_width_m of the prior's, yaws within +-half_yaw_rad of its."""
     s = settings
     if len(points_a) < 20 or len(points_b) < 20:
         return None
@@ -114,11 +120,20 @@ def ring_search(
         ],
         axis=-1,
     )  # (Y, P, 2)
-    moves = ring_hypotheses(max(lo_m, 0.0), max(hi_m, lo_m), s)  # (N, 2)
+    if around is None:
+        moves = ring_hypotheses(max(lo_m, 0.0), max(hi_m, lo_m), s)  # (N, 2)
+    else:
+        prior, half_m, _ = around
+        axis = np.arange(-half_m, half_m + 1e-9, s.cell_m)
+        gx, gy = np.meshgrid(axis, axis, indexing="ij")
+        moves = np.stack([gx.ravel(), gy.ravel()], axis=1) + np.asarray(prior[:2])
     score = np.empty((len(moves), s.yaw_bins))
     for k in range(0, len(moves), 64):  # bounded memory: 64 x Y x P look-ups at a time
         block = moves[k : k + 64]
         score[k : k + 64] = _overlap(grid, origin, s.cell_m, rotated[None] + block[:, None, None])
+    if around is not None:
+        off = np.abs(se2.wrap_angle(yaws - float(around[0][2])))
+        score[:, off > around[2]] = -1.0
     flat_score = score.ravel()
     n_best = min(len(flat_score), 50 * s.top_k)
     best_idx = np.argpartition(-flat_score, n_best - 1)[:n_best]

@@ -57,3 +57,21 @@ def test_ring_search_finds_far_outdoor_poses_from_the_range_band(far_pairs):
 def test_ring_search_needs_points():
     few = np.zeros((5, 2))
     assert ring_search(few, few, 5.0, 6.0) is None
+
+
+def test_box_search_around_a_prior_off_by_a_metre_and_8_degrees_finds_the_pose(far_pairs):
+    """What refines a range-only frame alignment: the graph's estimate of the pair, off by about
+    what such alignments were (0.3-1.6 m), searched in a box around it."""
+    kf, ia, ib = far_pairs
+    est, truth = [], []
+    for a, b in zip(ia, ib, strict=True):
+        T = relative_poses(kf.T_world_sensor[a][None], kf.T_world_sensor[b][None])[0]
+        prior = T + np.array([1.2, -0.8, np.radians(8.0)])
+        pa = planar(points_of(kf.scans[a], kf.sensor))
+        pb = planar(points_of(kf.scans[b], kf.sensor))
+        m = ring_search(pa, pb, 0.0, 0.0, around=(prior, 2.0, np.radians(20.0)))
+        if m is not None:
+            est.append(m.T_a_b)
+            truth.append(T)
+    trans, yaw = pose_errors(np.array(est), np.array(truth))
+    assert int(np.sum((trans < 0.25) & (yaw < 2.0))) >= 8, (trans, yaw)
