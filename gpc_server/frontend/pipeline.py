@@ -25,6 +25,13 @@ Covariance: ICP's sigma^2 H^-1 is optimistic for dense scans (`graph/scan_matchi
 inflated by `cov_inflation` and floored at `min_sigma_xy_m` / `min_sigma_rad`. Confidence: the
 gestalt similarity g of the chosen alignment.
 
+Beyond the learned search's reach (about 5 m), keyframe pairs whose distance the UWB ranges
+bound to a narrow band go to the range ring search (`wide_search.py`), up to a reach that scales
+with the sensor's range and what the two scans see (`ring_reach_frac`, `ring_extent_q`); its
+matches are verified like any other. Agents that the graph aligned on ranges alone stay open to
+searches until a verified scan match joins them (`refine_range_merges`; a union-find of verified
+pairs, known starts joined from the start), so their matches then refine the range alignment.
+
 Radio: a radio keyframe is located once in the *beacon* (world) frame
 (`Calibrator.locate_radio`, cached per keyframe); with `radio_factors` on, two agents located at
 the same stamp and both merged into the world frame give a translation-only relative pose
