@@ -22,7 +22,7 @@ def test_consistency_keys_and_a_quick_run() -> None:
 
 
 def test_speed_reports_ours_bare_ratio_marginals_and_memory() -> None:
-    (row,) = speed([3], steps=30)
+    (row,) = speed([3], steps=30, with_rebase=True)
     assert set(row) >= {
         "ours_ms_median",
         "bare_ms_median",
@@ -31,6 +31,9 @@ def test_speed_reports_ours_bare_ratio_marginals_and_memory() -> None:
         "peak_rss_mb",
     }
     assert row["ratio"] > 0 and row["peak_rss_mb"] > 0
+    assert set(row["gc_ms"]) == {"ours", "bare_loop", "update_only"}
+    # the default config rebases (snapshots): measured apart, the interleaved loop has none
+    assert row["ratio_default_config"] > 0 and row["rebases_default_config"] >= 0
 
 
 def test_g2o_matches_bare_gtsam(data_dir) -> None:  # type: ignore[no-untyped-def]

@@ -115,13 +115,30 @@ class _RecordingISAM2:
         return value
 
 
+class _GCClock:
+    """Thread CPU time (ms) spent in garbage collections since it was made (gc.callbacks)."""
+
+    def __init__(self) -> None:
+        self.ms, self._t0 = 0.0, 0.0
+        gc.callbacks.append(self._callback)
+
+    def _callback(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._t0 = time.thread_time()
+        else:
+            self.ms += (time.thread_time() - self._t0) * 1e3
+
+    def stop(self) -> None:
+        gc.callbacks.remove(self._callback)
+
+
 def _xyt(isam: gtsam.ISAM2, key: int) -> np.ndarray:
     p = isam.calculateEstimatePose2(key)
     return np.array([p.x(), p.y(), p.theta()])
 
 
-def _speed_child(agents: int, steps: int, seed: int, queue: Any) -> None:
-    queue.put(_speed(agents, steps, seed))
+def _speed_child(agents: int, steps: int, seed: int, with_rebase: bool, queue: Any) -> None:
+    queue.put(_speed(agents, steps, seed, with_rebase=with_rebase))
 
 
 def _speed_ops(run: RunLog) -> dict[float, tuple[list[Any], list[Any]]]:
@@ -228,7 +245,7 @@ def plain_updates(updates: list[tuple[Any, Any]]) -> list[tuple[list[Any], list[
     return out
 
 
-def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
+def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> dict[str, Any]:
     """Per-stamp cost of `graph.FleetGraph` and of a bare iSAM2 given the same updates.
 
     Timed for ours, per stamp: `add_odometry` for every agent (keyframe decision, composition of
@@ -266,8 +283,9 @@ def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
     measured the bench's heap, not either side. Collections of what the sides allocate in the
     loop still count where they happen.
 
-    Rebases (`graph.rebase_every_factors`, snapshots) are off in the interleaved loop; with the
-    default config on, ours runs once more alone afterwards (`*_default_config`).
+    Rebases (`graph.rebase_every_factors`, snapshots) are off in the interleaved loop; with
+    `with_rebase` (and rebases on in the config) ours runs once more alone afterwards, rebases
+    on (`*_default_config`: slow at 100 agents, each rebase re-solves the whole graph).
     """
     from graph.fleet_graph import FleetGraph
 
@@ -309,8 +327,11 @@ def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
     ms: dict[str, list[float]] = {k: [] for s in sides for k in (s, f"{s}_wall")}
     marg_ms, bare_marg_ms = [], []
     clock, wall = time.thread_time, time.perf_counter
+    gc_clock = _GCClock()
+    gc_ms = dict.fromkeys(sides, 0.0)
     for stamp in sorted(steps_ops)[1:]:
         odometry, ranges = steps_ops[stamp]
+        g0 = gc_clock.ms
         t0, w0 = clock(), wall()
         for agent, delta, cov in odometry:
             fg.add_odometry(agent, stamp, delta, cov)
@@ -319,27 +340,33 @@ def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
         fg.update()
         ms["ours"].append((clock() - t0) * 1e3)
         ms["ours_wall"].append((wall() - w0) * 1e3)
+        gc_ms["ours"] += gc_clock.ms - g0
         t1 = clock()
         fg.latest_estimates()
         marg_ms.append((clock() - t1) * 1e3)
 
         updates = recorder.take()
+        g0 = gc_clock.ms
         t0, w0 = clock(), wall()
         bare.step(updates)
         ms["bare"].append((clock() - t0) * 1e3)
         ms["bare_wall"].append((wall() - w0) * 1e3)
+        gc_ms["bare"] += gc_clock.ms - g0
         t1 = clock()
         bare.readout([fg.keyframe_keys(a)[-1] for a in run.agents])
         bare_marg_ms.append((clock() - t1) * 1e3)
         bare.count(updates)
 
         plain = plain_updates(updates)
+        g0 = gc_clock.ms
         t0, w0 = clock(), wall()
         loop.build_step(plain)
         ms["loop"].append((clock() - t0) * 1e3)
         ms["loop_wall"].append((wall() - w0) * 1e3)
+        gc_ms["loop"] += gc_clock.ms - g0
         loop.readout([fg.keyframe_keys(a)[-1] for a in run.agents])
         loop.count(updates)
+    gc_clock.stop()
     gc.unfreeze()
     counts = fg.counts()
     # identical factors: every factor and initial value our layer holds went to the bare iSAM2
@@ -372,15 +399,17 @@ def _speed(agents: int, steps: int, seed: int) -> dict[str, Any]:
         "bare_marginals_ms_median": float(np.median(bare_marg_ms)),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "factors": int(counts["factors"]),
+        "gc_ms": {"ours": gc_ms["ours"], "bare_loop": gc_ms["loop"], "update_only": gc_ms["bare"]},
         "note": "ratio = total thread CPU time of our graph layer / that of a bare GTSAM loop "
         "building the identical factors and values from their numbers and updating iSAM2; "
         "ratio_update_only = ours / bare ISAM2.update calls on the recorded objects; "
         "interleaved per stamp (*_wall: wall clock); medians include stamps where keyframing "
         "adds nothing; objects made before the timed loop are frozen out of the garbage "
-        "collector (gc.freeze); *_default_config: ours alone with the default config (rebases "
-        "on), run after the interleaved loop, against the same bare loop total",
+        "collector (gc.freeze), gc_ms: collections inside each side's timed region; "
+        "rebases off; *_default_config (--with-rebase): ours alone with the default config "
+        "(rebases on), run after the interleaved loop, against the same bare loop total",
     }
-    if default_graph.rebase_every_factors is not None:
+    if with_rebase and default_graph.rebase_every_factors is not None:
         ours_default_ms, rebases = _ours_alone(run, steps_ops, default_graph)
         result["ours_default_config_ms_mean"] = float(np.mean(ours_default_ms))
         result["ratio_default_config"] = float(np.sum(ours_default_ms)) / total["loop"]
@@ -420,16 +449,19 @@ def _ours_alone(
     return out, rebases
 
 
-def speed(agent_counts: list[int], *, steps: int = 200, seed: int = 5) -> list[dict[str, Any]]:
+def speed(
+    agent_counts: list[int], *, steps: int = 200, seed: int = 5, with_rebase: bool = False
+) -> list[dict[str, Any]]:
     """Per-step cost of our graph layer vs a bare iSAM2 loop given the identical factors.
 
     Each agent count runs in a fresh process, so `peak_rss_mb` is that run's own peak.
+    `with_rebase`: also time ours alone with the config's rebases (see `_speed`).
     """
     ctx = mp.get_context("spawn")
     out = []
     for n in agent_counts:
         queue = ctx.Queue()
-        proc = ctx.Process(target=_speed_child, args=(n, steps, seed, queue))
+        proc = ctx.Process(target=_speed_child, args=(n, steps, seed, with_rebase, queue))
         proc.start()
         out.append(queue.get())
         proc.join()

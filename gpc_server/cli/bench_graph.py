@@ -39,6 +39,13 @@ def consistency(
 def graph(
     agents: Annotated[str, typer.Option(help="comma-separated fleet sizes")] = "6,20,100",
     steps: Annotated[int, typer.Option(help="stamps per run")] = 200,
+    with_rebase: Annotated[
+        bool,
+        typer.Option(
+            "--with-rebase",
+            help="also time our layer alone with the config's snapshot rebases (slow at 100)",
+        ),
+    ] = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Per-step cost of our graph layer vs a bare iSAM2 loop given the same factors.
@@ -46,10 +53,12 @@ def graph(
     \b
     Example:
       gpc bench graph --agents 6,20,100 --json
+      gpc bench graph --agents 6,20 --with-rebase --json
     """
     from gpc_server.bench.graph import speed
 
-    _emit(speed([int(a) for a in agents.split(",")], steps=steps), as_json)
+    counts = [int(a) for a in agents.split(",")]
+    _emit(speed(counts, steps=steps, with_rebase=with_rebase), as_json)
 
 
 @bench_app.command("g2o")
