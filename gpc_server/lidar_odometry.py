@@ -11,6 +11,7 @@ KISS-ICP registers to a local map and its errors do not add up as a random walk.
 
 from __future__ import annotations
 
+import dataclasses
 from collections import deque
 
 import numpy as np
@@ -19,11 +20,42 @@ from api.errors import MissingDependencyError
 from api.schemas import Lidar2DParams, Lidar3DParams
 from gpc_server import se2
 from graph.config import ScanMatchConfig
-from graph.scan_matching import match_scans, ranges_to_points
+from graph.scan_matching import ScanMatch, match_scans, ranges_to_points
+
+# open3d's ICP is not bit-repeatable: one match run twice in a process differs by ~1e-17 (its
+# parallel reductions sum in a varying order), and the yes/no decisions downstream (fallbacks,
+# keyframes, gates, merges) amplify that into different maps from run to run. A fit is
+# therefore rounded far below its accuracy: the pose to 1e-9 m / rad, the covariance and RMSE
+# to 30 significant bits.
+POSE_QUANTUM = 1e-9
+_MANTISSA_BITS = 30
 
 SIGMA_XY_M = 0.015
 SIGMA_THETA_RAD = 0.003
 VOXEL_SIZE_M = 0.5
+
+
+def _round_bits(values: np.ndarray | float) -> np.ndarray:
+    mantissa, exponent = np.frexp(np.asarray(values, dtype=float))
+    return np.ldexp(np.round(mantissa * 2.0**_MANTISSA_BITS) / 2.0**_MANTISSA_BITS, exponent)
+
+
+def repeatable_match(
+    source_xy: np.ndarray,
+    target_xy: np.ndarray,
+    *,
+    initial_xyt: np.ndarray | None = None,
+    config: ScanMatchConfig | None = None,
+) -> ScanMatch:
+    """`graph.scan_matching.match_scans`, rounded so that a run repeats itself (see
+    POSE_QUANTUM): identical inputs give identical fits, bit for bit, in practice."""
+    res = match_scans(source_xy, target_xy, initial_xyt=initial_xyt, config=config)
+    return dataclasses.replace(
+        res,
+        T_target_source_xyt=np.round(res.T_target_source_xyt / POSE_QUANTUM) * POSE_QUANTUM,
+        cov_xyt=_round_bits(res.cov_xyt),
+        inlier_rmse_m=float(_round_bits(res.inlier_rmse_m)),
+    )
 
 
 class KissOdometry:
@@ -147,7 +179,7 @@ class ScanOdometry:
         guess = se2.compose(self._xyt, wheel)
         new = guess
         if len(points) >= 20:
-            res = match_scans(
+            res = repeatable_match(
                 points, np.concatenate(self._map), initial_xyt=guess, config=self._config
             )
             self.matches += 1

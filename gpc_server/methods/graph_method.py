@@ -44,17 +44,17 @@ from api.schemas import (
 )
 from gpc_server import se2
 from gpc_server.config import GPCConfig
-from gpc_server.lidar_odometry import KissOdometry, ScanOdometry
+from gpc_server.lidar_odometry import KissOdometry, ScanOdometry, repeatable_match
 from gpc_server.methods.base import AgentEstimate
 from gpc_server.odometry import odometry_increment
 from gpc_server.runlog import RunMeta
 from gpc_server.trajectory import Trajectory
-from graph import factors
+from graph import factors, gating
 from graph.batch import solve_gnc, solve_lm
 from graph.config import ScanMatchConfig
 from graph.fleet_graph import FleetGraph
-from graph.lie import as_xyt
-from graph.scan_matching import ScanMatch, match_scans, ranges_to_points
+from graph.lie import as_xyt, pose2, symmetric
+from graph.scan_matching import ScanMatch, ranges_to_points
 from graph.types import RelativePoseMeasurement, to_stamp_us
 
 _log = logging.getLogger(__name__)
@@ -119,6 +119,7 @@ class GraphEstimator:
         self._scans: list[_ScanKeyframe] = []
         self._agent_scans: dict[str, list[_ScanKeyframe]] = defaultdict(list)
         self._rejected: list[RelativePoseMeasurement] = []
+        self._places: list[RelativePoseMeasurement] = []  # unverified cross-frame matches
         self._stored_since_refresh = 0
         self._merges_at_refresh = 0
         self._counts: dict[str, int] = defaultdict(int)
@@ -184,8 +185,12 @@ class GraphEstimator:
         counts = dict(self._retired_counts)
         for k, v in {**self._graph.counts(), **self._counts}.items():
             counts[k] = counts.get(k, 0) + v
-        merges = {a: self._graph.merge_info(a).state for a, g in self._agents.items() if g.started}
-        return {"counts": counts, "merge_state": merges}
+        started = [a for a, g in self._agents.items() if g.started]
+        merges = {a: self._graph.merge_info(a).state for a in started}
+        # merge_state says "merged" only in the world frame: agents of a split log that merged
+        # into one another's frame stay "unmerged" there, `frames` shows which frame each is in
+        frames = {a: self._graph.merge_info(a).frame for a in started}
+        return {"counts": counts, "merge_state": merges, "frames": frames}
 
     # --- applying stamps ---------------------------------------------------------------------
 
@@ -416,48 +421,138 @@ class GraphEstimator:
         mine = self._agent_scans[p.agent_id]
         new = _ScanKeyframe(p.agent_id, stamp_s, points, est.xyt, len(mine))
         self._maybe_refresh_scan_poses()
+        matched = False
         for old in self._icp_candidates(new, estimates):
-            self._match(old, new)
+            matched = self._match(old, new) or matched
         if self._fusion.icp_cross_frame:
-            self._match_cross_frame(new, estimates)
+            self._match_places(new, estimates, same_frame=not matched)
         self._scans.append(new)
         mine.append(new)
 
-    def _match_cross_frame(self, new: _ScanKeyframe, estimates: dict[str, Any]) -> None:
-        """Place recognition between frames: the stored scan of another frame nearest in Scan
-        Context (ring keys, then the column-shift distance, which gives the yaw) is refined by
-        coarse-to-fine ICP from (0, 0, yaw); an accepted match is a relative-pose candidate that
-        FleetGraph merges once `graph.merge_min_consistent` of them agree (PCM)."""
+    def _match_places(
+        self, new: _ScanKeyframe, estimates: dict[str, Any], *, same_frame: bool
+    ) -> None:
+        """Place recognition (`_place_match`) against the stored scans of other frames; an
+        accepted match is a cross-frame candidate (`_verify_places`). With `same_frame`
+        (the proximity search found no ICP match) also against the scans of the own frame
+        (own ones at least `icp_loop_min_age_s` old): after a long excursion the estimate is
+        too far off for ICP from it (on split Intel agent r3 came back 1.6 m / 5.7 deg off
+        after 40 s alone; no ICP from the estimate converged and then wrong ones did), while
+        Scan Context does not depend on the estimate. Such a loop goes through the ordinary
+        gate; refused, it still reaches the final GNC (`fusion.batch_rejected_loops`)."""
+        from frontend_model import scan_context as sc
+
+        pts3 = np.c_[new.points_xy, np.zeros(len(new.points_xy))]
+        new.descriptor = sc.describe(pts3, sc.ScanContextConfig(), mount_height_m=None)
+        frame = estimates[new.agent_id].frame
+        others = [o for o in self._scans if estimates[o.agent_id].frame != frame]
+        found = self._place_match(new, others, "place")
+        if found is not None:
+            old, res = found
+            self._places.append(self._icp_measurement(old, new, res, provenance="scan-context+icp"))
+            del self._places[: -self._cfg.graph.merge_buffer_size]
+            self._verify_places()
+        if not same_frame:
+            return
+        age = self._fusion.icp_loop_min_age_s
+        own = [
+            o
+            for o in self._scans
+            if estimates[o.agent_id].frame == frame
+            and (o.agent_id != new.agent_id or new.stamp_s - o.stamp_s >= age)
+        ]
+        found = self._place_match(new, own, "place_loop")
+        if found is not None:
+            old, res = found
+            self._add_icp_match(old, new, res, provenance="scan-context+icp")
+
+    def _place_match(
+        self, new: _ScanKeyframe, pool: list[_ScanKeyframe], what: str
+    ) -> tuple[_ScanKeyframe, ScanMatch] | None:
+        """The stored scan of `pool` nearest in Scan Context (ring keys, then the column-shift
+        distance, which gives the yaw), refined by coarse-to-fine ICP from (0, 0, yaw);
+        None unless ICP accepts it with `icp_cross_min_fitness`."""
         from frontend_model import scan_context as sc
 
         fz = self._fusion
         cfg = sc.ScanContextConfig()
-        pts3 = np.c_[new.points_xy, np.zeros(len(new.points_xy))]
-        new.descriptor = sc.describe(pts3, cfg, mount_height_m=None)
-        frame = estimates[new.agent_id].frame
-        others = [o for o in self._scans if estimates[o.agent_id].frame != frame]
-        if not others:
-            return
-        keys = np.stack([sc.ring_key(o.descriptor) for o in others if o.descriptor is not None])
-        others = [o for o in others if o.descriptor is not None]
+        pool = [o for o in pool if o.descriptor is not None]
+        if not pool or new.descriptor is None:
+            return None
+        keys = np.stack([sc.ring_key(o.descriptor) for o in pool if o.descriptor is not None])
         near = np.argsort(np.linalg.norm(keys - sc.ring_key(new.descriptor), axis=1))
         best: tuple[float, _ScanKeyframe | None, np.ndarray] = (np.inf, None, np.zeros(3))
         for i in near[: cfg.ring_key_candidates]:
-            guess, d = sc.relative_pose(others[i].descriptor, new.descriptor)
+            guess, d = sc.relative_pose(pool[i].descriptor, new.descriptor)
             if d < best[0]:
-                best = (d, others[i], guess)
+                best = (d, pool[i], guess)
         d, old, guess = best
-        self._counts["place_queries"] += 1
+        self._counts[f"{what}_queries"] += 1
         if old is None or d > fz.icp_cross_max_distance:
-            return
-        res = match_scans(
+            return None
+        res = repeatable_match(
             new.points_xy, self._submap(old), initial_xyt=guess, config=_CROSS_FRAME_ICP
         )
-        self._counts["place_icp_matches"] += 1
+        self._counts[f"{what}_icp_matches"] += 1
         if not res.accepted or res.fitness < fz.icp_cross_min_fitness:
-            self._counts["place_icp_failed"] += 1
-            return
-        self._add_icp_match(old, new, res, provenance="scan-context+icp")
+            self._counts[f"{what}_icp_failed"] += 1
+            return None
+        return old, res
+
+    def _verify_places(self) -> None:
+        """PCM over all buffered place matches (Scan Context + ICP) between two frames, not
+        only those agreeing with the newest: the largest pairwise-consistent set (the same
+        chi-square test as `FleetGraph`'s merge) goes to the graph, which merges on it, only
+        if it has `graph.merge_min_consistent` members and no rival set of matches that
+        disagrees with it is as large. On Intel split in 4, 180-degree flips in its
+        symmetric corridors came in pairs that agreed with each other (two flips, 2.1 and
+        0.8 m off, merged agent r1 wrongly: 2.04 m relation error), while the two correct
+        matches of the same frames waited unseen because neither was the newest. Re-checked
+        after every merge (frames change); matches whose frames have merged go through the
+        graph's ordinary gate, which refuses the flips."""
+        while True:
+            frame = {
+                a: self._graph.merge_info(a).frame for a, g in self._agents.items() if g.started
+            }
+            intra = [m for m in self._places if frame[m.agent_a] == frame[m.agent_b]]
+            self._places = [m for m in self._places if frame[m.agent_a] != frame[m.agent_b]]
+            for m in intra:
+                self._add_relative_pose(m)
+            if intra:
+                continue
+            if not self._merge_verified_places(frame):
+                return
+
+    def _merge_verified_places(self, frame: dict[str, str]) -> bool:
+        """Send the best verified set of one frame pair to the graph; True if it merged."""
+        need = self._cfg.graph.merge_min_consistent
+        pairs: dict[tuple[str, str], list[RelativePoseMeasurement]] = defaultdict(list)
+        for m in self._places:
+            fa, fb = frame[m.agent_a], frame[m.agent_b]
+            pairs[(fa, fb) if fa <= fb else (fb, fa)].append(m)
+        ends = _EndPoses(self)
+        threshold = gating.chi2_threshold(self._cfg.graph.gate_probability, 3)
+        for (frame_a, _), matches in sorted(pairs.items()):
+            if len(matches) < need:
+                continue
+            implied = [ends.implied_transform(m, frame_a) for m in matches]
+            ok = np.array(
+                [
+                    [gating.frame_transforms_distance_sq(*t1, *t2) <= threshold for t2 in implied]
+                    for t1 in implied
+                ]
+            )
+            best = verified_clique(ok, need)
+            if best is None:
+                self._counts["place_merges_deferred"] += 1
+                continue
+            chosen = [matches[i] for i in best]
+            self._places = [m for m in self._places if all(m is not c for c in chosen)]
+            for m in chosen:
+                self._add_relative_pose(m)
+            self._counts["place_merges_verified"] += 1
+            return True
+        return False
 
     def _maybe_refresh_scan_poses(self) -> None:
         """Every `fusion.icp_refresh_every` stored scans, move the stored scans' poses to the
@@ -469,6 +564,10 @@ class GraphEstimator:
         if every == 0 or (self._stored_since_refresh < every and not merged_since):
             return
         self._merges_at_refresh = merges
+        self._refresh_scan_poses()
+
+    def _refresh_scan_poses(self) -> None:
+        """Move every stored scan's pose to the graph's current estimate."""
         self._stored_since_refresh = 0
         for agent_id, scans in self._agent_scans.items():
             poses = self._packet_poses(agent_id)
@@ -520,7 +619,7 @@ class GraphEstimator:
             range_max_m=sensor.range_max_m,
         )
         near = np.linalg.norm(self._map_xy - xyt[:2], axis=1) < sensor.range_max_m
-        res = match_scans(
+        res = repeatable_match(
             points, self._map_xy[near], initial_xyt=xyt, config=self._cfg.graph.scan_matching
         )
         self._counts["map_matches"] += 1
@@ -567,9 +666,10 @@ class GraphEstimator:
             parts.append(nb.points_xy @ np.array([[c, s], [-s, c]]) + T[:2])
         return np.concatenate(parts)
 
-    def _match(self, old: _ScanKeyframe, new: _ScanKeyframe) -> None:
+    def _match(self, old: _ScanKeyframe, new: _ScanKeyframe, provenance: str = "icp") -> bool:
+        """ICP of `new` onto `old`'s submap from the stored poses; True if ICP accepted it."""
         guess = se2.between(old.xyt_at_store, new.xyt_at_store)  # T_old_new
-        res = match_scans(
+        res = repeatable_match(
             new.points_xy,
             self._submap(old),
             initial_xyt=guess,
@@ -578,24 +678,28 @@ class GraphEstimator:
         self._counts["icp_matches"] += 1
         if not res.accepted:
             self._counts["icp_failed"] += 1
-            return
-        self._add_icp_match(old, new, res, provenance="icp")
+            return False
+        self._add_relative_pose(self._icp_measurement(old, new, res, provenance=provenance))
+        return True
 
     def _add_icp_match(
         self, old: _ScanKeyframe, new: _ScanKeyframe, res: ScanMatch, *, provenance: str
     ) -> None:
-        """An accepted ICP fit of `new` onto `old` as a relative-pose factor (eq. 18)."""
-        self._add_relative_pose(
-            RelativePoseMeasurement(
-                agent_a=old.agent_id,
-                agent_b=new.agent_id,
-                stamp_a_s=old.stamp_s,
-                stamp_b_s=new.stamp_s,
-                T_a_b_xyt=res.T_target_source_xyt,
-                cov_xyt=self._icp_cov(res.cov_xyt),
-                confidence=float(res.fitness),
-                provenance=provenance,
-            )
+        self._add_relative_pose(self._icp_measurement(old, new, res, provenance=provenance))
+
+    def _icp_measurement(
+        self, old: _ScanKeyframe, new: _ScanKeyframe, res: ScanMatch, *, provenance: str
+    ) -> RelativePoseMeasurement:
+        """An accepted ICP fit of `new` onto `old` as a relative pose (eq. 18)."""
+        return RelativePoseMeasurement(
+            agent_a=old.agent_id,
+            agent_b=new.agent_id,
+            stamp_a_s=old.stamp_s,
+            stamp_b_s=new.stamp_s,
+            T_a_b_xyt=res.T_target_source_xyt,
+            cov_xyt=self._icp_cov(res.cov_xyt),
+            confidence=float(res.fitness),
+            provenance=provenance,
         )
 
     def _icp_cov(self, cov_xyt: np.ndarray) -> np.ndarray:
@@ -769,6 +873,83 @@ def laser_slam(meta: RunMeta, cfg: GPCConfig) -> GraphEstimator:
         use_ranges=True,
         use_icp=True,
     )
+
+
+class _EndPoses:
+    """Pose and marginal covariance of an agent at a packet stamp in its current frame: the
+    keyframe at or before the stamp (iSAM2 estimate and marginal) composed with the odometry
+    since. Read from the graph once per agent (one `_verify_places` check)."""
+
+    def __init__(self, est: GraphEstimator) -> None:
+        self._est = est
+        self._cache: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def at(self, agent_id: str, stamp_s: float) -> tuple[np.ndarray, np.ndarray]:
+        log = self._est._agents[agent_id]
+        if agent_id not in self._cache:
+            graph = self._est._graph
+            kf = graph.trajectory(agent_id)
+            self._cache[agent_id] = (
+                np.array([to_stamp_us(s) for s in kf.stamps_s]),
+                kf.xyt,
+                graph.keyframe_covariances(agent_id),
+                np.array([to_stamp_us(s) for s in log.stamps_s]),
+            )
+        kf_us, kf_xyt, kf_cov, stamps_us = self._cache[agent_id]
+        us = to_stamp_us(stamp_s)
+        k = max(int(np.searchsorted(kf_us, us, side="right")) - 1, 0)
+        i0, i1 = np.searchsorted(stamps_us, [kf_us[k], us])
+        pose, cov = kf_xyt[k], kf_cov[k]
+        for d, q in zip(log.deltas[i0 + 1 : i1 + 1], log.covs[i0 + 1 : i1 + 1], strict=True):
+            ad = se2.adjoint(se2.inverse(d))
+            pose, cov = se2.compose(pose, d), ad @ cov @ ad.T + q
+        return pose, cov
+
+    def implied_transform(self, m: RelativePoseMeasurement, frame_a: str) -> tuple[Any, np.ndarray]:
+        """T_A_B between the frames of m's agents (A = `frame_a`) and its covariance."""
+        (pa, ca), (pb, cb) = self.at(m.agent_a, m.stamp_a_s), self.at(m.agent_b, m.stamp_b_s)
+        T, cov = gating.implied_frame_transform(
+            pose2(pa), ca, pose2(pb), cb, pose2(m.T_a_b_xyt), np.asarray(m.cov_xyt)
+        )
+        if self._est._graph.merge_info(m.agent_a).frame == frame_a:
+            return T, cov
+        ad = T.AdjointMap()
+        return T.inverse(), symmetric(ad @ cov @ ad.T)
+
+
+def verified_clique(ok: np.ndarray, need: int) -> list[int] | None:
+    """The largest set of pairwise-consistent matches (`ok[i, j]`: i and j agree), if it has at
+    least `need` members and is larger than every consistent set among the other matches (a
+    rival hypothesis of the same frame pair, e.g. a 180-degree flip seen twice); else None."""
+    best = _max_clique(ok)
+    rest = [i for i in range(len(ok)) if i not in best]
+    rival = _max_clique(ok[np.ix_(rest, rest)]) if rest else []
+    return best if len(best) >= need and len(best) > len(rival) else None
+
+
+def _max_clique(ok: np.ndarray) -> list[int]:
+    """Indices of a largest clique of the symmetric boolean matrix `ok` (Bron-Kerbosch with
+    pivoting; the first one found among equally large ones, so the result is deterministic)."""
+    n = len(ok)
+    adj = np.asarray(ok, dtype=bool) & ~np.eye(n, dtype=bool)
+    best: list[int] = []
+
+    def expand(r: list[int], p: list[int], x: list[int]) -> None:
+        nonlocal best
+        if not p and not x:
+            if len(r) > len(best):
+                best = r
+            return
+        if len(r) + len(p) <= len(best):
+            return
+        pivot = max(p + x, key=lambda u: sum(adj[u, v] for v in p))
+        for v in [v for v in p if not adj[pivot, v]]:
+            expand(r + [v], [u for u in p if adj[v, u]], [u for u in x if adj[v, u]])
+            p = [u for u in p if u != v]
+            x = x + [v]
+
+    expand([], list(range(n)), [])
+    return sorted(best)
 
 
 def _defaults(section: Any, values: dict[str, Any]) -> Any:
