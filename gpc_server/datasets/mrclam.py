@@ -13,11 +13,18 @@ subject numbers of `Barcodes.dat`, as in CORA's pyfg versions), files under
   Robot barcodes become `RangeBearing(to_agent=...)`, landmark barcodes
   `RangeBearing(landmark_id=...)`, with positions in `RunMeta.landmarks_xy_m`. Unknown barcodes
   are dropped and counted.
+- The camera (`camera=1`): ranges divided by the robot's image-position scale
+  1 + c0 + c2 b^2; sigmas from the residual spread; each sighting's sigmas inflated by
+  `ar1_inflation` of the time since the previous sighting of the same target (their errors are
+  correlated over seconds). The odometry (`odo_timing=1`) is moved 0.34 s later. All of it is
+  self-calibrated without truth on Datasets 1 and 2 (`mrclam_calibration`, docs/real-data.md).
 - Vicon ground truth (Dataset 6 only here) is interpolated at the ticks, never across gaps.
 
 Options: `dt=0.1` (tick, s), `start=all|first|none` (which robots register their start pose,
 from the truth at tick 0), `landmarks=1`, `robots=1` (keep landmark / robot-to-robot
-measurements), `begin=0` and `duration=0` (a slice in seconds; 0: to the end).
+measurements), `begin=0` and `duration=0` (a slice in seconds; 0: to the end), `camera=1`,
+`odo_timing=1` (0: the raw session-2 conversion), `odo_sigma=1` (a factor on the odometry
+noise sigmas, for the consistency study in docs/real-data.md).
 """
 
 from __future__ import annotations
@@ -66,6 +73,7 @@ DEFAULTS: dict[str, Any] = {
     "duration": 0.0,
     "camera": True,
     "odo_timing": True,
+    "odo_sigma": 1.0,
 }
 # `camera=0`: the session-2 model, measured on Dataset 6 against Vicon at the ticks (robust std):
 # sigma = 0.02 m + 3.5 % of the range, bearing 0.015 rad, every sighting independent.
@@ -136,7 +144,7 @@ def load_mrclam(arg: str, cfg: GPCConfig) -> RunLog:
         meas = load_table(folder / f"Robot{i}_Measurement.dat.gz", 4)
         rbs.append(_range_bearings(i, meas, track, t0, ticks, subject_of, opt, counts))
 
-    agents = [_agent(i, truth[i - 1], opt["start"]) for i in range(1, 6)]
+    agents = [_agent(i, truth[i - 1], opt["start"], opt["odo_sigma"]) for i in range(1, 6)]
     run = RunLog(
         header=RunHeader(
             meta=RunMeta(
@@ -191,7 +199,9 @@ def _truth(path: Any, t0: float, ticks: np.ndarray) -> tuple[np.ndarray, np.ndar
     return interpolate_poses(gt[:, 0] - t0, gt[:, 1:], ticks, max_gap_s=VICON_MAX_GAP_S)
 
 
-def _agent(i: int, truth: tuple[np.ndarray, np.ndarray] | None, start: str) -> AgentSpec:
+def _agent(
+    i: int, truth: tuple[np.ndarray, np.ndarray] | None, start: str, odo_sigma: float
+) -> AgentSpec:
     known = start == "all" or (start == "first" and i == 1)
     pose = None
     if known and truth is not None and truth[1][0]:
@@ -202,7 +212,14 @@ def _agent(i: int, truth: tuple[np.ndarray, np.ndarray] | None, start: str) -> A
     return AgentSpec(
         agent_id=robot_id(i),
         sensor=_NO_SCANS,
-        odometry_noise=ODOMETRY_NOISE,
+        odometry_noise=ODOMETRY_NOISE.model_copy(
+            update={
+                "v_frac": odo_sigma * ODOMETRY_NOISE.v_frac,
+                "omega_frac": odo_sigma * ODOMETRY_NOISE.omega_frac,
+                "v_floor_mps": odo_sigma * ODOMETRY_NOISE.v_floor_mps,
+                "omega_floor_radps": odo_sigma * ODOMETRY_NOISE.omega_floor_radps,
+            }
+        ),
         range_sigma_m=CAMERA.sigma_range_floor_m + CAMERA.sigma_range_frac * 3.0,
         start_pose=pose,
     )
