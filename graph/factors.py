@@ -19,6 +19,7 @@ import gtsam
 import numpy as np
 
 from graph import noise, range_bearing
+from graph.factor_specs import plain_factor
 from graph.lie import pose2
 from graph.odometry_chain import Increment, cov_of
 
@@ -106,6 +107,7 @@ def rssi_prediction(
     return predicted_dbm, jacobian
 
 
+@plain_factor  # a CustomFactor: its spec makes it plain data (graph/factor_specs.py)
 def rssi_factor(
     key: int,
     beacon_xy_m: np.ndarray,
@@ -148,6 +150,7 @@ def landmark_range_prediction(
     return dist, np.array([[*(diff / dist) @ rot, 0.0]])
 
 
+@plain_factor  # a CustomFactor: its spec makes it plain data (graph/factor_specs.py)
 def landmark_range_factor(
     key: int, landmark_xy_m: np.ndarray, range_m: float, *, sigma_m: float
 ) -> gtsam.CustomFactor:
@@ -165,6 +168,7 @@ def landmark_range_factor(
     return gtsam.CustomFactor(noise.scalar_sigma(sigma=sigma_m), [key], error)
 
 
+@plain_factor  # a CustomFactor: its spec makes it plain data (graph/factor_specs.py)
 def landmark_range_bearing_factor(
     key: int,
     landmark_xy_m: np.ndarray,
@@ -201,6 +205,7 @@ def landmark_range_bearing_factor(
     return gtsam.CustomFactor(model, [key], error)
 
 
+@plain_factor  # a CustomFactor: its spec makes it plain data (graph/factor_specs.py)
 def range_bearing_factor(
     key_a: int,
     key_b: int,

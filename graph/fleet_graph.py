@@ -1156,6 +1156,18 @@ class FleetGraph:
         calls since. None: no rebase yet, the journal holds every call."""
         return self._base
 
+    def rebase_status(self) -> dict[str, Any]:
+        """Whether this graph rebases (`rebases`: on in the config and not stopped), why it
+        stopped (`rebase_blocked`: the factor without a plain form; None: it did not), and the
+        records of its last base (`base_records`; 0: none yet)."""
+        blocked = self._rebase_blocked
+        on = self.config.rebase_every_factors is not None
+        return {
+            "rebases": on and blocked is None,
+            "rebase_blocked": blocked,
+            "base_records": self._base_records,
+        }
+
     @classmethod
     def from_state(
         cls,

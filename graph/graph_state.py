@@ -16,10 +16,13 @@ live graph at any moment, and a restore replays only that tail.
 Plain data here: tuples, lists, str, int, float, None, numpy float arrays, and the frozen
 dataclasses of `graph.types` (rejections, relative-pose measurements). Factors supported: the
 Pose2 prior, between and range factors with unit, isotropic, diagonal, full Gaussian and robust
-(Huber, Cauchy) noise models, which is every factor of the lidar/UWB graph methods. The
-`CustomFactor`s (RSSI, landmark ranges and range-bearings) hold Python closures: a graph with one
-cannot be exported (`GraphStateError`), never rebases and keeps the whole journal since its last
-base (a restore then replays that, as before the rebase existed).
+(Huber, Cauchy) noise models, which is every factor of the lidar/UWB graph methods; and the
+`CustomFactor`s (RSSI, landmark ranges, range-bearings: Python closures) through the spec their
+builder recorded (`graph/factor_specs.py`: the builder's name and plain arguments; rebuilt by
+calling the same builder). A factor with neither form (a CustomFactor built outside a
+`@plain_factor` builder) cannot be exported (`GraphStateError`): that graph stops rebasing, says
+why (`FleetGraph.rebase_blocked`), and keeps the whole journal since its last base (a restore
+then replays that, as before the rebase existed).
 """
 
 from __future__ import annotations
@@ -31,12 +34,13 @@ import gtsam
 import numpy as np
 
 from api.errors import GraphError
+from graph import factor_specs
 from graph.odometry_chain import Increment
 
 if TYPE_CHECKING:  # pragma: no cover
     from graph.fleet_graph import FleetGraph
 
-STATE_VERSION = 1
+STATE_VERSION = 2  # 2: custom factors as specs (1 is read too: it has none)
 # every attribute of a FleetGraph, and how the state treats it: an attribute not listed here
 # (added to FleetGraph later) makes the export refuse, rather than silently drop it
 _DERIVED = frozenset(  # rebuilt from the config or by the rebase itself
@@ -87,7 +91,7 @@ class GraphStateError(GraphError):
 # or the square-root information R row by row). Tables of rows encode in one piece (raw bytes).
 
 INT_COLS, FLOAT_COLS = 6, 13
-_NONE, _PRIOR, _BETWEEN, _RANGE = 0, 1, 2, 3
+_NONE, _PRIOR, _BETWEEN, _RANGE, _CUSTOM = 0, 1, 2, 3, 4  # _CUSTOM: its spec is in `custom`
 _UNIT, _ISO, _DIAG, _GAUSS = 1, 2, 3, 4
 _KERNELS = {0: None, 1: "huber", 2: "cauchy"}
 
@@ -152,12 +156,24 @@ def _xyt(pose: gtsam.Pose2) -> tuple[float, float, float]:
     return (float(pose.x()), float(pose.y()), float(pose.theta()))
 
 
-def factor_row(factor: gtsam.NonlinearFactor | None, width: float) -> tuple[list[int], list[float]]:
-    """A factor as one int row and one float row (None: a row of zeros); `GraphStateError` for
-    a factor without a plain form (a `CustomFactor`)."""
+_NO_FLOATS = [0.0] * FLOAT_COLS
+
+
+def factor_row(
+    factor: gtsam.NonlinearFactor | None, width: float
+) -> tuple[list[int], list[float], factor_specs.Spec | None]:
+    """A factor as one int row and one float row (None: a row of zeros), and for a
+    `CustomFactor` its spec (`graph/factor_specs.py`; the rows then only say "custom" and its
+    keys); `GraphStateError` for a factor without a plain form."""
     if factor is None:
-        return [_NONE] * INT_COLS, [0.0] * FLOAT_COLS
-    keys = list(map(int, factor.keys())) + [0]
+        return [_NONE] * INT_COLS, _NO_FLOATS, None
+    keys = list(map(int, factor.keys())) + [0, 0]
+    if isinstance(factor, gtsam.CustomFactor):
+        try:
+            spec = factor_specs.spec_of(factor)
+        except factor_specs.FactorSpecError as exc:
+            raise GraphStateError(f"{exc}: this graph keeps its journal instead") from None
+        return [_CUSTOM, keys[0], keys[1], 0, 0, 0], _NO_FLOATS, spec
     if isinstance(factor, gtsam.PriorFactorPose2):
         tag, measurement = _PRIOR, list(_xyt(factor.prior()))
     elif isinstance(factor, gtsam.BetweenFactorPose2):
@@ -166,17 +182,29 @@ def factor_row(factor: gtsam.NonlinearFactor | None, width: float) -> tuple[list
         tag, measurement = _RANGE, [float(factor.measured()), 0.0, 0.0]
     else:
         raise GraphStateError(
-            f"a {type(factor).__name__} (RSSI, landmark and range-bearing factors are Python "
-            "closures): this graph keeps its journal instead"
+            f"a {type(factor).__name__} has no plain form: this graph keeps its journal instead"
         )
     noise_ints, noise_floats = _noise_row(factor.noiseModel(), width)
-    return [tag, keys[0], keys[1], *noise_ints], [*measurement, *noise_floats]
+    return [tag, keys[0], keys[1], *noise_ints], [*measurement, *noise_floats], None
 
 
-def factor_from_row(ints: Any, floats: Any) -> gtsam.NonlinearFactor | None:
+def factor_from_row(ints: Any, floats: Any, spec: Any = None) -> gtsam.NonlinearFactor | None:
+    """The factor of `factor_row`'s rows (and spec, for a custom factor)."""
     tag = int(ints[0])
     if tag == _NONE:
         return None
+    if tag == _CUSTOM:
+        if spec is None:
+            raise GraphStateError("a custom factor of a graph state without its spec")
+        name, args, kwargs = spec
+        try:
+            factor = factor_specs.rebuild(name, args, kwargs)
+        except factor_specs.FactorSpecError as exc:
+            raise GraphStateError(str(exc)) from None
+        got = list(map(int, factor.keys()))[:2]
+        if got != [int(k) for k in ints[1 : 1 + len(got)]]:
+            raise GraphStateError(f"a custom factor {name} rebuilt on other keys than stored")
+        return factor
     k1, k2 = int(ints[1]), int(ints[2])
     noise = _noise_from_row(ints[3:], floats[3:])
     if tag == _PRIOR:
@@ -218,9 +246,15 @@ def export_state(graph: FleetGraph) -> dict[str, Any]:
     width = graph.config.robust_kernel_width
     base, done = graph._base, graph._base_records
     f_ints, f_floats, g_ints, g_floats = [], [], [], []
-    for record in graph._records[done:]:
-        fi, ff = factor_row(record.factor, width)
-        gi, gf = factor_row(record.gaussian, width)
+    # (record index, 0: the factor / 1: its Gaussian twin, builder name, args, kwargs)
+    custom = [] if base is None else [c for c in base.get("custom", ()) if c[0] < done]
+    for i, record in enumerate(graph._records[done:], start=done):
+        fi, ff, fs = factor_row(record.factor, width)
+        gi, gf, gs = factor_row(record.gaussian, width)
+        if fs is not None:
+            custom.append((i, 0, *fs))
+        if gs is not None:
+            custom.append((i, 1, *gs))
         f_ints.append(fi)
         f_floats.append(ff)
         g_ints.append(gi)
@@ -292,6 +326,7 @@ def export_state(graph: FleetGraph) -> dict[str, Any]:
         "factor_floats": _table(old("factor_floats"), done, f_floats, FLOAT_COLS, float),
         "gaussian_ints": _table(old("gaussian_ints"), done, g_ints, INT_COLS, np.int64),
         "gaussian_floats": _table(old("gaussian_floats"), done, g_floats, FLOAT_COLS, float),
+        "custom": custom,
         "kinds": kinds + [r.kind for r in new],
         "gauge_of": gauges + [r.gauge_of for r in new],
         "removed": np.array([r.removed for r in graph._records], dtype=bool),
@@ -322,8 +357,8 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
         _Record,
     )
 
-    if state.get("version") != STATE_VERSION:
-        raise GraphStateError(f"graph state version {state.get('version')} (this code reads 1)")
+    if state.get("version") not in (1, STATE_VERSION):
+        raise GraphStateError(f"graph state version {state.get('version')} (this code reads 1, 2)")
     f_ints, f_floats = state["factor_ints"], state["factor_floats"]
     g_ints, g_floats = state["gaussian_ints"], state["gaussian_floats"]
     kinds, gauges, removed = state["kinds"], state["gauge_of"], state["removed"]
@@ -332,18 +367,21 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
         len(t) == n for t in (f_ints, f_floats, g_ints, g_floats, gauges, removed)
     ) or reuse > min(n, len(graph._records)):
         raise GraphStateError("a graph state whose record tables disagree in length")
+    specs: dict[tuple[int, int], Any] = {}
+    for i, which, name, args, kwargs in state.get("custom", ()):
+        specs[(int(i), int(which))] = (name, args, kwargs)
     records = graph._records[:reuse]
     for record, flag in zip(records, removed, strict=False):
         record.removed = bool(flag)  # the live graph's own flags (export read them)
     for i in range(reuse, n):
-        factor = factor_from_row(f_ints[i], f_floats[i])
+        factor = factor_from_row(f_ints[i], f_floats[i], specs.get((i, 0)))
         if factor is None:
             raise GraphStateError(f"record {i} of a graph state has no factor")
         records.append(
             _Record(
                 factor,
                 str(kinds[i]),
-                gaussian=factor_from_row(g_ints[i], g_floats[i]),
+                gaussian=factor_from_row(g_ints[i], g_floats[i], specs.get((i, 1))),
                 gauge_of=gauges[i],
                 removed=bool(removed[i]),
             )

@@ -27,6 +27,7 @@ from gpc_server.datasets import load_dataset
 from gpc_server.methods import make_estimator
 from gpc_server.runlog import RunLog
 from gpc_server.service.snapshot import capture, restore
+from graph import factors
 from graph.config import GraphConfig
 from graph.fleet_graph import FleetGraph
 
@@ -117,7 +118,12 @@ def test_a_rebase_changes_the_estimate_by_millimetres_only(unknown_frames: RunLo
     assert worst < 5e-3, worst
 
 
-def test_a_graph_with_a_closure_factor_keeps_its_journal_and_restores() -> None:
+@pytest.mark.parametrize("registered", [True, False])
+def test_a_graph_with_rssi_rebases_and_one_with_an_unregistered_closure_keeps_its_journal(
+    registered: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    if not registered:  # a CustomFactor built outside a @plain_factor builder
+        monkeypatch.setattr(factors, "rssi_factor", factors.rssi_factor.__wrapped__)  # type: ignore[attr-defined]
     g = FleetGraph(GraphConfig(rebase_every_factors=4))
     g.add_agent("a", np.zeros(3))
     cov = np.diag([1e-4, 1e-4, 1e-5])
@@ -125,6 +131,7 @@ def test_a_graph_with_a_closure_factor_keeps_its_journal_and_restores() -> None:
         g.add_odometry("a", 0.1 * k, np.array([0.1, 0.0, 0.02]), cov)
         if k == 40:
             assert g.base_state() is not None  # rebased on the odometry factors
+        if k >= 40 and k % 5 == 0:
             g.add_rssi(
                 "a",
                 0.1 * k,
@@ -135,8 +142,15 @@ def test_a_graph_with_a_closure_factor_keeps_its_journal_and_restores() -> None:
                 path_loss_exponent=2.0,
             )
         g.update()
-    assert g._rebase_blocked is not None and "CustomFactor" in g._rebase_blocked
-    assert [e for e in g.journal() if e[0] == "add_rssi"]  # the journal since the last base
+    status = g.rebase_status()
+    rssi_calls = [e for e in g.journal() if e[0] == "add_rssi"]
+    if registered:
+        assert status["rebases"] and status["rebase_blocked"] is None
+        assert len(rssi_calls) < 3  # the others are in the base now, as specs
+        assert len(g.base_state()["custom"]) >= 6  # type: ignore[index]
+    else:
+        assert not status["rebases"] and "CustomFactor" in status["rebase_blocked"]
+        assert len(rssi_calls) == 8  # the journal since the last base
     base = g.base_state()
     assert base is not None
     _assert_same_graph(FleetGraph.from_state(base, g.journal(), g.config), g)
