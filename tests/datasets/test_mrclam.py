@@ -187,7 +187,9 @@ def test_cora_pyfg_landmark_edges_are_in_our_loader(data_cfg: GPCConfig) -> None
     """Cross-check against CORA's factor graph of Dataset 6 (`mrclam/cora_pyfg`): every
     landmark edge (EDGE_SE2_XY: robot pose -> landmark, in the body frame) is one of our loader's
     landmark range-bearings of the same robot and landmark within 0.1 s, range within 5 cm and
-    bearing within 0.03 rad (our sightings sit on the nearest 0.1 s tick, CORA's on 5 Hz poses)."""
+    bearing within 0.03 rad (our sightings sit on the nearest 0.1 s tick, CORA's on 5 Hz poses).
+    CORA keeps the raw camera ranges and odometry stamps, so this checks the raw conversion
+    (`camera=0,odo_timing=0`); the camera model is tested above."""
     import gzip
 
     path = data_cfg.data_dir / "mrclam" / "cora_pyfg" / "mrclam6_range_and_rpm.pyfg.gz"
@@ -201,7 +203,7 @@ def test_cora_pyfg_landmark_edges_are_in_our_loader(data_cfg: GPCConfig) -> None
                 edges.append(
                     (float(t), f"robot{ord(pose[0]) - ord('A') + 1}", lm, float(dx), float(dy))
                 )
-    run = load_dataset("mrclam:6,robots=0", data_cfg)
+    run = load_dataset("mrclam:6,robots=0,camera=0,odo_timing=0", data_cfg)
     t0 = float(run.header.meta.config["t0_unix_s"])
     ours: dict[tuple[str, str], list[tuple[float, float, float]]] = {}
     for p in run.packets:
