@@ -31,6 +31,17 @@ class FleetCreated(_Model):
     method: str
 
 
+class GraphRebase(_Model):
+    rebases: bool = Field(
+        description="rebases are on (`graph.rebase_every_factors`) and have not stopped"
+    )
+    rebase_blocked: str | None = Field(
+        description="why the graph stopped rebasing (the factor without a plain form); a "
+        "restart then replays the whole journal since its last rebase; null: it did not stop"
+    )
+    base_records: int = Field(description="factors in the last rebase's state; 0: none yet")
+
+
 class FleetPublic(_Model):
     fleet_id: str
     method: str
@@ -51,6 +62,12 @@ class FleetPublic(_Model):
     not_snapshotable: str | None = Field(
         description="why this method's estimator state cannot be snapshotted (a restart then "
         "replays the whole log); null: it can, or no snapshot was due yet"
+    )
+    graph_rebase: GraphRebase | None = Field(
+        default=None,
+        description="the iSAM2 graph methods: whether the graph still rebases (a restart then "
+        "replays only the calls since the last rebase) and, if it stopped, why; null: the "
+        "method has no such graph",
     )
     stats: dict[str, Any]
 

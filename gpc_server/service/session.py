@@ -46,6 +46,7 @@ from gpc_server.service.store import (
 )
 from gpc_server.service.wire import decode_packet, encode_packet
 from gpc_server.trajectory import Trajectory
+from graph.fleet_graph import FleetGraph
 
 log = logging.getLogger(__name__)
 _DRAIN = 256  # jobs applied per estimator lock / published estimate
@@ -91,6 +92,7 @@ class FleetSession:
         self._snapshot_n = 0  # n_applied of the last estimator snapshot written or loaded
         self.restored_from: int | None = None  # events the estimator snapshot skipped
         self.not_snapshotable: str | None = None  # why this method's state is not captured
+        self.graph_rebase: dict[str, Any] | None = _graph_rebase(self._estimator)
         try:  # a fresh estimator already shows most reasons (an iSAM2 graph ...)
             capture(self._estimator)
         except NotSnapshotable as exc:
@@ -304,6 +306,7 @@ class FleetSession:
         self.restored_from = self._snapshot_n = snap.n_applied
         with self._est_lock:
             self._latest, self._stats = self._estimator.latest(), self._estimator.stats()
+            self.graph_rebase = _graph_rebase(self._estimator)
         log.info("fleet %s: estimator restored at event %d", self.fleet_id, snap.n_applied)
         return todo[snap.n_applied :]
 
@@ -377,6 +380,7 @@ class FleetSession:
                 self._feed(payload)
                 n_packets += isinstance(payload, MeasurementPacket)
             latest, stats = self._estimator.latest(), self._estimator.stats()
+            self.graph_rebase = _graph_rebase(self._estimator)
         n_before, self.n_applied = self.n_applied, self.n_applied + len(jobs)
         if (
             not self.rebuilding
@@ -473,6 +477,7 @@ class FleetSession:
             "rebuild_s": self.rebuild_s,
             "restored_from": self.restored_from,
             "not_snapshotable": self.not_snapshotable,
+            "graph_rebase": self.graph_rebase,
         }
 
     def gauges(self) -> dict[str, Any]:
@@ -480,6 +485,13 @@ class FleetSession:
 
     def stats(self) -> dict[str, Any]:
         return self._stats
+
+
+def _graph_rebase(estimator: Any) -> dict[str, Any] | None:
+    """Whether the estimator's iSAM2 graph rebases, and why it stopped (`FleetGraph.
+    rebase_status`); None for a method without one. Read in the worker, after each apply."""
+    graph = getattr(estimator, "_graph", None)
+    return graph.rebase_status() if isinstance(graph, FleetGraph) else None
 
 
 def _estimates_to_json(latest: dict[str, AgentEstimate]) -> str:

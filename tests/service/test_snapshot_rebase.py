@@ -13,6 +13,7 @@ estimates; a rebasing fleet fed over HTTP ends where `replay` with the same conf
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +28,7 @@ from gpc_server.datasets import load_dataset
 from gpc_server.methods import make_estimator
 from gpc_server.runlog import RunLog
 from gpc_server.service.snapshot import capture, restore
-from graph import factors
+from graph import factors, graph_state
 from graph.config import GraphConfig
 from graph.fleet_graph import FleetGraph
 
@@ -202,6 +203,9 @@ def test_a_rebased_fleet_restarts_from_its_snapshot_to_the_never_stopped_estimat
         f = app.get(f"/v1/fleets/{fid}", headers=auth).json()
         assert f["not_snapshotable"] is None
         assert f["restored_from"] == cut + len(run.agents)  # nothing replayed
+        assert f["graph_rebase"]["rebases"] is True
+        assert f["graph_rebase"]["rebase_blocked"] is None
+        assert f["graph_rebase"]["base_records"] > 0
         _post(app, fid, auth, run.packets[cut:])
         got = _trajectories(app, fid, auth, run)
     with TestClient(create_app(cfg, data_dir=tmp_path / "n")) as app:
@@ -234,3 +238,75 @@ def test_a_rebasing_fleet_fed_over_http_ends_where_replay_ends(
     for a, traj in expected.items():
         np.testing.assert_array_equal(got[a]["stamps_s"], traj.stamps_s)
         np.testing.assert_allclose(got[a]["xyt"], traj.xyt, rtol=0, atol=1e-9)
+
+
+# real-data-like runs whose graphs hold CustomFactors (range-bearings, landmark ranges, RSSI);
+# the data directory as tests/datasets/conftest.py finds it
+DATA_DIR = Path(
+    os.environ.get("GPC_DATA_DIR", Path(__file__).resolve().parents[3] / "shared" / "data")
+)
+CUSTOM_RUNS = {
+    "mrclam": ("mrclam:6,duration=15", {}),  # robot and landmark range-bearings
+    "tiers": ("cora:tiers,count=120", {}),  # landmark (UWB anchor) ranges
+    "radio": ("sim:sensor=radio,agents=3,steps=80,known_start=all,seed=1", {"use_map": True}),
+}
+CUSTOM_BUILDERS = {
+    "mrclam": {"landmark_range_bearing_factor", "range_bearing_factor"},
+    "tiers": {"landmark_range_factor"},
+    "radio": {"rssi_factor"},
+}
+
+
+@pytest.mark.parametrize("case", sorted(CUSTOM_RUNS))
+def test_a_rebasing_graph_with_custom_factors_restores_bit_for_bit(case: str) -> None:
+    name, fusion = CUSTOM_RUNS[case]
+    cfg = GPCConfig.model_validate(
+        {"graph": {"rebase_every_factors": 40}, "fusion": fusion, "data_dir": DATA_DIR}
+    )
+    run = load_dataset(name, cfg)
+    cut = len(run.packets) * 2 // 3
+    never_stopped = _fed("odom-range", run, cut, cfg)
+    graph = never_stopped._graph
+    assert graph.rebase_status()["rebases"], graph.rebase_status()
+    base = graph.base_state()
+    assert base is not None
+    assert {c[2].rpartition(".")[2] for c in base["custom"]} == CUSTOM_BUILDERS[case]
+    blob = capture(never_stopped)
+    assert len(msgpack.unpackb(blob)["attrs"]["_graph"]["journal"]) < cut // 2  # only a tail
+    restarted = restore(make_estimator("odom-range", run.header.meta, cfg), blob)
+    _assert_same_graph(restarted._graph, graph)
+    for p in run.packets[cut:]:
+        never_stopped.ingest(p)
+        restarted.ingest(p)
+    want, got = never_stopped.trajectories(), restarted.trajectories()
+    for a, t in want.items():
+        np.testing.assert_array_equal(got[a].xyt, t.xyt)
+        np.testing.assert_array_equal(got[a].cov_xyt, t.cov_xyt)
+    assert restarted.stats() == never_stopped.stats()
+    assert restarted._graph.rebase_status() == never_stopped._graph.rebase_status()
+
+
+def test_the_fleet_status_says_whether_its_graph_rebases_and_why_it_stopped(
+    tmp_path: Path, unknown_frames: RunLog, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    run = unknown_frames
+    with TestClient(create_app(REBASING, data_dir=tmp_path)) as app:
+        fid, auth = _new_fleet(app, "dead-reckoning", run)
+        assert app.get(f"/v1/fleets/{fid}", headers=auth).json()["graph_rebase"] is None
+        fid, auth = _new_fleet(app, "odom-range", run)
+        f = app.get(f"/v1/fleets/{fid}", headers=auth).json()
+        assert f["graph_rebase"] == {"rebases": True, "rebase_blocked": None, "base_records": 0}
+        _post(app, fid, auth, run.packets[:100])
+        f = app.get(f"/v1/fleets/{fid}", headers=auth).json()
+        assert f["graph_rebase"]["rebases"] and f["graph_rebase"]["base_records"] > 0
+
+        def refuse(graph: FleetGraph) -> None:  # a factor without a plain form, say
+            raise graph_state.GraphStateError("a TestFactor has no plain form")
+
+        monkeypatch.setattr(graph_state, "export_state", refuse)
+        _post(app, fid, auth, run.packets[100:200])
+        f = app.get(f"/v1/fleets/{fid}", headers=auth).json()
+        assert f["graph_rebase"]["rebases"] is False
+        assert f["graph_rebase"]["rebase_blocked"] == (
+            "GraphStateError: a TestFactor has no plain form"
+        )
