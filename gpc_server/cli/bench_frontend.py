@@ -75,8 +75,9 @@ def fleet(
     """Whole simulated runs through methods: RMSE, agents merged, ms per packet (one thread).
 
     Each row also says how many agents the run's data can merge at all: `reachable` (linked to
-    the known-start agent by shared views within 5.2 m or by >= 12 UWB ranges) and
-    `reachable_scan` (shared views only).
+    the known-start agent by shared views within 5.2 m or by UWB ranges that fix the frames: the
+    graph's range-alignment test on the truth's positions), `reachable_scan` (shared views only)
+    and `reachable_ranged` (any pair with >= 12 ranges counted as a link: too generous).
 
     \b
     Examples:

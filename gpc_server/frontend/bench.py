@@ -19,11 +19,16 @@ methods (default `gpc` beside `odom-range` and `odom-range-icp`, same runs, same
 seed: RMSE (eq. 20, over the agents in the world frame), agents merged into the world frame, the
 worst agent's RMSE, ms per packet of the ingest loop (graph update included, estimator setup and
 model loading excluded) and, for `gpc`, the front-end's share. `reachable` is the data's upper
-bound of "merged" (`reachable_agents`): the agents joined to a known-start agent by a chain of
-agent pairs that either saw the same place from near enough (keyframes, one per 2 s, within
-`OVERLAP_M` of each other in truth, in line of sight) or exchanged at least
-`graph.range_merge_min_count` UWB ranges (`ranged_pairs`); `reachable_scan` counts the first kind
-of link only. An agent outside `reachable` cannot be merged by any method from this run's data.
+bound of "merged" (`range_linked`): the agents whose frames join the known-start agents' through
+agent pairs that saw the same place from near enough (`scan_linked_pairs`: keyframes, one per 2 s,
+within `OVERLAP_M` of each other in truth, in line of sight) or through UWB ranges that fix the
+transform between two frames (`range_alignment_observable`: the graph's own range-alignment test,
+conditioning and mirror / rival minima, on the truth's positions). `reachable_scan` counts the
+first kind of link only; `reachable_ranged` counts every pair with at least
+`graph.range_merge_min_count` ranges as a link (`ranged_pairs`; the figure before 2026-12-13,
+too generous: 12 ranges along nearly straight paths leave the frames free). An agent outside
+`reachable` cannot be merged from this run's ranges and near views (the range ring search can
+still join ranged agents whose scans overlap beyond `OVERLAP_M`: none on the seeds measured).
 """
 
 from __future__ import annotations
@@ -302,23 +307,15 @@ def bench_frontend(
 OVERLAP_M = 5.2  # the pair search's reach (`GPCFrontEnd._reach_m`): no match is found farther
 
 
-def reachable_agents(
+def scan_linked_pairs(
     truth: dict[str, Any],
-    known: list[str],
     *,
     overlap_m: float = OVERLAP_M,
     every_s: float = 2.0,
     walls_xy_m: Any = None,
-    ranged_pairs: set[frozenset[str]] | None = None,
-) -> list[str]:
-    """The agents a scan front-end could merge at all: joined to an agent of `known` by a chain
-    of agent pairs whose keyframes (one per `every_s` of each truth trajectory) came within
-    `overlap_m` of each other at any two times (and, given the world's walls, saw each other:
-    no wall between them), or, given `ranged_pairs`, that exchanged enough UWB ranges
-    (`ranged_pairs`): those the ranges can align (the graph's range alignment; the front-end's
-    range ring search where the scans also overlap). An agent outside it never saw what another
-    saw from near enough and never ranged with a reachable one: a limit of the run, not of the
-    method."""
+) -> set[frozenset[str]]:
+    """Agent pairs whose keyframes (one per `every_s` of each truth trajectory) came within
+    `overlap_m` of each other at any two times and (given the world's walls) saw each other."""
     from gpc_server.sim.sensors import walls_crossed
     from gpc_server.sim.worlds import World
 
@@ -329,22 +326,39 @@ def reachable_agents(
         stamps = np.asarray(traj.stamps_s)
         keep = np.searchsorted(stamps, np.arange(stamps[0], stamps[-1] + 1e-9, every_s))
         pts[agent] = np.asarray(traj.xyt)[np.clip(keep, 0, len(stamps) - 1), :2]
+    linked = set()
+    names = sorted(truth)
+    for k, a in enumerate(names):
+        for b in names[k + 1 :]:
+            gap = np.linalg.norm(pts[a][:, None] - pts[b][None], axis=2)
+            i, j = np.nonzero(gap <= overlap_m)
+            if len(i) and len(walls):
+                i = i[walls_crossed(world, pts[a][i], pts[b][j]) == 0]
+            if len(i):
+                linked.add(frozenset((a, b)))
+    return linked
+
+
+def reachable_agents(
+    truth: dict[str, Any],
+    known: list[str],
+    *,
+    overlap_m: float = OVERLAP_M,
+    every_s: float = 2.0,
+    walls_xy_m: Any = None,
+    ranged_pairs: set[frozenset[str]] | None = None,
+) -> list[str]:
+    """The agents joined to an agent of `known` by a chain of agent pairs that saw the same place
+    from near enough (`scan_linked_pairs`) or, given `ranged_pairs`, are in it (a count of
+    ranges: too generous, see `range_linked`). An agent outside it never saw what another saw
+    from near enough: a limit of the run, not of the method."""
+    links = scan_linked_pairs(truth, overlap_m=overlap_m, every_s=every_s, walls_xy_m=walls_xy_m)
+    links |= ranged_pairs or set()
     reached, frontier = set(known) & set(truth), list(set(known) & set(truth))
     while frontier:
         a = frontier.pop()
         for b in truth:
-            if b in reached:
-                continue
-            if ranged_pairs is not None and frozenset((a, b)) in ranged_pairs:
-                reached.add(b)
-                frontier.append(b)
-                continue
-            gap = np.linalg.norm(pts[a][:, None] - pts[b][None], axis=2)
-            i, j = np.nonzero(gap <= overlap_m)
-            if len(i) and len(walls):
-                seen = walls_crossed(world, pts[a][i], pts[b][j]) == 0
-                i = i[seen]
-            if len(i):
+            if b not in reached and frozenset((a, b)) in links:
                 reached.add(b)
                 frontier.append(b)
     return sorted(reached)
@@ -353,7 +367,8 @@ def reachable_agents(
 def ranged_pairs(packets: Any, min_interval_s: float, min_count: int) -> set[frozenset[str]]:
     """Agent pairs with at least `min_count` ranges at least `min_interval_s` apart (the graph's
     thinning), the least a range alignment of two frames is tried on
-    (`graph.range_merge_min_count`)."""
+    (`graph.range_merge_min_count`). A count, not proof that the ranges fix the frames: see
+    `thinned_ranges` and `range_linked`."""
     last: dict[frozenset[str], float] = {}
     count: dict[frozenset[str], int] = {}
     for p in packets:
@@ -363,6 +378,152 @@ def ranged_pairs(packets: Any, min_interval_s: float, min_count: int) -> set[fro
                 last[key] = p.stamp_s
                 count[key] = count.get(key, 0) + 1
     return {k for k, n in count.items() if n >= min_count}
+
+
+@dataclass(frozen=True)
+class ThinnedRange:
+    """One UWB range the graph keeps (`graph.range_min_interval_s` apart per agent pair)."""
+
+    stamp_s: float
+    agent_a: str
+    agent_b: str
+    range_m: float
+    sigma_m: float
+
+    @property
+    def pair(self) -> frozenset[str]:
+        return frozenset((self.agent_a, self.agent_b))
+
+
+def thinned_ranges(
+    packets: Any, min_interval_s: float, sigma_of: dict[str, float] | None = None
+) -> list[ThinnedRange]:
+    """The ranges of a run as the graph thins them: per unordered pair, `min_interval_s` apart;
+    sigma: the packet's, else the sending agent's `sigma_of` (as `GraphEstimator` does), else 1."""
+    sigma_of = sigma_of or {}
+    last: dict[frozenset[str], float] = {}
+    out = []
+    for p in packets:
+        for r in p.ranges:
+            key = frozenset((p.agent_id, r.to_agent))
+            if p.stamp_s - last.get(key, -math.inf) >= min_interval_s:
+                last[key] = p.stamp_s
+                sigma = getattr(r, "sigma_m", None) or sigma_of.get(p.agent_id, 1.0)
+                out.append(ThinnedRange(p.stamp_s, p.agent_id, r.to_agent, r.range_m, sigma))
+    return out
+
+
+def _truth_xy(traj: Any, stamp_s: float) -> np.ndarray:
+    stamps = np.asarray(traj.stamps_s)
+    i = int(np.clip(np.searchsorted(stamps, stamp_s), 0, len(stamps) - 1))
+    return np.asarray(traj.xyt)[i, :2]
+
+
+def range_alignment_observable(
+    truth: dict[str, Any],
+    frame_agents: tuple[frozenset[str], frozenset[str]],
+    frame_origins: tuple[np.ndarray, np.ndarray],
+    ranges: list[ThinnedRange],
+    graph_cfg: Any,
+) -> bool:
+    """Whether ranges between two groups of agents fix the transform between their frames, by the
+    graph's own test (`FleetGraph._try_range_merge`) on the truth's positions instead of dead
+    reckoning: the range-only alignment, eq. (3), from the same multi-start fit
+    (`gating.align_frames_from_ranges`), on the windows the graph sees (the first
+    `range_merge_min_count` ranges, then every 4 more, at most `merge_buffer_size` of the most
+    recent; without drift, only the full buffers need checking, half a buffer apart); observable
+    when, in one window, the translation and heading sigmas from the fit's
+    Fisher information (its conditioning) are within `range_merge_max_sigma_m` / `_rad`, the
+    whitened RMS within `range_merge_max_rms`, and no second local minimum (a mirror or rival
+    solution) lies within the chi-square gap (`runner_up_gap`). Each group's frame is the truth
+    pose `frame_origins[i]` (x, y, theta): the sigmas of T_A_B depend on where B's origin is.
+    Without drift this is the most the ranges can give: a pair it refuses, the graph refuses too.
+    """
+    from graph import gating
+
+    group_a, group_b = frame_agents
+    between = [
+        r
+        for r in ranges
+        if (r.agent_a in group_a and r.agent_b in group_b)
+        or (r.agent_a in group_b and r.agent_b in group_a)
+    ]
+    n_min, n_max = graph_cfg.range_merge_min_count, graph_cfg.merge_buffer_size
+    if len(between) < n_min:
+        return False
+    p_a, p_b = np.zeros((len(between), 2)), np.zeros((len(between), 2))
+    for k, r in enumerate(between):
+        in_a, in_b = (r.agent_a, r.agent_b) if r.agent_a in group_a else (r.agent_b, r.agent_a)
+        p_a[k], p_b[k] = _truth_xy(truth[in_a], r.stamp_s), _truth_xy(truth[in_b], r.stamp_s)
+    for k, origin in ((0, frame_origins[0]), (1, frame_origins[1])):
+        c, s = math.cos(origin[2]), math.sin(origin[2])
+        pts = p_a if k == 0 else p_b
+        pts[:] = (pts - origin[:2]) @ np.array([[c, -s], [s, c]])  # world -> frame: R^T (p - t)
+    d = np.array([r.range_m for r in between])
+    sig = np.array([r.sigma_m for r in between])
+    threshold = gating.chi2_threshold(graph_cfg.gate_probability, 3)
+    # with the truth's positions (no drift) a window holds the information of every window
+    # inside it: the full buffers, half a buffer apart, are enough
+    ends = list(range(min(n_max, len(between)), len(between) + 1, max(1, n_max // 2)))
+    if ends[-1] != len(between):
+        ends.append(len(between))
+    for end in ends:
+        w = slice(max(0, end - n_max), end)
+        fit = gating.align_frames_from_ranges(p_a[w], p_b[w], d[w], sig[w])
+        sigmas = np.sqrt(np.abs(np.diag(fit.cov_xyt)))
+        if (
+            fit.rms_whitened <= graph_cfg.range_merge_max_rms
+            and max(sigmas[:2]) <= graph_cfg.range_merge_max_sigma_m
+            and sigmas[2] <= graph_cfg.range_merge_max_sigma_rad
+            and fit.runner_up_gap >= threshold
+        ):
+            return True
+    return False
+
+
+def range_linked(
+    truth: dict[str, Any],
+    known: list[str],
+    ranges: list[ThinnedRange],
+    graph_cfg: Any,
+    scan_linked: set[frozenset[str]],
+) -> list[str]:
+    """The agents whose frames join the known agents' by scan links (`scan_linked` pairs) and by
+    range alignments the ranges determine (`range_alignment_observable`), frames grown as the
+    graph grows them: any two groups (each in one frame: the known agents in the world, every
+    other group in its first agent's start pose) are joined when a scan link or an observable
+    alignment of all the ranges between them joins them, until nothing changes."""
+    groups = [frozenset(a for a in known if a in truth)] + [
+        frozenset((a,)) for a in truth if a not in known
+    ]
+    groups = [g for g in groups if g]
+    origin = {
+        g: np.zeros(3) if g & set(known) else np.asarray(truth[min(g)].xyt)[0] for g in groups
+    }
+    changed = True
+    while changed:
+        changed = False
+        for i, ga in enumerate(groups):
+            for gb in groups[i + 1 :]:
+                linked = any(frozenset((a, b)) in scan_linked for a in ga for b in gb)
+                if not linked:
+                    linked = range_alignment_observable(
+                        truth, (ga, gb), (origin[ga], origin[gb]), ranges, graph_cfg
+                    ) or range_alignment_observable(
+                        truth, (gb, ga), (origin[gb], origin[ga]), ranges, graph_cfg
+                    )
+                if linked:
+                    joined = ga | gb
+                    origin[joined] = origin[ga]
+                    groups = [g for g in groups if g not in (ga, gb)] + [joined]
+                    if gb & set(known):
+                        origin[joined] = origin[gb]
+                    changed = True
+                    break
+            if changed:
+                break
+    reached = [g for g in groups if g & set(known)]
+    return sorted(reached[0]) if reached else []
 
 
 def bench_fleet(
@@ -382,11 +543,20 @@ def bench_fleet(
         truth = run.truth_trajectories()
         known = [a.agent_id for a in run.header.agents if a.start_pose is not None]
         walls = run.header.meta.map_walls_xy_m
+        scan_links = scan_linked_pairs(truth, walls_xy_m=walls)
         reachable_scan = len(reachable_agents(truth, known, walls_xy_m=walls))
         ranged = ranged_pairs(
             run.packets, cfg.graph.range_min_interval_s, cfg.graph.range_merge_min_count
         )
-        reachable = len(reachable_agents(truth, known, walls_xy_m=walls, ranged_pairs=ranged))
+        reachable_ranged = len(
+            reachable_agents(truth, known, walls_xy_m=walls, ranged_pairs=ranged)
+        )
+        ranges = thinned_ranges(
+            run.packets,
+            cfg.graph.range_min_interval_s,
+            {a.agent_id: a.range_sigma_m for a in run.header.agents},
+        )
+        reachable = len(range_linked(truth, known, ranges, cfg.graph, scan_links))
         for method in methods:
             est = make_estimator(method, run.header.meta, cfg)
             t0 = time.perf_counter()
@@ -409,6 +579,7 @@ def bench_fleet(
                     "agents": len(stats["merge_state"]),
                     "reachable": reachable,
                     "reachable_scan": reachable_scan,
+                    "reachable_ranged": reachable_ranged,
                     "worst_agent_rmse_m": max(per_agent, default=None),
                     "ms_per_packet": 1000 * wall_s / len(run.packets),
                     "frontend_ms_per_packet": 1000 * frontend.get("busy_s", 0.0) / len(run.packets),

@@ -1,0 +1,93 @@
+"""`reachable` in `gpc bench fleet`: a ranged pair counts only where its ranges fix the frames."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gpc_server.frontend.bench import (
+    ThinnedRange,
+    range_alignment_observable,
+    range_linked,
+    ranged_pairs,
+)
+from gpc_server.trajectory import Trajectory
+from graph import gating
+from graph.config import GraphConfig
+
+STAMPS = np.arange(0.0, 40.01, 0.1)
+
+
+def _traj(xy: np.ndarray) -> Trajectory:
+    heading = np.arctan2(np.gradient(xy[:, 1]), np.gradient(xy[:, 0]))
+    return Trajectory(STAMPS, np.column_stack([xy, heading]))
+
+
+def _ranges(
+    truth: dict[str, Trajectory], a: str, b: str, seed: int, every: int = 5
+) -> list[ThinnedRange]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(0, len(STAMPS), every):  # every 0.5 s by default, the graph's thinning
+        d = float(np.linalg.norm(truth[a].xyt[k, :2] - truth[b].xyt[k, :2]))
+        out.append(ThinnedRange(float(STAMPS[k]), a, b, d + rng.normal(0, 0.133), 0.133))
+    return out
+
+
+def _line(y: float, x0: float) -> Trajectory:
+    return _traj(np.column_stack([x0 + 0.5 * STAMPS, np.full_like(STAMPS, y)]))
+
+
+def _loop(cx: float, cy: float, r: float) -> Trajectory:
+    w = 2 * np.pi / 20.0  # one turn per 20 s
+    return _traj(np.column_stack([cx + r * np.cos(w * STAMPS), cy + r * np.sin(w * STAMPS)]))
+
+
+def test_parallel_straight_lines_leave_the_mirror_solution_open():
+    # a and b drive side by side, 6 m apart, 41 ranges: the mirror image of b's line on the
+    # far side of a's fits the ranges as well, so the frames are not fixed (a count says yes)
+    truth = {"a": _line(0.0, 0.0), "b": _line(6.0, 3.0)}
+    ranges = _ranges(truth, "a", "b", seed=1, every=10)
+    cfg = GraphConfig()
+    assert len(ranges) >= cfg.range_merge_min_count
+    origins = (np.zeros(3), truth["b"].xyt[0])
+    pair = (frozenset({"a"}), frozenset({"b"}))
+    assert not range_alignment_observable(truth, pair, origins, ranges, cfg)
+    # it is the mirror that fails the test, not the conditioning: the sigmas pass, the gap not
+    p_a = truth["a"].xyt[::10, :2]
+    p_b = truth["b"].xyt[::10, :2] - truth["b"].xyt[0, :2]
+    fit = gating.align_frames_from_ranges(
+        p_a, p_b, np.array([r.range_m for r in ranges]), np.full(len(ranges), 0.133)
+    )
+    assert max(np.sqrt(np.diag(fit.cov_xyt))[:2]) <= cfg.range_merge_max_sigma_m
+    assert fit.runner_up_gap < gating.chi2_threshold(cfg.gate_probability, 3)
+    assert range_linked(truth, ["a"], ranges, cfg, scan_linked=set()) == ["a"]
+
+
+def test_loops_fix_the_frames_and_chain_through_an_unknown_agent():
+    # b circles near a's line: the ranges fix b's frame; c only ranges with b (a straight line
+    # past b's loop, 14 m from a's), and joins once b is in the world frame; d ranges with nobody
+    truth = {
+        "a": _line(0.0, 0.0),
+        "b": _loop(8.0, 6.0, 4.0),
+        "c": _line(14.0, 2.0),
+        "d": _line(60.0, 0.0),
+    }
+    ranges = _ranges(truth, "a", "b", seed=2) + _ranges(truth, "b", "c", seed=3)
+    ranges.sort(key=lambda r: r.stamp_s)
+    cfg = GraphConfig()
+    pair = (frozenset({"a"}), frozenset({"b"}))
+    assert range_alignment_observable(truth, pair, (np.zeros(3), truth["b"].xyt[0]), ranges, cfg)
+    assert range_linked(truth, ["a"], ranges, cfg, scan_linked=set()) == ["a", "b", "c"]
+    # a scan link joins d whatever the ranges say
+    assert range_linked(truth, ["a"], ranges, cfg, {frozenset(("c", "d"))}) == ["a", "b", "c", "d"]
+
+
+def test_too_few_ranges_are_never_observable():
+    truth = {"a": _line(0.0, 0.0), "b": _loop(8.0, 6.0, 4.0)}
+    cfg = GraphConfig()
+    ranges = _ranges(truth, "a", "b", seed=4)[: cfg.range_merge_min_count - 1]
+    pair = (frozenset({"a"}), frozenset({"b"}))
+    assert not range_alignment_observable(
+        truth, pair, (np.zeros(3), truth["b"].xyt[0]), ranges, cfg
+    )
+    assert ranged_pairs([], 0.5, cfg.range_merge_min_count) == set()
