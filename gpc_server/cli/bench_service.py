@@ -183,6 +183,13 @@ def restart(
     agents: Annotated[int, typer.Option(help="fleet size")] = 10,
     steps: Annotated[int, typer.Option(help="time steps (agents x (steps+1) packets)")] = 1000,
     seed: Annotated[int, typer.Option(help="random seed of the run")] = 1,
+    dataset: Annotated[
+        str | None,
+        typer.Option(
+            help="stream this registry dataset instead of a simulated run (e.g. mrclam:6,"
+            "duration=120 or cora:tiers); --agents/--steps/--seed are then unused"
+        ),
+    ] = None,
     timeout_s: Annotated[float, typer.Option(help="limit of each ingest and restart")] = 900.0,
     rebase_cost: Annotated[
         bool,
@@ -215,8 +222,14 @@ def restart(
     Examples:
       gpc bench restart --json
       gpc bench restart --methods odom-range-icp,gpc --agents 4 --steps 1250 --json
+      gpc bench restart --methods odom-range --dataset mrclam:6,duration=120 --json
     """
-    run = _sim(agents, steps, seed, config)
+    if dataset is not None:
+        from gpc_server.datasets import load_dataset
+
+        run = load_dataset(dataset, load(config))
+    else:
+        run = _sim(agents, steps, seed, config)
     results: list[dict[str, Any]] = []
     for method in [m.strip() for m in methods.split(",") if m.strip()]:
         with tempfile.TemporaryDirectory() as d:
