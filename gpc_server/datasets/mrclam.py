@@ -98,7 +98,10 @@ ODOMETRY_LAG_S = 0.34
 # Odometry noise of the robots' (v, omega), as `OdometryNoise` per tick: fitted on Dataset 6
 # against Vicon over 1 s windows, assuming white noise per tick (std of the 1 s error: 0.012 m
 # at 0.07 m/s, 0.014 rad standing, 0.068 rad at 0.2 rad/s). The logged velocities lag the real
-# motion in turns, hence the large omega fraction.
+# motion in turns, hence the large omega fraction. A truth-free check on Datasets 1-2
+# (`mrclam_calibration.fit_odometry_noise` against the landmark replay's own estimate) gives a
+# factor of 0.46 over 10 s, biased low by the estimate following the same odometry (Dataset 6:
+# 0.39 that way, 1.37 against Vicon), so no factor is applied (docs/real-data.md).
 ODOMETRY_NOISE = OdometryNoise(v_frac=0.2, omega_frac=0.7, v_floor_mps=0.02, omega_floor_radps=0.05)
 VICON_MAX_GAP_S = 0.1
 # No scans in MRCLAM (its camera gives only the range-bearing list); AgentSpec needs a sensor.

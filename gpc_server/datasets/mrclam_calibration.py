@@ -19,6 +19,12 @@ replay of odometry + landmarks), never from the truth, so it can calibrate on Da
 The estimate absorbs part of every systematic error (it is fitted to the same sightings), so a
 fit against it under-states the model; `calibrate` is therefore applied to a replay that already
 used the previous model, and the models compose (`CameraModel.then`), a fixed-point iteration.
+
+The odometry noise (`odometry_windows`, `fit_odometry_noise`): the NEES of the odometry over
+windows of 1-10 s against a reference trajectory with its own covariance accounted, and the
+sigma factor that makes it 3. Against a replay's own landmark-based estimate this factor is
+biased low: the estimate is fitted to the same odometry, so between sightings it follows it
+(docs/real-data.md has what it gave on Datasets 1-2 and why it is not applied).
 """
 
 from __future__ import annotations
@@ -30,7 +36,11 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import least_squares
 
+from api.schemas import OdometryNoise
+from gpc_server import se2
 from gpc_server.datasets.common import TwistTrack, interpolate_poses, load_table
+from gpc_server.odometry import odometry_increment
+from gpc_server.runlog import RunLog
 from gpc_server.trajectory import Trajectory
 
 # sightings this far off the estimate are outliers (misread barcodes), kept out of every fit
@@ -282,3 +292,152 @@ def fit_odometry_timing(
     k = int(np.argmin(scores))
     unfitted, n = mse(0.0)
     return OdometryTiming(float(grid[k]), float(np.sqrt(scores[k])), float(np.sqrt(unfitted)), n)
+
+
+# --- odometry noise: a sigma factor from a landmark-based reference, without truth ---
+
+
+@dataclass(frozen=True)
+class OdometryWindows:
+    """Odometry over windows of one robot against a reference trajectory (n windows)."""
+
+    window_s: float
+    error: np.ndarray  # (n, 3) Log(D_odo^-1 D_ref), body frame at the window's end
+    q: np.ndarray  # (n, 3, 3) the odometry model's covariance of D_odo (factor 1)
+    r: np.ndarray  # (n, 3, 3) the reference's covariance of D_ref, its poses taken independent
+
+
+def odometry_windows(
+    stamps_s: np.ndarray,
+    increments: np.ndarray,
+    covariances: np.ndarray,
+    reference: Trajectory,
+    window_s: float,
+    *,
+    step_s: float = 1.0,
+    max_reference_sigma_m: float = 0.05,
+) -> OdometryWindows:
+    """Windows of `window_s` starting every `step_s` of one robot's odometry: increment k
+    (`increments[k]`, covariance `covariances[k]`, from the odometry model) moves the robot from
+    `stamps_s[k]` to `stamps_s[k + 1]`. Each window's odometry D_odo (covariance propagated,
+    Q <- Ad(d^-1) Q Ad(d^-1)^T + Q_d) is compared with the reference's relative pose D_ref
+    between the same stamps, whose covariance is taken as that of independent end poses
+    (R = Ad(D_ref^-1) P_i Ad^T + P_j; a smoother's end poses are positively correlated, so
+    this over-states R and under-states the factor). Windows whose reference position sigma
+    exceeds `max_reference_sigma_m` at either end are skipped (a poor reference)."""
+    if reference.cov_xyt is None:
+        raise ValueError("the reference trajectory needs covariances")
+    dt = float(np.median(np.diff(stamps_s)))
+    w, step = int(round(window_s / dt)), max(int(round(step_s / dt)), 1)
+    idx = np.searchsorted(reference.stamps_s, stamps_s)
+    idx = np.clip(idx, 0, len(reference.stamps_s) - 1)
+    found = np.abs(reference.stamps_s[idx] - stamps_s) < 1e-6
+    pos_sigma = np.sqrt(reference.cov_xyt[idx, 0, 0] + reference.cov_xyt[idx, 1, 1])
+    usable = found & (pos_sigma <= max_reference_sigma_m)
+    starts = np.arange(0, len(stamps_s) - w, step)
+    starts = starts[usable[starts] & usable[starts + w]]
+    d_odo, q = np.zeros((len(starts), 3)), np.zeros((len(starts), 3, 3))
+    for k in range(w):  # all windows at once, one tick at a time
+        d = increments[starts + k]
+        ad = se2.adjoint(se2.inverse(d))
+        q = ad @ q @ np.swapaxes(ad, -1, -2) + covariances[starts + k]
+        d_odo = se2.compose(d_odo, d)
+    p_i, p_j = reference.cov_xyt[idx[starts]], reference.cov_xyt[idx[starts + w]]
+    d_ref = se2.between(reference.xyt[idx[starts]], reference.xyt[idx[starts + w]])
+    ad_ref = se2.adjoint(se2.inverse(d_ref))
+    r = ad_ref @ p_i @ np.swapaxes(ad_ref, -1, -2) + p_j
+    error = se2.log(se2.between(d_odo, d_ref)).reshape(-1, 3)
+    return OdometryWindows(window_s, error, q.reshape(-1, 3, 3), r.reshape(-1, 3, 3))
+
+
+def window_nees(windows: OdometryWindows, factor: float, *, with_reference: bool = True) -> float:
+    """Mean e^T (factor^2 Q + R)^-1 e over the windows (3 for a consistent model); without the
+    reference's covariance R when `with_reference` is False (the reference taken as exact)."""
+    cov = factor**2 * windows.q + (windows.r if with_reference else 0.0)
+    return float(np.mean(np.einsum("ni,ni->n", windows.error, _solve(cov, windows.error))))
+
+
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.linalg.solve(a, b[..., None])[..., 0]
+
+
+@dataclass(frozen=True)
+class OdometryNoiseFit:
+    """Sigma factor on the odometry model per window length, from `fit_odometry_noise`."""
+
+    windows_s: tuple[float, ...]
+    n_windows: tuple[int, ...]
+    nees_at_1: tuple[float, ...]  # mean window NEES of the model as it is, R accounted
+    factor: tuple[float, ...]  # the factor that makes the window NEES 3, R accounted
+    factor_reference_exact: tuple[float, ...]  # the same with R left out (an upper bound)
+    chosen_window_s: float
+    chosen_factor: float
+
+
+def _factor_for(windows: OdometryWindows, with_reference: bool) -> float:
+    """The sigma factor k with window NEES 3 (it falls with k): bisection on log k in
+    [0.05, 50]; 0.05 when the reference's covariance alone already explains the error."""
+    lo, hi = np.log(0.05), np.log(50.0)
+    if window_nees(windows, float(np.exp(lo)), with_reference=with_reference) <= 3.0:
+        return float(np.exp(lo))
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if window_nees(windows, float(np.exp(mid)), with_reference=with_reference) > 3.0:
+            lo = mid
+        else:
+            hi = mid
+    return float(np.exp(0.5 * (lo + hi)))
+
+
+def fit_odometry_noise(
+    window_sets: Mapping[float, list[OdometryWindows]], chosen_window_s: float
+) -> OdometryNoiseFit:
+    """The odometry sigma factor per window length, pooled over robots and data sets
+    (`window_sets[window_s]` = that length's `odometry_windows` of every robot), and the factor
+    at `chosen_window_s`: white per-tick noise scaled by one factor cannot be consistent at
+    every length when the real error is correlated, so the length has to be chosen (for
+    MRCLAM, the span over which the landmarks fix a position independently: the range errors'
+    correlation time, 7.9 s, hence 10 s)."""
+    lengths = tuple(sorted(window_sets))
+    pooled = {
+        s: OdometryWindows(
+            s,
+            np.concatenate([w.error for w in window_sets[s]]),
+            np.concatenate([w.q for w in window_sets[s]]),
+            np.concatenate([w.r for w in window_sets[s]]),
+        )
+        for s in lengths
+    }
+    factors = tuple(_factor_for(pooled[s], True) for s in lengths)
+    return OdometryNoiseFit(
+        windows_s=lengths,
+        n_windows=tuple(len(pooled[s].error) for s in lengths),
+        nees_at_1=tuple(window_nees(pooled[s], 1.0) for s in lengths),
+        factor=factors,
+        factor_reference_exact=tuple(_factor_for(pooled[s], False) for s in lengths),
+        chosen_window_s=chosen_window_s,
+        chosen_factor=factors[lengths.index(chosen_window_s)],
+    )
+
+
+def run_odometry_windows(
+    run: RunLog,
+    estimates: Mapping[str, Trajectory],
+    noise: OdometryNoise,
+    windows_s: tuple[float, ...] = (1.0, 3.0, 10.0),
+) -> dict[float, list[OdometryWindows]]:
+    """`odometry_windows` of every agent of `run` that has an estimate (with covariances), the
+    increments and covariances from `noise` (factor 1), for `fit_odometry_noise`."""
+    out: dict[float, list[OdometryWindows]] = {s: [] for s in windows_s}
+    for agent, reference in estimates.items():
+        packets = [p for p in run.packets if p.agent_id == agent]
+        odo = [p.odometry for p in packets[1:]]
+        if not odo or any(o is None for o in odo):
+            continue
+        pairs = [odometry_increment(o, noise) for o in odo if o is not None]
+        stamps = np.array([p.stamp_s for p in packets])
+        increments = np.array([d for d, _ in pairs])
+        covariances = np.array([q for _, q in pairs])
+        for s in windows_s:
+            out[s].append(odometry_windows(stamps, increments, covariances, reference, s))
+    return out

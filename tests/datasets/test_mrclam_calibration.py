@@ -8,15 +8,21 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from gpc_server.datasets.mrclam import ar1_inflation
+from api.schemas import Odometry
+from gpc_server import se2
+from gpc_server.datasets.mrclam import ODOMETRY_NOISE, ar1_inflation
 from gpc_server.datasets.mrclam_calibration import (
     CameraModel,
     Sightings,
     ar1_tau_s,
     autocorrelation,
     calibrate,
+    fit_odometry_noise,
     fit_range_scale,
+    odometry_windows,
 )
+from gpc_server.odometry import odometry_increment
+from gpc_server.trajectory import Trajectory
 
 
 def _ar1(rng: np.random.Generator, n: int, rho: float, sigma: float) -> np.ndarray:
@@ -113,3 +119,91 @@ def test_ar1_inflation_makes_the_mean_of_correlated_sightings_consistent(tau_s: 
     plain_nees = np.mean(means**2) / (sigma**2 / n)
     assert plain_nees > 5.0
     assert ar1_inflation(dt, 0.0) == 1.0
+
+
+def _odometry_case(
+    seed: int, factor: float, ref_sigma: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, Trajectory]:
+    """One robot for 600 s at 10 Hz: the model's increments and covariances, a truth whose
+    per-tick error is white with `factor` times the model's sigmas, and a reference = truth
+    perturbed by independent noise of std `ref_sigma` (m; rad / 2), with that covariance."""
+
+    rng = np.random.default_rng(seed)
+    n = 6000
+    v = np.clip(np.convolve(rng.normal(0.1, 0.15, n), np.ones(30) / 30, "same"), 0.0, 0.25)
+    w = np.convolve(rng.normal(0.0, 1.0, n), np.ones(30) / 30, "same")
+    incs, covs = [], []
+    for vk, wk in zip(v, w, strict=True):
+        d, q = odometry_increment(Odometry(v_mps=vk, omega_radps=wk, dt_s=0.1), ODOMETRY_NOISE)
+        incs.append(d)
+        covs.append(q)
+    truth = [np.zeros(3)]
+    for d, q in zip(incs, covs, strict=True):
+        xi = rng.multivariate_normal(np.zeros(3), factor**2 * q)
+        truth.append(se2.compose(truth[-1], se2.compose(d, se2.exp(xi))))
+    p = np.diag([ref_sigma**2, ref_sigma**2, (ref_sigma / 2) ** 2])
+    ref = np.array(
+        [se2.compose(t, se2.exp(rng.multivariate_normal(np.zeros(3), p))) for t in truth]
+    )
+    stamps = np.arange(n + 1) * 0.1
+    reference = Trajectory(stamps, ref, np.repeat(p[None], n + 1, axis=0))
+    return stamps, np.array(incs), np.array(covs), reference
+
+
+def test_odometry_noise_factor_is_recovered_with_the_reference_noise_accounted() -> None:
+
+    stamps, incs, covs, reference = _odometry_case(5, factor=2.0, ref_sigma=0.02)
+    sets = {s: [odometry_windows(stamps, incs, covs, reference, s)] for s in (1.0, 3.0, 10.0)}
+    fit = fit_odometry_noise(sets, chosen_window_s=10.0)
+    np.testing.assert_allclose(fit.factor, 2.0, rtol=0.12)
+    assert fit.chosen_factor == fit.factor[2]
+    assert all(n > 500 for n in fit.n_windows)
+    # the model as it is (factor 1) is over-confident (the reference noise dilutes it at 1 s)
+    assert all(nees > 5.0 for nees in fit.nees_at_1)
+    # taking the reference as exact over-states the factor, most over the shortest window
+    assert fit.factor_reference_exact[0] > 1.3 * fit.factor[0]
+
+
+def test_odometry_windows_skip_a_poor_reference() -> None:
+
+    stamps, incs, covs, reference = _odometry_case(6, factor=1.0, ref_sigma=0.08)
+    assert len(odometry_windows(stamps, incs, covs, reference, 3.0).error) == 0
+
+
+def test_a_reference_smoothed_with_the_same_odometry_biases_the_factor_low() -> None:
+    """1-D: odometry with twice the model's sigma and a position fix every 1 s, smoothed by
+    least squares with the model (factor 1). Against that smoothed reference (its marginal
+    covariance accounted) the factor comes out lower than against the truth: the
+    smoother follows the odometry between the fixes, so the residual hides its error."""
+    rng = np.random.default_rng(8)
+    n, sigma_u, sigma_z, every = 2000, 0.01, 0.05, 10
+    truth = np.concatenate([[0.0], np.cumsum(rng.uniform(0.0, 0.02, n))])
+    u = np.diff(truth) + rng.normal(0.0, 2.0 * sigma_u, n)
+    fixes = np.arange(0, n + 1, every)
+    z = truth[fixes] + rng.normal(0.0, sigma_z, len(fixes))
+    a = np.zeros((n + len(fixes), n + 1))
+    a[np.arange(n), np.arange(n)], a[np.arange(n), np.arange(1, n + 1)] = -1.0, 1.0
+    a[:n] /= sigma_u
+    a[n + np.arange(len(fixes)), fixes] = 1.0 / sigma_z
+    b = np.concatenate([u / sigma_u, z / sigma_z])
+    x_hat = np.linalg.lstsq(a, b, rcond=None)[0]
+    p = np.diag(np.linalg.inv(a.T @ a))
+    tiny = 1e-10
+    stamps = np.arange(n + 1) * 0.1
+    incs = np.column_stack([u, np.zeros(n), np.zeros(n)])
+    covs = np.repeat(np.diag([sigma_u**2, tiny, tiny])[None], n, axis=0)
+
+    def reference(x: np.ndarray, var: np.ndarray) -> Trajectory:
+        cov = np.zeros((n + 1, 3, 3))
+        cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2] = var, tiny, tiny
+        return Trajectory(stamps, np.column_stack([x, np.zeros(n + 1), np.zeros(n + 1)]), cov)
+
+    smoothed, exact = reference(x_hat, p), reference(truth, np.full(n + 1, tiny))
+    sets = {10.0: [odometry_windows(stamps, incs, covs, smoothed, 10.0, step_s=0.5)]}
+    biased = fit_odometry_noise(sets, chosen_window_s=10.0).chosen_factor
+    sets = {10.0: [odometry_windows(stamps, incs, covs, exact, 10.0, step_s=0.5)]}
+    true = fit_odometry_noise(sets, chosen_window_s=10.0).chosen_factor
+    # only x carries an error, so NEES 3 asks for sqrt(3) times the x sigma: 2 / sqrt(3)
+    assert true == pytest.approx(2.0 / np.sqrt(3.0), rel=0.15)
+    # seed 8: 0.86 against 1.10 (white odometry error; a correlated one is absorbed more)
+    assert biased < 0.85 * true
