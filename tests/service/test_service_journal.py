@@ -19,7 +19,7 @@ import msgpack
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from service_feeds import fed
+from service_feeds import assert_same_graph, fed
 
 from api.app import create_app
 from api.errors import GraphError, InputError
@@ -30,18 +30,6 @@ from gpc_server.runlog import RunLog
 from gpc_server.service.snapshot import NotSnapshotable, capture, restore
 from graph.fleet_graph import FleetGraph
 from graph.types import RelativePoseMeasurement
-
-
-def _assert_same_graph(got: FleetGraph, want: FleetGraph, agents: list[str]) -> None:
-    est_got, est_want = got.latest_estimates(), want.latest_estimates()
-    for a in agents:
-        np.testing.assert_array_equal(est_got[a].xyt, est_want[a].xyt)
-        np.testing.assert_array_equal(est_got[a].cov_xyt, est_want[a].cov_xyt)
-        np.testing.assert_array_equal(got.trajectory(a).xyt, want.trajectory(a).xyt)
-        np.testing.assert_array_equal(got.keyframe_covariances(a), want.keyframe_covariances(a))
-        assert got.merge_info(a) == want.merge_info(a)
-    assert got.counts() == want.counts()
-    assert got.rejections == want.rejections
 
 
 def _two_frames_that_merge() -> FleetGraph:
@@ -80,13 +68,13 @@ def test_a_graph_rebuilt_from_its_journal_is_the_same_graph() -> None:
     assert all(e[0] != "update" or e[1] == () for e in journal)
     assert g.merge_info("b").state == "merged" and g.counts()["merges"] == 1
     rebuilt = FleetGraph.from_journal(journal)
-    _assert_same_graph(rebuilt, g, ["a", "b"])
+    assert_same_graph(rebuilt, g, ["a", "b"])
     # and both go on the same way
     for graph in (g, rebuilt):
         graph.add_odometry("a", 6.1, np.array([0.05, 0.0, 0.0]), np.eye(3) * 1e-4)
         graph.add_odometry("b", 6.1, np.array([0.05, 0.0, 0.0]), np.eye(3) * 1e-4)
         graph.add_range("a", "b", 6.1, 2.5)
-    _assert_same_graph(rebuilt, g, ["a", "b"])
+    assert_same_graph(rebuilt, g, ["a", "b"])
 
 
 def test_a_journal_entry_naming_anything_else_is_refused() -> None:
@@ -259,4 +247,4 @@ def test_the_graph_of_an_icp_fleet_rebuilt_from_its_journal_is_the_live_graph_bi
     assert {"latest_estimates", "add_range", "update"} <= {e[0] for e in journal}
     rebuilt = FleetGraph.from_journal(journal, est._graph.config)
     assert [e[0] for e in rebuilt.journal()] == [e[0] for e in journal]
-    _assert_same_graph(rebuilt, est._graph, list(three_agent_fleet.agents))
+    assert_same_graph(rebuilt, est._graph, list(three_agent_fleet.agents))

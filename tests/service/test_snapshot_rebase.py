@@ -21,6 +21,7 @@ import msgpack
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from service_feeds import assert_same_graph
 
 from api.app import create_app
 from gpc_server.config import GPCConfig
@@ -45,19 +46,6 @@ def _fed(method: str, run: RunLog, n: int, cfg: GPCConfig = REBASING) -> Any:
     return est
 
 
-def _assert_same_graph(got: FleetGraph, want: FleetGraph) -> None:
-    est_got, est_want = got.latest_estimates(), want.latest_estimates()
-    assert set(est_got) == set(est_want)
-    for a in est_want:
-        np.testing.assert_array_equal(est_got[a].xyt, est_want[a].xyt)
-        np.testing.assert_array_equal(est_got[a].cov_xyt, est_want[a].cov_xyt)
-        np.testing.assert_array_equal(got.trajectory(a).xyt, want.trajectory(a).xyt)
-        np.testing.assert_array_equal(got.keyframe_covariances(a), want.keyframe_covariances(a))
-        assert got.merge_info(a) == want.merge_info(a)
-    assert got.counts() == want.counts()
-    assert got.rejections == want.rejections
-
-
 @pytest.fixture(scope="module")
 def unknown_frames() -> RunLog:
     """3 agents (603 packets), 2 in their own frames: ranges are buffered (37 at packet 527),
@@ -73,7 +61,7 @@ def test_a_rebased_graph_rebuilt_from_state_and_journal_is_the_live_graph(
     base = live.base_state()
     assert base is not None and live.counts()["factors"] > 3 * 12  # rebased more than once
     rebuilt = FleetGraph.from_state(base, live.journal(), live.config)
-    _assert_same_graph(rebuilt, live)
+    assert_same_graph(rebuilt, live)
 
 
 @pytest.mark.parametrize(
@@ -91,7 +79,7 @@ def test_estimators_restored_from_a_rebased_snapshot_equal_the_never_stopped(
         doc = msgpack.unpackb(blob)
         assert doc["attrs"]["_graph"]["base"] is not None
         restarted = restore(make_estimator(method, run.header.meta, REBASING), blob)
-        _assert_same_graph(restarted._graph, never_stopped._graph)
+        assert_same_graph(restarted._graph, never_stopped._graph)
         for p in run.packets[cut:]:
             never_stopped.ingest(p)
             restarted.ingest(p)
@@ -154,7 +142,7 @@ def test_a_graph_with_rssi_rebases_and_one_with_an_unregistered_closure_keeps_it
         assert len(rssi_calls) == 8  # the journal since the last base
     base = g.base_state()
     assert base is not None
-    _assert_same_graph(FleetGraph.from_state(base, g.journal(), g.config), g)
+    assert_same_graph(FleetGraph.from_state(base, g.journal(), g.config), g)
 
 
 def _post(app: TestClient, fid: str, auth: dict[str, str], packets: list[Any]) -> None:
@@ -274,7 +262,7 @@ def test_a_rebasing_graph_with_custom_factors_restores_bit_for_bit(case: str) ->
     blob = capture(never_stopped)
     assert len(msgpack.unpackb(blob)["attrs"]["_graph"]["journal"]) < cut // 2  # only a tail
     restarted = restore(make_estimator("odom-range", run.header.meta, cfg), blob)
-    _assert_same_graph(restarted._graph, graph)
+    assert_same_graph(restarted._graph, graph)
     for p in run.packets[cut:]:
         never_stopped.ingest(p)
         restarted.ingest(p)
