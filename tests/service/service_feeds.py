@@ -6,6 +6,7 @@ from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
+from fastapi.testclient import TestClient
 
 from gpc_server.config import GPCConfig
 from gpc_server.methods import make_estimator
@@ -41,3 +42,33 @@ def assert_same_graph(
         assert got.merge_info(a) == want.merge_info(a)
     assert got.counts() == want.counts()
     assert got.rejections == want.rejections
+
+
+def new_fleet(app: TestClient, method: str, run: RunLog) -> tuple[str, dict[str, str]]:
+    """Create a fleet of `method` with the run's meta and agents; its id and bearer header."""
+    admin = {"Authorization": f"Bearer {app.app.state.service.admin_token}"}  # type: ignore[attr-defined]
+    meta = run.header.meta.model_dump(mode="json")
+    r = app.post("/v1/fleets", json={"method": method, "meta": meta}, headers=admin)
+    assert r.status_code == 201, r.text
+    fid, auth = r.json()["fleet_id"], {"Authorization": f"Bearer {r.json()['token']}"}
+    for spec in run.header.agents:
+        r = app.post(f"/v1/fleets/{fid}/agents", json=spec.model_dump(mode="json"), headers=auth)
+        assert r.status_code == 201, r.text
+    return fid, auth
+
+
+def post(app: TestClient, fid: str, auth: dict[str, str], packets: list[Any]) -> None:
+    """POST `packets` in one request and wait until they are applied."""
+    doc = {"packets": [p.model_dump(mode="json", exclude_none=True) for p in packets]}
+    r = app.post(f"/v1/fleets/{fid}/measurements?wait=true", json=doc, headers=auth)
+    assert r.status_code == 200, r.text
+
+
+def trajectories(app: TestClient, fid: str, auth: dict[str, str], run: RunLog) -> dict[str, Any]:
+    """Every agent's trajectory document, by agent id."""
+    out = {}
+    for a in run.agents:
+        r = app.get(f"/v1/fleets/{fid}/agents/{a}/trajectory", headers=auth)
+        assert r.status_code == 200, r.text
+        out[a] = r.json()
+    return out

@@ -19,7 +19,7 @@ import msgpack
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from service_feeds import assert_same_graph, fed
+from service_feeds import assert_same_graph, fed, new_fleet, post, trajectories
 
 from api.app import create_app
 from api.errors import GraphError, InputError
@@ -93,17 +93,6 @@ def test_a_journal_entry_naming_anything_else_is_refused() -> None:
 # crash tests' 1e-6 m (covariances 1e-6 relative or 1e-9 absolute), as `gpc bench restart`
 # holds them. Without ICP (`odom-range`), and the rebuilt graph itself: bit for bit.
 ICP_ATOL_M = 1e-6
-
-
-def _new_fleet(app: TestClient, method: str, run: RunLog) -> tuple[str, dict[str, str]]:
-    """Create a fleet of `method` with the run's agents; its id and auth header."""
-    admin = {"Authorization": f"Bearer {app.app.state.service.admin_token}"}  # type: ignore[attr-defined]
-    meta = run.header.meta.model_dump(mode="json")
-    r = app.post("/v1/fleets", json={"method": method, "meta": meta}, headers=admin)
-    fid, auth = r.json()["fleet_id"], {"Authorization": f"Bearer {r.json()['token']}"}
-    for spec in run.header.agents:
-        app.post(f"/v1/fleets/{fid}/agents", json=spec.model_dump(mode="json"), headers=auth)
-    return fid, auth
 
 
 def _without_timing(stats: dict[str, Any]) -> dict[str, Any]:
@@ -189,21 +178,6 @@ def test_a_journal_that_does_not_replay_falls_back_with_the_reason(
         restore(fresh, msgpack.packb(doc, use_bin_type=True))
 
 
-def _post(app: TestClient, fid: str, auth: dict[str, str], packets: list[Any]) -> None:
-    doc = {"packets": [p.model_dump(mode="json", exclude_none=True) for p in packets]}
-    r = app.post(f"/v1/fleets/{fid}/measurements?wait=true", json=doc, headers=auth)
-    assert r.status_code == 200, r.text
-
-
-def _trajectories(app: TestClient, fid: str, auth: dict[str, str], run: RunLog) -> dict[str, Any]:
-    out = {}
-    for a in run.agents:
-        r = app.get(f"/v1/fleets/{fid}/agents/{a}/trajectory", headers=auth)
-        assert r.status_code == 200, r.text
-        out[a] = r.json()
-    return out
-
-
 @pytest.mark.parametrize("method", ["odom-range-icp"])
 def test_a_graph_fleet_restarts_from_its_snapshot_to_the_never_stopped_estimates(
     tmp_path: Path, three_agent_fleet: RunLog, method: str
@@ -214,21 +188,21 @@ def test_a_graph_fleet_restarts_from_its_snapshot_to_the_never_stopped_estimates
     cfg = GPCConfig.model_validate({"server": {"snapshot_every": 25}})
     fleets: dict[str, tuple[str, dict[str, str]]] = {}
     with TestClient(create_app(cfg, data_dir=tmp_path / "r")) as app:
-        fid, auth = _new_fleet(app, method, run)
-        _post(app, fid, auth, run.packets[:cut])
+        fid, auth = new_fleet(app, method, run)
+        post(app, fid, auth, run.packets[:cut])
         fleets["restarted"] = (fid, auth)
     with TestClient(create_app(cfg, data_dir=tmp_path / "r")) as app:
         fid, auth = fleets["restarted"]
         f = app.get(f"/v1/fleets/{fid}", headers=auth).json()
         assert f["not_snapshotable"] is None
         assert f["restored_from"] == cut + len(run.agents)  # nothing replayed
-        _post(app, fid, auth, run.packets[cut:])
-        got = _trajectories(app, fid, auth, run)
+        post(app, fid, auth, run.packets[cut:])
+        got = trajectories(app, fid, auth, run)
     with TestClient(create_app(cfg, data_dir=tmp_path / "n")) as app:
-        fid, auth = _new_fleet(app, method, run)
-        _post(app, fid, auth, run.packets[:cut])
-        _post(app, fid, auth, run.packets[cut:])
-        want = _trajectories(app, fid, auth, run)
+        fid, auth = new_fleet(app, method, run)
+        post(app, fid, auth, run.packets[:cut])
+        post(app, fid, auth, run.packets[cut:])
+        want = trajectories(app, fid, auth, run)
     for a in run.agents:
         np.testing.assert_array_equal(got[a]["stamps_s"], want[a]["stamps_s"])
         np.testing.assert_allclose(got[a]["xyt"], want[a]["xyt"], rtol=0, atol=ICP_ATOL_M)

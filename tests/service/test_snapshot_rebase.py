@@ -21,7 +21,7 @@ import msgpack
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from service_feeds import assert_same_graph
+from service_feeds import assert_same_graph, new_fleet, post, trajectories
 
 from api.app import create_app
 from gpc_server.config import GPCConfig
@@ -145,33 +145,6 @@ def test_a_graph_with_rssi_rebases_and_one_with_an_unregistered_closure_keeps_it
     assert_same_graph(FleetGraph.from_state(base, g.journal(), g.config), g)
 
 
-def _post(app: TestClient, fid: str, auth: dict[str, str], packets: list[Any]) -> None:
-    doc = {"packets": [p.model_dump(mode="json", exclude_none=True) for p in packets]}
-    r = app.post(f"/v1/fleets/{fid}/measurements?wait=true", json=doc, headers=auth)
-    assert r.status_code == 200, r.text
-
-
-def _new_fleet(app: TestClient, method: str, run: RunLog) -> tuple[str, dict[str, str]]:
-    admin = {"Authorization": f"Bearer {app.app.state.service.admin_token}"}  # type: ignore[attr-defined]
-    meta = run.header.meta.model_dump(mode="json")
-    r = app.post("/v1/fleets", json={"method": method, "meta": meta}, headers=admin)
-    assert r.status_code == 201, r.text
-    fid, auth = r.json()["fleet_id"], {"Authorization": f"Bearer {r.json()['token']}"}
-    for spec in run.header.agents:
-        r = app.post(f"/v1/fleets/{fid}/agents", json=spec.model_dump(mode="json"), headers=auth)
-        assert r.status_code == 201, r.text
-    return fid, auth
-
-
-def _trajectories(app: TestClient, fid: str, auth: dict[str, str], run: RunLog) -> dict[str, Any]:
-    out = {}
-    for a in run.agents:
-        r = app.get(f"/v1/fleets/{fid}/agents/{a}/trajectory", headers=auth)
-        assert r.status_code == 200, r.text
-        out[a] = r.json()
-    return out
-
-
 def test_a_rebased_fleet_restarts_from_its_snapshot_to_the_never_stopped_estimates(
     tmp_path: Path, unknown_frames: RunLog
 ) -> None:
@@ -183,8 +156,8 @@ def test_a_rebased_fleet_restarts_from_its_snapshot_to_the_never_stopped_estimat
     )
     fleets: dict[str, tuple[str, dict[str, str]]] = {}
     with TestClient(create_app(cfg, data_dir=tmp_path / "r")) as app:
-        fid, auth = _new_fleet(app, "odom-range", run)
-        _post(app, fid, auth, run.packets[:cut])
+        fid, auth = new_fleet(app, "odom-range", run)
+        post(app, fid, auth, run.packets[:cut])
         fleets["restarted"] = (fid, auth)
     with TestClient(create_app(cfg, data_dir=tmp_path / "r")) as app:
         fid, auth = fleets["restarted"]
@@ -194,13 +167,13 @@ def test_a_rebased_fleet_restarts_from_its_snapshot_to_the_never_stopped_estimat
         assert f["graph_rebase"]["rebases"] is True
         assert f["graph_rebase"]["rebase_blocked"] is None
         assert f["graph_rebase"]["base_records"] > 0
-        _post(app, fid, auth, run.packets[cut:])
-        got = _trajectories(app, fid, auth, run)
+        post(app, fid, auth, run.packets[cut:])
+        got = trajectories(app, fid, auth, run)
     with TestClient(create_app(cfg, data_dir=tmp_path / "n")) as app:
-        fid, auth = _new_fleet(app, "odom-range", run)
-        _post(app, fid, auth, run.packets[:cut])
-        _post(app, fid, auth, run.packets[cut:])
-        want = _trajectories(app, fid, auth, run)
+        fid, auth = new_fleet(app, "odom-range", run)
+        post(app, fid, auth, run.packets[:cut])
+        post(app, fid, auth, run.packets[cut:])
+        want = trajectories(app, fid, auth, run)
     for a in run.agents:
         assert got[a]["stamps_s"] == want[a]["stamps_s"]
         assert got[a]["xyt"] == want[a]["xyt"]
@@ -218,10 +191,10 @@ def test_a_rebasing_fleet_fed_over_http_ends_where_replay_ends(
 
     run = unknown_frames
     with TestClient(create_app(REBASING, data_dir=tmp_path)) as app:
-        fid, auth = _new_fleet(app, method, run)
+        fid, auth = new_fleet(app, method, run)
         for start in range(0, len(run.packets), 97):
-            _post(app, fid, auth, run.packets[start : start + 97])
-        got = _trajectories(app, fid, auth, run)
+            post(app, fid, auth, run.packets[start : start + 97])
+        got = trajectories(app, fid, auth, run)
     expected = replay(run, method, REBASING).result.estimates
     for a, traj in expected.items():
         np.testing.assert_array_equal(got[a]["stamps_s"], traj.stamps_s)
@@ -279,12 +252,12 @@ def test_the_fleet_status_says_whether_its_graph_rebases_and_why_it_stopped(
 ) -> None:
     run = unknown_frames
     with TestClient(create_app(REBASING, data_dir=tmp_path)) as app:
-        fid, auth = _new_fleet(app, "dead-reckoning", run)
+        fid, auth = new_fleet(app, "dead-reckoning", run)
         assert app.get(f"/v1/fleets/{fid}", headers=auth).json()["graph_rebase"] is None
-        fid, auth = _new_fleet(app, "odom-range", run)
+        fid, auth = new_fleet(app, "odom-range", run)
         f = app.get(f"/v1/fleets/{fid}", headers=auth).json()
         assert f["graph_rebase"] == {"rebases": True, "rebase_blocked": None, "base_records": 0}
-        _post(app, fid, auth, run.packets[:100])
+        post(app, fid, auth, run.packets[:100])
         f = app.get(f"/v1/fleets/{fid}", headers=auth).json()
         assert f["graph_rebase"]["rebases"] and f["graph_rebase"]["base_records"] > 0
 
@@ -292,7 +265,7 @@ def test_the_fleet_status_says_whether_its_graph_rebases_and_why_it_stopped(
             raise graph_state.GraphStateError("a TestFactor has no plain form")
 
         monkeypatch.setattr(graph_state, "export_state", refuse)
-        _post(app, fid, auth, run.packets[100:200])
+        post(app, fid, auth, run.packets[100:200])
         f = app.get(f"/v1/fleets/{fid}", headers=auth).json()
         assert f["graph_rebase"]["rebases"] is False
         assert f["graph_rebase"]["rebase_blocked"] == (
