@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from collections.abc import Iterable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from fastapi.testclient import TestClient
 
+from api.app import create_app
 from gpc_server.config import GPCConfig
 from gpc_server.methods import make_estimator
 from gpc_server.runlog import RunLog
@@ -72,3 +74,25 @@ def trajectories(app: TestClient, fid: str, auth: dict[str, str], run: RunLog) -
         assert r.status_code == 200, r.text
         out[a] = r.json()
     return out
+
+
+def restart_beside_never_stopped(
+    cfg: GPCConfig, data_dir: Path, method: str, run: RunLog, cut: int
+) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """Session layer on real SQLite files: fleet R gets `run`'s first `cut` packets, the app
+    stops (a clean stop snapshots), a new app restarts it and feeds the rest; fleet N, fed the
+    same batches, never stops. Returns R's fleet status right after the restart, R's and N's
+    trajectories."""
+    with TestClient(create_app(cfg, data_dir=data_dir / "r")) as app:
+        fid, auth = new_fleet(app, method, run)
+        post(app, fid, auth, run.packets[:cut])
+    with TestClient(create_app(cfg, data_dir=data_dir / "r")) as app:
+        status = app.get(f"/v1/fleets/{fid}", headers=auth).json()
+        post(app, fid, auth, run.packets[cut:])
+        got = trajectories(app, fid, auth, run)
+    with TestClient(create_app(cfg, data_dir=data_dir / "n")) as app:
+        fid, auth = new_fleet(app, method, run)
+        post(app, fid, auth, run.packets[:cut])
+        post(app, fid, auth, run.packets[cut:])
+        want = trajectories(app, fid, auth, run)
+    return status, got, want

@@ -18,10 +18,8 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
-from service_feeds import assert_same_graph, fed, new_fleet, post, trajectories
+from service_feeds import assert_same_graph, fed, restart_beside_never_stopped
 
-from api.app import create_app
 from api.errors import GraphError, InputError
 from gpc_server.config import GPCConfig
 from gpc_server.datasets import load_dataset
@@ -186,23 +184,9 @@ def test_a_graph_fleet_restarts_from_its_snapshot_to_the_never_stopped_estimates
     and restarts from the snapshot; fleet N, fed the same batches, never stops."""
     run, cut = three_agent_fleet, 60
     cfg = GPCConfig.model_validate({"server": {"snapshot_every": 25}})
-    fleets: dict[str, tuple[str, dict[str, str]]] = {}
-    with TestClient(create_app(cfg, data_dir=tmp_path / "r")) as app:
-        fid, auth = new_fleet(app, method, run)
-        post(app, fid, auth, run.packets[:cut])
-        fleets["restarted"] = (fid, auth)
-    with TestClient(create_app(cfg, data_dir=tmp_path / "r")) as app:
-        fid, auth = fleets["restarted"]
-        f = app.get(f"/v1/fleets/{fid}", headers=auth).json()
-        assert f["not_snapshotable"] is None
-        assert f["restored_from"] == cut + len(run.agents)  # nothing replayed
-        post(app, fid, auth, run.packets[cut:])
-        got = trajectories(app, fid, auth, run)
-    with TestClient(create_app(cfg, data_dir=tmp_path / "n")) as app:
-        fid, auth = new_fleet(app, method, run)
-        post(app, fid, auth, run.packets[:cut])
-        post(app, fid, auth, run.packets[cut:])
-        want = trajectories(app, fid, auth, run)
+    f, got, want = restart_beside_never_stopped(cfg, tmp_path, method, run, cut)
+    assert f["not_snapshotable"] is None
+    assert f["restored_from"] == cut + len(run.agents)  # nothing replayed
     for a in run.agents:
         np.testing.assert_array_equal(got[a]["stamps_s"], want[a]["stamps_s"])
         np.testing.assert_allclose(got[a]["xyt"], want[a]["xyt"], rtol=0, atol=ICP_ATOL_M)

@@ -21,7 +21,13 @@ import msgpack
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from service_feeds import assert_same_graph, new_fleet, post, trajectories
+from service_feeds import (
+    assert_same_graph,
+    new_fleet,
+    post,
+    restart_beside_never_stopped,
+    trajectories,
+)
 
 from api.app import create_app
 from gpc_server.config import GPCConfig
@@ -154,26 +160,12 @@ def test_a_rebased_fleet_restarts_from_its_snapshot_to_the_never_stopped_estimat
     cfg = REBASING.model_copy(
         update={"server": REBASING.server.model_copy(update={"snapshot_every": 50})}
     )
-    fleets: dict[str, tuple[str, dict[str, str]]] = {}
-    with TestClient(create_app(cfg, data_dir=tmp_path / "r")) as app:
-        fid, auth = new_fleet(app, "odom-range", run)
-        post(app, fid, auth, run.packets[:cut])
-        fleets["restarted"] = (fid, auth)
-    with TestClient(create_app(cfg, data_dir=tmp_path / "r")) as app:
-        fid, auth = fleets["restarted"]
-        f = app.get(f"/v1/fleets/{fid}", headers=auth).json()
-        assert f["not_snapshotable"] is None
-        assert f["restored_from"] == cut + len(run.agents)  # nothing replayed
-        assert f["graph_rebase"]["rebases"] is True
-        assert f["graph_rebase"]["rebase_blocked"] is None
-        assert f["graph_rebase"]["base_records"] > 0
-        post(app, fid, auth, run.packets[cut:])
-        got = trajectories(app, fid, auth, run)
-    with TestClient(create_app(cfg, data_dir=tmp_path / "n")) as app:
-        fid, auth = new_fleet(app, "odom-range", run)
-        post(app, fid, auth, run.packets[:cut])
-        post(app, fid, auth, run.packets[cut:])
-        want = trajectories(app, fid, auth, run)
+    f, got, want = restart_beside_never_stopped(cfg, tmp_path, "odom-range", run, cut)
+    assert f["not_snapshotable"] is None
+    assert f["restored_from"] == cut + len(run.agents)  # nothing replayed
+    assert f["graph_rebase"]["rebases"] is True
+    assert f["graph_rebase"]["rebase_blocked"] is None
+    assert f["graph_rebase"]["base_records"] > 0
     for a in run.agents:
         assert got[a]["stamps_s"] == want[a]["stamps_s"]
         assert got[a]["xyt"] == want[a]["xyt"]
