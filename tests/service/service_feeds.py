@@ -81,14 +81,15 @@ def restart_beside_never_stopped(
 ) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
     """Session layer on real SQLite files: fleet R gets `run`'s first `cut` packets, the app
     stops (a clean stop snapshots), a new app restarts it and feeds the rest; fleet N, fed the
-    same batches, never stops. Returns R's fleet status right after the restart, R's and N's
-    trajectories."""
+    same batches, never stops. Returns R's fleet status once its rebuild is done (read after the
+    rest is applied: the rebuild runs on the fleet's worker, so a status read at start-up may
+    race it), R's and N's trajectories."""
     with TestClient(create_app(cfg, data_dir=data_dir / "r")) as app:
         fid, auth = new_fleet(app, method, run)
         post(app, fid, auth, run.packets[:cut])
     with TestClient(create_app(cfg, data_dir=data_dir / "r")) as app:
+        post(app, fid, auth, run.packets[cut:])  # waits: applied after the rebuild finished
         status = app.get(f"/v1/fleets/{fid}", headers=auth).json()
-        post(app, fid, auth, run.packets[cut:])
         got = trajectories(app, fid, auth, run)
     with TestClient(create_app(cfg, data_dir=data_dir / "n")) as app:
         fid, auth = new_fleet(app, method, run)
