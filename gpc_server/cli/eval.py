@@ -73,7 +73,7 @@ def eval_cmd(
 
     import torch
 
-    from gpc_server.evaluation import run_experiment, save_experiment
+    from gpc_server.evaluation import iter_experiments, save_experiment
 
     # The front-end encodes a few scans at a time: torch's intra-op threads only add spin-wait
     # on such tiny tensors (measured: `gpc eval all --quick` 13 s CPU with 1 thread, 40 s with
@@ -90,8 +90,10 @@ def eval_cmd(
         _relations(dataset, split, method, cfg, as_json)
         return
     try:
-        results = run_experiment(experiment, cfg, runs, quick, values)
-        folders = [save_experiment(r, out, cfg) for r in results]
+        results, folders = [], []
+        for res in iter_experiments(experiment, cfg, runs, quick, values):
+            results.append(res)
+            folders.append(save_experiment(res, out, cfg))  # saved as each one ends
     except GPCError as exc:
         fail(exc)
     if as_json:

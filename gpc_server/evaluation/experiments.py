@@ -23,6 +23,8 @@
 from __future__ import annotations
 
 import dataclasses
+import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -130,6 +132,7 @@ class ExperimentResult:
     trajectories: dict[str, dict[str, dict[str, Trajectory]]] = field(default_factory=dict)
     truth: dict[str, dict[str, Trajectory]] = field(default_factory=dict)  # episode -> agents
     notes: list[str] = field(default_factory=list)
+    wall_s: float | None = None  # time the experiment took, set by iter_experiments
 
     def metrics_json(self) -> dict[str, Any]:
         return {
@@ -138,6 +141,7 @@ class ExperimentResult:
             "methods": [s.to_json() for s in self.summaries.values()],
             "curves": [c.__dict__ for c in self.curves],
             "notes": self.notes,
+            "wall_s": self.wall_s,
         }
 
 
@@ -322,26 +326,39 @@ def qualitative(cfg: GPCConfig, plan: EvalPlan) -> ExperimentResult:
     return res
 
 
-def run_experiment(
+def iter_experiments(
     name: str, cfg: GPCConfig, runs: int, quick: bool, grid: list[float] | None = None
-) -> list[ExperimentResult]:
-    """One experiment by name, or all of them (`all`: tables 1 and 2 from one set of runs).
-    `grid` replaces the sweeps' values (0, 0.1, ..., 1; Fig. 4 skips 0): a reduced sweep."""
+) -> Iterator[ExperimentResult]:
+    """One experiment by name, or all of them (`all`: tables 1 and 2 from one set of runs),
+    each yielded as soon as it is done (so a long `gpc eval all` saves as it goes), with its
+    wall time. `grid` replaces the sweeps' values (0, 0.1, ..., 1; Fig. 4 skips 0)."""
     plan = EvalPlan.of(cfg, runs, quick)
     if grid is not None:
         plan = dataclasses.replace(plan, grid=sorted(grid))
-    if name == "all":
-        out = [accuracy_and_efficiency(cfg, plan, "tables1-2")]
-        return out + [run_experiment(n, cfg, runs, quick, grid)[0] for n in EXPERIMENTS[2:]]
-    if name in ("table1", "table2"):
-        return [accuracy_and_efficiency(cfg, plan, name)]
     fn = {
         "ablation": ablation,
         "gestalt-weights": gestalt_weights,
         "estimator-params": estimator_params,
         "qualitative": qualitative,
-    }[name]
-    return [fn(cfg, plan)]
+    }
+    if name == "all":
+        todo = [("tables1-2", None), *((n, fn[n]) for n in EXPERIMENTS[2:])]
+    elif name in ("table1", "table2"):
+        todo = [(name, None)]
+    else:
+        todo = [(name, fn[name])]
+    for label, f in todo:
+        t0 = time.perf_counter()
+        res = accuracy_and_efficiency(cfg, plan, label) if f is None else f(cfg, plan)
+        res.wall_s = time.perf_counter() - t0
+        yield res
 
 
-__all__ = ["EXPERIMENTS", "ExperimentResult", "run_experiment"]
+def run_experiment(
+    name: str, cfg: GPCConfig, runs: int, quick: bool, grid: list[float] | None = None
+) -> list[ExperimentResult]:
+    """`iter_experiments`, collected."""
+    return list(iter_experiments(name, cfg, runs, quick, grid))
+
+
+__all__ = ["EXPERIMENTS", "ExperimentResult", "iter_experiments", "run_experiment"]

@@ -86,6 +86,7 @@ def test_quick_all_runs_every_experiment_and_every_row(tmp_path: Path) -> None:
         bad = [m for m in metrics["methods"] if m["status"] != "ok"]
         bad += [c for c in metrics["curves"] if c["status"] != "ok"]
         assert not bad, bad
+        assert metrics["wall_s"] > 0  # each experiment is timed and saved as it ends
 
 
 def test_anova_of_identical_samples_is_one_not_nan() -> None:
