@@ -283,6 +283,9 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
     measured the bench's heap, not either side. Collections of what the sides allocate in the
     loop still count where they happen.
 
+    `ours_phases` (see `_ours_phases`) says where our side's time goes: one more pass of our
+    layer alone, its odometry, range and update calls timed apart.
+
     Rebases (`graph.rebase_every_factors`, snapshots) are off in the interleaved loop; with
     `with_rebase` (and rebases on in the config) ours runs once more alone afterwards, rebases
     on (`*_default_config`: slow at 100 agents, each rebase re-solves the whole graph).
@@ -407,14 +410,95 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
         "adds nothing; objects made before the timed loop are frozen out of the garbage "
         "collector (gc.freeze), gc_ms: collections inside each side's timed region; "
         "rebases off; *_default_config (--with-rebase): ours alone with the default config "
-        "(rebases on), run after the interleaved loop, against the same bare loop total",
+        "(rebases on), run after the interleaved loop, against the same bare loop total; "
+        "ours_phases: ours alone once more, split into its odometry, range and update calls "
+        "(iSAM2 update timed apart), shares of that pass's total",
     }
+    result["ours_phases"] = _ours_phases(run, steps_ops, cfg.graph)
     if with_rebase and default_graph.rebase_every_factors is not None:
         ours_default_ms, rebases = _ours_alone(run, steps_ops, default_graph)
         result["ours_default_config_ms_mean"] = float(np.mean(ours_default_ms))
         result["ratio_default_config"] = float(np.sum(ours_default_ms)) / total["loop"]
         result["rebases_default_config"] = rebases
     return result
+
+
+class _TimedISAM2(_RecordingISAM2):
+    """A `_RecordingISAM2` that also sums the thread CPU time (ms) of the updates it forwards."""
+
+    def __init__(self, inner: gtsam.ISAM2) -> None:
+        super().__init__(inner)
+        self.ms = 0.0
+
+    def update(self, graph: Any = None, values: Any = None) -> Any:
+        t0 = time.thread_time()
+        try:
+            return super().update(graph, values)
+        finally:
+            self.ms += (time.thread_time() - t0) * 1e3
+
+
+def _ours_phases(
+    run: RunLog, steps_ops: dict[float, tuple[list[Any], list[Any]]], graph_cfg: Any
+) -> dict[str, Any]:
+    """Where our layer's time goes: FleetGraph alone once more, after the interleaved loop, on
+    the same stamps and config (rebases off), with the same untimed readout after each stamp.
+
+    Per stamp three clocks (thread CPU time): the `add_odometry` calls (with the keyframes they
+    close), the `add_range` calls (thinning, forced keyframes, range factors), `update()`; inside
+    `update()` the iSAM2 update calls are timed apart (`isam2_update_ms`; `update_python_ms` is
+    the rest: graph assembly and bookkeeping). `*_share`: each part's fraction of this pass's
+    total. Alone, our layer runs faster than interleaved with the two bare iSAM2s (their work
+    evicts its caches), so compare the shares, not `total_ms`, with the interleaved `ratio`.
+    """
+    from graph.fleet_graph import FleetGraph
+
+    fg = FleetGraph(graph_cfg)
+    timed = _TimedISAM2(fg._isam)  # noqa: SLF001 - time the iSAM2 updates our layer makes
+    fg._isam = timed  # type: ignore[assignment]  # noqa: SLF001
+    for a, spec in run.agents.items():
+        sp = spec.start_pose
+        assert sp is not None
+        fg.add_agent(a, np.array([sp.x, sp.y, sp.theta]), stamp_s=0.0)
+    fg.update()
+    timed.take()
+    timed.ms = 0.0
+    ms = {"odometry_ms": 0.0, "ranges_ms": 0.0, "update_ms": 0.0}
+    n_odometry = n_ranges = 0
+    clock = time.thread_time
+    gc.collect()
+    gc.freeze()  # as in `_speed`
+    for stamp in sorted(steps_ops)[1:]:
+        odometry, ranges = steps_ops[stamp]
+        t0 = clock()
+        for agent, delta, cov in odometry:
+            fg.add_odometry(agent, stamp, delta, cov)
+        t1 = clock()
+        for agent, other, range_m in ranges:
+            fg.add_range(agent, other, stamp, range_m, 0.133)
+        t2 = clock()
+        fg.update()
+        t3 = clock()
+        ms["odometry_ms"] += (t1 - t0) * 1e3
+        ms["ranges_ms"] += (t2 - t1) * 1e3
+        ms["update_ms"] += (t3 - t2) * 1e3
+        n_odometry += len(odometry)
+        n_ranges += len(ranges)
+        fg.latest_estimates()
+        timed.take()
+    gc.unfreeze()
+    counts = fg.counts()
+    out: dict[str, Any] = dict(ms)
+    out["isam2_update_ms"] = timed.ms
+    out["update_python_ms"] = ms["update_ms"] - timed.ms
+    out["total_ms"] = sum(ms.values())
+    for k in ("odometry_ms", "ranges_ms", "update_python_ms", "isam2_update_ms"):
+        out[k.replace("_ms", "_share")] = out[k] / out["total_ms"]
+    out["odometry_packets"] = n_odometry
+    out["range_calls"] = n_ranges
+    out["ranges_thinned"] = int(counts.get("ranges_thinned", 0))
+    out["keyframes"] = int(counts["keyframes"])
+    return out
 
 
 def _ours_alone(
