@@ -108,6 +108,13 @@ class FusionConfig(_Section):
     batch_rejected_loops: bool = Field(
         False, description="the final batch also gets the loops the online gate rejected"
     )
+    icp_loop_verify_sigma_m: float | None = Field(
+        None,
+        gt=0,
+        description="a loop whose new end's marginal has grown this much (1-sigma, m) beyond "
+        "its old end's needs icp_cross_min_fitness and a consistent second loop (PCM) before "
+        "the gate; None: every loop goes straight to the gate",
+    )
     false_factor_fraction: float = Field(0.0, ge=0, lt=1, description="robustness tests only")
     false_factor_seed: int = 0
     odometry_source: Literal["wheel", "kiss-icp", "scan-icp"] = Field(

@@ -17,9 +17,11 @@ from gpc_server.lidar_odometry import POSE_QUANTUM, repeatable_match
 from gpc_server.methods.graph_method import (
     GraphEstimator,
     _max_clique,
+    _ScanKeyframe,
     verified_clique,
 )
 from gpc_server.runlog import RunMeta
+from graph.scan_matching import ScanMatch
 from graph.types import RelativePoseMeasurement
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -119,6 +121,92 @@ def test_two_agreeing_flips_do_not_merge_frames_and_the_correct_set_does() -> No
     assert est.stats()["counts"]["relative_pose_rejected"] == 2
 
 
+def _one_agent_driving_straight(verify_sigma_m: float | None = 0.3) -> GraphEstimator:
+    """Agent a, 100 packets of 0.1 m straight ahead along x (odometry, so truth = odometry)."""
+    cfg = GPCConfig()
+    cfg = cfg.model_copy(
+        update={
+            "fusion": cfg.fusion.model_copy(
+                update={"icp_loop_verify_sigma_m": verify_sigma_m, "batch_rejected_loops": True}
+            )
+        }
+    )
+    est = GraphEstimator(RunMeta(dataset="test"), cfg, use_ranges=False)
+    est.add_agent(AgentSpec(agent_id="a", sensor=Lidar2DParams(num_beams=8)))
+    for k in range(100):
+        odo = Odometry(dx_m=0.1, dy_m=0.0, dtheta_rad=0.0) if k else None
+        est.ingest(MeasurementPacket(agent_id="a", seq=k, stamp_s=0.1 * k, odometry=odo))
+    est.trajectories()  # apply every stamp
+    return est
+
+
+def _stored(est: GraphEstimator, stamp_s: float, sigma_m: float) -> _ScanKeyframe:
+    """A stored scan keyframe of agent a at its true pose, its marginal sigma_m (1-sigma)."""
+    kf = _ScanKeyframe("a", stamp_s, np.zeros((0, 2)), np.array([stamp_s, 0.0, 0.0]))
+    kf.cov_at_store = np.diag([sigma_m**2, sigma_m**2, 1e-4])
+    est._scans.append(kf)
+    return kf
+
+
+def _fit(T: np.ndarray, fitness: float = 0.8) -> ScanMatch:
+    return ScanMatch(T, np.diag([1e-6, 1e-6, 1e-7]), fitness, 0.01, 100, True)
+
+
+def test_a_loop_after_a_long_odometry_stretch_waits_for_a_consistent_second_one() -> None:
+    """Split Intel agent r3 came back from 40 s alone 1.6 m off; wrong fits near its wrong
+    estimate passed the gate and bent it. A loop whose new end is 0.3 m less certain than its
+    old end is no evidence alone: it waits (and Scan Context is still tried) until a second
+    loop agrees with it; then both are committed."""
+    est = _one_agent_driving_straight()
+    old1, old2 = _stored(est, 1.0, 0.01), _stored(est, 1.5, 0.01)
+    new1, new2 = _stored(est, 8.0, 0.5), _stored(est, 8.5, 0.5)
+    truth = se2.between  # poses are the truth here
+    assert not est._add_icp_match(
+        old1, new1, _fit(truth(old1.xyt_at_store, new1.xyt_at_store)), provenance="icp"
+    )
+    counts = est.stats()["counts"]
+    assert counts.get("relative_pose_committed", 0) == 0 and counts["loop_uncertain_buffered"] == 1
+    assert not est._add_icp_match(
+        old2, new2, _fit(truth(old2.xyt_at_store, new2.xyt_at_store)), provenance="icp"
+    )
+    counts = est.stats()["counts"]
+    assert counts["loop_verifications"] == 1 and counts["relative_pose_committed"] == 2
+    assert not est._loops["a"]
+
+
+def test_uncertain_loops_that_disagree_stay_out_and_reach_only_the_final_batch() -> None:
+    est = _one_agent_driving_straight()
+    old1, old2 = _stored(est, 1.0, 0.01), _stored(est, 1.5, 0.01)
+    new1, new2 = _stored(est, 8.0, 0.5), _stored(est, 8.5, 0.5)
+    off = np.array([0.0, 1.0, 0.0])  # a fit 1 m beside the truth, another 1 m the other way
+    T1 = se2.compose(se2.between(old1.xyt_at_store, new1.xyt_at_store), off)
+    T2 = se2.compose(se2.between(old2.xyt_at_store, new2.xyt_at_store), -off)
+    est._add_icp_match(old1, new1, _fit(T1), provenance="icp")
+    est._add_icp_match(old2, new2, _fit(T2), provenance="icp")
+    # a low-fitness uncertain fit is refused at once (final batch only)
+    est._add_icp_match(old1, new2, _fit(T1, fitness=0.55), provenance="icp")
+    counts = est.stats()["counts"]
+    assert counts.get("relative_pose_committed", 0) == 0
+    assert counts["loop_verifications_deferred"] >= 1 and counts["loop_uncertain_low_fitness"] == 1
+    assert len(est._rejected) == 1
+    est.trajectories()  # read-out: the two waiting ones go to the final batch as well
+    assert len(est._rejected) == 3 and not est._loops["a"]
+
+
+def test_a_loop_between_equally_certain_ends_goes_straight_to_the_gate() -> None:
+    for verify in (0.3, None):
+        est = _one_agent_driving_straight(verify)
+        old, new = _stored(est, 1.0, 0.4), _stored(est, 8.0, 0.5)  # grown by 0.1 m only
+        T = se2.between(old.xyt_at_store, new.xyt_at_store)
+        assert est._add_icp_match(old, new, _fit(T), provenance="icp")
+        assert est.stats()["counts"]["relative_pose_committed"] == 1
+    est = _one_agent_driving_straight(None)  # verification off: an uncertain loop too
+    old, new = _stored(est, 1.0, 0.01), _stored(est, 8.0, 0.5)
+    assert est._add_icp_match(
+        old, new, _fit(se2.between(old.xyt_at_store, new.xyt_at_store)), provenance="icp"
+    )
+
+
 def test_repeatable_match_rounds_the_fit() -> None:
     rng = np.random.default_rng(2)
     wall = np.c_[np.linspace(-3, 3, 120), np.full(120, 2.0)]
@@ -134,6 +222,63 @@ def test_repeatable_match_rounds_the_fit() -> None:
     np.testing.assert_array_equal(steps, np.round(steps))
     mantissa, _ = np.frexp(res.cov_xyt)
     np.testing.assert_array_equal(mantissa * 2.0**30, np.round(mantissa * 2.0**30))
+
+
+_SCAN_ODOMETRY_DIGEST = """
+import hashlib, sys
+import numpy as np
+from pathlib import Path
+from gpc_server import se2
+from gpc_server.config import GPCConfig
+from gpc_server.datasets.carmen import INTEL_ODOMETRY_NOISE, load_carmen_log
+from gpc_server.lidar_odometry import ScanOdometry
+from gpc_server.odometry import odometry_increment
+from api.schemas import Odometry
+
+log = load_carmen_log("intel", GPCConfig(data_dir=Path(sys.argv[1])))
+digests = []
+for _ in range(2):
+    odo, out = ScanOdometry(log.sensor), []
+    for k in range(int(sys.argv[2])):
+        wheel = None
+        if k:
+            d = se2.between(log.odom_xyt[k - 1], log.odom_xyt[k])
+            o = Odometry(dx_m=float(d[0]), dy_m=float(d[1]), dtheta_rad=float(d[2]))
+            wheel, _ = odometry_increment(o, INTEL_ODOMETRY_NOISE)
+        step = odo.register(log.ranges_m[k], wheel)
+        out.append(np.zeros(3) if step is None else step[0])
+    digests.append(hashlib.sha1(np.array(out).tobytes()).hexdigest())
+print(*digests, odo.fallbacks)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (REAL / "intel").is_dir(), reason="no Intel log in the data directory")
+def test_scan_odometry_is_bit_identical_run_to_run_and_on_one_or_two_threads() -> None:
+    """The Intel runs repeat only if every scan-odometry increment does: open3d's ICP sums in
+    a varying order (raw fits differ by ~1e-17 between runs and thread counts), which
+    `repeatable_match` rounds away. 150 scans, twice in one process, on 1 and on 2 threads."""
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    outputs = []
+    for threads in ("1", "2"):
+        env = {**os.environ, "OMP_NUM_THREADS": threads}
+        done = subprocess.run(
+            [sys.executable, "-c", _SCAN_ODOMETRY_DIGEST, str(REAL), "150"],
+            cwd=root,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=300,
+            check=True,
+        )
+        outputs.append(done.stdout.split())
+    (a1, b1, fallbacks), (a2, b2, _) = outputs
+    assert a1 == b1 == a2 == b2
+    assert int(fallbacks) < 10  # ICP, not the wheels, gave the increments
 
 
 @pytest.mark.slow

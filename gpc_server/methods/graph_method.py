@@ -25,6 +25,8 @@ applied once every agent has reached it, or once the newest stamp seen is `sync_
 
 from __future__ import annotations
 
+import bisect
+import itertools
 import logging
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -60,6 +62,9 @@ from graph.types import RelativePoseMeasurement, to_stamp_us
 _log = logging.getLogger(__name__)
 # cross-frame ICP starts from Scan Context's (0, 0, yaw): a coarser first level (1.2 m reach)
 _CROSS_FRAME_ICP = ScanMatchConfig(voxel_sizes_m=(0.4, 0.2, 0.1, 0.05))
+# uncertain loops kept per agent while they wait for a consistent partner (`_verify_loops`:
+# a clique search over all of them at each arrival); the oldest go to the final batch only
+_PENDING_LOOPS = 16
 
 
 class FrontEnd(Protocol):
@@ -78,6 +83,8 @@ class _ScanKeyframe:
     xyt_at_store: np.ndarray  # estimate when stored (or refreshed): the ICP initial guess later
     index: int = 0  # position among the agent's stored scans
     descriptor: np.ndarray | None = None  # Scan Context, for cross-frame place recognition
+    # marginal covariance of the estimate when stored (re-read after merges): `_loop_is_uncertain`
+    cov_at_store: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
 
 
 @dataclass
@@ -120,6 +127,8 @@ class GraphEstimator:
         self._agent_scans: dict[str, list[_ScanKeyframe]] = defaultdict(list)
         self._rejected: list[RelativePoseMeasurement] = []
         self._places: list[RelativePoseMeasurement] = []  # unverified cross-frame matches
+        # uncertain same-frame loops waiting for a consistent partner, per agent of the new end
+        self._loops: dict[str, list[RelativePoseMeasurement]] = defaultdict(list)
         self._stored_since_refresh = 0
         self._merges_at_refresh = 0
         self._counts: dict[str, int] = defaultdict(int)
@@ -174,6 +183,7 @@ class GraphEstimator:
 
     def trajectories(self) -> dict[str, Trajectory]:
         self._apply_ready(flush=True)
+        self._retire_pending_loops()
         solved = self._batch_solution() if self._fusion.batch != "none" else None
         return {
             a: _concatenate([*self._frozen[a], *filter(None, [self._trajectory(a, solved)])])
@@ -420,6 +430,7 @@ class GraphEstimator:
         )
         mine = self._agent_scans[p.agent_id]
         new = _ScanKeyframe(p.agent_id, stamp_s, points, est.xyt, len(mine))
+        new.cov_at_store = np.asarray(est.cov_xyt)
         self._maybe_refresh_scan_poses()
         matched = False
         for old in self._icp_candidates(new, estimates):
@@ -434,7 +445,8 @@ class GraphEstimator:
     ) -> None:
         """Place recognition (`_place_match`) against the stored scans of other frames; an
         accepted match is a cross-frame candidate (`_verify_places`). With `same_frame`
-        (the proximity search found no ICP match) also against the scans of the own frame
+        (the proximity search found no ICP match, or only uncertain ones that wait for
+        verification, `_loop_is_uncertain`) also against the scans of the own frame
         (own ones at least `icp_loop_min_age_s` old): after a long excursion the estimate is
         too far off for ICP from it (on split Intel agent r3 came back 1.6 m / 5.7 deg off
         after 40 s alone; no ICP from the estimate converged and then wrong ones did), while
@@ -565,6 +577,19 @@ class GraphEstimator:
             return
         self._merges_at_refresh = merges
         self._refresh_scan_poses()
+        if merged_since and self._fusion.icp_loop_verify_sigma_m is not None:
+            self._refresh_scan_covariances()
+
+    def _refresh_scan_covariances(self) -> None:
+        """Re-read the stored scans' marginals (a merge moves agents into another frame, whose
+        marginals have another origin): each takes its keyframe's (at or before its stamp)."""
+        for agent_id, scans in self._agent_scans.items():
+            kf_us = np.array([to_stamp_us(s) for s in self._graph.trajectory(agent_id).stamps_s])
+            covs = self._graph.keyframe_covariances(agent_id)
+            for sc in scans:
+                k = max(int(np.searchsorted(kf_us, to_stamp_us(sc.stamp_s), side="right")) - 1, 0)
+                sc.cov_at_store = covs[k]
+        self._counts["icp_covariance_refreshes"] += 1
 
     def _refresh_scan_poses(self) -> None:
         """Move every stored scan's pose to the graph's current estimate."""
@@ -679,13 +704,139 @@ class GraphEstimator:
         if not res.accepted:
             self._counts["icp_failed"] += 1
             return False
-        self._add_relative_pose(self._icp_measurement(old, new, res, provenance=provenance))
-        return True
+        return self._add_icp_match(old, new, res, provenance=provenance)
 
     def _add_icp_match(
         self, old: _ScanKeyframe, new: _ScanKeyframe, res: ScanMatch, *, provenance: str
-    ) -> None:
-        self._add_relative_pose(self._icp_measurement(old, new, res, provenance=provenance))
+    ) -> bool:
+        """A same-frame loop from an accepted fit; False if it only waits for verification
+        (`_loop_is_uncertain`), so that the caller still tries Scan Context for the place."""
+        m = self._icp_measurement(old, new, res, provenance=provenance)
+        if not self._loop_is_uncertain(old, new):
+            self._add_relative_pose(m)
+            return True
+        if res.fitness < self._fusion.icp_cross_min_fitness:
+            self._counts["loop_uncertain_low_fitness"] += 1
+            self._refuse(m)
+            return False
+        pending = self._loops[m.agent_b]
+        pending.append(m)
+        self._counts["loop_uncertain_buffered"] += 1
+        for stale in pending[:-_PENDING_LOOPS]:
+            self._refuse(stale)
+        del pending[:-_PENDING_LOOPS]
+        self._verify_loops(m.agent_b)
+        return False
+
+    def _loop_is_uncertain(self, old: _ScanKeyframe, new: _ScanKeyframe) -> bool:
+        """`fusion.icp_loop_verify_sigma_m`: whether the new end's estimate may be further off,
+        relative to the old end, than ICP's reach, so that an accepted fit from it is no
+        evidence by itself.
+
+        ICP from the estimate converges only within a few decimetres of the truth. After a
+        long stretch on odometry alone the estimate may be off by more: split Intel agent r3
+        came back 1.6 m / 5.7 deg off after 40 s alone, no ICP from its estimate converged to
+        the truth, and fits into wrong local minima near the wrong estimate (fitness 0.50-0.56)
+        passed the gate, whose marginal was wide enough for them, and bent r3. The measure is
+        what the new end's marginal has grown beyond the old end's (largest 1-sigma of the
+        translation, each in the same frame; the old one as stored): a lower bound of the
+        uncertainty of their relative pose, zero on revisits of a consistent map."""
+        limit = self._fusion.icp_loop_verify_sigma_m
+        if limit is None:
+            return False
+
+        def sigma(cov: np.ndarray) -> float:
+            return float(np.sqrt(max(np.linalg.eigvalsh(symmetric(cov[:2, :2]))[-1], 0.0)))
+
+        return sigma(new.cov_at_store) - sigma(old.cov_at_store) > limit
+
+    def _odometry_between(
+        self, agent_id: str, from_s: float, to_s: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The agent's odometry from one applied packet stamp to a later one: the pose of the
+        later packet in the earlier one's body frame and its covariance (later body frame)."""
+        log = self._agents[agent_id]
+        i0, i1 = bisect.bisect_left(log.stamps_s, from_s), bisect.bisect_left(log.stamps_s, to_s)
+        T, cov = np.zeros(3), np.zeros((3, 3))
+        for d, q in zip(log.deltas[i0 + 1 : i1 + 1], log.covs[i0 + 1 : i1 + 1], strict=True):
+            ad = se2.adjoint(se2.inverse(d))
+            T, cov = se2.compose(T, d), ad @ cov @ ad.T + q
+        return T, cov
+
+    def _verify_loops(self, agent_id: str) -> None:
+        """PCM over the agent's buffered uncertain loops (`_loop_is_uncertain`): the largest
+        pairwise-consistent set (`verified_clique`: `graph.merge_min_consistent` members, no
+        rival set as large) goes to the graph's gate; then the rest too, which the corrected
+        estimate now judges (the wrong ones are refused and reach only the final GNC)."""
+        pending = self._loops[agent_id]
+        need = self._cfg.graph.merge_min_consistent
+        if len(pending) < need:
+            return
+        threshold = gating.chi2_threshold(self._cfg.graph.gate_probability, 3)
+        n, old = len(pending), self._stored_poses()
+        ok = np.eye(n, dtype=bool)
+        for i, j in itertools.combinations(range(n), 2):
+            ok[i, j] = ok[j, i] = self._loop_pair_sq(pending[i], pending[j], old) <= threshold
+        best = verified_clique(ok, need)
+        if best is None:
+            self._counts["loop_verifications_deferred"] += 1
+            return
+        self._counts["loop_verifications"] += 1
+        chosen = [pending[i] for i in best]
+        rest = [m for i, m in enumerate(pending) if i not in best]
+        self._loops[agent_id] = []
+        for m in chosen + rest:
+            self._add_relative_pose(m)
+
+    def _loop_pair_sq(
+        self,
+        mi: RelativePoseMeasurement,
+        mj: RelativePoseMeasurement,
+        old: dict[tuple[str, int], np.ndarray],
+    ) -> float:
+        """PCM distance of two loops whose new ends lie on one agent: where loop i puts its new
+        end (old end's pose composed with the fit), carried along the odometry to loop j's new
+        end, against where loop j puts it; covariance from both fits, the odometry between the
+        new ends and the ICP floor for each old end's pose in the map."""
+        if mj.stamp_b_s < mi.stamp_b_s:
+            mi, mj = mj, mi
+        claim_i = se2.compose(old[(mi.agent_a, to_stamp_us(mi.stamp_a_s))], mi.T_a_b_xyt)
+        claim_j = se2.compose(old[(mj.agent_a, to_stamp_us(mj.stamp_a_s))], mj.T_a_b_xyt)
+        T_ij, cov_ij = self._odometry_between(mj.agent_b, mi.stamp_b_s, mj.stamp_b_s)
+        error = se2.log(se2.between(se2.compose(claim_i, T_ij), claim_j))
+        fz = self._fusion
+        floor = np.diag(
+            [fz.icp_min_sigma_xy_m**2, fz.icp_min_sigma_xy_m**2, fz.icp_min_sigma_rad**2]
+        )
+        ad_i = se2.adjoint(se2.inverse(T_ij))  # new end i -> new end j
+        ad_oi = se2.adjoint(se2.inverse(se2.compose(mi.T_a_b_xyt, T_ij)))  # old end i -> j
+        ad_oj = se2.adjoint(se2.inverse(mj.T_a_b_xyt))
+        cov = (
+            np.asarray(mj.cov_xyt)
+            + ad_i @ np.asarray(mi.cov_xyt) @ ad_i.T
+            + cov_ij
+            + ad_oi @ floor @ ad_oi.T
+            + ad_oj @ floor @ ad_oj.T
+        )
+        return float(error @ np.linalg.solve(symmetric(cov), error))
+
+    def _stored_poses(self) -> dict[tuple[str, int], np.ndarray]:
+        """(agent, stamp us) -> stored pose of every stored scan keyframe."""
+        return {(k.agent_id, to_stamp_us(k.stamp_s)): k.xyt_at_store for k in self._scans}
+
+    def _refuse(self, m: RelativePoseMeasurement) -> None:
+        """A loop kept out of the online graph: it still reaches the final batch (GNC decides
+        on it with all others) under `fusion.batch_rejected_loops`."""
+        if self._fusion.batch_rejected_loops:
+            self._rejected.append(m)
+
+    def _retire_pending_loops(self) -> None:
+        """Loops still waiting for a partner at read-out go to the final batch only."""
+        for agent_id, pending in self._loops.items():
+            for m in pending:
+                self._refuse(m)
+            self._counts["loop_uncertain_unverified"] += len(pending)
+            self._loops[agent_id] = []
 
     def _icp_measurement(
         self, old: _ScanKeyframe, new: _ScanKeyframe, res: ScanMatch, *, provenance: str
@@ -845,6 +996,10 @@ LASER_SLAM_FUSION: dict[str, Any] = {
     # -> 0.025 m; a wrong early factor had bent an agent and the gate then kept it bent)
     "batch": "gnc",
     "batch_rejected_loops": True,
+    # a loop whose new end's marginal has grown 0.3 m beyond the old end's (about 30 s on scan
+    # odometry alone; ICP's first level reaches 0.6 m) needs fitness 0.7 and a consistent second
+    # loop (split Intel: wrong fits after r3's lone excursion had bent it)
+    "icp_loop_verify_sigma_m": 0.3,
 }
 LASER_SLAM_GRAPH: dict[str, Any] = {
     # loops reach back over the whole log: their old ends attach through the odometry history
@@ -862,8 +1017,10 @@ def laser_slam(meta: RunMeta, cfg: GPCConfig) -> GraphEstimator:
     (every `icp_keyframe_distance_m`) against a submap of stored scans near it in the current,
     refreshed estimate, gated by chi-square against the marginals and kept under the Cauchy
     kernel; between unmerged frames (a split log) Scan Context + ICP (`fusion.icp_cross_frame`).
-    The final estimate is a GNC batch over all factors plus the loops the gate refused
-    (`fusion.batch_rejected_loops`). `LASER_SLAM_FUSION`, `LASER_SLAM_GRAPH`; any field the
+    A loop after a long stretch on odometry alone needs a consistent second one
+    (`fusion.icp_loop_verify_sigma_m`, `GraphEstimator._loop_is_uncertain`). The final
+    estimate is a GNC batch over all factors plus the loops the gate refused or that were never
+    verified (`fusion.batch_rejected_loops`). `LASER_SLAM_FUSION`, `LASER_SLAM_GRAPH`; any field the
     config sets explicitly wins."""
     fusion = _defaults(cfg.fusion, LASER_SLAM_FUSION)
     graph = _defaults(cfg.graph, LASER_SLAM_GRAPH)
