@@ -9,9 +9,20 @@ import sys
 import numpy as np
 import pytest
 
+from api.errors import DatasetError
 from gpc_server import se2
-from gpc_server.evaluation.relations import relation_errors
+from gpc_server.config import GPCConfig
+from gpc_server.evaluation.relations import evaluate_relations, relation_errors
 from gpc_server.trajectory import Trajectory
+
+
+def test_relations_name_takes_only_the_source_option(tmp_path) -> None:
+    cfg = GPCConfig(data_dir=tmp_path)
+    with pytest.raises(DatasetError, match="source"):
+        evaluate_relations("intel,split=4", "dead-reckoning", 1, cfg)  # split is --split
+    (tmp_path / "intel").mkdir()
+    with pytest.raises(DatasetError, match="source=bag"):
+        evaluate_relations("intel,source=bag", "dead-reckoning", 1, cfg)
 
 
 def test_perfect_estimate_scores_zero_and_a_known_offset_scores_it() -> None:

@@ -21,6 +21,7 @@ from gpc_server.datasets.carmen import (
     scan_keys,
     to_run_log,
 )
+from gpc_server.datasets.common import parse_options
 from gpc_server.methods import run_method
 from gpc_server.trajectory import Trajectory
 
@@ -76,8 +77,12 @@ def relation_errors(
 
 
 def evaluate_relations(name: str, method: str, split: int, cfg: GPCConfig) -> dict[str, Any]:
-    """Replay `carmen:NAME` (split into `split` agents) through `method` and score it."""
-    log_ = load_carmen_log(name, cfg)
+    """Replay `carmen:NAME` (split into `split` agents) through `method` and score it. `NAME`
+    may end in `,source=text` or `,source=bag` (which file of the log to read; `auto`, the
+    default, reads the text dump where both are present): the two differ in the last digits
+    of ranges and odometry, a check that a result does not hang on them."""
+    name, options = parse_options(name, {"source": "auto"}, dataset="carmen")
+    log_ = load_carmen_log(name, cfg, str(options["source"]))
     relations = load_carmen_relations(name, cfg, log_)
     run = to_run_log(log_, split=split)
     res = run_method(method, run, cfg)
@@ -91,6 +96,7 @@ def evaluate_relations(name: str, method: str, split: int, cfg: GPCConfig) -> di
     )
     return {
         "dataset": f"carmen:{name}",
+        "source": options["source"],
         "split": split,
         "method": method,
         **errors.to_json(),
