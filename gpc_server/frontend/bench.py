@@ -431,15 +431,16 @@ def range_alignment_observable(
     reckoning: the range-only alignment, eq. (3), from the same multi-start fit
     (`gating.align_frames_from_ranges`), on the windows the graph sees (the first
     `range_merge_min_count` ranges, then every 4 more, at most `merge_buffer_size` of the most
-    recent; without drift, only the full buffers need checking, half a buffer apart); observable
-    when, in one window, the translation and heading sigmas from the fit's
-    Fisher information (its conditioning) are within `range_merge_max_sigma_m` / `_rad`, the
-    whitened RMS within `range_merge_max_rms`, and no second local minimum (a mirror or rival
-    solution) lies within the chi-square gap (`runner_up_gap`). Each group's frame is the truth
-    pose `frame_origins[i]` (x, y, theta): the sigmas of T_A_B depend on where B's origin is.
+    recent of that frame pair; without drift, only the full buffers need checking, half a buffer
+    apart); observable when one window passes `fleet_graph.accept_range_alignment`: the whitened
+    RMS within `range_merge_max_rms`, no second local minimum (a mirror or rival solution) within
+    the chi-square gap, the heading sigma and the translation sigma where the agents ranged (from
+    the fit's Fisher information, its conditioning) within `range_merge_max_sigma_rad` / `_m`,
+    and the window's halves agreeing. Each group's frame is the truth pose `frame_origins[i]`
+    (x, y, theta); since 2026-12-13 session 4 the sigmas no longer depend on it.
     Without drift this is the most the ranges can give: a pair it refuses, the graph refuses too.
     """
-    from graph import gating
+    from graph.fleet_graph import accept_range_alignment
 
     group_a, group_b = frame_agents
     between = [
@@ -461,7 +462,6 @@ def range_alignment_observable(
         pts[:] = (pts - origin[:2]) @ np.array([[c, -s], [s, c]])  # world -> frame: R^T (p - t)
     d = np.array([r.range_m for r in between])
     sig = np.array([r.sigma_m for r in between])
-    threshold = gating.chi2_threshold(graph_cfg.gate_probability, 3)
     # with the truth's positions (no drift) a window holds the information of every window
     # inside it: the full buffers, half a buffer apart, are enough
     ends = list(range(min(n_max, len(between)), len(between) + 1, max(1, n_max // 2)))
@@ -469,14 +469,7 @@ def range_alignment_observable(
         ends.append(len(between))
     for end in ends:
         w = slice(max(0, end - n_max), end)
-        fit = gating.align_frames_from_ranges(p_a[w], p_b[w], d[w], sig[w])
-        sigmas = np.sqrt(np.abs(np.diag(fit.cov_xyt)))
-        if (
-            fit.rms_whitened <= graph_cfg.range_merge_max_rms
-            and max(sigmas[:2]) <= graph_cfg.range_merge_max_sigma_m
-            and sigmas[2] <= graph_cfg.range_merge_max_sigma_rad
-            and fit.runner_up_gap >= threshold
-        ):
+        if accept_range_alignment(p_a[w], p_b[w], d[w], sig[w], graph_cfg)[1] is None:
             return True
     return False
 
@@ -526,6 +519,46 @@ def range_linked(
     return sorted(reached[0]) if reached else []
 
 
+FALSE_MERGE_M = 2.0  # a merged agent this far off (after its frame's alignment) was merged falsely
+
+
+def merge_errors(trajectories: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+    """Per merged agent, how far off its frame put it: in the world frame its RMSE against the
+    truth (eq. 20); in a shared unknown frame (two or more agents merged with each other, not
+    yet with the world) its RMS residual after the rigid alignment of the whole frame's
+    positions to the truth. Agents alone in their own frame are left out (nothing merged)."""
+    from gpc_server.metrics import match_poses
+
+    matched = match_poses(trajectories, truth)
+    frames: dict[str, list[Any]] = {}
+    for m in matched.values():
+        frames.setdefault(m.frame, []).append(m)
+    out: dict[str, float] = {}
+    for members in frames.values():
+        if members[0].in_world:
+            for m in members:
+                out[m.agent_id] = float(
+                    np.sqrt(np.mean(np.sum((m.est_xyt[:, :2] - m.gt_xyt[:, :2]) ** 2, axis=1)))
+                )
+            continue
+        if len(members) < 2:
+            continue
+        P = np.concatenate([m.est_xyt[:, :2] for m in members])
+        Q = np.concatenate([m.gt_xyt[:, :2] for m in members])
+        mp, mq = P.mean(axis=0), Q.mean(axis=0)
+        U, _, Vt = np.linalg.svd((P - mp).T @ (Q - mq))
+        if np.linalg.det(U @ Vt) < 0:
+            U[:, -1] *= -1
+        R = (U @ Vt).T  # Q - mq ~ R (P - mp)
+        start = 0
+        for m in members:
+            n = len(m.est_xyt)
+            res = (P[start : start + n] - mp) @ R.T + mq - Q[start : start + n]
+            out[m.agent_id] = float(np.sqrt(np.mean(np.sum(res**2, axis=1))))
+            start += n
+    return out
+
+
 def bench_fleet(
     cfg: GPCConfig,
     spec: str = "agents=6,steps=600,known_start=first",
@@ -570,6 +603,7 @@ def bench_fleet(
             rmse = rmse_m(trajectories, truth)
             per_agent = [v for v in rmse.per_agent_m.values() if v is not None]
             frontend = stats.get("frontend", {})
+            errors = merge_errors(trajectories, truth)
             rows.append(
                 {
                     "seed": seed,
@@ -581,6 +615,9 @@ def bench_fleet(
                     "reachable_scan": reachable_scan,
                     "reachable_ranged": reachable_ranged,
                     "worst_agent_rmse_m": max(per_agent, default=None),
+                    # merges checked against the truth, unknown frames included (`merge_errors`)
+                    "merge_error_m": {a: round(e, 3) for a, e in sorted(errors.items())},
+                    "false_merges": sorted(a for a, e in errors.items() if e > FALSE_MERGE_M),
                     "ms_per_packet": 1000 * wall_s / len(run.packets),
                     "frontend_ms_per_packet": 1000 * frontend.get("busy_s", 0.0) / len(run.packets),
                     "frontend": frontend,

@@ -91,3 +91,36 @@ def test_too_few_ranges_are_never_observable():
         truth, pair, (np.zeros(3), truth["b"].xyt[0]), ranges, cfg
     )
     assert ranged_pairs([], 0.5, cfg.range_merge_min_count) == set()
+
+
+def test_merge_errors_check_unknown_frames_after_their_alignment():
+    from gpc_server.frontend.bench import FALSE_MERGE_M, merge_errors
+
+    st = np.arange(0.0, 10.0, 0.5)
+    zero = np.zeros_like(st)
+    truth = {
+        "a": Trajectory(st, np.column_stack([st, zero, zero])),
+        "b": Trajectory(st, np.column_stack([zero, st, zero])),
+        "c": Trajectory(st, np.column_stack([st, st, zero])),
+        "d": Trajectory(st, np.column_stack([zero, zero, zero])),
+    }
+    th = 0.7
+    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+
+    def in_frame(agent: str, shift: float = 0.0) -> Trajectory:
+        xy = truth[agent].xyt[:, :2] @ rot.T + np.array([5.0 + shift, -3.0])
+        return Trajectory(st, np.column_stack([xy, zero + th]), frame="start:b")
+
+    est = {
+        "a": Trajectory(st, truth["a"].xyt + np.array([0.1, 0.0, 0.0])),
+        "b": in_frame("b"),
+        "c": in_frame("c"),
+        "d": Trajectory(st, truth["d"].xyt, frame="start:d"),  # alone: nothing merged
+    }
+    errors = merge_errors(est, truth)
+    assert set(errors) == {"a", "b", "c"}
+    assert abs(errors["a"] - 0.1) < 1e-9 and errors["b"] < 1e-9 and errors["c"] < 1e-9
+    # c merged into b's frame 8 m off (one room over): both are off after the alignment
+    est["c"] = in_frame("c", shift=8.0)
+    errors = merge_errors(est, truth)
+    assert errors["b"] > FALSE_MERGE_M and errors["c"] > FALSE_MERGE_M
