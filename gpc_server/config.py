@@ -111,9 +111,9 @@ class FusionConfig(_Section):
     icp_loop_verify_sigma_m: float | None = Field(
         None,
         gt=0,
-        description="a loop whose new end's marginal has grown this much (1-sigma, m) beyond "
-        "its old end's needs icp_cross_min_fitness and a consistent second loop (PCM) before "
-        "the gate; None: every loop goes straight to the gate",
+        description="a loop back into the map after a stretch on odometry alone this uncertain "
+        "(1-sigma, m) needs icp_cross_min_fitness and a consistent second loop (PCM) before the "
+        "gate; None: every loop goes straight to the gate",
     )
     false_factor_fraction: float = Field(0.0, ge=0, lt=1, description="robustness tests only")
     false_factor_seed: int = 0

@@ -140,44 +140,51 @@ def _one_agent_driving_straight(verify_sigma_m: float | None = 0.3) -> GraphEsti
     return est
 
 
-def _stored(est: GraphEstimator, stamp_s: float, sigma_m: float) -> _ScanKeyframe:
-    """A stored scan keyframe of agent a at its true pose, its marginal sigma_m (1-sigma)."""
+def _stored(est: GraphEstimator, stamp_s: float) -> _ScanKeyframe:
+    """A stored scan keyframe of agent a at its true pose."""
     kf = _ScanKeyframe("a", stamp_s, np.zeros((0, 2)), np.array([stamp_s, 0.0, 0.0]))
-    kf.cov_at_store = np.diag([sigma_m**2, sigma_m**2, 1e-4])
     est._scans.append(kf)
     return kf
+
+
+def _on_a_stretch(est: GraphEstimator, since_s: float, sigma_m: float) -> None:
+    """Agent a has been on odometry alone since `since_s`, now sigma_m off (1-sigma)."""
+    log = est._agents["a"]
+    log.stretch_start_s, log.drift_cov = since_s, np.diag([sigma_m**2, sigma_m**2, 1e-4])
 
 
 def _fit(T: np.ndarray, fitness: float = 0.8) -> ScanMatch:
     return ScanMatch(T, np.diag([1e-6, 1e-6, 1e-7]), fitness, 0.01, 100, True)
 
 
+def _true_fit(old: _ScanKeyframe, new: _ScanKeyframe, fitness: float = 0.8) -> ScanMatch:
+    return _fit(se2.between(old.xyt_at_store, new.xyt_at_store), fitness)  # poses are the truth
+
+
 def test_a_loop_after_a_long_odometry_stretch_waits_for_a_consistent_second_one() -> None:
     """Split Intel agent r3 came back from 40 s alone 1.6 m off; wrong fits near its wrong
-    estimate passed the gate and bent it. A loop whose new end is 0.3 m less certain than its
-    old end is no evidence alone: it waits (and Scan Context is still tried) until a second
-    loop agrees with it; then both are committed."""
+    estimate passed the gate and bent it. A loop back into the map from a stretch on odometry
+    alone longer than ICP's reach (0.3 m, 1-sigma) is no evidence alone: it waits (and Scan
+    Context is tried) until a second loop agrees with it; then both are committed and the
+    stretch restarts."""
     est = _one_agent_driving_straight()
-    old1, old2 = _stored(est, 1.0, 0.01), _stored(est, 1.5, 0.01)
-    new1, new2 = _stored(est, 8.0, 0.5), _stored(est, 8.5, 0.5)
-    truth = se2.between  # poses are the truth here
-    assert not est._add_icp_match(
-        old1, new1, _fit(truth(old1.xyt_at_store, new1.xyt_at_store)), provenance="icp"
-    )
+    old1, old2, new1, new2 = (_stored(est, s) for s in (1.0, 1.5, 8.0, 8.5))
+    _on_a_stretch(est, 5.0, 0.5)
+    assert est._lost("a")
+    assert not est._add_icp_match(old1, new1, _true_fit(old1, new1), provenance="icp")
     counts = est.stats()["counts"]
     assert counts.get("relative_pose_committed", 0) == 0 and counts["loop_uncertain_buffered"] == 1
-    assert not est._add_icp_match(
-        old2, new2, _fit(truth(old2.xyt_at_store, new2.xyt_at_store)), provenance="icp"
-    )
+    assert not est._add_icp_match(old2, new2, _true_fit(old2, new2), provenance="icp")
     counts = est.stats()["counts"]
     assert counts["loop_verifications"] == 1 and counts["relative_pose_committed"] == 2
-    assert not est._loops["a"]
+    assert not est._loops["a"] and not est._lost("a")
+    assert est._agents["a"].stretch_start_s == 8.5
 
 
 def test_uncertain_loops_that_disagree_stay_out_and_reach_only_the_final_batch() -> None:
     est = _one_agent_driving_straight()
-    old1, old2 = _stored(est, 1.0, 0.01), _stored(est, 1.5, 0.01)
-    new1, new2 = _stored(est, 8.0, 0.5), _stored(est, 8.5, 0.5)
+    old1, old2, new1, new2 = (_stored(est, s) for s in (1.0, 1.5, 8.0, 8.5))
+    _on_a_stretch(est, 5.0, 0.5)
     off = np.array([0.0, 1.0, 0.0])  # a fit 1 m beside the truth, another 1 m the other way
     T1 = se2.compose(se2.between(old1.xyt_at_store, new1.xyt_at_store), off)
     T2 = se2.compose(se2.between(old2.xyt_at_store, new2.xyt_at_store), -off)
@@ -188,23 +195,28 @@ def test_uncertain_loops_that_disagree_stay_out_and_reach_only_the_final_batch()
     counts = est.stats()["counts"]
     assert counts.get("relative_pose_committed", 0) == 0
     assert counts["loop_verifications_deferred"] >= 1 and counts["loop_uncertain_low_fitness"] == 1
-    assert len(est._rejected) == 1
+    assert len(est._rejected) == 1 and est._lost("a")
     est.trajectories()  # read-out: the two waiting ones go to the final batch as well
     assert len(est._rejected) == 3 and not est._loops["a"]
 
 
-def test_a_loop_between_equally_certain_ends_goes_straight_to_the_gate() -> None:
+def test_loops_from_a_short_stretch_or_inside_it_go_straight_to_the_gate() -> None:
     for verify in (0.3, None):
         est = _one_agent_driving_straight(verify)
-        old, new = _stored(est, 1.0, 0.4), _stored(est, 8.0, 0.5)  # grown by 0.1 m only
-        T = se2.between(old.xyt_at_store, new.xyt_at_store)
-        assert est._add_icp_match(old, new, _fit(T), provenance="icp")
+        old, new = _stored(est, 1.0), _stored(est, 8.0)
+        _on_a_stretch(est, 5.0, 0.1)
+        assert est._add_icp_match(old, new, _true_fit(old, new), provenance="icp")
         assert est.stats()["counts"]["relative_pose_committed"] == 1
-    est = _one_agent_driving_straight(None)  # verification off: an uncertain loop too
-    old, new = _stored(est, 1.0, 0.01), _stored(est, 8.0, 0.5)
-    assert est._add_icp_match(
-        old, new, _fit(se2.between(old.xyt_at_store, new.xyt_at_store)), provenance="icp"
-    )
+    # both ends on the stretch: the odometry between them (1 s of it) is what counts
+    est = _one_agent_driving_straight()
+    old, new = _stored(est, 7.0), _stored(est, 8.0)
+    _on_a_stretch(est, 5.0, 0.5)
+    assert est._add_icp_match(old, new, _true_fit(old, new), provenance="icp")
+    assert est._agents["a"].stretch_start_s == 5.0  # a loop inside the stretch: still lost
+    est = _one_agent_driving_straight(None)  # verification off: a loop back from far too
+    old, new = _stored(est, 1.0), _stored(est, 8.0)
+    _on_a_stretch(est, 5.0, 0.5)
+    assert est._add_icp_match(old, new, _true_fit(old, new), provenance="icp")
 
 
 def test_repeatable_match_rounds_the_fit() -> None:

@@ -83,8 +83,6 @@ class _ScanKeyframe:
     xyt_at_store: np.ndarray  # estimate when stored (or refreshed): the ICP initial guess later
     index: int = 0  # position among the agent's stored scans
     descriptor: np.ndarray | None = None  # Scan Context, for cross-frame place recognition
-    # marginal covariance of the estimate when stored (re-read after merges): `_loop_is_uncertain`
-    cov_at_store: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
 
 
 @dataclass
@@ -102,6 +100,10 @@ class _AgentLog:
     kiss_ready: bool = False  # the previous packet's scan was registered
     scan_odometry: ScanOdometry | None = None
     sighting_anchor: int | None = None  # index into stamps_s of the last sighting keyframe
+    # `fusion.icp_loop_verify_sigma_m`: the stretch since the agent's last loop back into the
+    # map (its start stamp) and the covariance of the latest pose relative to that loop's end
+    stretch_start_s: float = -np.inf
+    drift_cov: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
 
 
 class GraphEstimator:
@@ -274,6 +276,7 @@ class GraphEstimator:
             start = None if sp is None else np.array([sp.x, sp.y, sp.theta])
             self._graph.add_agent(p.agent_id, start, stamp_s=stamp_s)
             log.started = True
+            log.stretch_start_s = stamp_s
             delta, cov = np.zeros(3), np.zeros((3, 3))
         elif kiss_step is not None:
             delta, cov = kiss_step
@@ -289,6 +292,9 @@ class GraphEstimator:
         log.stamps_s.append(stamp_s)
         log.deltas.append(delta)
         log.covs.append(cov)
+        if self._fusion.icp_loop_verify_sigma_m is not None:
+            ad = se2.adjoint(se2.inverse(delta))
+            log.drift_cov = ad @ log.drift_cov @ ad.T + cov
 
     def _kiss_step(
         self, log: _AgentLog, p: MeasurementPacket
@@ -430,13 +436,13 @@ class GraphEstimator:
         )
         mine = self._agent_scans[p.agent_id]
         new = _ScanKeyframe(p.agent_id, stamp_s, points, est.xyt, len(mine))
-        new.cov_at_store = np.asarray(est.cov_xyt)
         self._maybe_refresh_scan_poses()
         matched = False
         for old in self._icp_candidates(new, estimates):
             matched = self._match(old, new) or matched
         if self._fusion.icp_cross_frame:
-            self._match_places(new, estimates, same_frame=not matched)
+            lost = self._lost(p.agent_id)
+            self._match_places(new, estimates, same_frame=not matched or lost)
         self._scans.append(new)
         mine.append(new)
 
@@ -577,19 +583,6 @@ class GraphEstimator:
             return
         self._merges_at_refresh = merges
         self._refresh_scan_poses()
-        if merged_since and self._fusion.icp_loop_verify_sigma_m is not None:
-            self._refresh_scan_covariances()
-
-    def _refresh_scan_covariances(self) -> None:
-        """Re-read the stored scans' marginals (a merge moves agents into another frame, whose
-        marginals have another origin): each takes its keyframe's (at or before its stamp)."""
-        for agent_id, scans in self._agent_scans.items():
-            kf_us = np.array([to_stamp_us(s) for s in self._graph.trajectory(agent_id).stamps_s])
-            covs = self._graph.keyframe_covariances(agent_id)
-            for sc in scans:
-                k = max(int(np.searchsorted(kf_us, to_stamp_us(sc.stamp_s), side="right")) - 1, 0)
-                sc.cov_at_store = covs[k]
-        self._counts["icp_covariance_refreshes"] += 1
 
     def _refresh_scan_poses(self) -> None:
         """Move every stored scan's pose to the graph's current estimate."""
@@ -712,7 +705,7 @@ class GraphEstimator:
         """A same-frame loop from an accepted fit; False if it only waits for verification
         (`_loop_is_uncertain`), so that the caller still tries Scan Context for the place."""
         m = self._icp_measurement(old, new, res, provenance=provenance)
-        if not self._loop_is_uncertain(old, new):
+        if not self._loop_is_uncertain(m):
             self._add_relative_pose(m)
             return True
         if res.fitness < self._fusion.icp_cross_min_fitness:
@@ -728,27 +721,47 @@ class GraphEstimator:
         self._verify_loops(m.agent_b)
         return False
 
-    def _loop_is_uncertain(self, old: _ScanKeyframe, new: _ScanKeyframe) -> bool:
-        """`fusion.icp_loop_verify_sigma_m`: whether the new end's estimate may be further off,
-        relative to the old end, than ICP's reach, so that an accepted fit from it is no
+    def _loop_is_uncertain(self, m: RelativePoseMeasurement) -> bool:
+        """`fusion.icp_loop_verify_sigma_m`: whether the loop's ends may be further off relative
+        to each other than ICP's reach, so that an accepted fit from the estimate is no
         evidence by itself.
 
         ICP from the estimate converges only within a few decimetres of the truth. After a
         long stretch on odometry alone the estimate may be off by more: split Intel agent r3
         came back 1.6 m / 5.7 deg off after 40 s alone, no ICP from its estimate converged to
         the truth, and fits into wrong local minima near the wrong estimate (fitness 0.50-0.56)
-        passed the gate, whose marginal was wide enough for them, and bent r3. The measure is
-        what the new end's marginal has grown beyond the old end's (largest 1-sigma of the
-        translation, each in the same frame; the old one as stored): a lower bound of the
-        uncertainty of their relative pose, zero on revisits of a consistent map."""
+        passed the gate, whose marginal was wide enough for them, and bent r3. The uncertainty
+        is the odometry's: between the two ends when both lie on the new end's agent's current
+        stretch (`_restart_stretch`), else along the whole stretch (`_AgentLog.drift_cov`).
+        Largest 1-sigma of the translation, against the limit."""
         limit = self._fusion.icp_loop_verify_sigma_m
         if limit is None:
             return False
+        log = self._agents[m.agent_b]
+        if m.agent_a == m.agent_b and m.stamp_a_s >= log.stretch_start_s:
+            _, cov = self._odometry_between(m.agent_b, m.stamp_a_s, m.stamp_b_s)
+        else:
+            cov = log.drift_cov
+        return _sigma_xy(cov) > limit
 
-        def sigma(cov: np.ndarray) -> float:
-            return float(np.sqrt(max(np.linalg.eigvalsh(symmetric(cov[:2, :2]))[-1], 0.0)))
+    def _lost(self, agent_id: str) -> bool:
+        """The agent's stretch since its last loop back into the map is longer than
+        `fusion.icp_loop_verify_sigma_m`: loops back need verification, and Scan Context (which
+        does not depend on the estimate) is tried for every scan keyframe."""
+        limit = self._fusion.icp_loop_verify_sigma_m
+        return limit is not None and _sigma_xy(self._agents[agent_id].drift_cov) > limit
 
-        return sigma(new.cov_at_store) - sigma(old.cov_at_store) > limit
+    def _restart_stretch(self, m: RelativePoseMeasurement) -> None:
+        """A committed loop ties the new end to the map again (one from a part of the map
+        before the stretch, from another agent, or verified by a second loop): the stretch
+        restarts at it, with the fit's covariance carried along the odometry since."""
+        log = self._agents[m.agent_b]
+        if self._fusion.icp_loop_verify_sigma_m is None or m.stamp_b_s < log.stretch_start_s:
+            return
+        T, since = self._odometry_between(m.agent_b, m.stamp_b_s, log.stamps_s[-1])
+        ad = se2.adjoint(se2.inverse(T))
+        log.stretch_start_s = m.stamp_b_s
+        log.drift_cov = ad @ np.asarray(m.cov_xyt) @ ad.T + since
 
     def _odometry_between(
         self, agent_id: str, from_s: float, to_s: float
@@ -785,7 +798,10 @@ class GraphEstimator:
         chosen = [pending[i] for i in best]
         rest = [m for i, m in enumerate(pending) if i not in best]
         self._loops[agent_id] = []
-        for m in chosen + rest:
+        for m in chosen:
+            if self._add_relative_pose(m) in ("committed", "merged"):
+                self._restart_stretch(m)
+        for m in rest:
             self._add_relative_pose(m)
 
     def _loop_pair_sq(
@@ -863,14 +879,19 @@ class GraphEstimator:
         )
         return fz.icp_cov_inflation * np.asarray(cov_xyt) + floor
 
-    def _add_relative_pose(self, m: RelativePoseMeasurement) -> None:
+    def _add_relative_pose(self, m: RelativePoseMeasurement) -> str:
         outcome = self._graph.add_relative_pose(m)
         self._counts[f"relative_pose_{outcome}"] += 1
+        log = self._agents[m.agent_b]
+        back = m.agent_a != m.agent_b or m.stamp_a_s < log.stretch_start_s
+        if back and outcome in ("committed", "merged"):
+            self._restart_stretch(m)
         if outcome == "rejected" and self._fusion.batch_rejected_loops:
             self._rejected.append(m)
         if m.agent_a != m.agent_b:
             here = {a for a, log in self._agents.items() if log.started}
             self._inject_false_factors(m.stamp_b_s, here)
+        return outcome
 
     def _inject_false_factors(self, stamp_s: float, here: set[str]) -> None:
         """False inter-agent relative poses, so that `false_factor_fraction` of all are false.
@@ -996,8 +1017,8 @@ LASER_SLAM_FUSION: dict[str, Any] = {
     # -> 0.025 m; a wrong early factor had bent an agent and the gate then kept it bent)
     "batch": "gnc",
     "batch_rejected_loops": True,
-    # a loop whose new end's marginal has grown 0.3 m beyond the old end's (about 30 s on scan
-    # odometry alone; ICP's first level reaches 0.6 m) needs fitness 0.7 and a consistent second
+    # a loop back into the map after a stretch on odometry alone 0.3 m uncertain (about 30 s of
+    # scan odometry; ICP's first level reaches 0.6 m) needs fitness 0.7 and a consistent second
     # loop (split Intel: wrong fits after r3's lone excursion had bent it)
     "icp_loop_verify_sigma_m": 0.3,
 }
@@ -1072,6 +1093,11 @@ class _EndPoses:
             return T, cov
         ad = T.AdjointMap()
         return T.inverse(), symmetric(ad @ cov @ ad.T)
+
+
+def _sigma_xy(cov: np.ndarray) -> float:
+    """Largest 1-sigma of the translation block of a pose covariance."""
+    return float(np.sqrt(max(np.linalg.eigvalsh(symmetric(cov[:2, :2]))[-1], 0.0)))
 
 
 def verified_clique(ok: np.ndarray, need: int) -> list[int] | None:
