@@ -167,63 +167,6 @@ class _PendingRangeBearing:
     sigma_bearing_rad: float
 
 
-def range_alignment_sigmas(
-    fit: gating.RangeAlignment, p_a: np.ndarray, p_b: np.ndarray
-) -> tuple[float, float]:
-    """(translation sigma, heading sigma) of a range alignment T_A_B where the agents ranged.
-
-    The translation sigma of T_A_B itself is that of frame B's origin in A, which is wherever B's
-    agent started (or the world origin), often tens of metres from the ranging: there a heading
-    sigma becomes a large translation sigma, and the test depended on which frame was called B
-    (i.e. which agent sent the range). Here it is the sigma of the point midway between the
-    agents' mean ranging positions, carried by T_A_B: with T exp(d), a point p of B moves by
-    R (d_xy + d_theta J p), so its covariance is A cov A^T with A = [I, J p] (largest eigenvalue,
-    so the axes do not matter). The same physical point in either orientation: the same sigma.
-    """
-    T = fit.T_A_B
-    mid_b = 0.5 * (p_b.mean(axis=0) + np.asarray(T.transformTo(gtsam.Point2(*p_a.mean(axis=0)))))
-    jac = np.array([[1.0, 0.0, -mid_b[1]], [0.0, 1.0, mid_b[0]]])
-    cov_xy = jac @ fit.cov_xyt @ jac.T
-    sigma_xy = float(np.sqrt(max(float(np.linalg.eigvalsh(cov_xy)[-1]), 0.0)))
-    return sigma_xy, float(np.sqrt(max(float(fit.cov_xyt[2, 2]), 0.0)))
-
-
-def accept_range_alignment(
-    p_a: np.ndarray, p_b: np.ndarray, ranges_m: np.ndarray, sigmas_m: np.ndarray, cfg: GraphConfig
-) -> tuple[gating.RangeAlignment, str | None]:
-    """The range-only alignment of two frames, eq. (3), and why it is refused (None: accepted).
-
-    Tests, in order: the whitened RMS (`range_merge_max_rms`); no second local minimum (mirror
-    or rival) within the chi-square gap; the heading sigma and the translation sigma where the
-    agents ranged (`range_alignment_sigmas`) within `range_merge_max_sigma_rad` / `_m`; and the
-    ranges' older and newer halves, each fitted alone, agree with the whole fit (chi-square on
-    the difference, both covariances). The last one is there because the Fisher information
-    ignores dead-reckoning drift: measured on dev seeds with one buffer per frame pair, a fit of
-    16 ranges 66 degrees off passed every other test (mixed 2002), and its halves disagreed.
-    """
-    fit = gating.align_frames_from_ranges(p_a, p_b, ranges_m, sigmas_m)
-    gate = gating.chi2_threshold(cfg.gate_probability, 3)
-    if fit.rms_whitened > cfg.range_merge_max_rms:
-        return fit, "rms"
-    if fit.runner_up_gap < gate:
-        return fit, "rival"
-    sigma_xy, sigma_theta = range_alignment_sigmas(fit, p_a, p_b)
-    if sigma_theta > cfg.range_merge_max_sigma_rad:
-        return fit, "sigma_rad"
-    if sigma_xy > cfg.range_merge_max_sigma_m:
-        return fit, "sigma_m"
-    half = len(ranges_m) // 2
-    for part in (slice(0, half), slice(half, None)):
-        alone = gating.align_frames_from_ranges(
-            p_a[part], p_b[part], ranges_m[part], sigmas_m[part]
-        )
-        delta = gtsam.Pose2.Logmap(fit.T_A_B.between(alone.T_A_B))
-        cov = fit.cov_xyt + alone.cov_xyt + 1e-9 * np.eye(3)
-        if float(delta @ np.linalg.solve(cov, delta)) > gate:
-            return fit, "halves"
-    return fit, None
-
-
 class FleetGraph:
     """iSAM2 over all agents of a fleet; see the module docstring for the calling order.
 
@@ -444,7 +387,9 @@ class FleetGraph:
             return "committed"
         self._pending_ranges.append(pending)
         self._counts["ranges_buffered"] += 1
-        self._bound_range_buffer(a.frame, b.frame)
+        if len(self._pending_ranges) > self.config.merge_buffer_size:
+            self._pending_ranges.pop(0)  # oldest first: bounded cost of the alignment
+            self._counts["ranges_dropped_unmerged"] += 1
         self._try_range_merge(a.frame, b.frame)
         return "committed" if a.frame == b.frame else "buffered"
 
@@ -928,36 +873,16 @@ class FleetGraph:
         ad = T.AdjointMap()
         return T.inverse(), symmetric(ad @ cov @ ad.T)
 
-    def _ranges_between(self, frame_a: str, frame_b: str) -> list[_PendingRange]:
-        """The buffered ranges between two frames, oldest first."""
-        agents, frames = self._agents, {frame_a, frame_b}
-        return [
+    def _try_range_merge(self, frame_a: str, frame_b: str) -> None:
+        """Align two frames from buffered ranges once there are enough, and merge if unambiguous."""
+        cfg = self.config
+        ranges = [
             r
             for r in self._pending_ranges
-            if {agents[r.agent_a].frame, agents[r.agent_b].frame} == frames
+            if {self._agents[r.agent_a].frame, self._agents[r.agent_b].frame} == {frame_a, frame_b}
         ]
-
-    def _bound_range_buffer(self, frame_a: str, frame_b: str) -> None:
-        """Each frame pair keeps its own `merge_buffer_size` most recent ranges.
-
-        One buffer shared by all pairs starved them when many ranged at once (dev indoor 2001:
-        13 pairs, about 5 ranges each, no alignment ever tried). A full pair drops its oldest
-        down to `merge_buffer_size - 3`, so that it is refitted every 4th range like the others.
-        """
-        mine = self._ranges_between(frame_a, frame_b)
-        size = self.config.merge_buffer_size
-        if len(mine) > size:
-            for r in mine[: len(mine) - size + 3]:
-                self._pending_ranges.remove(r)
-                self._counts["ranges_dropped_unmerged"] += 1
-
-    def _try_range_merge(self, frame_a: str, frame_b: str) -> None:
-        """Align two frames from buffered ranges once there are enough, and merge if sound
-        (`accept_range_alignment`)."""
-        cfg = self.config
-        ranges = self._ranges_between(frame_a, frame_b)
         excess = len(ranges) - cfg.range_merge_min_count
-        if excess < 0 or (excess % 4 and len(ranges) != cfg.merge_buffer_size):
+        if excess < 0 or excess % 4:
             return
         self.update()
         p_a, p_b = np.zeros((len(ranges), 2)), np.zeros((len(ranges), 2))
@@ -966,17 +891,19 @@ class FleetGraph:
             key_in_a, key_in_b = (r.key_a, r.key_b) if in_a else (r.key_b, r.key_a)
             p_a[k] = self._isam.calculateEstimatePose2(key_in_a).translation()
             p_b[k] = self._isam.calculateEstimatePose2(key_in_b).translation()
-        fit, refused = accept_range_alignment(
-            p_a,
-            p_b,
-            np.array([r.range_m for r in ranges]),
-            np.array([r.sigma_m for r in ranges]),
-            cfg,
+        fit = gating.align_frames_from_ranges(
+            p_a, p_b, np.array([r.range_m for r in ranges]), np.array([r.sigma_m for r in ranges])
         )
-        _log.debug("range alignment %s-%s: %s refused=%s", frame_a, frame_b, fit, refused)
-        if refused is not None:
+        sigmas = np.sqrt(np.diag(fit.cov_xyt))
+        ok = (
+            fit.rms_whitened <= cfg.range_merge_max_rms
+            and max(sigmas[:2]) <= cfg.range_merge_max_sigma_m
+            and sigmas[2] <= cfg.range_merge_max_sigma_rad
+            and fit.runner_up_gap >= gating.chi2_threshold(cfg.gate_probability, 3)
+        )
+        _log.debug("range alignment %s-%s: %s accepted=%s", frame_a, frame_b, fit, ok)
+        if not ok:
             self._counts["range_alignments_refused"] += 1
-            self._counts[f"range_alignments_refused_{refused}"] += 1
             return
         for r in ranges:
             self._pending_ranges.remove(r)

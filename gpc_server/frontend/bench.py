@@ -431,16 +431,15 @@ def range_alignment_observable(
     reckoning: the range-only alignment, eq. (3), from the same multi-start fit
     (`gating.align_frames_from_ranges`), on the windows the graph sees (the first
     `range_merge_min_count` ranges, then every 4 more, at most `merge_buffer_size` of the most
-    recent of that frame pair; without drift, only the full buffers need checking, half a buffer
-    apart); observable when one window passes `fleet_graph.accept_range_alignment`: the whitened
-    RMS within `range_merge_max_rms`, no second local minimum (a mirror or rival solution) within
-    the chi-square gap, the heading sigma and the translation sigma where the agents ranged (from
-    the fit's Fisher information, its conditioning) within `range_merge_max_sigma_rad` / `_m`,
-    and the window's halves agreeing. Each group's frame is the truth pose `frame_origins[i]`
-    (x, y, theta); since 2026-12-13 session 4 the sigmas no longer depend on it.
+    recent; without drift, only the full buffers need checking, half a buffer apart); observable
+    when, in one window, the translation and heading sigmas from the fit's
+    Fisher information (its conditioning) are within `range_merge_max_sigma_m` / `_rad`, the
+    whitened RMS within `range_merge_max_rms`, and no second local minimum (a mirror or rival
+    solution) lies within the chi-square gap (`runner_up_gap`). Each group's frame is the truth
+    pose `frame_origins[i]` (x, y, theta): the sigmas of T_A_B depend on where B's origin is.
     Without drift this is the most the ranges can give: a pair it refuses, the graph refuses too.
     """
-    from graph.fleet_graph import accept_range_alignment
+    from graph import gating
 
     group_a, group_b = frame_agents
     between = [
@@ -462,6 +461,7 @@ def range_alignment_observable(
         pts[:] = (pts - origin[:2]) @ np.array([[c, -s], [s, c]])  # world -> frame: R^T (p - t)
     d = np.array([r.range_m for r in between])
     sig = np.array([r.sigma_m for r in between])
+    threshold = gating.chi2_threshold(graph_cfg.gate_probability, 3)
     # with the truth's positions (no drift) a window holds the information of every window
     # inside it: the full buffers, half a buffer apart, are enough
     ends = list(range(min(n_max, len(between)), len(between) + 1, max(1, n_max // 2)))
@@ -469,7 +469,14 @@ def range_alignment_observable(
         ends.append(len(between))
     for end in ends:
         w = slice(max(0, end - n_max), end)
-        if accept_range_alignment(p_a[w], p_b[w], d[w], sig[w], graph_cfg)[1] is None:
+        fit = gating.align_frames_from_ranges(p_a[w], p_b[w], d[w], sig[w])
+        sigmas = np.sqrt(np.abs(np.diag(fit.cov_xyt)))
+        if (
+            fit.rms_whitened <= graph_cfg.range_merge_max_rms
+            and max(sigmas[:2]) <= graph_cfg.range_merge_max_sigma_m
+            and sigmas[2] <= graph_cfg.range_merge_max_sigma_rad
+            and fit.runner_up_gap >= threshold
+        ):
             return True
     return False
 
