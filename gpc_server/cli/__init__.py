@@ -62,6 +62,7 @@ def main() -> None:
 # command modules register themselves on import (kept last: they import `app` from here)
 from gpc_server.cli import bench, bench_graph, bench_service, demo, replay, serve, sim  # noqa: E402, F401
 from gpc_server.cli import bench_frontend as bench_frontend_cmd  # noqa: E402, F401
+from gpc_server.cli import calibrate as calibrate_cmd  # noqa: E402, F401
 from gpc_server.cli import config as config_cmd  # noqa: E402, F401
 from gpc_server.cli import eval as eval_cmd  # noqa: E402, F401
 from gpc_server.cli import import_bag as import_bag_cmd  # noqa: E402, F401

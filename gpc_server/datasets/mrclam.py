@@ -58,11 +58,14 @@ from gpc_server.datasets.common import (
     parse_options,
     tick_twists,
 )
-from gpc_server.datasets.mrclam_calibration import CameraModel
+from gpc_server.datasets.mrclam_calibration import CameraModel, MrclamCalibration, read_calibration
 from gpc_server.runlog import RunHeader, RunLog, RunMeta
 
 _log = logging.getLogger(__name__)
 
+# The calibration the loader uses by default: `mrclam_calibration.json` beside this module,
+# written by `gpc calibrate mrclam` (docs/real-data.md), never from Dataset 6's truth.
+CALIBRATION = read_calibration()
 N_ROBOTS = 5
 DEFAULTS: dict[str, Any] = {
     "dt": 0.1,
@@ -73,7 +76,7 @@ DEFAULTS: dict[str, Any] = {
     "duration": 0.0,
     "camera": True,
     "odo_timing": True,
-    "odo_sigma": 1.0,
+    "odo_sigma": CALIBRATION.odometry_sigma_factor,
 }
 # `camera=0`: the session-2 model, measured on Dataset 6 against Vicon at the ticks (robust std):
 # sigma = 0.02 m + 3.5 % of the range, bearing 0.015 rad, every sighting independent.
@@ -81,27 +84,19 @@ RAW_CAMERA = CameraModel(sigma_range_floor_m=0.02, sigma_range_frac=0.035, sigma
 # `camera=1` (default): self-calibrated without truth on Datasets 1 and 2 (`mrclam_calibration`,
 # docs/real-data.md): range scale 1 + c0 + c2 b^2 of the image position, the residual spread
 # after it, and the correlation times of consecutive sightings (AR(1) sigma inflation).
-CAMERA = CameraModel(
-    range_c0=(0.0262, 0.0517, 0.0256, 0.0511, 0.0197),
-    range_c2=-0.4646,
-    sigma_range_floor_m=0.0171,
-    sigma_range_frac=0.0075,
-    sigma_bearing_rad=0.0103,
-    tau_range_s=7.91,
-    tau_bearing_s=0.43,
-)
+CAMERA = CALIBRATION.camera
 SIGMA_BEARING_RAD = RAW_CAMERA.sigma_bearing_rad
 # `odo_timing=1` (default): the logged (v, omega) describe the motion ODOMETRY_LAG_S after their
 # stamps; self-calibrated without truth on Datasets 1 and 2 from the bearing change of
 # landmarks seen twice during steady in-place turns (`mrclam_calibration.fit_odometry_timing`).
-ODOMETRY_LAG_S = 0.34
-# Odometry noise of the robots' (v, omega), as `OdometryNoise` per tick: fitted on Dataset 6
-# against Vicon over 1 s windows, assuming white noise per tick (std of the 1 s error: 0.012 m
-# at 0.07 m/s, 0.014 rad standing, 0.068 rad at 0.2 rad/s). The logged velocities lag the real
-# motion in turns, hence the large omega fraction. A truth-free check on Datasets 1-2
-# (`mrclam_calibration.fit_odometry_noise` against the landmark replay's own estimate) gives a
-# factor of 0.46 over 10 s, biased low by the estimate following the same odometry (Dataset 6:
-# 0.39 that way, 1.37 against Vicon), so no factor is applied (docs/real-data.md).
+ODOMETRY_LAG_S = CALIBRATION.odometry_lag_s
+# The shape of the odometry noise of the robots' (v, omega), as `OdometryNoise` per tick
+# (session 2, fitted on Dataset 6 against Vicon over 1 s windows, white per tick: std of the
+# 1 s error 0.012 m at 0.07 m/s, 0.014 rad standing, 0.068 rad at 0.2 rad/s; the logged
+# velocities lag the motion in turns, hence the large omega fraction). Its scale, the option
+# `odo_sigma`, defaults to CALIBRATION.odometry_sigma_factor: fitted without truth on Datasets 1
+# and 2 from robot-to-robot sightings predicted by independent landmark filters
+# (`mrclam_innovations`, docs/real-data.md).
 ODOMETRY_NOISE = OdometryNoise(v_frac=0.2, omega_frac=0.7, v_floor_mps=0.02, omega_floor_radps=0.05)
 VICON_MAX_GAP_S = 0.1
 # No scans in MRCLAM (its camera gives only the range-bearing list); AgentSpec needs a sensor.
@@ -116,9 +111,14 @@ def landmark_id(subject: int) -> str:
     return f"L{subject}"
 
 
-def load_mrclam(arg: str, cfg: GPCConfig) -> RunLog:
-    """The run log of MRCLAM Dataset N (see the module docstring for the options)."""
-    number, opt = parse_options(arg, DEFAULTS, dataset="mrclam")
+def load_mrclam(
+    arg: str, cfg: GPCConfig, *, calibration: MrclamCalibration | None = None
+) -> RunLog:
+    """The run log of MRCLAM Dataset N (see the module docstring for the options), with the
+    shipped `CALIBRATION` or, for `gpc calibrate mrclam`'s fixed-point steps, `calibration`."""
+    cal = CALIBRATION if calibration is None else calibration
+    defaults = dict(DEFAULTS, odo_sigma=cal.odometry_sigma_factor)
+    number, opt = parse_options(arg, defaults, dataset="mrclam")
     if not number.isdigit():
         raise DatasetError(f"mrclam needs a dataset number, e.g. mrclam:6 (got {arg!r})")
     if opt["start"] not in {"all", "first", "none"}:
@@ -139,13 +139,13 @@ def load_mrclam(arg: str, cfg: GPCConfig) -> RunLog:
 
     tracks, truth, rbs = [], [], []
     for i, odo_table in enumerate(odometry, start=1):
-        lag_s = ODOMETRY_LAG_S if opt["odo_timing"] else 0.0
+        lag_s = cal.odometry_lag_s if opt["odo_timing"] else 0.0
         track = TwistTrack(odo_table[:, 0] + lag_s, odo_table[:, 1], odo_table[:, 2])
         tracks.append(track.poses_at(t0 + ticks))
         gt_file = folder / f"Robot{i}_Groundtruth.dat.gz"
         truth.append(_truth(gt_file, t0, ticks) if gt_file.exists() else None)
         meas = load_table(folder / f"Robot{i}_Measurement.dat.gz", 4)
-        rbs.append(_range_bearings(i, meas, track, t0, ticks, subject_of, opt, counts))
+        rbs.append(_range_bearings(i, meas, track, t0, ticks, subject_of, opt, cal, counts))
 
     agents = [_agent(i, truth[i - 1], opt["start"], opt["odo_sigma"]) for i in range(1, 6)]
     run = RunLog(
@@ -159,7 +159,7 @@ def load_mrclam(arg: str, cfg: GPCConfig) -> RunLog:
                 config={
                     "t0_unix_s": t0,
                     "options": opt,
-                    "camera_model": asdict(_camera(opt)),
+                    "camera_model": asdict(_camera(opt, cal)),
                     "dropped": dict(counts),
                 },
             ),
@@ -236,6 +236,7 @@ def _range_bearings(
     ticks: np.ndarray,
     subject_of: dict[int, int],
     opt: dict[str, Any],
+    cal: MrclamCalibration,
     counts: Counter[str],
 ) -> dict[int, list[RangeBearing]]:
     """Measurements per tick index, moved to the tick's body frame; the nearest one per target."""
@@ -247,7 +248,7 @@ def _range_bearings(
     meas, t_rel, k = meas[inside], t_rel[inside], k[inside]
     # body frame at the measurement -> body frame at the tick, from the observer's odometry
     T_tick_meas = se2.between(track.poses_at(t0 + ticks[k]), track.poses_at(t0 + t_rel))
-    cam = _camera(opt)
+    cam = _camera(opt, cal)
     b = meas[:, 3]
     r = cam.true_range(robot, meas[:, 2], b)
     p = se2.compose(T_tick_meas, np.column_stack([r * np.cos(b), r * np.sin(b), np.zeros_like(r)]))
@@ -290,8 +291,8 @@ def _range_bearings(
     return out
 
 
-def _camera(opt: dict[str, Any]) -> CameraModel:
-    return CAMERA if opt["camera"] else RAW_CAMERA
+def _camera(opt: dict[str, Any], cal: MrclamCalibration) -> CameraModel:
+    return cal.camera if opt["camera"] else RAW_CAMERA
 
 
 def ar1_inflation(gap_s: float, tau_s: float) -> float:

@@ -441,3 +441,54 @@ def run_odometry_windows(
         for s in windows_s:
             out[s].append(odometry_windows(stamps, increments, covariances, reference, s))
     return out
+
+
+# --- the calibration file the loader reads (written by `gpc calibrate mrclam`) ---
+
+CALIBRATION_FILE = Path(__file__).with_name("mrclam_calibration.json")
+
+
+@dataclass(frozen=True)
+class MrclamCalibration:
+    """What `mrclam.load_mrclam` uses by default: the camera model, the odometry lag and the
+    sigma factor on the odometry noise, with the command and data that produced them."""
+
+    camera: CameraModel
+    odometry_lag_s: float
+    odometry_sigma_factor: float
+    command: str
+    details: dict[str, object]
+
+    def to_json(self) -> dict[str, object]:
+        cam = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.camera.__dict__.items()}
+        return {
+            "command": self.command,
+            "camera": cam,
+            "odometry_lag_s": self.odometry_lag_s,
+            "odometry_sigma_factor": self.odometry_sigma_factor,
+            "details": self.details,
+        }
+
+
+def read_calibration(path: Path = CALIBRATION_FILE) -> MrclamCalibration:
+    """The calibration written by `gpc calibrate mrclam` (default: the one shipped beside
+    this module)."""
+    import json
+
+    raw = json.loads(Path(path).read_text())
+    cam = dict(raw["camera"])
+    cam["range_c0"] = tuple(float(x) for x in cam["range_c0"])
+    return MrclamCalibration(
+        camera=CameraModel(**cam),
+        odometry_lag_s=float(raw["odometry_lag_s"]),
+        odometry_sigma_factor=float(raw["odometry_sigma_factor"]),
+        command=str(raw["command"]),
+        details=dict(raw.get("details", {})),
+    )
+
+
+def write_calibration(cal: MrclamCalibration, path: Path = CALIBRATION_FILE) -> Path:
+    import json
+
+    Path(path).write_text(json.dumps(cal.to_json(), indent=2) + "\n")
+    return Path(path)
