@@ -151,10 +151,23 @@ def comparison(
     methods: list[str],
     known_start: str = "all",
     steps: int | None = None,
-) -> dict[tuple[str, str], MethodSummary]:
+    name: str = "comparison",
+) -> ExperimentResult:
+    """Every method on the same episodes: the summaries, each estimate and the truth (TUM)."""
+    from gpc_server.evaluation.runner import simulate_episode
+
     eps = episodes(cfg, plan.runs, plan.sensors, plan.worlds, known_start)
-    summaries, _ = run_methods(methods, eps, cfg, agents=plan.agents, steps=steps or plan.steps)
-    return summaries
+    n = steps or plan.steps
+    summaries, kept = run_methods(
+        methods, eps, cfg, agents=plan.agents, steps=n, keep=lambda e: True
+    )
+    res = ExperimentResult(name, plan, summaries)
+    for s in kept:
+        res.trajectories.setdefault(s.episode.label, {})[s.method] = s.estimates
+    for ep in eps:  # the simulator is seeded: the same episode again, for its truth
+        run = simulate_episode(ep, cfg, agents=plan.agents, steps=n)
+        res.truth[ep.label] = run.truth_trajectories()
+    return res
 
 
 def table1_methods() -> list[str]:
@@ -165,7 +178,7 @@ def accuracy_and_efficiency(cfg: GPCConfig, plan: EvalPlan, name: str) -> Experi
     """Tables 1 and 2 share their episodes: one run of every method, both tables."""
     from gpc_server.evaluation import tables
 
-    res = ExperimentResult(name, plan, comparison(cfg, plan, table1_methods()))
+    res = comparison(cfg, plan, table1_methods(), name=name)
     res.tables["table1"] = tables.accuracy_table(res.summaries, table1_methods(), plan.sensors)
     res.tables["table2"] = tables.efficiency_table(res.summaries, table1_methods(), plan.sensors)
     return res
@@ -177,7 +190,7 @@ def ablation(cfg: GPCConfig, plan: EvalPlan) -> ExperimentResult:
     methods = [GPC, *ABLATIONS, *MERGING_BASELINES]
     start = cfg.eval.frontend_known_start
     steps = plan.merge_steps
-    res = ExperimentResult("ablation", plan, comparison(cfg, plan, methods, start, steps))
+    res = comparison(cfg, plan, methods, start, steps, name="ablation")
     res.tables["table3"] = tables.accuracy_table(res.summaries, methods, plan.sensors)
     res.tables["table3_merging"] = tables.merging_table(res.summaries, methods, plan.sensors)
     res.tables["table4"] = tables.efficiency_table(res.summaries, methods, plan.sensors)

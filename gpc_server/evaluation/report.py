@@ -23,6 +23,8 @@ def save_experiment(res: ExperimentResult, out_dir: str | Path, cfg: GPCConfig) 
         (out / f"{stem}.md").write_text(md)
     if res.curves:
         _plot_curves(res, out / f"{res.name}.png")
+    elif res.summaries and res.name != "qualitative":
+        _plot_summaries(res, out / f"{res.name}.png")
     for episode, by_method in res.trajectories.items():
         folder = out / "trajectories" / episode.replace("/", "_")
         for method, agents in by_method.items():
@@ -32,7 +34,7 @@ def save_experiment(res: ExperimentResult, out_dir: str | Path, cfg: GPCConfig) 
         for agent, traj in res.truth.get(episode, {}).items():
             (folder / "truth").mkdir(parents=True, exist_ok=True)
             write_tum(folder / "truth" / f"{agent}.tum", traj)
-    if res.truth:
+    if res.truth and res.name == "qualitative":  # Fig. 2; the tables' episodes are TUM only
         _plot_qualitative(res, out)
     _log.info("wrote %s", out)
     return out
@@ -58,6 +60,38 @@ def _plot_curves(res: ExperimentResult, path: Path) -> None:
             ax.legend(fontsize=7)
         else:
             ax.text(0.5, 0.5, "not available", ha="center", transform=ax.transAxes)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _plot_summaries(res: ExperimentResult, path: Path) -> None:
+    """RMSE mean +- std of every method that ran, one panel per sensor (Tables 1 and 3)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sensors = sorted({s.sensor for s in res.summaries.values()})
+    fig, axes = plt.subplots(1, len(sensors), figsize=(5.0 * len(sensors), 4.0), squeeze=False)
+    for ax, sensor in zip(axes[0], sensors, strict=True):
+        rows = [
+            s
+            for s in res.summaries.values()
+            if s.sensor == sensor and s.status == "ok" and s.mean.get("rmse_m") is not None
+        ]
+        names = [LABELS.get(s.method, s.method) for s in rows]
+        ax.barh(
+            names,
+            [s.mean["rmse_m"] for s in rows],
+            xerr=[s.std.get("rmse_m") or 0.0 for s in rows],
+            color="tab:blue",
+        )
+        ax.invert_yaxis()
+        ax.set_xlabel("RMSE (m), mean +- std over episodes")
+        ax.set_title(f"{res.name}: {sensor}", fontsize=9)
+        ax.tick_params(axis="y", labelsize=7)
+        ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

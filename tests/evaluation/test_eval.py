@@ -37,9 +37,15 @@ def test_quick_table1_writes_a_self_describing_folder(
     )
     assert res.exit_code == 0, res.output
     folder = out / "table1"
-    assert {"config.yaml", "metrics.json", "table1.md", "table2.md"} <= {
+    assert {"config.yaml", "metrics.json", "table1.md", "table2.md", "table1.png"} <= {
         p.name for p in folder.iterdir()
     }
+    # every method's estimate and the truth of every episode, as TUM files
+    (episode,) = (folder / "trajectories").iterdir()
+    tum = {p.parent.name for p in episode.rglob("*.tum")}
+    assert {"truth", "uwb-cl", "gpc"} <= tum
+    first = next((episode / "truth").glob("*.tum")).read_text().splitlines()[0].split()
+    assert len(first) == 8  # timestamp x y z qx qy qz qw
     metrics = json.loads((folder / "metrics.json").read_text())
     rows = {(m["method"], m["sensor"]): m for m in metrics["methods"]}
     uwb = rows[("uwb-cl", "radio")]
@@ -87,6 +93,7 @@ def test_quick_all_runs_every_experiment_and_every_row(tmp_path: Path) -> None:
         bad += [c for c in metrics["curves"] if c["status"] != "ok"]
         assert not bad, bad
         assert metrics["wall_s"] > 0  # each experiment is timed and saved as it ends
+        assert list((out / folder).glob("*.png")), f"{folder} has no figure"
 
 
 def test_anova_of_identical_samples_is_one_not_nan() -> None:
