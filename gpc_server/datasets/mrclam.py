@@ -16,15 +16,19 @@ subject numbers of `Barcodes.dat`, as in CORA's pyfg versions), files under
 - The camera (`camera=1`): ranges divided by the robot's image-position scale
   1 + c0 + c2 b^2; sigmas from the residual spread; each sighting's sigmas inflated by
   `ar1_inflation` of the time since the previous sighting of the same target (their errors are
-  correlated over seconds). The odometry (`odo_timing=1`) is moved 0.34 s later. All of it is
-  self-calibrated without truth on Datasets 1 and 2 (`mrclam_calibration`, docs/real-data.md).
+  correlated over seconds). The odometry (`odo_timing=1`) is moved 0.34 s later, and its noise
+  sigmas are scaled by the calibrated factor. All of it is self-calibrated without truth on
+  Datasets 1 and 2 (`mrclam_calibration`, `mrclam_innovations`, docs/real-data.md).
 - Vicon ground truth (Dataset 6 only here) is interpolated at the ticks, never across gaps.
 
 Options: `dt=0.1` (tick, s), `start=all|first|none` (which robots register their start pose,
 from the truth at tick 0), `landmarks=1`, `robots=1` (keep landmark / robot-to-robot
 measurements), `begin=0` and `duration=0` (a slice in seconds; 0: to the end), `camera=1`,
-`odo_timing=1` (0: the raw session-2 conversion), `odo_sigma=1` (a factor on the odometry
-noise sigmas, for the consistency study in docs/real-data.md).
+`odo_timing=1` (0: the raw session-2 conversion), `odo_sigma` (a factor on the odometry noise
+sigmas; default the truth-free fit in `mrclam_calibration.json`, 1.992 from Datasets 1-2's
+robot-to-robot sightings, `mrclam_innovations`; `odo_sigma=1` is session 3's scale).
+
+Every calibrated value comes from `mrclam_calibration.json`, written by `gpc calibrate mrclam`.
 """
 
 from __future__ import annotations
