@@ -1017,10 +1017,9 @@ LASER_SLAM_FUSION: dict[str, Any] = {
     # -> 0.025 m; a wrong early factor had bent an agent and the gate then kept it bent)
     "batch": "gnc",
     "batch_rejected_loops": True,
-    # a loop back into the map after a stretch on odometry alone 0.3 m uncertain (about 30 s of
-    # scan odometry; ICP's first level reaches 0.6 m) needs fitness 0.7 and a consistent second
-    # loop (split Intel: wrong fits after r3's lone excursion had bent it)
-    "icp_loop_verify_sigma_m": 0.3,
+    # not set: `fusion.icp_loop_verify_sigma_m = 0.3` (loops back after a lone stretch verified)
+    # fixed split Intel's r3 (0.0206 m, and 0.0200 m on the replayed unrounded odometry that
+    # had given 0.105 m) but made the one-robot run 0.101 m and the split bag run 0.093 m
 }
 LASER_SLAM_GRAPH: dict[str, Any] = {
     # loops reach back over the whole log: their old ends attach through the odometry history
@@ -1038,8 +1037,8 @@ def laser_slam(meta: RunMeta, cfg: GPCConfig) -> GraphEstimator:
     (every `icp_keyframe_distance_m`) against a submap of stored scans near it in the current,
     refreshed estimate, gated by chi-square against the marginals and kept under the Cauchy
     kernel; between unmerged frames (a split log) Scan Context + ICP (`fusion.icp_cross_frame`).
-    A loop after a long stretch on odometry alone needs a consistent second one
-    (`fusion.icp_loop_verify_sigma_m`, `GraphEstimator._loop_is_uncertain`). The final
+    Optionally a loop after a long stretch on odometry alone needs a consistent second one
+    (`fusion.icp_loop_verify_sigma_m`, `GraphEstimator._loop_is_uncertain`; off). The final
     estimate is a GNC batch over all factors plus the loops the gate refused or that were never
     verified (`fusion.batch_rejected_loops`). `LASER_SLAM_FUSION`, `LASER_SLAM_GRAPH`; any field the
     config sets explicitly wins."""
