@@ -315,10 +315,7 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
     fg._isam = recorder  # type: ignore[assignment]  # noqa: SLF001
     bare = _BareISAM2(cfg.graph)
     loop = _BareISAM2(cfg.graph)
-    for a, spec in run.agents.items():
-        sp = spec.start_pose
-        assert sp is not None
-        fg.add_agent(a, np.array([sp.x, sp.y, sp.theta]), stamp_s=0.0)
+    _add_agents(fg, run)
     # The simulated run, its decoded packets and the imported modules (~2e5 objects) belong to
     # neither side: frozen out of the garbage collector, so that a full collection triggered
     # inside a timed region does not walk them (before: ~3 per 20-agent run, mostly charged
@@ -438,6 +435,14 @@ class _TimedISAM2(_RecordingISAM2):
             self.ms += (time.thread_time() - t0) * 1e3
 
 
+def _add_agents(fg: Any, run: RunLog) -> None:
+    """The run's agents at their known start poses (set-up, outside every timed region)."""
+    for a, spec in run.agents.items():
+        sp = spec.start_pose
+        assert sp is not None
+        fg.add_agent(a, np.array([sp.x, sp.y, sp.theta]), stamp_s=0.0)
+
+
 def _ours_phases(
     run: RunLog, steps_ops: dict[float, tuple[list[Any], list[Any]]], graph_cfg: Any
 ) -> dict[str, Any]:
@@ -456,10 +461,7 @@ def _ours_phases(
     fg = FleetGraph(graph_cfg)
     timed = _TimedISAM2(fg._isam)  # noqa: SLF001 - time the iSAM2 updates our layer makes
     fg._isam = timed  # type: ignore[assignment]  # noqa: SLF001
-    for a, spec in run.agents.items():
-        sp = spec.start_pose
-        assert sp is not None
-        fg.add_agent(a, np.array([sp.x, sp.y, sp.theta]), stamp_s=0.0)
+    _add_agents(fg, run)
     fg.update()
     timed.take()
     timed.ms = 0.0
@@ -509,10 +511,7 @@ def _ours_alone(
     from graph.fleet_graph import FleetGraph
 
     fg = FleetGraph(graph_cfg)
-    for a, spec in run.agents.items():
-        sp = spec.start_pose
-        assert sp is not None
-        fg.add_agent(a, np.array([sp.x, sp.y, sp.theta]), stamp_s=0.0)
+    _add_agents(fg, run)
     isam, rebases, out = fg._isam, 0, []  # noqa: SLF001 - a rebase swaps in a fresh iSAM2
     clock = time.thread_time
     gc.collect()
