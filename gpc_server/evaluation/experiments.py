@@ -32,6 +32,7 @@ from api.schemas import AgentSpec, Lidar2DParams, RadioParams
 from gpc_server.config import GPCConfig
 from gpc_server.evaluation.runner import (
     Episode,
+    EpisodeScore,
     MethodSummary,
     episodes,
     run_methods,
@@ -133,6 +134,7 @@ class ExperimentResult:
     truth: dict[str, dict[str, Trajectory]] = field(default_factory=dict)  # episode -> agents
     notes: list[str] = field(default_factory=list)
     wall_s: float | None = None  # time the experiment took, set by iter_experiments
+    plot_trajectories: bool = False  # Fig. 2: truth against the estimates, one PNG per episode
 
     def metrics_json(self) -> dict[str, Any]:
         return {
@@ -154,20 +156,20 @@ def comparison(
     name: str = "comparison",
 ) -> ExperimentResult:
     """Every method on the same episodes: the summaries, each estimate and the truth (TUM)."""
-    from gpc_server.evaluation.runner import simulate_episode
-
     eps = episodes(cfg, plan.runs, plan.sensors, plan.worlds, known_start)
-    n = steps or plan.steps
     summaries, kept = run_methods(
-        methods, eps, cfg, agents=plan.agents, steps=n, keep=lambda e: True
+        methods, eps, cfg, agents=plan.agents, steps=steps or plan.steps, keep=lambda e: True
     )
     res = ExperimentResult(name, plan, summaries)
+    _keep_trajectories(res, kept)
+    return res
+
+
+def _keep_trajectories(res: ExperimentResult, kept: list[EpisodeScore]) -> None:
+    """Each kept score's estimates, and its episode's truth, into `res` (written as TUM)."""
     for s in kept:
         res.trajectories.setdefault(s.episode.label, {})[s.method] = s.estimates
-    for ep in eps:  # the simulator is seeded: the same episode again, for its truth
-        run = simulate_episode(ep, cfg, agents=plan.agents, steps=n)
-        res.truth[ep.label] = run.truth_trajectories()
-    return res
+        res.truth[s.episode.label] = s.truth
 
 
 def table1_methods() -> list[str]:
@@ -320,22 +322,14 @@ def estimator_params(cfg: GPCConfig, plan: EvalPlan) -> ExperimentResult:
 
 
 def qualitative(cfg: GPCConfig, plan: EvalPlan) -> ExperimentResult:
-    from gpc_server.evaluation.runner import simulate_episode
-
-    res = ExperimentResult("qualitative", plan)
+    res = ExperimentResult("qualitative", plan, plot_trajectories=True)
     methods = [GPC, *STRONGEST]
     eps = [Episode(w, plan.sensors[0], 0) for w in plan.worlds]
-    summaries, kept = run_methods(
+    res.summaries, kept = run_methods(
         methods, eps, cfg, agents=plan.agents, steps=plan.steps, keep=lambda e: True
     )
-    res.summaries = summaries
-    for s in kept:
-        res.trajectories.setdefault(s.episode.label, {})[s.method] = s.estimates
-    for ep in eps:
-        res.truth[ep.label] = simulate_episode(
-            ep, cfg, agents=plan.agents, steps=plan.steps
-        ).truth_trajectories()
-    res.notes += [f"{m}: {summaries[(m, plan.sensors[0])].status}" for m in methods]
+    _keep_trajectories(res, kept)
+    res.notes += [f"{m}: {res.summaries[(m, plan.sensors[0])].status}" for m in methods]
     return res
 
 

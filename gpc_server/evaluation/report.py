@@ -23,7 +23,9 @@ def save_experiment(res: ExperimentResult, out_dir: str | Path, cfg: GPCConfig) 
         (out / f"{stem}.md").write_text(md)
     if res.curves:
         _plot_curves(res, out / f"{res.name}.png")
-    elif res.summaries and res.name != "qualitative":
+    elif res.plot_trajectories:
+        _plot_qualitative(res, out)
+    elif res.summaries:
         _plot_summaries(res, out / f"{res.name}.png")
     for episode, by_method in res.trajectories.items():
         folder = out / "trajectories" / episode.replace("/", "_")
@@ -34,8 +36,6 @@ def save_experiment(res: ExperimentResult, out_dir: str | Path, cfg: GPCConfig) 
         for agent, traj in res.truth.get(episode, {}).items():
             (folder / "truth").mkdir(parents=True, exist_ok=True)
             write_tum(folder / "truth" / f"{agent}.tum", traj)
-    if res.truth and res.name == "qualitative":  # Fig. 2; the tables' episodes are TUM only
-        _plot_qualitative(res, out)
     _log.info("wrote %s", out)
     return out
 

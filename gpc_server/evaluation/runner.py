@@ -86,6 +86,7 @@ class EpisodeScore:
     episode: Episode
     values: dict[str, float | None]
     estimates: dict[str, Trajectory] = field(default_factory=dict)
+    truth: dict[str, Trajectory] = field(default_factory=dict)  # the episode's, per agent
 
 
 @dataclass
@@ -191,7 +192,8 @@ def score_episode(
     )
     result, merged_at = run_polling_merges(est, run)
     wall_s = time.perf_counter() - t0
-    m = evaluate(result.estimates, run.truth_trajectories(), alignment=cfg.eval.alignment)
+    truth = run.truth_trajectories()
+    m = evaluate(result.estimates, truth, alignment=cfg.eval.alignment)
     peer = result.stats.get("peer_bytes", {}) if isinstance(result.stats, dict) else {}
     peer_per_agent = sum(peer.values()) / max(len(run.agents), 1) if peer else 0.0
     anees = m.nees.nees_mean
@@ -225,7 +227,7 @@ def score_episode(
         "frontend_calibrations": float(fe.get("calibrations", 0)) if fe is not None else None,
         "frontend_emitted": fe_emitted,
     }
-    return EpisodeScore(method, ep, values, result.estimates)
+    return EpisodeScore(method, ep, values, result.estimates, truth)
 
 
 def summarise(method: str, sensor: str, scores: list[EpisodeScore]) -> MethodSummary:
@@ -273,7 +275,7 @@ def run_methods(
             if keep is not None and keep(ep):
                 kept.append(s)
             else:
-                s.estimates = {}
+                s.estimates, s.truth = {}, {}
     sensors = sorted({ep.sensor for ep in eps})
     out: dict[tuple[str, str], MethodSummary] = {}
     for method in methods:
