@@ -289,7 +289,7 @@ def _rebase_cost(run: Any, method: str) -> dict[str, Any]:
         off.ingest(p)
         t2 = time.process_time()
         total_on, total_off = total_on + t1 - t0, total_off + t2 - t1
-        now = on._graph.base_state()
+        now = on.graph.base_state()
         if now is not base:
             base = now
             spikes.append((t1 - t0) - (t2 - t1))
@@ -302,7 +302,7 @@ def _rebase_cost(run: Any, method: str) -> dict[str, Any]:
     return {
         "rebase_every_factors": every,
         "rebases": len(spikes),
-        "factors": on._graph.counts()["factors"],
+        "factors": on.graph.counts()["factors"],
         "rebase_ms_mean": round(1e3 * float(np.mean(spikes)), 2) if spikes else None,
         "rebase_ms_max": round(1e3 * max(spikes), 2) if spikes else None,
         "feed_ms_per_packet_rebasing": round(1e3 * total_on / n, 3),

@@ -490,7 +490,7 @@ class FleetSession:
 def _graph_rebase(estimator: Any) -> dict[str, Any] | None:
     """Whether the estimator's iSAM2 graph rebases, and why it stopped (`FleetGraph.
     rebase_status`); None for a method without one. Read in the worker, after each apply."""
-    graph = getattr(estimator, "_graph", None)
+    graph = getattr(estimator, "graph", None)  # GraphEstimator.graph
     return graph.rebase_status() if isinstance(graph, FleetGraph) else None
 
 
