@@ -63,6 +63,7 @@ from gpc_server.datasets.common import (
     tick_twists,
 )
 from gpc_server.datasets.mrclam_calibration import CameraModel, MrclamCalibration, read_calibration
+from gpc_server.datasets.mrclam_innovations import scale_noise
 from gpc_server.runlog import RunHeader, RunLog, RunMeta
 
 _log = logging.getLogger(__name__)
@@ -219,14 +220,7 @@ def _agent(
     return AgentSpec(
         agent_id=robot_id(i),
         sensor=_NO_SCANS,
-        odometry_noise=ODOMETRY_NOISE.model_copy(
-            update={
-                "v_frac": odo_sigma * ODOMETRY_NOISE.v_frac,
-                "omega_frac": odo_sigma * ODOMETRY_NOISE.omega_frac,
-                "v_floor_mps": odo_sigma * ODOMETRY_NOISE.v_floor_mps,
-                "omega_floor_radps": odo_sigma * ODOMETRY_NOISE.omega_floor_radps,
-            }
-        ),
+        odometry_noise=scale_noise(ODOMETRY_NOISE, odo_sigma),
         range_sigma_m=CAMERA.sigma_range_floor_m + CAMERA.sigma_range_frac * 3.0,
         start_pose=pose,
     )

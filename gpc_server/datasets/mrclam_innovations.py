@@ -285,11 +285,13 @@ def forward_filter(
 
 def scale_noise(noise: OdometryNoise, factor: float) -> OdometryNoise:
     """Every sigma of `noise` times `factor` (what `mrclam:N,odo_sigma=factor` does)."""
-    return OdometryNoise(
-        v_frac=factor * noise.v_frac,
-        omega_frac=factor * noise.omega_frac,
-        v_floor_mps=factor * noise.v_floor_mps,
-        omega_floor_radps=factor * noise.omega_floor_radps,
+    return noise.model_copy(
+        update={
+            "v_frac": factor * noise.v_frac,
+            "omega_frac": factor * noise.omega_frac,
+            "v_floor_mps": factor * noise.v_floor_mps,
+            "omega_floor_radps": factor * noise.omega_floor_radps,
+        }
     )
 
 
