@@ -400,10 +400,7 @@ class GraphEstimator:
         if window <= 0 or k is None or stamp_s - log.stamps_s[k] > window or k == now:
             log.sighting_anchor = now
             return stamp_s, r, b, sig_r, sig_b
-        T, cov = np.zeros(3), np.zeros((3, 3))
-        for d, q in zip(log.deltas[k + 1 :], log.covs[k + 1 :], strict=True):
-            ad = se2.adjoint(se2.inverse(d))
-            T, cov = se2.compose(T, d), ad @ cov @ ad.T + q
+        T, cov = _chain(np.zeros(3), np.zeros((3, 3)), log.deltas[k + 1 :], log.covs[k + 1 :])
         self._counts["landmark_sightings_attached"] += 1
         return (log.stamps_s[k], *move_range_bearing(r, b, sig_r, sig_b, T, cov))
 
@@ -770,11 +767,8 @@ class GraphEstimator:
         later packet in the earlier one's body frame and its covariance (later body frame)."""
         log = self._agents[agent_id]
         i0, i1 = bisect.bisect_left(log.stamps_s, from_s), bisect.bisect_left(log.stamps_s, to_s)
-        T, cov = np.zeros(3), np.zeros((3, 3))
-        for d, q in zip(log.deltas[i0 + 1 : i1 + 1], log.covs[i0 + 1 : i1 + 1], strict=True):
-            ad = se2.adjoint(se2.inverse(d))
-            T, cov = se2.compose(T, d), ad @ cov @ ad.T + q
-        return T, cov
+        deltas, covs = log.deltas[i0 + 1 : i1 + 1], log.covs[i0 + 1 : i1 + 1]
+        return _chain(np.zeros(3), np.zeros((3, 3)), deltas, covs)
 
     def _verify_loops(self, agent_id: str) -> None:
         """PCM over the agent's buffered uncertain loops (`_loop_is_uncertain`): the largest
@@ -1076,11 +1070,8 @@ class _EndPoses:
         us = to_stamp_us(stamp_s)
         k = max(int(np.searchsorted(kf_us, us, side="right")) - 1, 0)
         i0, i1 = np.searchsorted(stamps_us, [kf_us[k], us])
-        pose, cov = kf_xyt[k], kf_cov[k]
-        for d, q in zip(log.deltas[i0 + 1 : i1 + 1], log.covs[i0 + 1 : i1 + 1], strict=True):
-            ad = se2.adjoint(se2.inverse(d))
-            pose, cov = se2.compose(pose, d), ad @ cov @ ad.T + q
-        return pose, cov
+        deltas, covs = log.deltas[i0 + 1 : i1 + 1], log.covs[i0 + 1 : i1 + 1]
+        return _chain(kf_xyt[k], kf_cov[k], deltas, covs)
 
     def implied_transform(self, m: RelativePoseMeasurement, frame_a: str) -> tuple[Any, np.ndarray]:
         """T_A_B between the frames of m's agents (A = `frame_a`) and its covariance."""
@@ -1092,6 +1083,17 @@ class _EndPoses:
             return T, cov
         ad = T.AdjointMap()
         return T.inverse(), symmetric(ad @ cov @ ad.T)
+
+
+def _chain(
+    pose: np.ndarray, cov: np.ndarray, deltas: list[np.ndarray], covs: list[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """`pose` and its covariance carried along odometry increments `deltas` (covariances
+    `covs`, each in the body frame after its increment): P <- Ad(d^-1) P Ad(d^-1)^T + Q."""
+    for d, q in zip(deltas, covs, strict=True):
+        ad = se2.adjoint(se2.inverse(d))
+        pose, cov = se2.compose(pose, d), ad @ cov @ ad.T + q
+    return pose, cov
 
 
 def _sigma_xy(cov: np.ndarray) -> float:
