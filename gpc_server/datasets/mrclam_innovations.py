@@ -107,11 +107,10 @@ def robot_series(run: RunLog, agent_id: str) -> RobotSeries:
 def increment_covariances(series: RobotSeries, noise: OdometryNoise) -> np.ndarray:
     """(n - 1, 3, 3) the graph's covariance of each tick's increment under `noise`: the
     twist form of `gpc_server.odometry.odometry_increment`, over all ticks at once."""
-    v, w, dt = series.twists[:, 0], series.twists[:, 1], series.twists[:, 2]
+    v, w = series.twists[:, 0], series.twists[:, 1]
     jac = np.array([unicycle_jacobian(*t) for t in series.twists]).reshape(-1, 3, 2)
     sv = noise.v_frac * np.abs(v) + noise.v_floor_mps
     sw = noise.omega_frac * np.abs(w) + noise.omega_floor_radps
-    del dt
     cov = np.einsum("nij,nj,nkj->nik", jac, np.column_stack([sv**2, sw**2]), jac)
     return cov + _INCREMENT_FLOOR
 
