@@ -36,6 +36,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -369,15 +370,23 @@ def ranged_pairs(packets: Any, min_interval_s: float, min_count: int) -> set[fro
     thinning), the least a range alignment of two frames is tried on
     (`graph.range_merge_min_count`). A count, not proof that the ranges fix the frames: see
     `thinned_ranges` and `range_linked`."""
-    last: dict[frozenset[str], float] = {}
     count: dict[frozenset[str], int] = {}
+    for p, r in _kept_ranges(packets, min_interval_s):
+        key = frozenset((p.agent_id, r.to_agent))
+        count[key] = count.get(key, 0) + 1
+    return {k for k, n in count.items() if n >= min_count}
+
+
+def _kept_ranges(packets: Any, min_interval_s: float) -> Iterator[tuple[Any, Any]]:
+    """(packet, range) of each range the graph keeps: per unordered pair, `min_interval_s`
+    apart (`graph.range_min_interval_s`)."""
+    last: dict[frozenset[str], float] = {}
     for p in packets:
         for r in p.ranges:
             key = frozenset((p.agent_id, r.to_agent))
             if p.stamp_s - last.get(key, -math.inf) >= min_interval_s:
                 last[key] = p.stamp_s
-                count[key] = count.get(key, 0) + 1
-    return {k for k, n in count.items() if n >= min_count}
+                yield p, r
 
 
 @dataclass(frozen=True)
@@ -401,15 +410,10 @@ def thinned_ranges(
     """The ranges of a run as the graph thins them: per unordered pair, `min_interval_s` apart;
     sigma: the packet's, else the sending agent's `sigma_of` (as `GraphEstimator` does), else 1."""
     sigma_of = sigma_of or {}
-    last: dict[frozenset[str], float] = {}
     out = []
-    for p in packets:
-        for r in p.ranges:
-            key = frozenset((p.agent_id, r.to_agent))
-            if p.stamp_s - last.get(key, -math.inf) >= min_interval_s:
-                last[key] = p.stamp_s
-                sigma = getattr(r, "sigma_m", None) or sigma_of.get(p.agent_id, 1.0)
-                out.append(ThinnedRange(p.stamp_s, p.agent_id, r.to_agent, r.range_m, sigma))
+    for p, r in _kept_ranges(packets, min_interval_s):
+        sigma = getattr(r, "sigma_m", None) or sigma_of.get(p.agent_id, 1.0)
+        out.append(ThinnedRange(p.stamp_s, p.agent_id, r.to_agent, r.range_m, sigma))
     return out
 
 
