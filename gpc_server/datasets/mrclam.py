@@ -62,7 +62,12 @@ from gpc_server.datasets.common import (
     parse_options,
     tick_twists,
 )
-from gpc_server.datasets.mrclam_calibration import CameraModel, MrclamCalibration, read_calibration
+from gpc_server.datasets.mrclam_calibration import (
+    CameraModel,
+    MrclamCalibration,
+    barcode_subjects,
+    read_calibration,
+)
 from gpc_server.datasets.mrclam_innovations import scale_noise
 from gpc_server.runlog import RunHeader, RunLog, RunMeta
 
@@ -129,8 +134,7 @@ def load_mrclam(
     if opt["start"] not in {"all", "first", "none"}:
         raise DatasetError(f"mrclam option start={opt['start']!r}: use all, first or none")
     folder = data_path(cfg, "mrclam", f"MRCLAM_Dataset{number}")
-    barcodes = load_table(folder / "Barcodes.dat", 2).astype(int)
-    subject_of = {int(b): int(s) for s, b in barcodes}
+    subject_of = barcode_subjects(folder)
     marks = load_table(folder / "Landmark_Groundtruth.dat", 5)
     landmarks = {landmark_id(int(r[0])): (float(r[1]), float(r[2])) for r in marks}
 

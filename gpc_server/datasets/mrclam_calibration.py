@@ -105,13 +105,18 @@ class Sightings:
         )
 
 
+def barcode_subjects(folder: Path) -> dict[int, int]:
+    """Barcode -> subject number (robots 1-5, landmarks 6-20) of `folder`'s `Barcodes.dat`."""
+    barcodes = load_table(folder / "Barcodes.dat", 2).astype(int)
+    return {int(b): int(s) for s, b in barcodes}
+
+
 def landmark_sightings(
     folder: Path, estimates: Mapping[str, Trajectory], t0_s: float, model: CameraModel
 ) -> Sightings:
     """Every landmark sighting of `folder` (MRCLAM_DatasetN) that falls inside an estimated
     trajectory (`robotN` -> poses at stamps since t0_s), with the pose interpolated to it."""
-    barcodes = load_table(folder / "Barcodes.dat", 2).astype(int)
-    subject_of = {int(b): int(s) for s, b in barcodes}
+    subject_of = barcode_subjects(folder)
     marks = {int(r[0]): r[1:3] for r in load_table(folder / "Landmark_Groundtruth.dat", 5)}
     cols: list[list[np.ndarray]] = [[] for _ in range(7)]
     for i in range(1, 6):
@@ -231,8 +236,7 @@ def calibrate(s: Sightings, model: CameraModel) -> CameraModel:
 def turn_pairs(folder: Path, robot: int) -> tuple[np.ndarray, np.ndarray]:
     """(t1, t2, bearing change) of sighting pairs of the same target 0.05-0.6 s apart while the
     robot turns in place (|v| < 3 cm/s, |omega| > 0.1 rad/s), and the robot's odometry table."""
-    barcodes = load_table(folder / "Barcodes.dat", 2).astype(int)
-    subject_of = {int(b): int(s) for s, b in barcodes}
+    subject_of = barcode_subjects(folder)
     odo = load_table(folder / f"Robot{robot}_Odometry.dat.gz", 3)
     meas = load_table(folder / f"Robot{robot}_Measurement.dat.gz", 4)
     subject = np.array([subject_of.get(int(b), -1) for b in meas[:, 1]])
