@@ -814,10 +814,7 @@ class GraphEstimator:
         claim_j = se2.compose(old[(mj.agent_a, to_stamp_us(mj.stamp_a_s))], mj.T_a_b_xyt)
         T_ij, cov_ij = self._odometry_between(mj.agent_b, mi.stamp_b_s, mj.stamp_b_s)
         error = se2.log(se2.between(se2.compose(claim_i, T_ij), claim_j))
-        fz = self._fusion
-        floor = np.diag(
-            [fz.icp_min_sigma_xy_m**2, fz.icp_min_sigma_xy_m**2, fz.icp_min_sigma_rad**2]
-        )
+        floor = self._icp_floor()
         ad_i = se2.adjoint(se2.inverse(T_ij))  # new end i -> new end j
         ad_oi = se2.adjoint(se2.inverse(se2.compose(mi.T_a_b_xyt, T_ij)))  # old end i -> j
         ad_oj = se2.adjoint(se2.inverse(mj.T_a_b_xyt))
@@ -867,11 +864,14 @@ class GraphEstimator:
         """ICP's sigma^2 H^-1 treats every point as independent, which is optimistic for dense
         scans (on the Intel log it reached ~1e-8 m^2 and iSAM2 stopped, ill-conditioned):
         inflate it and add a floor (`fusion.icp_cov_inflation`, `icp_min_sigma_*`)."""
+        return self._fusion.icp_cov_inflation * np.asarray(cov_xyt) + self._icp_floor()
+
+    def _icp_floor(self) -> np.ndarray:
+        """The least covariance of an ICP fit (`fusion.icp_min_sigma_xy_m` / `_rad`)."""
         fz = self._fusion
-        floor = np.diag(
+        return np.diag(
             [fz.icp_min_sigma_xy_m**2, fz.icp_min_sigma_xy_m**2, fz.icp_min_sigma_rad**2]
         )
-        return fz.icp_cov_inflation * np.asarray(cov_xyt) + floor
 
     def _add_relative_pose(self, m: RelativePoseMeasurement) -> str:
         outcome = self._graph.add_relative_pose(m)
