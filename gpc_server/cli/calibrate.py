@@ -36,8 +36,8 @@ def mrclam(
     Example (what produced the shipped file; docs/real-data.md):
       gpc calibrate mrclam --datasets 1,2 --keep-camera
     """
-    from gpc_server.datasets.mrclam_calibrate import calibrate_mrclam, default_out
-    from gpc_server.datasets.mrclam_calibration import write_calibration
+    from gpc_server.datasets.mrclam_calibrate import calibrate_mrclam
+    from gpc_server.datasets.mrclam_calibration import CALIBRATION_FILE, write_calibration
 
     cfg = load(config)
     try:
@@ -49,5 +49,5 @@ def mrclam(
         )
     except (GPCError, ValueError) as exc:
         fail(exc)
-    path = write_calibration(cal, out or default_out())
+    path = write_calibration(cal, out or CALIBRATION_FILE)
     typer.echo(json.dumps({"written": str(path), **cal.to_json()}, indent=2, default=str))

@@ -19,12 +19,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import replace
-from pathlib import Path
 
 from gpc_server.config import GPCConfig
 from gpc_server.datasets.common import data_path
 from gpc_server.datasets.mrclam_calibration import (
-    CALIBRATION_FILE,
     CameraModel,
     MrclamCalibration,
     calibrate,
@@ -95,7 +93,3 @@ def calibrate_mrclam(
         command=command,
         details=details,
     )
-
-
-def default_out() -> Path:
-    return CALIBRATION_FILE
