@@ -12,7 +12,7 @@ from gpc_server import se2
 from gpc_server.config import GPCConfig
 from gpc_server.datasets import load_dataset
 from gpc_server.datasets.mrclam import CAMERA, ODOMETRY_LAG_S, ar1_inflation
-from gpc_server.datasets.mrclam_calibration import fit_odometry_timing, turn_pairs
+from gpc_server.datasets.mrclam_calibration import fit_odometry_timing, robust_std, turn_pairs
 from gpc_server.replay import replay
 from gpc_server.runlog import RunLog
 
@@ -88,10 +88,6 @@ def _landmark_residuals(run: RunLog) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return out[:, 0], out[:, 1], out[:, 2], out[:, 3]
 
 
-def _robust_std(x: np.ndarray) -> float:
-    return float(1.4826 * np.median(np.abs(x - np.median(x))))
-
-
 def test_camera_model_calibrated_elsewhere_explains_the_vicon_range_error(
     mrclam6_slice: RunLog, data_cfg: GPCConfig
 ) -> None:
@@ -101,15 +97,15 @@ def test_camera_model_calibrated_elsewhere_explains_the_vicon_range_error(
     raw_range, raw_bearing, _, raw_sigma = _landmark_residuals(raw)
     range_error, bearing_error, true_range, sigma = _landmark_residuals(mrclam6_slice)
     inlier = np.abs(range_error) < 0.5
-    assert _robust_std(raw_range) > 0.08
-    assert _robust_std(range_error[inlier]) < 0.6 * _robust_std(raw_range)
+    assert robust_std(raw_range) > 0.08
+    assert robust_std(range_error[inlier]) < 0.6 * robust_std(raw_range)
     single = CAMERA.sigma_range_floor_m + CAMERA.sigma_range_frac * true_range
-    assert 0.5 < _robust_std(range_error[inlier] / single[inlier]) < 1.5
+    assert 0.5 < robust_std(range_error[inlier] / single[inlier]) < 1.5
     assert np.all(sigma >= single * 0.95)  # inflated for correlated sightings, never shrunk
     # bearings are not rescaled; their robust std is within the sigma written
-    assert 0.4 * CAMERA.sigma_bearing_rad < _robust_std(bearing_error) < CAMERA.sigma_bearing_rad
+    assert 0.4 * CAMERA.sigma_bearing_rad < robust_std(bearing_error) < CAMERA.sigma_bearing_rad
     np.testing.assert_allclose(raw_bearing, bearing_error, atol=0.05)
-    assert 0.5 < _robust_std(raw_range / raw_sigma) < 1.5  # the session-2 model, camera=0
+    assert 0.5 < robust_std(raw_range / raw_sigma) < 1.5  # the session-2 model, camera=0
 
 
 def test_correlated_sightings_are_inflated_by_the_ar1_factor(mrclam6_slice: RunLog) -> None:
