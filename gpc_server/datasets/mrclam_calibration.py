@@ -187,11 +187,11 @@ def autocorrelation(s: Sightings, error: np.ndarray) -> tuple[np.ndarray, np.nda
     robot, per lag bin of `_LAG_BINS_S` (each sighting paired with the first one in the bin)."""
     ok = s.inliers()
     keys = s.robot * 100 + s.landmark
+    series = [np.flatnonzero(ok & (keys == key)) for key in np.unique(keys[ok])]
     lags, rhos = [], []
     for lo, hi in _LAG_BINS_S:
         first, second, lag = [], [], []
-        for key in np.unique(keys[ok]):
-            q = np.flatnonzero(ok & (keys == key))
+        for q in series:
             t = s.stamp_s[q]
             j, k = np.searchsorted(t, t + lo, side="right"), np.searchsorted(t, t + hi)
             has = j < k
