@@ -37,6 +37,7 @@ from graph.odometry_chain import (
     IDENTITY,
     Increment,
     compose_arrays,
+    compose_f64,
     compose_increments,
     cov_of,
     from_arrays,
@@ -268,7 +269,11 @@ class FleetGraph:
                 f"odometry of {agent_id!r} at {stamp_s} s is not after its previous stamp "
                 f"{agent.last_stamp_us * 1e-6} s: send packets in stamp order"
             )
-        pending = agent.pending = compose_arrays(agent.pending, delta_xyt, cov_xyt)
+        try:  # the compiled kernel at once; anything but float64 C arrays via compose_arrays
+            pending = compose_f64(agent.pending, delta_xyt, cov_xyt)
+        except (TypeError, ValueError):
+            pending = compose_arrays(agent.pending, delta_xyt, cov_xyt)
+        agent.pending = pending
         # journaled inline, once it cannot raise (it never nests; a decorator costs ~0.5 us)
         self._journal.append(("add_odometry", (agent_id, stamp_s, delta_xyt, cov_xyt), None))
         agent.last_stamp_us = stamp_us

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import gc
 import gzip
+import itertools
 import multiprocessing as mp
 import resource
 import time
@@ -266,10 +267,16 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
     - update only (`update_only_*`, `ratio_update_only`): timed, only `ISAM2.update(graph,
       values)` with the recorded objects themselves; a stricter floor that charges factor
       construction to our layer too.
-    The sides run interleaved, stamp by stamp (ours, then the bare ones on what ours just
-    made), so that a shared, noisy machine slows all alike; the clock is the thread's CPU time
-    (`time.thread_time`), which leaves out time the process spends descheduled (wall-clock
-    figures are kept under `*_wall`).
+    The sides run interleaved, stamp by stamp, so that a shared, noisy machine slows all alike;
+    the clock is the thread's CPU time (`time.thread_time`), which leaves out time the process
+    spends descheduled (wall-clock figures are kept under `*_wall`). Their order within a stamp
+    cycles through all six permutations, stamp after stamp: whichever side runs right after
+    another finds some of the same code and data in the caches, and a fixed order gave that to
+    the same side every time (with ours always first, `ratio` read about 0.07 higher than with
+    ours last at 6 agents; docs/graph.md). So the bare sides cannot wait for what ours makes at
+    that stamp: they are fed the updates recorded by the `ours_phases` pass that runs first, and
+    our layer, run again here, must make the same ones (checked per stamp, untimed, and its
+    final estimates against the update-only side's, bit for bit).
 
     After every stamp all sides read the latest pose and joint marginal of every agent, untimed
     for the ratio (ours: `latest_estimates()`, bare: the same iSAM2 calls on the same keys), so
@@ -283,7 +290,7 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
     measured the bench's heap, not either side. Collections of what the sides allocate in the
     loop still count where they happen.
 
-    `ours_phases` (see `_ours_phases`) says where our side's time goes: one more pass of our
+    `ours_phases` (see `_ours_phases`) says where our side's time goes: a first pass of our
     layer alone, its odometry, range and update calls timed apart.
 
     Rebases (`graph.rebase_every_factors`, snapshots) are off in the interleaved loop; with
@@ -310,12 +317,21 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
     # sides keep one iSAM2 fed the identical updates; with it, measured apart (`*_default_*`)
     cfg.graph = cfg.graph.model_copy(update={"rebase_every_factors": None})
     steps_ops = _speed_ops(run)
+    # first our layer alone (`ours_phases`), recording what it hands iSAM2 at every stamp: the
+    # bare sides are fed these updates, so each side can take any place in a stamp's order
+    phases, recorded, last_keys = _ours_phases(run, steps_ops, cfg.graph)
     fg = FleetGraph(cfg.graph)
     recorder = _RecordingISAM2(fg._isam)  # noqa: SLF001 - record what our layer hands iSAM2
     fg._isam = recorder  # type: ignore[assignment]  # noqa: SLF001
     bare = _BareISAM2(cfg.graph)
     loop = _BareISAM2(cfg.graph)
     _add_agents(fg, run)
+    fg.update()
+    for side in (bare, loop):  # the agents' priors, before the timed loop
+        side.step(recorded[0])
+        side.count(recorded[0])
+    recorder.take()
+    plain = [plain_updates(updates) for updates in recorded]
     # The simulated run, its decoded packets and the imported modules (~2e5 objects) belong to
     # neither side: frozen out of the garbage collector, so that a full collection triggered
     # inside a timed region does not walk them (before: ~3 per 20-agent run, mostly charged
@@ -329,8 +345,8 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
     clock, wall = time.thread_time, time.perf_counter
     gc_clock = _GCClock()
     gc_ms = dict.fromkeys(sides, 0.0)
-    for stamp in sorted(steps_ops)[1:]:
-        odometry, ranges = steps_ops[stamp]
+
+    def run_ours(stamp: float, odometry: list[Any], ranges: list[Any]) -> None:
         g0 = gc_clock.ms
         t0, w0 = clock(), wall()
         for agent, delta, cov in odometry:
@@ -345,7 +361,7 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
         fg.latest_estimates()
         marg_ms.append((clock() - t1) * 1e3)
 
-        updates = recorder.take()
+    def run_bare(updates: list[Any], last: list[int]) -> None:
         g0 = gc_clock.ms
         t0, w0 = clock(), wall()
         bare.step(updates)
@@ -353,19 +369,35 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
         ms["bare_wall"].append((wall() - w0) * 1e3)
         gc_ms["bare"] += gc_clock.ms - g0
         t1 = clock()
-        bare.readout([fg.keyframe_keys(a)[-1] for a in run.agents])
+        bare.readout(last)
         bare_marg_ms.append((clock() - t1) * 1e3)
         bare.count(updates)
 
-        plain = plain_updates(updates)
+    def run_loop(update: list[Any], updates: list[Any], last: list[int]) -> None:
         g0 = gc_clock.ms
         t0, w0 = clock(), wall()
-        loop.build_step(plain)
+        loop.build_step(update)
         ms["loop"].append((clock() - t0) * 1e3)
         ms["loop_wall"].append((wall() - w0) * 1e3)
         gc_ms["loop"] += gc_clock.ms - g0
-        loop.readout([fg.keyframe_keys(a)[-1] for a in run.agents])
+        loop.readout(last)
         loop.count(updates)
+
+    # the three sides in turn in every place: stamp k runs them in the k-th of the six orders
+    orders = list(itertools.permutations(range(3)))
+    for k, stamp in enumerate(sorted(steps_ops)[1:], start=1):
+        odometry, ranges = steps_ops[stamp]
+        updates, last = recorded[k], last_keys[k]
+        for side_index in orders[k % len(orders)]:
+            if side_index == 0:
+                run_ours(stamp, odometry, ranges)
+            elif side_index == 1:
+                run_bare(updates, last)
+            else:
+                run_loop(plain[k], updates, last)
+        mine = recorder.take()  # ours made what its pass alone made (checked untimed)
+        if [_sizes(u) for u in mine] != [_sizes(u) for u in updates]:
+            raise AssertionError(f"bench graph: our layer's updates differ at stamp {stamp}")
     gc_clock.stop()
     gc.unfreeze()
     counts = fg.counts()
@@ -381,6 +413,9 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
         for k in last
     )
     assert gap < 1e-6, f"bare loop diverged from the recorded updates by {gap}"
+    # and our layer's iSAM2, fed by itself, is the update-only one's, fed the first pass's
+    ours_isam = recorder._inner  # noqa: SLF001
+    assert all((_xyt(ours_isam, k) == _xyt(bare.isam, k)).all() for k in last), "ours differs"
     total = {k: float(np.sum(v)) for k, v in ms.items()}
     result = {
         "agents": agents,
@@ -403,15 +438,17 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
         "note": "ratio = total thread CPU time of our graph layer / that of a bare GTSAM loop "
         "building the identical factors and values from their numbers and updating iSAM2; "
         "ratio_update_only = ours / bare ISAM2.update calls on the recorded objects; "
-        "interleaved per stamp (*_wall: wall clock); medians include stamps where keyframing "
-        "adds nothing; objects made before the timed loop are frozen out of the garbage "
-        "collector (gc.freeze), gc_ms: collections inside each side's timed region; "
+        "interleaved per stamp, the three sides' order cycling through all six permutations, "
+        "bare sides fed the updates ours made in its ours_phases pass (*_wall: wall clock); "
+        "medians include stamps where keyframing adds nothing; objects made before the timed "
+        "loop are frozen out of the garbage collector (gc.freeze), gc_ms: collections inside "
+        "each side's timed region; "
         "rebases off; *_default_config (--with-rebase): ours alone with the default config "
         "(rebases on), run after the interleaved loop, against the same bare loop total; "
-        "ours_phases: ours alone once more, split into its odometry, range and update calls "
+        "ours_phases: ours alone, first, split into its odometry, range and update calls "
         "(iSAM2 update timed apart), shares of that pass's total",
     }
-    result["ours_phases"] = _ours_phases(run, steps_ops, cfg.graph)
+    result["ours_phases"] = phases
     if with_rebase and default_graph.rebase_every_factors is not None:
         ours_default_ms, rebases = _ours_alone(run, steps_ops, default_graph)
         result["ours_default_config_ms_mean"] = float(np.mean(ours_default_ms))
@@ -443,18 +480,28 @@ def _add_agents(fg: Any, run: RunLog) -> None:
         fg.add_agent(a, np.array([sp.x, sp.y, sp.theta]), stamp_s=0.0)
 
 
+def _sizes(update: tuple[Any, Any]) -> tuple[int | None, int | None]:
+    """(factors, values) of one recorded iSAM2 update (None: a bare `update()`)."""
+    graph, values = update
+    return (None if graph is None else graph.size(), None if values is None else values.size())
+
+
 def _ours_phases(
     run: RunLog, steps_ops: dict[float, tuple[list[Any], list[Any]]], graph_cfg: Any
-) -> dict[str, Any]:
-    """Where our layer's time goes: FleetGraph alone once more, after the interleaved loop, on
-    the same stamps and config (rebases off), with the same untimed readout after each stamp.
+) -> tuple[dict[str, Any], list[list[tuple[Any, Any]]], list[list[int]]]:
+    """Where our layer's time goes: FleetGraph alone, before the interleaved loop, on the same
+    stamps and config (rebases off), with the same untimed readout after each stamp.
 
     Per stamp three clocks (thread CPU time): the `add_odometry` calls (with the keyframes they
     close), the `add_range` calls (thinning, forced keyframes, range factors), `update()`; inside
     `update()` the iSAM2 update calls are timed apart (`isam2_update_ms`; `update_python_ms` is
     the rest: graph assembly and bookkeeping). `*_share`: each part's fraction of this pass's
-    total. Alone, our layer runs faster than interleaved with the two bare iSAM2s (their work
-    evicts its caches), so compare the shares, not `total_ms`, with the interleaved `ratio`.
+    total. Alone, our layer does not run as it does interleaved with the two bare iSAM2s (their
+    work evicts its caches), so compare the shares, not `total_ms`, with the interleaved `ratio`.
+
+    Also returns what this pass handed iSAM2, per step (step 0: the agents' priors, then one per
+    stamp), and the latest keyframe key of every agent after each step: `_speed` feeds the bare
+    sides these, and checks that our layer, run again, makes the same.
     """
     from graph.fleet_graph import FleetGraph
 
@@ -463,7 +510,8 @@ def _ours_phases(
     fg._isam = timed  # type: ignore[assignment]  # noqa: SLF001
     _add_agents(fg, run)
     fg.update()
-    timed.take()
+    recorded = [timed.take()]
+    last_keys = [[fg.keyframe_keys(a)[-1] for a in run.agents]]
     timed.ms = 0.0
     ms = {"odometry_ms": 0.0, "ranges_ms": 0.0, "update_ms": 0.0}
     n_odometry = n_ranges = 0
@@ -487,7 +535,8 @@ def _ours_phases(
         n_odometry += len(odometry)
         n_ranges += len(ranges)
         fg.latest_estimates()
-        timed.take()
+        recorded.append(timed.take())
+        last_keys.append([fg.keyframe_keys(a)[-1] for a in run.agents])
     gc.unfreeze()
     counts = fg.counts()
     out: dict[str, Any] = dict(ms)
@@ -500,7 +549,7 @@ def _ours_phases(
     out["range_calls"] = n_ranges
     out["ranges_thinned"] = int(counts.get("ranges_thinned", 0))
     out["keyframes"] = int(counts["keyframes"])
-    return out
+    return out, recorded, last_keys
 
 
 def _ours_alone(

@@ -79,3 +79,37 @@ def test_array_round_trip_and_list_inputs() -> None:
     np.testing.assert_allclose(oc.cov_of(T), cov, atol=1e-15)
     assert oc.from_arrays(xyt.tolist(), cov.tolist()) == T  # type: ignore[arg-type]
     assert oc.compose_increments(oc.IDENTITY, T) == T
+
+
+def test_any_array_layout_gives_the_compiled_kernels_floats() -> None:
+    """Inputs the compiled signature does not take are converted, to the same result."""
+    rng = np.random.default_rng(11)
+    T = oc.from_arrays(_random_xyt(rng), _random_spd(rng))
+    delta, q = _random_xyt(rng), _random_spd(rng)
+    want = oc.compose_f64(T, delta, q)
+    readonly_delta, readonly_q = delta.copy(), q.copy()
+    readonly_delta.flags.writeable = readonly_q.flags.writeable = False
+    strided = np.zeros(6)
+    strided[::2] = delta
+    variants = [
+        (T, np.asfortranarray(q), None),  # Fortran-ordered Q
+        (T, readonly_q, readonly_delta),
+        (T, q.ravel(), strided[::2]),  # flat Q, strided delta
+        (T, q.tolist(), delta.tolist()),
+        (tuple(T), q, delta),
+    ]
+    for T_in, q_in, d_in in variants:
+        got = oc.compose_arrays(T_in, delta if d_in is None else d_in, q_in)  # type: ignore[arg-type]
+        assert got == want
+    assert oc.compose_arrays((0, 0, 0, 0, 0, 0, 0, 0, 0), delta, q) == oc.compose_f64(  # type: ignore[arg-type]
+        oc.IDENTITY, delta, q
+    )
+
+
+def test_wrong_sizes_are_a_clear_error() -> None:
+    with pytest.raises(ValueError, match="delta of 3 and a covariance of 3x3"):
+        oc.compose_arrays(oc.IDENTITY, np.zeros(2), np.eye(3))
+    with pytest.raises(ValueError, match="delta of 3 and a covariance of 3x3"):
+        oc.compose_arrays(oc.IDENTITY, np.zeros(3), np.eye(2))
+    with pytest.raises(ValueError, match="delta of 3 and a covariance of 3x3"):
+        oc.compose_f64(oc.IDENTITY, np.zeros(4), np.eye(3))
