@@ -19,7 +19,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
-from collections import Counter
+from collections import defaultdict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -188,7 +188,9 @@ class FleetGraph:
         self._new_values = gtsam.Values()
         self._new_guesses: dict[int, gtsam.Pose2] = {}  # the poses in _new_values, by key
         self._rejections: list[Rejection] = []
-        self._counts: Counter[str] = Counter()
+        # counts by name; a defaultdict, not a Counter: `+= 1` on a Counter costs ~0.3 us in
+        # CPython 3.11 (a dict subclass without __getitem__ fast path), twice a defaultdict's
+        self._counts: defaultdict[str, int] = defaultdict(int)
         self._candidates: list[_Candidate] = []
         self._pending_ranges: list[_PendingRange] = []
         self._last_range_us: dict[tuple[str, str], int] = {}  # (lower id, higher id) -> stamp
