@@ -32,6 +32,13 @@ matches are verified like any other. Agents that the graph aligned on ranges alo
 searches until a verified scan match joins them (`refine_range_merges`; a union-find of verified
 pairs, known starts joined from the start), so their matches then refine the range alignment.
 
+Range hypotheses (`range_hypothesis.py`): per open agent pair, a range-only fit of the transform
+between the two agents' odometry frames, looser than the graph's merge gates, aims box searches
+(`hypothesis_k` per new keyframe) at keyframe pairs it puts within both scans' reach. It is a
+hypothesis only: its matches are verified like any other, so it merges nothing by itself. It
+finds the true neighbour where repeated rooms give the descriptor and the ring search aliased
+answers (dev seed 2001 indoor: every a0-a5 match of the other searches was one room over).
+
 Radio: a radio keyframe is located once in the *beacon* (world) frame
 (`Calibrator.locate_radio`, cached per keyframe); with `radio_factors` on, two agents located at
 the same stamp and both merged into the world frame give a translation-only relative pose
@@ -67,6 +74,11 @@ from gpc_server import se2
 from gpc_server.config import GPCConfig
 from gpc_server.frontend.icp import icp_refine_planar, planar
 from gpc_server.frontend.radio import radio_relative_pose
+from gpc_server.frontend.range_hypothesis import (
+    HypothesisSettings,
+    RangeHypothesis,
+    fit_range_hypothesis,
+)
 from gpc_server.frontend.verification import (
     FleetEvidence,
     PairEvidence,
@@ -128,6 +140,14 @@ class FrontEndSettings:
     prior_k: int = 0
     prior_box_m: float = 2.0
     prior_yaw_rad: float = float(np.radians(20.0))
+    # Range hypotheses (`range_hypothesis.py`): per open agent pair, a range-only fit of its
+    # frame transform (refitted at most every `hypothesis_every_s`) aims up to `hypothesis_k`
+    # box searches per new keyframe (+-`prior_box_m`, +-`prior_yaw_rad`) at the keyframes it puts
+    # within both scans' reach; their matches are verified like any other (never merged on the
+    # fit itself)
+    hypothesis_k: int = 1
+    hypothesis_every_s: float = 4.0
+    hypothesis: HypothesisSettings = HypothesisSettings()
     verify: VerifySettings = VerifySettings()
 
 
@@ -159,8 +179,8 @@ class GPCFrontEnd:
     counts: dict[str, int] = field(default_factory=dict)
     _keyframes: dict[str, list[_Keyframe]] = field(default_factory=dict)
     _last_s: dict[str, float] = field(default_factory=dict)
-    # (-priority, seq, a, b, how): how = None (the learned search), ("ring", lo_m, hi_m) or
-    # ("prior", T_a_b) (`_ring_calibrate`)
+    # (-priority, seq, a, b, how): how = None (the learned search), ("ring", lo_m, hi_m),
+    # ("prior", T_a_b) or ("hyp", T_a_b) (`_ring_calibrate`)
     _queue: list[tuple[float, int, _Keyframe, _Keyframe, tuple[Any, ...] | None]] = field(
         default_factory=list
     )
@@ -171,6 +191,10 @@ class GPCFrontEnd:
     _verified: dict[tuple[str, str], RelativePoseMeasurement] = field(default_factory=dict)
     # "a-b" -> counts of one agent pair: searches, outcomes, verdicts (`stats()["pairs"]`)
     _pair_counts: dict[str, dict[str, int]] = field(default_factory=dict)
+    # sorted agent pair -> (stamp of the fit, ranges then, the hypothesis or None)
+    _hypotheses: dict[tuple[str, str], tuple[float, int, RangeHypothesis | None]] = field(
+        default_factory=dict
+    )
     _budget: tuple[float, float] = (0.0, -np.inf)  # (credit in searches, stamp of the credit)
     _busy_s: float = 0.0
     _radio_fix: dict[str, tuple[float, np.ndarray, np.ndarray, float]] = field(
@@ -311,6 +335,8 @@ class GPCFrontEnd:
             heapq.heappush(self._queue, (-1.5, self._seq(), other, kf, ("ring", *band)))
         for other, prior in self._prior_matches(kf):
             heapq.heappush(self._queue, (-1.6, self._seq(), other, kf, ("prior", prior)))
+        for other, prior in self._hypothesis_matches(kf):
+            heapq.heappush(self._queue, (-1.7, self._seq(), other, kf, ("hyp", prior)))
         kept = self._keyframes.setdefault(kf.agent_id, [])
         kept.append(kf)
         del kept[: -self.settings.window]
@@ -417,6 +443,48 @@ class GPCFrontEnd:
         self._count("queued_prior", min(len(out), s.prior_k))
         return [(k, T) for _, k, T in out[: s.prior_k]]
 
+    def _hypothesis_matches(self, kf: _Keyframe) -> list[tuple[_Keyframe, np.ndarray]]:
+        """Keyframes of open agent pairs that the pair's range hypothesis puts within both
+        scans' reach of `kf`, with the T_a_b it predicts; up to `hypothesis_k`, nearest first."""
+        s, ev = self.settings, self.evidence
+        b = kf.agent_id
+        if s.hypothesis_k <= 0 or kf.sensor_kind != "lidar2d" or b not in ev.tracks:
+            return []
+        out: list[tuple[float, _Keyframe, np.ndarray]] = []
+        P_b = ev.pose(b, kf.stamp_s)
+        for a, ks in self._keyframes.items():
+            if a == b or not ks or a not in ev.tracks or not self._open(a, b):
+                continue
+            H_a_b = self._hypothesis(a, b, kf.stamp_s)
+            if H_a_b is None:
+                continue
+            H_P_b = se2.compose(H_a_b, P_b)
+            for ka in ks:
+                if abs(ka.stamp_s - kf.stamp_s) > s.hypothesis.window_s:
+                    continue
+                T = se2.compose(se2.inverse(ev.pose(a, ka.stamp_s)), H_P_b)
+                d = float(np.hypot(T[0], T[1]))
+                if d <= min(ka.ring_reach_m, kf.ring_reach_m):
+                    out.append((d, ka, T))
+        out.sort(key=lambda t: t[0])
+        self._count("queued_hyp", min(len(out), s.hypothesis_k))
+        return [(k, T) for _, k, T in out[: s.hypothesis_k]]
+
+    def _hypothesis(self, a: str, b: str, now_s: float) -> np.ndarray | None:
+        """H_a_b of the pair's range hypothesis, refitted when `hypothesis_every_s` old and the
+        pair has new ranges (`range_hypothesis.fit_range_hypothesis`); None: no hypothesis."""
+        s, ev = self.settings, self.evidence
+        pair = (a, b) if a <= b else (b, a)
+        count = len(ev.ranges.get(pair, ((), ()))[0])
+        fitted_s, fitted_n, h = self._hypotheses.get(pair, (-np.inf, -1, None))
+        if now_s - fitted_s >= s.hypothesis_every_s and count != fitted_n:
+            h = fit_range_hypothesis(ev, *pair, now_s, s.hypothesis) if count else None
+            self._hypotheses[pair] = (now_s, count, h)
+            self._count("hypothesis_fits" if h is not None else "hypothesis_refused")
+        if h is None:
+            return None
+        return h.H_a_b if h.agent_a == a else se2.inverse(h.H_a_b)
+
     def _moved(self, xyt: np.ndarray, agent: str, from_s: float, to_s: float) -> np.ndarray:
         """An estimate at from_s carried to to_s by the agent's own-frame odometry."""
         ev = self.evidence
@@ -491,7 +559,8 @@ class GPCFrontEnd:
         self, a: _Keyframe, b: _Keyframe, how: tuple[Any, ...]
     ) -> RelativePoseMeasurement | None:
         """T_a_b from the range ring search (`wide_search.ring_search`) on ("ring", lo, hi), or
-        from its box around a prior on ("prior", T_a_b); None when nothing is accepted."""
+        from its box around a prior on ("prior", T_a_b) or a range hypothesis on ("hyp", T_a_b);
+        None when nothing is accepted."""
         s = self.settings
         pair = (a.agent_id, b.agent_id)
         kind = how[0]

@@ -55,6 +55,9 @@ class VerifySettings:
     range_inlier_m: float = 0.75
     min_range_inlier_frac: float = 0.8
     range_every_s: float = 0.5  # ranges kept per agent pair (thinning)
+    # cliques tried per verification: one the ranges refute is set aside and the largest of the
+    # rest is tried (an aliased clique may outnumber the true one: `verify`)
+    max_cliques: int = 4
 
 
 @dataclass
@@ -156,6 +159,11 @@ class FleetEvidence:
         gap = 2 * self.settings.range_every_s
         return any(abs(stamps[j] - t) <= gap for j in (i - 1, i) if 0 <= j < len(stamps))
 
+    def ranges_between(self, a: str, b: str) -> tuple[np.ndarray, np.ndarray]:
+        """Stamps and values of the (thinned) ranges between agents a and b."""
+        stamps, values = self.ranges.get(_pair(a, b), ([], []))
+        return np.asarray(stamps, float), np.asarray(values, float)
+
     def frame_transform(self, m: RelativePoseMeasurement) -> np.ndarray:
         """H_Fa_Fb = P_a(t_a) T_a_b P_b(t_b)^-1: agent b's own odometry frame in agent a's."""
         P_a, P_b = self.pose(m.agent_a, m.stamp_a_s), self.pose(m.agent_b, m.stamp_b_s)
@@ -170,11 +178,12 @@ class FleetEvidence:
         stamps, values = np.asarray(stamps_l), np.asarray(values_l)
         near = np.abs(stamps[:, None] - np.asarray(around_s)[None]).min(axis=1, initial=np.inf)
         keep = near <= self.settings.range_window_s
-        p_a = self._poses_at(a, stamps[keep])
-        p_b = se2.compose(H_a_b, self._poses_at(b, stamps[keep]))
+        p_a = self.poses_at(a, stamps[keep])
+        p_b = se2.compose(H_a_b, self.poses_at(b, stamps[keep]))
         return values[keep] - np.hypot(*(p_a[:, :2] - p_b[:, :2]).T)
 
-    def _poses_at(self, agent_id: str, stamps_s: np.ndarray) -> np.ndarray:
+    def poses_at(self, agent_id: str, stamps_s: np.ndarray) -> np.ndarray:
+        """(n, 3) own-frame dead-reckoned poses of an agent at the stamps."""
         t = self.tracks[agent_id]
         i = np.searchsorted(np.asarray(t.stamps_s), stamps_s + 1e-6, side="right") - 1
         return np.asarray(t.poses).reshape(-1, 3)[np.clip(i, 0, None)]
@@ -283,17 +292,29 @@ def verify(ev: FleetEvidence, pair: PairEvidence) -> Verdict:
     """Decide whether the pending matches of one agent pair prove a frame transform (module doc);
     the accepted matches keep their original orientation."""
     s = ev.settings
-    clique = pair.largest_clique()
+    refuted = np.zeros(len(pair.matches), bool)
+    verdicts = [_verify_clique(ev, pair, refuted)]
+    while verdicts[-1].reason == "ranges" and len(verdicts) < s.max_cliques:
+        verdicts.append(_verify_clique(ev, pair, refuted))
+    return verdicts[-1] if verdicts[-1].reason == "verified" else verdicts[0]
+
+
+def _verify_clique(ev: FleetEvidence, pair: PairEvidence, refuted: np.ndarray) -> Verdict:
+    """`verify` on the largest clique among the matches not `refuted`; a clique the ranges
+    refute is marked in `refuted` (in place), so that the caller may try the next one."""
+    s = ev.settings
+    clique = pair.largest_clique(~refuted)
     members = [pair.matches[i] for i in clique]
     distinct = min(len({m.stamp_a_s for m in members}), len({m.stamp_b_s for m in members}))
     if len(clique) < s.min_support or distinct < 2:
         return Verdict([], "support")
     ok, median = _ranges_agree(ev, members, pair.H[clique[0]])
     if ok is False:
+        refuted[clique] = True
         return Verdict([], "ranges", median)
     if ok is None and (ev.ranges or len(clique) < s.min_support_without_ranges):
         return Verdict([], "no_ranges")
-    outside = np.asarray(~pair.adjacency[clique].any(axis=0))
+    outside = np.asarray(~pair.adjacency[clique].any(axis=0) & ~refuted)
     rival = pair.largest_clique(outside) if outside.sum() >= s.min_support else []
     if len(rival) >= s.min_support:
         rival_ok, _ = _ranges_agree(ev, [pair.matches[i] for i in rival], pair.H[rival[0]])

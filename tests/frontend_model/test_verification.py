@@ -4,6 +4,8 @@ by the ranges, true ones pass, and a fleet without ranges needs more support and
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -50,11 +52,13 @@ def _evidence(truth: dict[str, np.ndarray], *, with_ranges: bool) -> FleetEviden
     return ev
 
 
-def _match(truth, k_a: int, k_b: int, *, false: bool = False) -> RelativePoseMeasurement:
-    """T_a_b between the keyframes at steps k_a, k_b; `false`: b taken for the room over."""
+def _match(
+    truth, k_a: int, k_b: int, *, false: bool = False, rooms: int = 1
+) -> RelativePoseMeasurement:
+    """T_a_b between the keyframes at steps k_a, k_b; `false`: b taken for `rooms` rooms over."""
     pose_b = truth["b"][k_b].copy()
     if false:
-        pose_b[:2] += ROOM_OVER_M
+        pose_b[:2] += rooms * ROOM_OVER_M
     return RelativePoseMeasurement(
         agent_a="a",
         agent_b="b",
@@ -136,3 +140,30 @@ def test_ranges_bound_the_distance_of_two_keyframes(truth):
         later = ev.min_distance_m("a", k * DT_S, "b", k_b * DT_S)
         assert later is not None and later <= d + 1e-9
     assert _evidence(truth, with_ranges=False).min_distance_m("a", 1.0, "b", 1.0) is None
+
+
+def test_a_larger_aliased_clique_that_the_ranges_refute_does_not_hide_the_true_one(truth):
+    """Repeated rooms give more mutually consistent false matches than true ones (dev seed
+    2001: 19 against 7); the refuted clique is set aside and the next one is verified."""
+    ev = _evidence(truth, with_ranges=True)
+    false = [_match(truth, *k, false=True) for k in KEYFRAMES]
+    true = [_match(truth, *k) for k in [(60, 80), (100, 120), (140, 160)]]
+    pair = _pair(ev, false + true)
+    assert len(pair.largest_clique()) == len(false)
+    verdict = verify(ev, pair)
+    assert verdict.reason == "verified"
+    assert {m.stamp_a_s for m in verdict.accepted} == {m.stamp_a_s for m in true}
+    # with one clique per verification (as before) the refuted one hides it
+    one = FleetEvidence(dataclasses.replace(ev.settings, max_cliques=1))
+    one.tracks, one.ranges, one.ranging_s = ev.tracks, ev.ranges, ev.ranging_s
+    assert verify(one, _pair(one, false + true)).reason == "ranges"
+
+
+def test_two_refuted_cliques_verify_nothing(truth):
+    ev = _evidence(truth, with_ranges=True)
+    one_room = [_match(truth, *k, false=True) for k in KEYFRAMES]
+    two_rooms = [_match(truth, *k, false=True, rooms=2) for k in [(60, 80), (100, 120), (140, 160)]]
+    pair = _pair(ev, one_room + two_rooms)
+    assert len(pair.largest_clique(np.arange(8) >= 5)) == 3  # the second clique is one
+    verdict = verify(ev, pair)
+    assert verdict.reason == "ranges" and verdict.accepted == []
