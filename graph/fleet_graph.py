@@ -37,7 +37,7 @@ from graph.odometry_chain import (
     IDENTITY,
     Increment,
     compose_arrays,
-    compose_f64,
+    compose_c,
     compose_increments,
     cov_of,
     from_arrays,
@@ -271,9 +271,9 @@ class FleetGraph:
                 f"odometry of {agent_id!r} at {stamp_s} s is not after its previous stamp "
                 f"{agent.last_stamp_us * 1e-6} s: send packets in stamp order"
             )
-        try:  # the compiled kernel at once; anything but float64 C arrays via compose_arrays
-            pending = compose_f64(agent.pending, delta_xyt, cov_xyt)
-        except (TypeError, ValueError):
+        try:  # the compiled kernel at once: float64 C-ordered arrays, as the odometry models give
+            pending = compose_c(agent.pending, delta_xyt, cov_xyt)
+        except (TypeError, ValueError):  # any other input (~100 us: numba's dispatch error)
             pending = compose_arrays(agent.pending, delta_xyt, cov_xyt)
         agent.pending = pending
         # journaled inline, once it cannot raise (it never nests; a decorator costs ~0.5 us)

@@ -32,19 +32,13 @@ Increment = tuple[float, float, float, float, float, float, float, float, float]
 IDENTITY: Increment = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
-# One eager signature (compiled at import, cached on disk by numba): a C-contiguous float
-# delta (3,) and covariance (3, 3). Anything else is converted by `compose_arrays` first.
-@njit(
-    "UniTuple(float64, 9)(UniTuple(float64, 9), float64[::1], float64[:, ::1])",
-    cache=True,
-    nogil=True,
-)
-def compose_f64(T, d, q):  # numba types it from the signature above
-    """`compose` on a 9-tuple of floats, a float64 delta (3,) and Q (3, 3), both C-contiguous.
-
-    The per-packet arithmetic, called as it is where the caller holds such arrays (a TypeError
-    for any other types, ValueError for other shapes: then `compose_arrays` converts).
-    """
+# Compiled twice: `compose_c` has one eager signature (float64 C-ordered arrays, writable: what
+# the odometry models give), the fastest call numba has (about 0.8 us here); `compose_f64` is
+# compiled lazily, once for each other argument type it meets (GTSAM hands back Fortran-ordered
+# matrices; read-only arrays), and cached on disk by numba. An eager signature alone would send
+# every other type through numba's TypeError for an unmatched signature, about 100 us a call.
+@njit(cache=True, nogil=True)
+def _compose(T, d, q):  # numba types it from the arguments
     if d.shape[0] != 3 or q.shape[0] != 3 or q.shape[1] != 3:
         raise ValueError("odometry needs a delta of 3 and a covariance of 3x3 values")
     x, y, th, a, b, p0, d_, p1, t = T
@@ -71,6 +65,31 @@ def compose_f64(T, d, q):  # numba types it from the signature above
     )
 
 
+@njit(
+    "UniTuple(float64, 9)(UniTuple(float64, 9), float64[::1], float64[:, ::1])",
+    cache=True,
+    nogil=True,
+)
+def compose_c(T, d, q):  # the per-packet call: see above
+    """`compose` on a 9-tuple of floats and float64 C-ordered writable arrays (3,) and (3, 3).
+
+    The cheapest call: FleetGraph.add_odometry makes it directly and falls back on
+    `compose_arrays` on its TypeError (another type) or ValueError (another size).
+    """
+    return _compose(T, d, q)
+
+
+@njit(cache=True, nogil=True)
+def compose_f64(T, d, q):  # any float64 arrays (3,) and (3, 3)
+    """`compose` on a 9-tuple of floats, a float64 delta (3,) and Q (3, 3) (numpy arrays, any
+    layout); `compose_arrays` is the entry point for anything else. A ValueError for other
+    sizes."""
+    return _compose(T, d, q)
+
+
+_F64 = np.dtype(np.float64)
+
+
 def compose(T: Increment, d: Sequence[float], q: Sequence[Sequence[float]]) -> Increment:
     """T * D with covariance Ad(D^-1) P Ad(D^-1)^T + Q, for D = d = (dx, dy, dth) with Q = q.
 
@@ -84,27 +103,42 @@ def compose(T: Increment, d: Sequence[float], q: Sequence[Sequence[float]]) -> I
 def compose_arrays(T: Increment, delta_xyt: np.ndarray, cov_xyt: np.ndarray) -> Increment:
     """`compose` with D and Q given as arrays (3,) and (3, 3) (or anything that reshapes so).
 
-    The per-packet path: float64 C-contiguous arrays go to the kernel as they are; anything
-    else (lists, other dtypes or layouts, a flat Q, ints in T) is converted once and retried.
+    C-ordered float64 arrays go to `compose_c` (checked by their type and strides), other
+    float64 arrays to `compose_f64`, anything else (lists, other dtypes, a flat Q) is converted
+    first.
     """
-    try:
-        return compose_f64(T, delta_xyt, cov_xyt)
-    except (TypeError, ValueError):
-        pass
-    d = np.array(delta_xyt, dtype=float, order="C")  # a copy: also writable, as typed
-    q = np.array(cov_xyt, dtype=float, order="C")
-    if d.size != 3 or q.size != 9 or len(T) != 9:
+    if type(delta_xyt) is np.ndarray and type(cov_xyt) is np.ndarray:
+        if (
+            delta_xyt.strides == (8,)
+            and cov_xyt.strides == (24, 8)
+            and delta_xyt.dtype is _F64
+            and cov_xyt.dtype is _F64
+            and cov_xyt.flags.writeable
+        ):
+            try:
+                return compose_c(T, delta_xyt, cov_xyt)
+            except TypeError:  # T holds other numbers than floats
+                return compose_f64(T, delta_xyt, cov_xyt)
+        if (
+            delta_xyt.dtype is _F64
+            and cov_xyt.dtype is _F64
+            and delta_xyt.ndim == 1
+            and cov_xyt.ndim == 2
+        ):
+            return compose_f64(T, delta_xyt, cov_xyt)
+    d = np.asarray(delta_xyt, dtype=np.float64)
+    q = np.asarray(cov_xyt, dtype=np.float64)
+    if d.size != 3 or q.size != 9:
         raise ValueError(
             f"odometry needs a delta of 3 and a covariance of 3x3 values, got shapes "
             f"{d.shape} and {q.shape}"
-        ) from None
-    return compose_f64(tuple(float(v) for v in T), d.reshape(3), q.reshape(3, 3))
+        )
+    return compose_f64(T, d.reshape(3), q.reshape(3, 3))
 
 
 def compose_increments(T: Increment, D: Increment) -> Increment:
     """T * D for two independent increments (D's covariance plays Q)."""
-    _, _, _, a, b, p0, d, p1, t = D
-    return compose(T, D[:3], ((a, b, p0), (b, d, p1), (p0, p1, t)))
+    return compose_f64(T, np.array(D[:3]), cov_of(D))
 
 
 def from_arrays(xyt: np.ndarray, cov_xyt: np.ndarray) -> Increment:
@@ -116,8 +150,8 @@ def xyt_of(T: Increment) -> np.ndarray:
     return np.array(T[:3])
 
 
-@njit("float64[:, ::1](UniTuple(float64, 9))", cache=True, nogil=True)
-def cov_of(T):  # numba types it from the signature above
+@njit(cache=True, nogil=True)
+def cov_of(T):  # numba types it from the argument
     """The 3x3 covariance of an Increment, a new array (compiled: once per keyframe, on the
     per-packet path; `np.array(...).reshape` cost about 4 us there, cold in the cache)."""
     out = np.empty((3, 3))
@@ -128,3 +162,10 @@ def cov_of(T):  # numba types it from the signature above
     out[1, 2] = out[2, 1] = T[7]
     out[2, 2] = T[8]
     return out
+
+
+# compile (or load from numba's cache) the types the graph meets, at import rather than on the
+# first packet: C-ordered arrays from the odometry models, Fortran-ordered ones from GTSAM
+_ZERO_D, _ZERO_Q = np.zeros(3), np.zeros((3, 3))
+cov_of(compose_f64(IDENTITY, _ZERO_D, _ZERO_Q))
+compose_f64(IDENTITY, _ZERO_D, np.asfortranarray(_ZERO_Q))

@@ -86,14 +86,15 @@ def test_any_array_layout_gives_the_compiled_kernels_floats() -> None:
     rng = np.random.default_rng(11)
     T = oc.from_arrays(_random_xyt(rng), _random_spd(rng))
     delta, q = _random_xyt(rng), _random_spd(rng)
-    want = oc.compose_f64(T, delta, q)
+    want = oc.compose_c(T, delta, q)
+    assert oc.compose_f64(T, delta, q) == want  # the two compilations of one kernel
     readonly_delta, readonly_q = delta.copy(), q.copy()
     readonly_delta.flags.writeable = readonly_q.flags.writeable = False
     strided = np.zeros(6)
     strided[::2] = delta
     variants = [
         (T, np.asfortranarray(q), None),  # Fortran-ordered Q
-        (T, readonly_q, readonly_delta),
+        (T, readonly_q, readonly_delta),  # read-only
         (T, q.ravel(), strided[::2]),  # flat Q, strided delta
         (T, q.tolist(), delta.tolist()),
         (tuple(T), q, delta),
@@ -112,4 +113,30 @@ def test_wrong_sizes_are_a_clear_error() -> None:
     with pytest.raises(ValueError, match="delta of 3 and a covariance of 3x3"):
         oc.compose_arrays(oc.IDENTITY, np.zeros(3), np.eye(2))
     with pytest.raises(ValueError, match="delta of 3 and a covariance of 3x3"):
-        oc.compose_f64(oc.IDENTITY, np.zeros(4), np.eye(3))
+        oc.compose_c(oc.IDENTITY, np.zeros(4), np.eye(3))
+    with pytest.raises(TypeError):  # another layout: FleetGraph.add_odometry then converts
+        oc.compose_c(oc.IDENTITY, np.zeros(3), np.asfortranarray(np.eye(3)))
+
+
+def test_fleet_graph_takes_any_array_layout_and_refuses_wrong_sizes_unchanged() -> None:
+    from graph.fleet_graph import FleetGraph
+
+    rng = np.random.default_rng(5)
+    steps = [
+        (_random_xyt(rng, 0.2) * 0.3, (_random_spd(rng) + 0.1 * np.eye(3)) * 1e-3)
+        for _ in range(30)
+    ]
+    graphs = [FleetGraph() for _ in range(3)]
+    for g in graphs:
+        g.add_agent("a", np.zeros(3))
+    for k, (delta, q) in enumerate(steps, start=1):
+        graphs[0].add_odometry("a", 0.1 * k, delta, q)
+        graphs[1].add_odometry("a", 0.1 * k, delta.tolist(), np.asfortranarray(q))  # type: ignore[arg-type]
+        graphs[2].add_odometry("a", 0.1 * k, delta, q)
+        with pytest.raises(ValueError, match="3x3"):
+            graphs[2].add_odometry("a", 0.1 * k + 0.05, delta, q[:2])
+    want, got, after_errors = (g.latest_estimates()["a"] for g in graphs)
+    np.testing.assert_array_equal(got.xyt, want.xyt)
+    np.testing.assert_array_equal(got.cov_xyt, want.cov_xyt)
+    np.testing.assert_array_equal(after_errors.xyt, want.xyt)
+    assert graphs[2].counts() == graphs[0].counts()
