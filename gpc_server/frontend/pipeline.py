@@ -435,13 +435,8 @@ class GPCFrontEnd:
                 continue
             T_w_a = self._moved(est[a].xyt, a, est[a].stamp_s, ka.stamp_s)
             T_w_b = self._moved(est[b].xyt, b, est[b].stamp_s, kf.stamp_s)
-            T = se2.between(T_w_a, T_w_b)
-            d = float(np.hypot(T[0], T[1]))
-            if d <= min(ka.ring_reach_m, kf.ring_reach_m):
-                out.append((d, ka, T))
-        out.sort(key=lambda t: t[0])
-        self._count("queued_prior", min(len(out), s.prior_k))
-        return [(k, T) for _, k, T in out[: s.prior_k]]
+            _append_within_reach(out, ka, kf, se2.between(T_w_a, T_w_b))
+        return self._nearest(out, s.prior_k, "queued_prior")
 
     def _hypothesis_matches(self, kf: _Keyframe) -> list[tuple[_Keyframe, np.ndarray]]:
         """Keyframes of open agent pairs that the pair's range hypothesis puts within both
@@ -463,12 +458,16 @@ class GPCFrontEnd:
                 if abs(ka.stamp_s - kf.stamp_s) > s.hypothesis.window_s:
                     continue
                 T = se2.compose(se2.inverse(ev.pose(a, ka.stamp_s)), H_P_b)
-                d = float(np.hypot(T[0], T[1]))
-                if d <= min(ka.ring_reach_m, kf.ring_reach_m):
-                    out.append((d, ka, T))
-        out.sort(key=lambda t: t[0])
-        self._count("queued_hyp", min(len(out), s.hypothesis_k))
-        return [(k, T) for _, k, T in out[: s.hypothesis_k]]
+                _append_within_reach(out, ka, kf, T)
+        return self._nearest(out, s.hypothesis_k, "queued_hyp")
+
+    def _nearest(
+        self, found: list[tuple[float, _Keyframe, np.ndarray]], k: int, counter: str
+    ) -> list[tuple[_Keyframe, np.ndarray]]:
+        """The `k` nearest of (distance, keyframe, T_a_b) candidates, counted under `counter`."""
+        found.sort(key=lambda t: t[0])
+        self._count(counter, min(len(found), k))
+        return [(ka, T) for _, ka, T in found[:k]]
 
     def _hypothesis(self, a: str, b: str, now_s: float) -> np.ndarray | None:
         """H_a_b of the pair's range hypothesis, refitted when `hypothesis_every_s` old and the
@@ -675,3 +674,12 @@ def make_gpc_estimator(
         cfg, settings=settings or FrontEndSettings(), model=model, variant=variant
     )
     return GPCEstimator(meta, cfg, frontend=frontend)
+
+
+def _append_within_reach(
+    out: list[tuple[float, _Keyframe, np.ndarray]], ka: _Keyframe, kb: _Keyframe, T: np.ndarray
+) -> None:
+    """Keep (distance, ka, T_a_b) if b, at T_a_b from a, is within both scans' ring reach."""
+    d = float(np.hypot(T[0], T[1]))
+    if d <= min(ka.ring_reach_m, kb.ring_reach_m):
+        out.append((d, ka, T))

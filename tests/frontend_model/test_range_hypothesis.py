@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from two_agent_evidence import Motion, two_agent_evidence, unicycle_truth
 
-from api.schemas import AgentSpec, Lidar2DParams, MeasurementPacket, Odometry, RangeMeasurement
 from gpc_server import se2
 from gpc_server.frontend.range_hypothesis import (
     HypothesisSettings,
@@ -15,37 +15,15 @@ from gpc_server.frontend.range_hypothesis import (
     point_sigma_m,
 )
 from gpc_server.frontend.verification import FleetEvidence
-from gpc_server.odometry import unicycle_delta
 
-DT_S = 0.1
-TURNING = {"a": ((0.0, 0.0, 0.0), 0.5, 0.1), "b": ((6.0, 2.0, 1.0), 0.4, -0.15)}
+TURNING: Motion = {"a": ((0.0, 0.0, 0.0), 0.5, 0.1), "b": ((6.0, 2.0, 1.0), 0.4, -0.15)}
 # two agents side by side on parallel straight lines: the ranges are all the same number
-PARALLEL = {"a": ((0.0, 0.0, 0.0), 0.5, 0.0), "b": ((0.0, 5.0, 0.0), 0.5, 0.0)}
+PARALLEL: Motion = {"a": ((0.0, 0.0, 0.0), 0.5, 0.0), "b": ((0.0, 5.0, 0.0), 0.5, 0.0)}
 
 
-def _evidence(motion: dict, steps: int, *, noise_m: float = 0.0, seed: int = 0) -> FleetEvidence:
-    rng = np.random.default_rng(seed)
-    truth = {a: [np.array(start)] for a, (start, _, _) in motion.items()}
-    for _ in range(steps):
-        for a, (_, v, w) in motion.items():
-            truth[a].append(se2.compose(truth[a][-1], unicycle_delta(v, w, DT_S)))
-    ev = FleetEvidence()
-    for a in motion:
-        ev.add_agent(AgentSpec(agent_id=a, sensor=Lidar2DParams(), range_sigma_m=0.1))
-    for k in range(steps + 1):
-        for a, (_, v, w) in motion.items():
-            other = "b" if a == "a" else "a"
-            d = float(np.hypot(*(truth[a][k][:2] - truth[other][k][:2])))
-            ev.record(
-                MeasurementPacket(
-                    agent_id=a,
-                    seq=k,
-                    stamp_s=k * DT_S,
-                    odometry=Odometry(v_mps=v, omega_radps=w, dt_s=DT_S) if k else None,
-                    ranges=[RangeMeasurement(to_agent=other, range_m=d + noise_m * rng.normal())],
-                )
-            )
-    return ev
+def _evidence(motion: Motion, steps: int, *, noise_m: float = 0.0, seed: int = 0) -> FleetEvidence:
+    truth = unicycle_truth(motion, steps)
+    return two_agent_evidence(motion, truth, range_noise_m=noise_m, range_sigma_m=0.1, seed=seed)
 
 
 def _true_H(motion: dict) -> np.ndarray:

@@ -8,48 +8,24 @@ import dataclasses
 
 import numpy as np
 import pytest
+from two_agent_evidence import DT_S, Motion, two_agent_evidence, unicycle_truth
 
-from api.schemas import AgentSpec, Lidar2DParams, MeasurementPacket, Odometry, RangeMeasurement
 from gpc_server import se2
 from gpc_server.frontend.verification import FleetEvidence, PairEvidence, verify
-from gpc_server.odometry import unicycle_delta
 from graph.types import RelativePoseMeasurement
 
-DT_S = 0.1
 STEPS = 300
 # (start pose in the world, v_mps, omega_radps): two agents turning, so ranges see geometry
-MOTION = {"a": ((0.0, 0.0, 0.0), 0.5, 0.1), "b": ((3.0, 1.0, 1.0), 0.4, -0.15)}
+MOTION: Motion = {"a": ((0.0, 0.0, 0.0), 0.5, 0.1), "b": ((3.0, 1.0, 1.0), 0.4, -0.15)}
 ROOM_OVER_M = np.array([8.0, 0.0])  # the aliased place: the same room, 8 m along x
 
 
 def _truth() -> dict[str, np.ndarray]:
-    out = {}
-    for agent, (start, v, w) in MOTION.items():
-        poses = [np.array(start)]
-        for _ in range(STEPS):
-            poses.append(se2.compose(poses[-1], unicycle_delta(v, w, DT_S)))
-        out[agent] = np.stack(poses)  # (STEPS + 1, 3)
-    return out
+    return unicycle_truth(MOTION, STEPS)  # (STEPS + 1, 3) per agent
 
 
 def _evidence(truth: dict[str, np.ndarray], *, with_ranges: bool) -> FleetEvidence:
-    ev = FleetEvidence()
-    for agent in MOTION:
-        ev.add_agent(AgentSpec(agent_id=agent, sensor=Lidar2DParams()))
-    for k in range(STEPS + 1):
-        for agent, (_, v, w) in MOTION.items():
-            other = "b" if agent == "a" else "a"
-            d = float(np.hypot(*(truth[agent][k, :2] - truth[other][k, :2])))
-            ev.record(
-                MeasurementPacket(
-                    agent_id=agent,
-                    seq=k,
-                    stamp_s=k * DT_S,
-                    odometry=Odometry(v_mps=v, omega_radps=w, dt_s=DT_S) if k else None,
-                    ranges=[RangeMeasurement(to_agent=other, range_m=d)] if with_ranges else [],
-                )
-            )
-    return ev
+    return two_agent_evidence(MOTION, truth, with_ranges=with_ranges)
 
 
 def _match(
