@@ -10,14 +10,15 @@ perturbation, GTSAM's convention). This is `gtsam.Pose2.compose` with its Jacobi
 H1 = Ad(D^-1) and H2 = I, written out in scalars (tests/graph/test_odometry_chain.py checks the
 identity on seeded random inputs).
 
-It runs once per odometry packet, so its arithmetic is compiled (numba, `compose_f64`): an
+It runs once per odometry packet, so its arithmetic is compiled (numba: `compose_c`, the
+per-packet call, and `compose_f64`, see below): an
 `Increment` is the 9-tuple (x, y, theta, c_xx, c_xy, c_xt, c_yy, c_yt, c_tt) of a pose and the
 upper triangle of its covariance, immutable, so a history can keep it without a copy. Compiled,
-a packet costs about 0.75 us here against about 1.7-2.4 us in CPython floats (and about 9 us with
-gtsam.Pose2 objects and 3x3 numpy products); in `gpc bench graph` at 6 agents that moved `ratio`
-from about 1.40 to 1.31 (docs/graph.md), because interpreted code suffers most from the caches
-that each iSAM2 update evicts. The kernel is IEEE arithmetic and libm's cos/sin/atan2 without
-fast-math, so it gives the floats that the same expressions give in CPython.
+a packet costs about 0.8 us here against about 1.7-2.4 us in CPython floats (and about 9 us with
+gtsam.Pose2 objects and 3x3 numpy products); with two smaller trims it took the 6-agent `ratio`
+of `gpc bench graph` from 1.348 to 1.279 (docs/graph.md). The kernel is IEEE arithmetic and
+libm's cos/sin/atan2 without fast-math, so it gives the floats that the same expressions give
+in CPython, bit for bit (a test checks it against the kernel's own interpreted source).
 """
 
 from __future__ import annotations

@@ -140,3 +140,15 @@ def test_fleet_graph_takes_any_array_layout_and_refuses_wrong_sizes_unchanged() 
     np.testing.assert_array_equal(got.cov_xyt, want.cov_xyt)
     np.testing.assert_array_equal(after_errors.xyt, want.xyt)
     assert graphs[2].counts() == graphs[0].counts()
+
+
+def test_compiled_kernel_gives_cpythons_floats_bit_for_bit() -> None:
+    """numba without fast-math: the same IEEE operations and libm calls as the interpreted
+    source of the same kernel (`py_func`), so compiled odometry equals the old Python one."""
+    rng = np.random.default_rng(21)
+    pose = oc.from_arrays(_random_xyt(rng), _random_spd(rng))
+    for _ in range(2000):
+        delta, q = _random_xyt(rng) * 0.3, _random_spd(rng) * 1e-2
+        want = tuple(float(v) for v in oc._compose.py_func(pose, delta, q))  # noqa: SLF001
+        pose = oc.compose_c(pose, delta, q)
+        assert pose == want
