@@ -17,6 +17,9 @@ install() {
     # torch first, pinned: the CPU build from local disk, never a CUDA download
     "$VENV/bin/python" -m pip install -q torch==2.13.0
     "$VENV/bin/python" -m pip install -q "${GPC_INSTALL_TARGET:-.}"
+    # compile the odometry kernels (numba) once now, into the install's cache, not on the first
+    # request
+    "$VENV/bin/python" -I -c "import graph.odometry_chain"  # -I: the installed copy, not ./graph
 }
 
 serve() {
