@@ -104,29 +104,19 @@ def compose(T: Increment, d: Sequence[float], q: Sequence[Sequence[float]]) -> I
 def compose_arrays(T: Increment, delta_xyt: np.ndarray, cov_xyt: np.ndarray) -> Increment:
     """`compose` with D and Q given as arrays (3,) and (3, 3) (or anything that reshapes so).
 
-    C-ordered float64 arrays go to `compose_c` (checked by their type and strides), other
-    float64 arrays to `compose_f64`, anything else (lists, other dtypes, a flat Q) is converted
-    first.
+    float64 numpy arrays go to `compose_f64` as they are (any layout); anything else (lists,
+    other dtypes, a flat Q) is converted first. The per-packet caller, `FleetGraph.add_odometry`,
+    calls `compose_c` itself and comes here only for other inputs.
     """
-    if type(delta_xyt) is np.ndarray and type(cov_xyt) is np.ndarray:
-        if (
-            delta_xyt.strides == (8,)
-            and cov_xyt.strides == (24, 8)
-            and delta_xyt.dtype is _F64
-            and cov_xyt.dtype is _F64
-            and cov_xyt.flags.writeable
-        ):
-            try:
-                return compose_c(T, delta_xyt, cov_xyt)
-            except TypeError:  # T holds other numbers than floats
-                return compose_f64(T, delta_xyt, cov_xyt)
-        if (
-            delta_xyt.dtype is _F64
-            and cov_xyt.dtype is _F64
-            and delta_xyt.ndim == 1
-            and cov_xyt.ndim == 2
-        ):
-            return compose_f64(T, delta_xyt, cov_xyt)
+    if (
+        type(delta_xyt) is np.ndarray
+        and type(cov_xyt) is np.ndarray
+        and delta_xyt.dtype is _F64
+        and cov_xyt.dtype is _F64
+        and delta_xyt.ndim == 1
+        and cov_xyt.ndim == 2
+    ):
+        return compose_f64(T, delta_xyt, cov_xyt)
     d = np.asarray(delta_xyt, dtype=np.float64)
     q = np.asarray(cov_xyt, dtype=np.float64)
     if d.size != 3 or q.size != 9:
