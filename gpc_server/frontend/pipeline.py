@@ -474,7 +474,7 @@ class GPCFrontEnd:
         pair has new ranges (`range_hypothesis.fit_range_hypothesis`); None: no hypothesis."""
         s, ev = self.settings, self.evidence
         pair = (a, b) if a <= b else (b, a)
-        count = len(ev.ranges.get(pair, ((), ()))[0])
+        count = ev.range_count(a, b)
         fitted_s, fitted_n, h = self._hypotheses.get(pair, (-np.inf, -1, None))
         if now_s - fitted_s >= s.hypothesis_every_s and count != fitted_n:
             h = fit_range_hypothesis(ev, *pair, now_s, s.hypothesis) if count else None

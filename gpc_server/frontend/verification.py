@@ -159,6 +159,10 @@ class FleetEvidence:
         gap = 2 * self.settings.range_every_s
         return any(abs(stamps[j] - t) <= gap for j in (i - 1, i) if 0 <= j < len(stamps))
 
+    def range_count(self, a: str, b: str) -> int:
+        """How many (thinned) ranges between agents a and b are kept."""
+        return len(self.ranges.get(_pair(a, b), ([], []))[0])
+
     def ranges_between(self, a: str, b: str) -> tuple[np.ndarray, np.ndarray]:
         """Stamps and values of the (thinned) ranges between agents a and b."""
         stamps, values = self.ranges.get(_pair(a, b), ([], []))
