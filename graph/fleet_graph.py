@@ -29,6 +29,20 @@ import numpy as np
 
 from api.errors import GraphError, InputError
 from graph import factors, gating, range_bearing
+from graph.agent_state import (
+    DUPLICATE_AGENT,
+    HISTORY_FULL,
+    LAST_US,
+    NO_STAMP,
+    RANGE_NOT_REACHED,
+    RANGE_SELF,
+    STAMP_NOT_AFTER,
+    UNKNOWN_AGENT,
+    AgentState,
+    close_keyframe,
+    odometry_packet,
+    step_unchecked,
+)
 from graph.batch import BatchProblem
 from graph.config import GraphConfig, RobustKernel
 from graph.keys import key_label, pose_key, split_pose_key
@@ -36,8 +50,6 @@ from graph.lie import as_xyt, pose2, symmetric
 from graph.odometry_chain import (
     IDENTITY,
     Increment,
-    compose_arrays,
-    compose_c,
     compose_increments,
     cov_of,
     from_arrays,
@@ -49,6 +61,7 @@ from graph.types import (
     PoseEstimate,
     Rejection,
     RelativePoseMeasurement,
+    StepPackets,
     Trajectory,
     own_frame,
     to_stamp_us,
@@ -113,17 +126,15 @@ class _Record:
 
 @dataclass(slots=True)
 class _Agent:
+    """An agent's keyframes and frame; its per-packet state (last stamp, odometry since the
+    latest keyframe, odometry history) is row `index` of `FleetGraph._state`
+    (graph/agent_state.py)."""
+
     agent_id: str
     index: int
     frame: str
     keyframe_stamps_us: list[int]
-    last_stamp_us: int
     latest_key: int  # key of the latest keyframe
-    # odometry composed since the latest keyframe (graph.odometry_chain)
-    pending: Increment = IDENTITY
-    # stamp_us -> (keyframe index, odometry since that keyframe); pruned at keyframes, and
-    # entries older than `odometry_history_s` are refused by `_attach`
-    history: dict[int, tuple[int, Increment]] = field(default_factory=dict)
     keyframe_by_stamp: dict[int, int] = field(default_factory=dict)
     merged_by: list[str] = field(default_factory=list)
 
@@ -168,6 +179,21 @@ class _PendingRangeBearing:
     sigma_bearing_rad: float
 
 
+def _odometry_arrays(delta_xyt: Any, cov_xyt: Any) -> tuple[np.ndarray, np.ndarray]:
+    """A delta (3,) and covariance (3, 3) as float64 C-ordered arrays (what the compiled
+    kernels take), from anything that reshapes so; a ValueError that says what is wrong."""
+    d = np.ascontiguousarray(delta_xyt, dtype=np.float64)
+    q = np.ascontiguousarray(cov_xyt, dtype=np.float64)
+    if d.size != 3 or q.size != 9:
+        raise ValueError(
+            f"odometry needs a delta of 3 and a covariance of 3x3 values, got shapes "
+            f"{d.shape} and {q.shape}"
+        )
+    if not (d.flags.writeable and q.flags.writeable):
+        d, q = d.copy(), q.copy()
+    return d.reshape(3), q.reshape(3, 3)
+
+
 class FleetGraph:
     """iSAM2 over all agents of a fleet; see the module docstring for the calling order.
 
@@ -178,11 +204,15 @@ class FleetGraph:
         self.config = cfg = config or GraphConfig()
         self._keyframe_distance_m = cfg.keyframe_distance_m
         self._keyframe_angle_rad = cfg.keyframe_angle_rad
-        self._keyframe_max_interval_s = cfg.keyframe_max_interval_s
+        # NaN for None: the compiled keyframe test skips it then (graph/agent_state.py)
+        max_s = cfg.keyframe_max_interval_s
+        self._keyframe_max_interval_s = math.nan if max_s is None else float(max_s)
         self._history_us = to_stamp_us(cfg.odometry_history_s)
         self._range_min_interval_us = to_stamp_us(cfg.range_min_interval_s)
         self._isam = self._new_isam()
         self._agents: dict[str, _Agent] = {}
+        self._agent_list: list[_Agent] = []  # by index
+        self._state = AgentState()  # the agents' per-packet state, in arrays
         self._records: list[_Record] = []
         self._new_records: list[_Record] = []
         self._new_values = gtsam.Values()
@@ -193,7 +223,6 @@ class FleetGraph:
         self._counts: defaultdict[str, int] = defaultdict(int)
         self._candidates: list[_Candidate] = []
         self._pending_ranges: list[_PendingRange] = []
-        self._last_range_us: dict[tuple[str, str], int] = {}  # (lower id, higher id) -> stamp
         self._pending_range_bearings: list[_PendingRangeBearing] = []
         self._last_range_bearing_us: dict[tuple[str, str], int] = {}
         self._journal: list[JournalEntry] = []  # see `_journaled`
@@ -223,84 +252,236 @@ class FleetGraph:
             raise InputError(f"agent {agent_id!r} is already registered: register each id once")
         anchored = start_xyt is not None
         index = len(self._agents)
-        agent = _Agent(
-            agent_id=agent_id,
-            index=index,
-            frame=WORLD_FRAME if anchored else own_frame(agent_id),
-            keyframe_stamps_us=[to_stamp_us(stamp_s)],
-            last_stamp_us=to_stamp_us(stamp_s),
-            latest_key=pose_key(index, 0),
-        )
-        agent.keyframe_by_stamp[agent.last_stamp_us] = 0
-        agent.history[agent.last_stamp_us] = (0, IDENTITY)
-        self._agents[agent_id] = agent
-        key = agent.latest_key
+        key = pose_key(index, 0)
         start = np.asarray(start_xyt, dtype=float) if anchored else np.zeros(3)
-        self._insert_guess(key, pose2(start))
+        guess = pose2(start)
         if anchored and start_cov_xyt is not None:
-            self._commit(factors.absolute_pose_factor(key, start, start_cov_xyt), "prior")
+            first = factors.absolute_pose_factor(key, start, start_cov_xyt)
+            kind, gauge_of = "prior", None
         elif anchored:
-            prior = factors.prior_factor(
+            first = factors.prior_factor(
                 key,
                 start,
                 sigma_xy_m=self.config.prior_sigma_xy_m,
                 sigma_theta_rad=self.config.prior_sigma_theta_rad,
             )
-            self._commit(prior, "prior")
+            kind, gauge_of = "prior", None
         else:
-            gauge = factors.prior_factor(
+            first = factors.prior_factor(
                 key,
                 start,
                 sigma_xy_m=self.config.gauge_sigma_xy_m,
                 sigma_theta_rad=self.config.gauge_sigma_theta_rad,
             )
-            self._commit(gauge, "gauge", gauge_of=agent_id)
+            kind, gauge_of = "gauge", agent_id
+        # nothing below raises: the agent is registered whole or not at all
+        stamp_us = to_stamp_us(stamp_s)
+        agent = _Agent(
+            agent_id=agent_id,
+            index=self._state.add(stamp_us),
+            frame=WORLD_FRAME if anchored else own_frame(agent_id),
+            keyframe_stamps_us=[stamp_us],
+            latest_key=key,
+        )
+        agent.keyframe_by_stamp[stamp_us] = 0
+        self._agents[agent_id] = agent
+        self._agent_list.append(agent)
+        self._insert_guess(key, guess)
+        self._commit(first, kind, gauge_of=gauge_of)
+
+    def agent_ids(self) -> list[str]:
+        """The registered agents, in the order they were added."""
+        return [a.agent_id for a in self._agent_list]
 
     def add_odometry(
         self, agent_id: str, stamp_s: float, delta_xyt: np.ndarray, cov_xyt: np.ndarray
     ) -> None:
         """Body-frame motion since the agent's previous packet, eq. (1), with covariance Q.
 
-        The per-packet path: it composes in scalars (graph.odometry_chain) and touches GTSAM
-        only when the motion since the latest keyframe closes a new one.
+        The per-packet path: one compiled call (graph/agent_state.py: the composition, the
+        history entry, the keyframe test); GTSAM only when the motion since the latest keyframe
+        closes a new one. `add_step` takes a whole stamp of agents in one call.
         """
         agent = self._agents.get(agent_id) or self._agent(agent_id)
         stamp_us = round(stamp_s * 1e6)  # to_stamp_us, inlined
-        if stamp_us <= agent.last_stamp_us:
+        st = self._state
+        try:  # the compiled kernel at once: float64 C-ordered arrays, as the odometry models give
+            status = odometry_packet(
+                st.ints,
+                st.hist_i,
+                st.hist_f,
+                agent.index,
+                stamp_us,
+                delta_xyt,
+                cov_xyt,
+                self._keyframe_distance_m,
+                self._keyframe_angle_rad,
+                self._keyframe_max_interval_s,
+                self._history_us,
+                st.closed,
+            )
+        except (TypeError, ValueError):  # any other input (~100 us: numba's dispatch error)
+            delta_xyt, cov_xyt = _odometry_arrays(delta_xyt, cov_xyt)
+            return self.add_odometry(agent_id, stamp_s, delta_xyt, cov_xyt)
+        if status > 0:
+            if status == HISTORY_FULL:
+                st.grow_history()
+                return self.add_odometry(agent_id, stamp_s, delta_xyt, cov_xyt)
             raise InputError(
                 f"odometry of {agent_id!r} at {stamp_s} s is not after its previous stamp "
-                f"{agent.last_stamp_us * 1e-6} s: send packets in stamp order"
+                f"{st.last_us(agent.index) * 1e-6} s: send packets in stamp order"
             )
-        try:  # the compiled kernel at once: float64 C-ordered arrays, as the odometry models give
-            pending = compose_c(agent.pending, delta_xyt, cov_xyt)
-        except (TypeError, ValueError):  # any other input (~100 us: numba's dispatch error)
-            pending = compose_arrays(agent.pending, delta_xyt, cov_xyt)
-        agent.pending = pending
         # journaled inline, once it cannot raise (it never nests; a decorator costs ~0.5 us)
         self._journal.append(("add_odometry", (agent_id, stamp_s, delta_xyt, cov_xyt), None))
-        agent.last_stamp_us = stamp_us
-        history = agent.history
-        history[stamp_us] = (len(agent.keyframe_stamps_us) - 1, pending)
-        if len(history) % 256 == 0:  # bounded memory even for an agent that never keyframes
-            self._prune_history(agent)
-        # a new keyframe after moving more than d or turning more than theta (or waiting long)
-        max_s = self._keyframe_max_interval_s
-        if (
-            math.hypot(pending[0], pending[1]) > self._keyframe_distance_m
-            or abs(pending[2]) > self._keyframe_angle_rad
-            or (max_s is not None and (stamp_us - agent.keyframe_stamps_us[-1]) * 1e-6 >= max_s)
-        ):
-            self._add_keyframe(agent)
+        if status:
+            self._new_keyframe(agent, stamp_us, tuple(st.closed[0].tolist()))
 
-    def _add_keyframe(self, agent: _Agent) -> int:
-        """Close the pending odometry into a between factor to a new keyframe at the last stamp."""
-        key_prev, stamp_us = agent.latest_key, agent.last_stamp_us
+    def add_step(self, packets: StepPackets) -> list[str]:
+        """One stamp of a fleet in one call: `add_odometry` for each odometry row, then
+        `add_range` for each range, in that order, with the same result and the range outcomes.
+
+        The fleet's per-packet work (composition, history, keyframe tests, range thinning, the
+        keyframes ranges force) is one compiled call (graph/agent_state.py `step`); only what
+        GTSAM builds comes back to Python. Build `packets` with `step_packets`. Everything is
+        checked before anything changes: a refused step leaves the graph as it was.
+        """
+        if self._journal_depth:  # journaled inline (an outermost call: nothing calls it inside)
+            raise GraphError("add_step inside another FleetGraph call")
+        entry = ("add_step", (packets,), None)
+        self._journal.append(entry)
+        st = self._state
+        stamp_us = round(packets.stamp_s * 1e6)  # to_stamp_us, inlined
+        odometry, agents = packets.odometry, packets.agents
+        n_ranges = len(packets.range_m)
+        events = st.events_for(n_ranges)
+        while True:
+            st.serial += 1
+            status, where, n_events = step_unchecked(  # the arrays' types: see agent_state
+                st.ints,
+                st.hist_i,
+                st.hist_f,
+                st.last_range_us,
+                st.count,
+                st.serial,
+                stamp_us,
+                odometry,
+                agents,
+                len(odometry),
+                self._keyframe_distance_m,
+                self._keyframe_angle_rad,
+                self._keyframe_max_interval_s,
+                self._history_us,
+                self._range_min_interval_us,
+                events,
+                st.closed,
+            )
+            if status != HISTORY_FULL:
+                break
+            st.grow_history()
+        if status:
+            self._journal[-1] = (*entry, "raised")
+            raise InputError(self._step_refusal(packets, status, where))
+        outcomes = ["thinned"] * n_ranges
+        if not n_events:
+            if n_ranges:
+                self._counts["ranges_thinned"] += n_ranges
+            return outcomes
+        self._journal_depth = 1
+        try:
+            self._step_events(packets, stamp_us, events[:n_events].tolist(), outcomes)
+        except BaseException:
+            self._journal[-1] = (*entry, "raised")
+            raise
+        finally:
+            self._journal_depth = 0
+        return outcomes
+
+    def _step_events(
+        self, packets: StepPackets, stamp_us: int, events: list[int], outcomes: list[str]
+    ) -> None:
+        """The GTSAM side of a step's events (graph/agent_state.py `step`), in their order."""
+        agents, closed = self._agent_list, self._state.closed
+        first_range = len(packets.odometry)
+        pairs, ranges, sigmas = packets.agents, packets.range_m, packets.range_sigma_m
+        m = 0
+        for e in events:
+            if e >= 0:
+                self._new_keyframe(agents[e], stamp_us, tuple(closed[m].tolist()))
+                m += 1
+                continue
+            r = -1 - e
+            a = agents[pairs[first_range + 2 * r]]
+            b = agents[pairs[first_range + 2 * r + 1]]
+            # both have their latest keyframe at the stamp now (`_key_at` would return them)
+            outcomes[r] = self._range_at(
+                a, b, a.latest_key, b.latest_key, float(ranges[r]), float(sigmas[r])
+            )
+        kept = sum(1 for e in events if e < 0)
+        if kept < len(outcomes):
+            self._counts["ranges_thinned"] += len(outcomes) - kept
+
+    def step_packets(
+        self,
+        stamp_s: float,
+        odometry: Iterable[tuple[str, Any, Any]] = (),
+        ranges: Iterable[tuple[str, str, float, float | None]] = (),
+    ) -> StepPackets:
+        """`add_step`'s input from (agent, delta_xyt, cov_xyt) odometry and (agent, other,
+        range_m, sigma_m or None: the config's) ranges; agent ids checked, arrays converted."""
+        odometry, ranges = list(odometry), list(ranges)
+        rows = [self._agent(a).index for a, _, _ in odometry]
+        for a, b, _, _ in ranges:
+            rows += (self._agent(a).index, self._agent(b).index)
+        packed = np.empty((len(odometry), 12))
+        for row, (_, d, q) in zip(packed, odometry, strict=True):
+            delta, cov = _odometry_arrays(d, q)
+            row[:3], row[3:] = delta, cov.reshape(9)
+        default = self.config.range_sigma_m
+        return StepPackets(
+            stamp_s=float(stamp_s),
+            odometry=packed,
+            agents=np.array(rows, dtype=np.int64),
+            range_m=np.array([r for _, _, r, _ in ranges], dtype=float),
+            range_sigma_m=np.array(
+                [default if s is None else s for _, _, _, s in ranges], dtype=float
+            ),
+        )
+
+    def _step_refusal(self, packets: StepPackets, status: int, where: int) -> str:
+        """What is wrong with a refused step, and how to fix it."""
+        ids, stamp_s = self._agent_list, packets.stamp_s
+        if status == UNKNOWN_AGENT:
+            return (
+                f"step at {stamp_s} s names agent index {packets.agents[where]}, but the graph "
+                f"has {len(ids)} agents: build the step with FleetGraph.step_packets"
+            )
+        if status in (STAMP_NOT_AFTER, DUPLICATE_AGENT):
+            agent = ids[packets.odometry_agents[where]]
+            if status == DUPLICATE_AGENT:
+                return f"step at {stamp_s} s has two odometry rows of {agent.agent_id!r}: one each"
+            last_s = self._state.last_us(agent.index) * 1e-6
+            return (
+                f"odometry of {agent.agent_id!r} at {stamp_s} s is not after its previous stamp "
+                f"{last_s} s: send packets in stamp order"
+            )
+        a, b = (ids[i].agent_id for i in packets.range_agents[where])
+        if status == RANGE_SELF:
+            return f"range from {a!r} to itself: ranges are between two agents"
+        assert status == RANGE_NOT_REACHED, status
+        return (
+            f"range {a!r}-{b!r} at {stamp_s} s: both agents need odometry up to that stamp "
+            "first (an odometry row in the step, or an earlier add_odometry at that stamp)"
+        )
+
+    def _new_keyframe(self, agent: _Agent, stamp_us: int, odometry: Increment) -> int:
+        """The GTSAM side of a keyframe just closed at `stamp_us` (the agent's state already
+        says so): the between factor of the closed odometry and the new pose's guess."""
+        key_prev = agent.latest_key
         stamps = agent.keyframe_stamps_us
         index = len(stamps)
         stamps.append(stamp_us)
         agent.keyframe_by_stamp[stamp_us] = index
         key = agent.latest_key = pose_key(agent.index, index)
-        odometry = agent.pending
         delta = gtsam.Pose2(odometry[0], odometry[1], odometry[2])
         guess = self._new_guesses.get(key_prev)
         if guess is None:
@@ -310,24 +491,20 @@ class FleetGraph:
         self._new_guesses[key] = guess
         factor = factors.keyframe_odometry_factor(key_prev, key, delta, odometry)
         self._new_records.append(_Record(factor, "odometry"))  # `_commit`, inlined
-        agent.pending = IDENTITY
-        agent.history[stamp_us] = (index, IDENTITY)
         return key
 
-    def _prune_history(self, agent: _Agent) -> None:
-        horizon_us = agent.last_stamp_us - self._history_us
-        history = agent.history
-        while history:
-            oldest = next(iter(history))
-            if oldest >= horizon_us:
-                return
-            del history[oldest]
+    def _add_keyframe(self, agent: _Agent) -> int:
+        """Close the pending odometry into a between factor to a new keyframe at the last stamp."""
+        st = self._state
+        close_keyframe(st.ints, st.hist_i, st.hist_f, agent.index, st.closed)
+        odometry: Increment = tuple(st.closed[0].tolist())
+        return self._new_keyframe(agent, st.last_us(agent.index), odometry)
 
     def _key_at(self, agent: _Agent, stamp_us: int) -> int | None:
         """Keyframe key at exactly this stamp, making one at the agent's latest stamp if needed."""
         if stamp_us in agent.keyframe_by_stamp:
             return pose_key(agent.index, agent.keyframe_by_stamp[stamp_us])
-        if stamp_us == agent.last_stamp_us:
+        if stamp_us == self._state.ints[agent.index, LAST_US]:
             return self._add_keyframe(agent)
         return None
 
@@ -336,8 +513,10 @@ class FleetGraph:
         key = self._key_at(agent, stamp_us)
         if key is not None:
             return key, IDENTITY
-        entry = agent.history.get(stamp_us)
-        if entry is None or stamp_us < agent.last_stamp_us - self._history_us:
+        if stamp_us < self._state.last_us(agent.index) - self._history_us:
+            return None
+        entry = self._state.history_at(agent.index, stamp_us)
+        if entry is None:
             return None
         return pose_key(agent.index, entry[0]), entry[1]
 
@@ -357,16 +536,18 @@ class FleetGraph:
         `range_min_interval_s`); that case is decided first and journaled inline (a pair has a
         previous range only if both agents exist and differ, so nothing below could raise).
         """
-        last_us = self._last_range_us.get(
-            (agent_a, agent_b) if agent_a < agent_b else (agent_b, agent_a)
-        )
-        if last_us is not None and round(stamp_s * 1e6) - last_us < self._range_min_interval_us:
-            if not self._journal_depth:  # round(...): to_stamp_us, inlined
-                self._journal.append(
-                    ("add_range", (agent_a, agent_b, stamp_s, range_m, sigma_m), None)
-                )
-            self._counts["ranges_thinned"] += 1
-            return "thinned"
+        agents = self._agents
+        a, b = agents.get(agent_a), agents.get(agent_b)
+        if a is not None and b is not None:
+            last_us = int(self._state.last_range_us[a.index, b.index])
+            # round(...): to_stamp_us, inlined
+            if last_us != NO_STAMP and round(stamp_s * 1e6) - last_us < self._range_min_interval_us:
+                if not self._journal_depth:
+                    self._journal.append(
+                        ("add_range", (agent_a, agent_b, stamp_s, range_m, sigma_m), None)
+                    )
+                self._counts["ranges_thinned"] += 1
+                return "thinned"
         return self._add_range(agent_a, agent_b, stamp_s, range_m, sigma_m)
 
     @_journaled_as("add_range")
@@ -379,16 +560,23 @@ class FleetGraph:
         a = agents.get(agent_a) or self._agent(agent_a)
         b = agents.get(agent_b) or self._agent(agent_b)
         stamp_us = to_stamp_us(stamp_s)
-        pair = (agent_a, agent_b) if agent_a < agent_b else (agent_b, agent_a)
         key_a, key_b = self._key_at(a, stamp_us), self._key_at(b, stamp_us)
         if key_a is None or key_b is None:
             raise InputError(
                 f"range {agent_a!r}-{agent_b!r} at {stamp_s} s: both agents need odometry up to "
                 "that stamp first (add_odometry for every agent, then the ranges)"
             )
-        self._last_range_us[pair] = stamp_us
+        last = self._state.last_range_us
+        last[a.index, b.index] = last[b.index, a.index] = stamp_us
         sigma = sigma_m if sigma_m is not None else self.config.range_sigma_m
-        pending = _PendingRange(agent_a, agent_b, key_a, key_b, range_m, sigma)
+        return self._range_at(a, b, key_a, key_b, range_m, sigma)
+
+    def _range_at(
+        self, a: _Agent, b: _Agent, key_a: int, key_b: int, range_m: float, sigma_m: float
+    ) -> str:
+        """A range that is not thinned, between two keyframes: committed, or buffered while the
+        agents are in different frames (then it may merge them)."""
+        pending = _PendingRange(a.agent_id, b.agent_id, key_a, key_b, range_m, sigma_m)
         if a.frame == b.frame:
             self._commit_range(pending)
             return "committed"
@@ -506,7 +694,7 @@ class FleetGraph:
         )
         threshold = gating.chi2_threshold(self.config.gate_probability, 3)
         if d2 > threshold:
-            stamp_s = agent.last_stamp_us * 1e-6
+            stamp_s = self._state.last_us(agent.index) * 1e-6
             m = RelativePoseMeasurement(
                 agent_id, agent_id, stamp_s, stamp_s, as_xyt(z), cov, provenance="scan-to-map"
             )
@@ -1016,10 +1204,10 @@ class FleetGraph:
         for agent in agents:
             key = agent.latest_key
             at_keyframe = from_arrays(as_xyt(self._estimate(key)), joint.at(key, key))
-            T = compose_increments(at_keyframe, agent.pending)
+            T = compose_increments(at_keyframe, self._state.pending_of(agent.index))
             estimates[agent.agent_id] = PoseEstimate(
                 agent_id=agent.agent_id,
-                stamp_s=agent.last_stamp_us * 1e-6,
+                stamp_s=self._state.last_us(agent.index) * 1e-6,
                 xyt=np.array(T[:3]),
                 cov_xyt=cov_of(T),
                 frame=agent.frame,
@@ -1273,6 +1461,7 @@ JOURNALED_METHODS = frozenset(
     {
         "add_agent",
         "add_odometry",
+        "add_step",
         "add_range",
         "add_relative_pose",
         "add_absolute_pose",

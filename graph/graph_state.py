@@ -35,6 +35,7 @@ import numpy as np
 
 from api.errors import GraphError
 from graph import factor_specs
+from graph.agent_state import NO_STAMP, AgentState
 from graph.odometry_chain import Increment
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -57,6 +58,7 @@ _DERIVED = frozenset(  # rebuilt from the config or by the rebase itself
         "_new_guesses",
         "_journal",
         "_journal_depth",
+        "_agent_list",  # the agents by index
         "_estimates",  # FleetGraph._estimate's memo, emptied by every iSAM2 update
         "_estimates_of",
         "_base",
@@ -73,7 +75,7 @@ _STORED = frozenset(
         "_counts",
         "_candidates",
         "_pending_ranges",
-        "_last_range_us",
+        "_state",  # agents' per-packet state and each pair's last range (graph/agent_state.py)
         "_pending_range_bearings",
         "_last_range_bearing_us",
     }
@@ -268,24 +270,30 @@ def export_state(graph: FleetGraph) -> dict[str, Any]:
     keys = np.array(sorted(map(int, theta.keys())), dtype=np.int64)
     values = np.array([_xyt(theta.atPose2(int(k))) for k in keys], dtype=float).reshape(-1, 3)
     agents = []
+    st = graph._state
     for a in graph._agents.values():
-        hist = a.history
+        hist_stamps, hist_keyframes, hist_increments = st.history(a.index)
         agents.append(
             (
                 a.agent_id,
                 a.index,
                 a.frame,
                 np.array(a.keyframe_stamps_us, dtype=np.int64),
-                a.last_stamp_us,
+                st.last_us(a.index),
                 a.latest_key,
-                np.array(a.pending, dtype=float),
-                np.array(list(hist), dtype=np.int64),
-                np.array([k for k, _ in hist.values()], dtype=np.int64),
-                np.array([inc for _, inc in hist.values()], dtype=float).reshape(-1, 9),
+                np.array(st.pending_of(a.index), dtype=float),
+                hist_stamps,
+                hist_keyframes,
+                hist_increments,
                 np.array(list(a.keyframe_by_stamp.items()), dtype=np.int64).reshape(-1, 2),
                 list(a.merged_by),
             )
         )
+    ids = [a.agent_id for a in graph._agent_list]
+    last_range_us = sorted(
+        ((ids[i], ids[j]) if ids[i] < ids[j] else (ids[j], ids[i])) + (int(s),)
+        for i, j, s in _pairs_with_stamps(st.last_range_us[: st.count, : st.count])
+    )
     candidates = [
         (
             c.agent_a,
@@ -337,7 +345,7 @@ def export_state(graph: FleetGraph) -> dict[str, Any]:
         "counts": list(graph._counts.items()),
         "candidates": candidates,
         "pending_ranges": ranges,
-        "last_range_us": [(a, b, s) for (a, b), s in graph._last_range_us.items()],
+        "last_range_us": last_range_us,
         "pending_range_bearings": range_bearings,
         "last_range_bearing_us": [(a, b, s) for (a, b), s in graph._last_range_bearing_us.items()],
     }
@@ -386,7 +394,7 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
                 removed=bool(removed[i]),
             )
         )
-    agents = {}
+    agents, state_rows = {}, {}
     for (
         agent_id,
         index,
@@ -406,15 +414,41 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
             index=int(index),
             frame=frame,
             keyframe_stamps_us=[int(v) for v in stamps],
-            last_stamp_us=int(last_us),
             latest_key=int(latest_key),
-            pending=_increment(pending),
-            history={
-                int(s): (int(k), _increment(inc))
-                for s, k, inc in zip(hist_stamps, hist_keyframes, hist_increments, strict=True)
-            },
             keyframe_by_stamp={int(s): int(k) for s, k in by_stamp},
             merged_by=list(merged_by),
+        )
+        if len(hist_stamps) != len(hist_keyframes) or len(hist_stamps) != len(hist_increments):
+            raise GraphStateError("an agent's odometry history whose columns disagree in length")
+        hist_stamps = np.asarray(hist_stamps, dtype=np.int64)
+        hist_increments = np.array(
+            [_increment(inc) for inc in hist_increments], dtype=float
+        ).reshape(-1, 9)
+        if (
+            not len(hist_stamps)
+            or int(hist_stamps[-1]) != int(last_us)
+            or tuple(hist_increments[-1].tolist()) != _increment(pending)
+        ):
+            raise GraphStateError(
+                f"agent {agent_id!r}: its odometry history does not end at its last stamp "
+                "with its pending odometry"
+            )
+        hist_keyframes = np.asarray(hist_keyframes, dtype=np.int64)
+        state_rows[int(index)] = (hist_stamps, hist_keyframes, hist_increments)
+    agent_list = sorted(agents.values(), key=lambda a: a.index)
+    if [a.index for a in agent_list] != list(range(len(agent_list))):
+        raise GraphStateError("a graph state whose agent indices are not 0, 1, ... in order")
+    st = AgentState()
+    for agent in agent_list:
+        hist_stamps, hist_keyframes, hist_increments = state_rows[agent.index]
+        st.add(agent.keyframe_stamps_us[0])
+        st.set_agent(
+            agent.index,
+            keyframe_us=agent.keyframe_stamps_us[-1],
+            keyframe_index=len(agent.keyframe_stamps_us) - 1,
+            hist_stamps_us=hist_stamps,
+            hist_keyframes=hist_keyframes,
+            hist_increments=hist_increments,
         )
     rejections = list(state["rejections"])
     counts = Counter(dict(state["counts"]))
@@ -426,7 +460,9 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
         _PendingRange(a, b, int(ka), int(kb), float(r), float(s))
         for a, b, ka, kb, r, s in state["pending_ranges"]
     ]
-    last_range_us = {(a, b): int(s) for a, b, s in state["last_range_us"]}
+    for a, b, s in state["last_range_us"]:
+        i, j = agents[a].index, agents[b].index
+        st.last_range_us[i, j] = st.last_range_us[j, i] = int(s)
     pending_range_bearings = [
         _PendingRangeBearing(
             obs,
@@ -452,16 +488,23 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
     isam = graph._new_isam()
     isam.update(factors, values)  # may raise: then nothing of the graph has changed
     graph._records, graph._agents, graph._rejections = records, agents, rejections
+    graph._agent_list, graph._state = agent_list, st
     graph._counts.clear()
     graph._counts.update(counts)
     graph._candidates, graph._pending_ranges = candidates, pending_ranges
     graph._pending_range_bearings = pending_range_bearings
-    graph._last_range_us, graph._last_range_bearing_us = last_range_us, last_range_bearing_us
+    graph._last_range_bearing_us = last_range_bearing_us
     graph._new_records, graph._new_values, graph._new_guesses = [], gtsam.Values(), {}
     graph._isam = isam
     graph._base = state
     graph._base_records = len(records)
     graph._journal = []
+
+
+def _pairs_with_stamps(last_range_us: np.ndarray) -> list[tuple[int, int, int]]:
+    """(i, j, stamp) of every pair i < j with a last range (graph/agent_state.py NO_STAMP: none)."""
+    i, j = np.nonzero(np.triu(last_range_us != NO_STAMP, k=1))
+    return [(int(a), int(b), int(last_range_us[a, b])) for a, b in zip(i, j, strict=True)]
 
 
 def _increment(values: Any) -> Increment:

@@ -26,6 +26,74 @@ def own_frame(agent_id: str) -> str:
     return f"start:{agent_id}"
 
 
+@dataclass(frozen=True, slots=True)
+class StepPackets:
+    """One stamp of a fleet's odometry and ranges, packed for `FleetGraph.add_step` (build it
+    with `FleetGraph.step_packets`; agents are the graph's indices, the order of add_agent).
+
+    Packed because every array a compiled call takes costs dispatch time (graph/agent_state.py):
+    `odometry` (k, 12) holds each row's body-frame delta (3,) and its covariance Q (3, 3) row
+    by row, `agents` the k rows' agents and then each range's two. The graph's journal keeps
+    the object by reference: do not change its arrays after the call.
+    """
+
+    stamp_s: float
+    odometry: np.ndarray  # (k, 12) float64
+    agents: np.ndarray  # (k + 2 r,) int64
+    range_m: np.ndarray  # (r,) float64
+    range_sigma_m: np.ndarray  # (r,) float64
+
+    def __post_init__(self) -> None:
+        """Checks the shapes and keeps read-only C-ordered copies: `add_step` hands these
+        arrays to compiled code without checking them again."""
+        odometry = np.array(self.odometry, dtype=np.float64, order="C")
+        agents = np.array(self.agents, dtype=np.int64, order="C")
+        range_m = np.array(self.range_m, dtype=np.float64, order="C")
+        sigma = np.array(self.range_sigma_m, dtype=np.float64, order="C")
+        if odometry.size == 0:
+            odometry = odometry.reshape(0, 12)
+        k, r = len(odometry), len(range_m)
+        if odometry.ndim != 2 or odometry.shape[1] != 12:
+            raise ValueError(
+                f"odometry must be (k, 12): delta and Q row by row, got {odometry.shape}"
+            )
+        if agents.shape != (k + 2 * r,) or sigma.shape != (r,) or range_m.ndim != 1:
+            raise ValueError(
+                f"agents must be (k + 2 r,) = ({k + 2 * r},) for {k} odometry rows and {r} "
+                f"ranges, got {agents.shape}; range_sigma_m ({r},), got {sigma.shape}"
+            )
+        if not np.isfinite(odometry).all() or not np.isfinite(range_m).all():
+            raise ValueError("odometry and ranges must be finite numbers")
+        if not (sigma > 0).all() or not np.isfinite(sigma).all():
+            raise ValueError("range_sigma_m must be positive and finite")
+        for name, value in (
+            ("stamp_s", float(self.stamp_s)),
+            ("odometry", odometry),
+            ("agents", agents),
+            ("range_m", range_m),
+            ("range_sigma_m", sigma),
+        ):
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False
+            object.__setattr__(self, name, value)
+
+    @property
+    def odometry_agents(self) -> np.ndarray:
+        return self.agents[: len(self.odometry)]
+
+    @property
+    def range_agents(self) -> np.ndarray:
+        return self.agents[len(self.odometry) :].reshape(-1, 2)
+
+    @property
+    def delta_xyt(self) -> np.ndarray:
+        return self.odometry[:, :3]
+
+    @property
+    def cov_xyt(self) -> np.ndarray:
+        return self.odometry[:, 3:].reshape(-1, 3, 3)
+
+
 @dataclass(frozen=True)
 class RelativePoseMeasurement:
     """T_a_b: pose of agent b at stamp_b_s in the body frame of agent a at stamp_a_s.

@@ -31,10 +31,11 @@ def test_speed_reports_ours_bare_ratio_marginals_and_memory() -> None:
         "peak_rss_mb",
     }
     assert row["ratio"] > 0 and row["peak_rss_mb"] > 0
-    assert set(row["gc_ms"]) == {"ours", "bare_loop", "update_only"}
+    assert set(row["gc_ms"]) == {"ours", "per_packet", "bare_loop", "update_only"}
+    assert row["ratio_per_packet"] > 0 and row["per_packet_ms_median"] >= 0
     # where our side's time goes: the parts add up to the pass's total, iSAM2 the largest here
     phases = row["ours_phases"]
-    parts = ("odometry_ms", "ranges_ms", "update_python_ms", "isam2_update_ms")
+    parts = ("step_ms", "update_python_ms", "isam2_update_ms")
     assert abs(sum(phases[k] for k in parts) - phases["total_ms"]) < 1e-9 * phases["total_ms"]
     assert all(phases[k] >= 0 for k in parts) and phases["isam2_update_ms"] > 0
     assert phases["odometry_packets"] == 3 * row["steps"]

@@ -317,20 +317,25 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
     # sides keep one iSAM2 fed the identical updates; with it, measured apart (`*_default_*`)
     cfg.graph = cfg.graph.model_copy(update={"rebase_every_factors": None})
     steps_ops = _speed_ops(run)
+    packets = _speed_packets(run, steps_ops, cfg.graph)
     # first our layer alone (`ours_phases`), recording what it hands iSAM2 at every stamp: the
     # bare sides are fed these updates, so each side can take any place in a stamp's order
-    phases, recorded, last_keys = _ours_phases(run, steps_ops, cfg.graph)
-    fg = FleetGraph(cfg.graph)
+    phases, recorded, last_keys = _ours_phases(run, packets, cfg.graph)
+    fg, fp = FleetGraph(cfg.graph), FleetGraph(cfg.graph)  # per stamp / per packet
     recorder = _RecordingISAM2(fg._isam)  # noqa: SLF001 - record what our layer hands iSAM2
     fg._isam = recorder  # type: ignore[assignment]  # noqa: SLF001
+    recorder_p = _RecordingISAM2(fp._isam)  # noqa: SLF001
+    fp._isam = recorder_p  # type: ignore[assignment]  # noqa: SLF001
     bare = _BareISAM2(cfg.graph)
     loop = _BareISAM2(cfg.graph)
-    _add_agents(fg, run)
-    fg.update()
+    for graph in (fg, fp):
+        _add_agents(graph, run)
+        graph.update()
     for side in (bare, loop):  # the agents' priors, before the timed loop
         side.step(recorded[0])
         side.count(recorded[0])
     recorder.take()
+    recorder_p.take()
     plain = [plain_updates(updates) for updates in recorded]
     # The simulated run, its decoded packets and the imported modules (~2e5 objects) belong to
     # neither side: frozen out of the garbage collector, so that a full collection triggered
@@ -339,20 +344,17 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
     # allocate from here on.
     gc.collect()
     gc.freeze()
-    sides = ("ours", "bare", "loop")
+    sides = ("ours", "bare", "loop", "packet")
     ms: dict[str, list[float]] = {k: [] for s in sides for k in (s, f"{s}_wall")}
     marg_ms, bare_marg_ms = [], []
     clock, wall = time.thread_time, time.perf_counter
     gc_clock = _GCClock()
     gc_ms = dict.fromkeys(sides, 0.0)
 
-    def run_ours(stamp: float, odometry: list[Any], ranges: list[Any]) -> None:
+    def run_ours(step: Any) -> None:
         g0 = gc_clock.ms
         t0, w0 = clock(), wall()
-        for agent, delta, cov in odometry:
-            fg.add_odometry(agent, stamp, delta, cov)
-        for agent, other, range_m in ranges:
-            fg.add_range(agent, other, stamp, range_m, 0.133)
+        fg.add_step(step)
         fg.update()
         ms["ours"].append((clock() - t0) * 1e3)
         ms["ours_wall"].append((wall() - w0) * 1e3)
@@ -360,6 +362,19 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
         t1 = clock()
         fg.latest_estimates()
         marg_ms.append((clock() - t1) * 1e3)
+
+    def run_packets(stamp: float, odometry: list[Any], ranges: list[Any]) -> None:
+        g0 = gc_clock.ms
+        t0, w0 = clock(), wall()
+        for agent, delta, cov in odometry:
+            fp.add_odometry(agent, stamp, delta, cov)
+        for agent, other, range_m in ranges:
+            fp.add_range(agent, other, stamp, range_m, 0.133)
+        fp.update()
+        ms["packet"].append((clock() - t0) * 1e3)
+        ms["packet_wall"].append((wall() - w0) * 1e3)
+        gc_ms["packet"] += gc_clock.ms - g0
+        fp.latest_estimates()
 
     def run_bare(updates: list[Any], last: list[int]) -> None:
         g0 = gc_clock.ms
@@ -383,21 +398,24 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
         loop.readout(last)
         loop.count(updates)
 
-    # the three sides in turn in every place: stamp k runs them in the k-th of the six orders
-    orders = list(itertools.permutations(range(3)))
+    # the four sides in turn in every place: stamp k runs them in the k-th of the 24 orders
+    orders = list(itertools.permutations(range(4)))
     for k, stamp in enumerate(sorted(steps_ops)[1:], start=1):
         odometry, ranges = steps_ops[stamp]
         updates, last = recorded[k], last_keys[k]
         for side_index in orders[k % len(orders)]:
             if side_index == 0:
-                run_ours(stamp, odometry, ranges)
+                run_ours(packets[stamp])
             elif side_index == 1:
                 run_bare(updates, last)
-            else:
+            elif side_index == 2:
                 run_loop(plain[k], updates, last)
-        mine = recorder.take()  # ours made what its pass alone made (checked untimed)
-        if [_sizes(u) for u in mine] != [_sizes(u) for u in updates]:
-            raise AssertionError(f"bench graph: our layer's updates differ at stamp {stamp}")
+            else:
+                run_packets(stamp, odometry, ranges)
+        # both of ours made what the pass alone made (checked untimed)
+        for made in (recorder.take(), recorder_p.take()):
+            if [_sizes(u) for u in made] != [_sizes(u) for u in updates]:
+                raise AssertionError(f"bench graph: our layer's updates differ at stamp {stamp}")
     gc_clock.stop()
     gc.unfreeze()
     counts = fg.counts()
@@ -414,8 +432,8 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
     )
     assert gap < 1e-6, f"bare loop diverged from the recorded updates by {gap}"
     # and our layer's iSAM2, fed by itself, is the update-only one's, fed the first pass's
-    ours_isam = recorder._inner  # noqa: SLF001
-    assert all((_xyt(ours_isam, k) == _xyt(bare.isam, k)).all() for k in last), "ours differs"
+    for ours_isam in (recorder._inner, recorder_p._inner):  # noqa: SLF001
+        assert all((_xyt(ours_isam, k) == _xyt(bare.isam, k)).all() for k in last), "differs"
     total = {k: float(np.sum(v)) for k, v in ms.items()}
     result = {
         "agents": agents,
@@ -430,27 +448,38 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
         "update_only_ms_mean": float(np.mean(ms["bare"])),
         "ratio_update_only": total["ours"] / total["bare"],
         "ratio_update_only_wall": total["ours_wall"] / total["bare_wall"],
+        "per_packet_ms_median": float(np.median(ms["packet"])),
+        "ratio_per_packet": total["packet"] / total["loop"],
+        "ratio_per_packet_wall": total["packet_wall"] / total["loop_wall"],
         "marginals_ms_median": float(np.median(marg_ms)),
         "bare_marginals_ms_median": float(np.median(bare_marg_ms)),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "factors": int(counts["factors"]),
-        "gc_ms": {"ours": gc_ms["ours"], "bare_loop": gc_ms["loop"], "update_only": gc_ms["bare"]},
-        "note": "ratio = total thread CPU time of our graph layer / that of a bare GTSAM loop "
+        "gc_ms": {
+            "ours": gc_ms["ours"],
+            "per_packet": gc_ms["packet"],
+            "bare_loop": gc_ms["loop"],
+            "update_only": gc_ms["bare"],
+        },
+        "note": "ratio = total thread CPU time of our graph layer (FleetGraph.add_step with a "
+        "stamp's packets, then update()) / that of a bare GTSAM loop "
         "building the identical factors and values from their numbers and updating iSAM2; "
         "ratio_update_only = ours / bare ISAM2.update calls on the recorded objects; "
-        "interleaved per stamp, the three sides' order cycling through all six permutations, "
+        "ratio_per_packet: our layer through its per-packet calls (add_odometry, add_range) "
+        "instead, on its own graph; "
+        "interleaved per stamp, the four sides' order cycling through all 24 permutations, "
         "bare sides fed the updates ours made in its ours_phases pass (*_wall: wall clock); "
         "medians include stamps where keyframing adds nothing; objects made before the timed "
         "loop are frozen out of the garbage collector (gc.freeze), gc_ms: collections inside "
         "each side's timed region; "
         "rebases off; *_default_config (--with-rebase): ours alone with the default config "
         "(rebases on), run after the interleaved loop, against the same bare loop total; "
-        "ours_phases: ours alone, first, split into its odometry, range and update calls "
+        "ours_phases: ours alone, first, split into its add_step and update calls "
         "(iSAM2 update timed apart), shares of that pass's total",
     }
     result["ours_phases"] = phases
     if with_rebase and default_graph.rebase_every_factors is not None:
-        ours_default_ms, rebases = _ours_alone(run, steps_ops, default_graph)
+        ours_default_ms, rebases = _ours_alone(run, packets, default_graph)
         result["ours_default_config_ms_mean"] = float(np.mean(ours_default_ms))
         result["ratio_default_config"] = float(np.sum(ours_default_ms)) / total["loop"]
         result["rebases_default_config"] = rebases
@@ -486,17 +515,33 @@ def _sizes(update: tuple[Any, Any]) -> tuple[int | None, int | None]:
     return (None if graph is None else graph.size(), None if values is None else values.size())
 
 
-def _ours_phases(
+def _speed_packets(
     run: RunLog, steps_ops: dict[float, tuple[list[Any], list[Any]]], graph_cfg: Any
+) -> dict[float, Any]:
+    """Each stamp's packets as `FleetGraph.add_step` takes them (`step_packets`: the ids turned
+    into the graph's agent indices, the same in every graph made by `_add_agents`), made once
+    before every timed loop, as the packets' decoding is."""
+    from graph.fleet_graph import FleetGraph
+
+    fg = FleetGraph(graph_cfg)
+    _add_agents(fg, run)
+    return {
+        stamp: fg.step_packets(stamp, odometry, [(a, b, r, 0.133) for a, b, r in ranges])
+        for stamp, (odometry, ranges) in steps_ops.items()
+    }
+
+
+def _ours_phases(
+    run: RunLog, packets: dict[float, Any], graph_cfg: Any
 ) -> tuple[dict[str, Any], list[list[tuple[Any, Any]]], list[list[int]]]:
     """Where our layer's time goes: FleetGraph alone, before the interleaved loop, on the same
     stamps and config (rebases off), with the same untimed readout after each stamp.
 
-    Per stamp three clocks (thread CPU time): the `add_odometry` calls (with the keyframes they
-    close), the `add_range` calls (thinning, forced keyframes, range factors), `update()`; inside
+    Per stamp two clocks (thread CPU time): `add_step` (the compiled per-packet work, then the
+    keyframes it closed and the ranges it kept, built in GTSAM) and `update()`; inside
     `update()` the iSAM2 update calls are timed apart (`isam2_update_ms`; `update_python_ms` is
     the rest: graph assembly and bookkeeping). `*_share`: each part's fraction of this pass's
-    total. Alone, our layer does not run as it does interleaved with the two bare iSAM2s (their
+    total. Alone, our layer does not run as it does interleaved with the bare iSAM2s (their
     work evicts its caches), so compare the shares, not `total_ms`, with the interleaved `ratio`.
 
     Also returns what this pass handed iSAM2, per step (step 0: the agents' priors, then one per
@@ -513,27 +558,22 @@ def _ours_phases(
     recorded = [timed.take()]
     last_keys = [[fg.keyframe_keys(a)[-1] for a in run.agents]]
     timed.ms = 0.0
-    ms = {"odometry_ms": 0.0, "ranges_ms": 0.0, "update_ms": 0.0}
+    ms = {"step_ms": 0.0, "update_ms": 0.0}
     n_odometry = n_ranges = 0
     clock = time.thread_time
     gc.collect()
     gc.freeze()  # as in `_speed`
-    for stamp in sorted(steps_ops)[1:]:
-        odometry, ranges = steps_ops[stamp]
+    for stamp in sorted(packets)[1:]:
+        step = packets[stamp]
         t0 = clock()
-        for agent, delta, cov in odometry:
-            fg.add_odometry(agent, stamp, delta, cov)
+        fg.add_step(step)
         t1 = clock()
-        for agent, other, range_m in ranges:
-            fg.add_range(agent, other, stamp, range_m, 0.133)
-        t2 = clock()
         fg.update()
-        t3 = clock()
-        ms["odometry_ms"] += (t1 - t0) * 1e3
-        ms["ranges_ms"] += (t2 - t1) * 1e3
-        ms["update_ms"] += (t3 - t2) * 1e3
-        n_odometry += len(odometry)
-        n_ranges += len(ranges)
+        t2 = clock()
+        ms["step_ms"] += (t1 - t0) * 1e3
+        ms["update_ms"] += (t2 - t1) * 1e3
+        n_odometry += len(step.odometry)
+        n_ranges += len(step.range_m)
         fg.latest_estimates()
         recorded.append(timed.take())
         last_keys.append([fg.keyframe_keys(a)[-1] for a in run.agents])
@@ -543,7 +583,7 @@ def _ours_phases(
     out["isam2_update_ms"] = timed.ms
     out["update_python_ms"] = ms["update_ms"] - timed.ms
     out["total_ms"] = sum(ms.values())
-    for k in ("odometry_ms", "ranges_ms", "update_python_ms", "isam2_update_ms"):
+    for k in ("step_ms", "update_python_ms", "isam2_update_ms"):
         out[k.replace("_ms", "_share")] = out[k] / out["total_ms"]
     out["odometry_packets"] = n_odometry
     out["range_calls"] = n_ranges
@@ -552,9 +592,7 @@ def _ours_phases(
     return out, recorded, last_keys
 
 
-def _ours_alone(
-    run: RunLog, steps_ops: dict[float, tuple[list[Any], list[Any]]], graph_cfg: Any
-) -> tuple[list[float], int]:
+def _ours_alone(run: RunLog, packets: dict[float, Any], graph_cfg: Any) -> tuple[list[float], int]:
     """Per-stamp thread CPU time (ms) of FleetGraph alone, as timed in `_speed` (same readout
     after each stamp, untimed), and how many rebases it made."""
     from graph.fleet_graph import FleetGraph
@@ -565,13 +603,9 @@ def _ours_alone(
     clock = time.thread_time
     gc.collect()
     gc.freeze()  # as in `_speed`
-    for stamp in sorted(steps_ops)[1:]:
-        odometry, ranges = steps_ops[stamp]
+    for stamp in sorted(packets)[1:]:
         t0 = clock()
-        for agent, delta, cov in odometry:
-            fg.add_odometry(agent, stamp, delta, cov)
-        for agent, other, range_m in ranges:
-            fg.add_range(agent, other, stamp, range_m, 0.133)
+        fg.add_step(packets[stamp])
         fg.update()
         out.append((clock() - t0) * 1e3)
         fg.latest_estimates()

@@ -208,8 +208,11 @@ def test_odometry_history_stays_bounded_without_keyframes() -> None:
     graph.add_agent("a", np.zeros(3))
     for k in range(1, 3001):
         graph.add_odometry("a", 0.01 * k, np.zeros(3), TINY_COV)
-    history = graph._agents["a"].history  # noqa: SLF001 - memory is what is asserted
-    assert len(history) <= 101 + 256
+    state = graph._state  # noqa: SLF001 - memory is what is asserted
+    stamps_us, _, _ = state.history(graph._agents["a"].index)  # noqa: SLF001
+    # 101 packets lie within the 1 s horizon; a full row drops older ones, else doubles
+    assert len(stamps_us) <= 2 * 101 and state.history_capacity <= 256
+    assert stamps_us[-1] == 30_000_000 and (np.diff(stamps_us) == 10_000).all()
     assert graph.counts()["keyframes"] == 1
 
 
