@@ -222,13 +222,32 @@ class GraphEstimator:
         return any(agent_id in pk for s, pk in self._pending.items() if s >= stamp_us)
 
     def _apply_stamp(self, stamp_us: int, packets: dict[str, MeasurementPacket]) -> None:
+        """One stamp of the fleet: every agent's motion, then the inter-agent measurements.
+
+        The odometry goes to the graph as one `FleetGraph.add_step` (one compiled call for the
+        fleet), and the ranges join it when nothing else of the stamp must come between them
+        (range-bearings, landmark ranges, injected false factors, an agent without motion at the
+        stamp): the graph is then the one the per-packet calls give, bit for bit, in either case.
+        """
         ordered = [packets[a] for a in self._agents if a in packets]
         stamp_s = ordered[0].stamp_s  # the sender's float stamp, not a rounded copy
+        rows: list[tuple[str, np.ndarray, np.ndarray]] = []
         for p in ordered:
-            self._apply_motion(p, stamp_s)
+            self._apply_motion(p, stamp_s, rows)
         here = {p.agent_id for p in ordered}
-        for p in ordered:
-            self._apply_inter_agent(p, stamp_s, here)
+        moved = {a for a, log in self._agents.items() if log.last_applied_us == stamp_us}
+        ranges, unsynchronised = self._stamp_ranges(ordered, here)
+        together = (
+            self._fusion.false_factor_fraction <= 0
+            and not any(p.range_bearings or p.landmark_ranges for p in ordered)
+            and all(a in moved and b in moved for a, b, _, _ in ranges)
+        )
+        self._graph.add_step(self._graph.step_packets(stamp_s, rows, ranges if together else ()))
+        if together and unsynchronised:
+            self._counts["ranges_unsynchronised"] += unsynchronised
+        if not together:
+            for p in ordered:
+                self._apply_inter_agent(p, stamp_s, here)
         self._graph.update()
         if self._use_icp or self._frontend is not None or self._fusion.use_map:
             estimates = self._graph.latest_estimates()
@@ -268,26 +287,48 @@ class GraphEstimator:
         self._window_start_s = stamp_s
         self._counts["reanchors"] += 1
 
-    def _apply_motion(self, p: MeasurementPacket, stamp_s: float) -> None:
+    def _stamp_ranges(
+        self, ordered: list[MeasurementPacket], here: set[str]
+    ) -> tuple[list[tuple[str, str, float, float]], int]:
+        """The stamp's agent-to-agent ranges in packet order, as `add_range` takes them, and how
+        many name an agent without a packet at the stamp (`_apply_inter_agent` skips those)."""
+        out, skipped = [], 0
+        for p in ordered if self._use_ranges else []:
+            default = self._agents[p.agent_id].spec.range_sigma_m
+            for r in p.ranges:
+                if r.to_agent not in here or r.to_agent not in self._agents:
+                    skipped += 1
+                else:
+                    out.append((p.agent_id, r.to_agent, r.range_m, r.sigma_m or default))
+        return out, skipped
+
+    def _apply_motion(
+        self, p: MeasurementPacket, stamp_s: float, rows: list[tuple[str, np.ndarray, np.ndarray]]
+    ) -> None:
+        """An agent's motion at a stamp: registered in the graph at its first packet, else its
+        odometry appended to `rows` (the stamp's `add_step`)."""
         log = self._agents[p.agent_id]
         kiss_step = self._kiss_step(log, p) or self._scan_step(log, p)
         if not log.started:
             sp = log.spec.start_pose
             start = None if sp is None else np.array([sp.x, sp.y, sp.theta])
+            if rows:  # the odometry before it first, in packet order (the graph's factor order)
+                self._graph.add_step(self._graph.step_packets(stamp_s, rows))
+                rows.clear()
             self._graph.add_agent(p.agent_id, start, stamp_s=stamp_s)
             log.started = True
             log.stretch_start_s = stamp_s
             delta, cov = np.zeros(3), np.zeros((3, 3))
         elif kiss_step is not None:
             delta, cov = kiss_step
-            self._graph.add_odometry(p.agent_id, stamp_s, delta, cov)
+            rows.append((p.agent_id, delta, cov))
             self._counts["odometry_kiss_icp" if log.kiss else "odometry_scan_icp"] += 1
         elif p.odometry is None:
             self._counts["packets_without_odometry"] += 1
             return
         else:
             delta, cov = odometry_increment(p.odometry, log.spec.odometry_noise)
-            self._graph.add_odometry(p.agent_id, stamp_s, delta, cov)
+            rows.append((p.agent_id, delta, cov))
         log.last_applied_us = to_stamp_us(stamp_s)
         log.stamps_s.append(stamp_s)
         log.deltas.append(delta)

@@ -66,6 +66,7 @@ from api.errors import GPCError
 from gpc_server.config import GPCConfig
 from graph.config import GraphConfig
 from graph.fleet_graph import FleetGraph
+from graph.types import StepPackets
 
 FORMAT = 1
 _PACKAGES = ("gpc_server.", "graph.", "api.", "frontend_model.")
@@ -380,6 +381,8 @@ def _decode(obj: Any) -> Any:
         _memo.decoded[obj["id"]] = inst
         for k, v in obj["fields"].items():
             object.__setattr__(inst, k, _decode(v))
+        if cls is StepPackets:  # its arrays go to compiled code unchecked: check them again
+            inst.__post_init__()
         return inst
     raise NotSnapshotable(f"unknown snapshot node with keys {sorted(obj)[:5]}")
 

@@ -176,6 +176,27 @@ def test_a_journal_that_does_not_replay_falls_back_with_the_reason(
         restore(fresh, msgpack.packb(doc, use_bin_type=True))
 
 
+def test_a_snapshot_step_whose_arrays_do_not_fit_is_refused_before_it_reaches_compiled_code(
+    three_agent_fleet: RunLog,
+) -> None:
+    """`FleetGraph.add_step` hands its packets' arrays to compiled code unchecked: a snapshot
+    must not smuggle in arrays that StepPackets did not check (here odometry flattened)."""
+    est = fed("odom-range", three_agent_fleet, 30)
+    doc = msgpack.unpackb(capture(est))
+    steps = [
+        e["__tuple__"][1]["__tuple__"][0]
+        for e in doc["attrs"]["_graph"]["journal"]
+        if e["__tuple__"][0] == "add_step"
+    ]
+    steps = [step for step in steps if step["fields"]["odometry"]["shape"][0] > 0]
+    assert steps and steps[0]["__dc__"] == "graph.types:StepPackets"
+    odometry = steps[0]["fields"]["odometry"]
+    odometry["shape"] = [int(np.prod(odometry["shape"]))]
+    fresh = make_estimator("odom-range", three_agent_fleet.header.meta, GPCConfig())
+    with pytest.raises(NotSnapshotable, match=r"does not decode.*odometry must be \(k, 12\)"):
+        restore(fresh, msgpack.packb(doc, use_bin_type=True))
+
+
 @pytest.mark.parametrize("method", ["odom-range-icp"])
 def test_a_graph_fleet_restarts_from_its_snapshot_to_the_never_stopped_estimates(
     tmp_path: Path, three_agent_fleet: RunLog, method: str
@@ -202,7 +223,7 @@ def test_the_graph_of_an_icp_fleet_rebuilt_from_its_journal_is_the_live_graph_bi
     readouts replay in full, marginals included."""
     est = fed("odom-range-icp", three_agent_fleet, len(three_agent_fleet.packets))
     journal = est._graph.journal()
-    assert {"latest_estimates", "add_range", "update"} <= {e[0] for e in journal}
+    assert {"latest_estimates", "add_step", "update"} <= {e[0] for e in journal}
     rebuilt = FleetGraph.from_journal(journal, est._graph.config)
     assert [e[0] for e in rebuilt.journal()] == [e[0] for e in journal]
     assert_same_graph(rebuilt, est._graph, list(three_agent_fleet.agents))
