@@ -62,8 +62,9 @@ class AgentState:
         self.hist_i = np.zeros((agents, history, 2), dtype=np.int64)
         self.hist_f = np.zeros((agents, history, 9))
         self.last_range_us = np.full((agents, agents), NO_STAMP, dtype=np.int64)
-        # the odometry of the keyframes a call closed, row by row
-        self.closed = np.zeros((agents, 9))
+        # the odometry of the keyframes a call closed, row by row: pose and covariance
+        self.closed = np.zeros((agents, 3))
+        self.closed_cov = np.zeros((agents, 3, 3))
 
     @property
     def capacity(self) -> int:
@@ -188,13 +189,26 @@ def _make_room(ints, hist_i, hist_f, i, horizon_us):
 
 
 @njit(cache=True, nogil=True)
-def _apply(ints, hist_i, hist_f, i, stamp_us, d, q, dist_m, angle_rad, max_s, out):
+def _put(T, out, out_cov):
+    """An Increment (9,) as the pose (3,) and covariance (3, 3) of a keyframe's factor."""
+    out[0], out[1], out[2] = T[0], T[1], T[2]
+    out_cov[0, 0] = T[3]
+    out_cov[0, 1] = out_cov[1, 0] = T[4]
+    out_cov[0, 2] = out_cov[2, 0] = T[5]
+    out_cov[1, 1] = T[6]
+    out_cov[1, 2] = out_cov[2, 1] = T[7]
+    out_cov[2, 2] = T[8]
+
+
+@njit(cache=True, nogil=True)
+def _apply(ints, hist_i, hist_f, i, stamp_us, d, q, dist_m, angle_rad, max_s, out, out_cov):
     """One packet of agent i (checked, with room): compose it onto the pending odometry, add
     its history entry, decide a keyframe.
 
     Returns True when the motion since the latest keyframe closes a new one at this stamp
     (moved more than d, turned more than theta, or waited `max_s`, NaN: never): then the closed
-    odometry goes to `out` (9,) and the new entry is the keyframe's (identity odometry).
+    odometry goes to `out` (3,) and `out_cov` (3, 3) and the new entry is the keyframe's
+    (identity odometry).
     """
     n = ints[i, HIST_LEN]
     p = hist_f[i, n - 1]
@@ -212,8 +226,8 @@ def _apply(ints, hist_i, hist_f, i, stamp_us, d, q, dist_m, angle_rad, max_s, ou
         ints[i, KF_INDEX] = k
         ints[i, KF_US] = stamp_us
         hist_i[i, n, 1] = k
+        _put(T, out, out_cov)
         for c in range(9):
-            out[c] = T[c]
             hist_f[i, n, c] = 0.0
     else:
         hist_i[i, n, 1] = ints[i, KF_INDEX]
@@ -223,30 +237,32 @@ def _apply(ints, hist_i, hist_f, i, stamp_us, d, q, dist_m, angle_rad, max_s, ou
 
 
 @njit(cache=True, nogil=True)
-def _close(ints, hist_i, hist_f, i, out):
+def _close(ints, hist_i, hist_f, i, out, out_cov):
     """Close agent i's pending odometry into a keyframe at its last stamp (its odometry to
-    `out` (9,)); returns the new keyframe index."""
+    `out` (3,) and `out_cov` (3, 3)); returns the new keyframe index."""
     k = ints[i, KF_INDEX] + 1
     ints[i, KF_INDEX] = k
     ints[i, KF_US] = ints[i, LAST_US]
     n = ints[i, HIST_LEN] - 1  # the latest entry is at the last stamp
     hist_i[i, n, 1] = k
+    _put(hist_f[i, n], out, out_cov)
     for c in range(9):
-        out[c] = hist_f[i, n, c]
         hist_f[i, n, c] = 0.0
     return k
 
 
 @njit(
     "int64(int64[:, ::1], int64[:, :, ::1], float64[:, :, ::1], int64, int64, "
-    "float64[::1], float64[:, ::1], float64, float64, float64, int64, float64[:, ::1])",
+    "float64[::1], float64[:, ::1], float64, float64, float64, int64, float64[:, ::1], "
+    "float64[:, :, ::1])",
     cache=True,
     nogil=True,
 )
 def odometry_packet(ints, hist_i, hist_f, i, stamp_us, d, q, dist_m, angle_rad, max_s, horizon_us,
-                    closed):  # fmt: skip
+                    closed, closed_cov):  # fmt: skip
     """`FleetGraph.add_odometry`'s kernel: 0 (no keyframe), -1 (a keyframe closed: its odometry
-    is in `closed[0]`), or a status code with nothing changed (STAMP_NOT_AFTER, HISTORY_FULL).
+    is in `closed[0]`, `closed_cov[0]`), or a status code with nothing changed
+    (STAMP_NOT_AFTER, HISTORY_FULL).
     A ValueError for a delta that is not (3,) or a covariance that is not (3, 3)."""
     if d.shape[0] != 3 or q.shape[0] != 3 or q.shape[1] != 3:
         raise ValueError("odometry needs a delta of 3 and a covariance of 3x3 values")
@@ -254,20 +270,22 @@ def odometry_packet(ints, hist_i, hist_f, i, stamp_us, d, q, dist_m, angle_rad, 
         return STAMP_NOT_AFTER
     if not _make_room(ints, hist_i, hist_f, i, horizon_us):
         return HISTORY_FULL
-    if _apply(ints, hist_i, hist_f, i, stamp_us, d, q, dist_m, angle_rad, max_s, closed[0]):
+    if _apply(ints, hist_i, hist_f, i, stamp_us, d, q, dist_m, angle_rad, max_s, closed[0],
+              closed_cov[0]):  # fmt: skip
         return -1
     return 0
 
 
 @njit(
-    "int64(int64[:, ::1], int64[:, :, ::1], float64[:, :, ::1], int64, float64[:, ::1])",
+    "int64(int64[:, ::1], int64[:, :, ::1], float64[:, :, ::1], int64, float64[:, ::1], "
+    "float64[:, :, ::1])",
     cache=True,
     nogil=True,
 )
-def close_keyframe(ints, hist_i, hist_f, i, closed):
+def close_keyframe(ints, hist_i, hist_f, i, closed, closed_cov):
     """A keyframe at agent i's last stamp (a range or relative pose needs a pose there): its
-    odometry to `closed[0]`; returns the new keyframe index."""
-    return _close(ints, hist_i, hist_f, i, closed[0])
+    odometry to `closed[0]`, `closed_cov[0]`; returns the new keyframe index."""
+    return _close(ints, hist_i, hist_f, i, closed[0], closed_cov[0])
 
 
 _I64, _F64 = nb_types.int64, nb_types.float64
@@ -289,12 +307,14 @@ _STEP_SIGNATURE = nb_types.UniTuple(_I64, 3)(
     _I64,  # min_range_us
     _I64[::1],  # events
     _F64[:, ::1],  # closed
+    _F64[:, :, ::1],  # closed_cov
 )
 
 
 @njit(_STEP_SIGNATURE, cache=True, nogil=True)
 def step(ints, hist_i, hist_f, last_range_us, n_agents, serial, stamp_us, odometry, agents, k,
-         dist_m, angle_rad, max_s, horizon_us, min_range_us, events, closed):  # fmt: skip
+         dist_m, angle_rad, max_s, horizon_us, min_range_us, events, closed,
+         closed_cov):  # fmt: skip
     """`FleetGraph.add_step`'s kernel: one stamp's odometry of k agents, then its ranges.
 
     `odometry` (k, 12): each row's delta (3,) and covariance (3, 3) row by row; `agents`: the
@@ -310,8 +330,9 @@ def step(ints, hist_i, hist_f, last_range_us, n_agents, serial, stamp_us, odomet
 
     Returns (status, index of the offending row or range, events): status 0 when done, and
     then `events[:n]` lists what the caller builds in GTSAM, in order: an agent index a >= 0
-    for a keyframe closed (its odometry in `closed`, one row per keyframe, in order), -1 - r for
-    range r kept (after its keyframes). Otherwise a status code, and nothing changed.
+    for a keyframe closed (its odometry in `closed` and `closed_cov`, one row per keyframe, in
+    order), -1 - r for range r kept (after its keyframes). Otherwise a status code, and
+    nothing changed.
     """
     if odometry.shape[0] != k or odometry.shape[1] != 12 or (agents.shape[0] - k) % 2:
         raise ValueError("a step needs k odometry rows of 12 and k + 2 r agents")
@@ -341,7 +362,7 @@ def step(ints, hist_i, hist_f, last_range_us, n_agents, serial, stamp_us, odomet
         i = agents[r]
         row = odometry[r]
         if _apply(ints, hist_i, hist_f, i, stamp_us, row[:3], row[3:].reshape((3, 3)), dist_m,
-                  angle_rad, max_s, closed[m]):  # fmt: skip
+                  angle_rad, max_s, closed[m], closed_cov[m]):  # fmt: skip
             events[n] = i
             n += 1
             m += 1
@@ -353,7 +374,7 @@ def step(ints, hist_i, hist_f, last_range_us, n_agents, serial, stamp_us, odomet
         last_range_us[a, b] = last_range_us[b, a] = stamp_us
         for j in (a, b):
             if ints[j, KF_US] != stamp_us:
-                _close(ints, hist_i, hist_f, j, closed[m])
+                _close(ints, hist_i, hist_f, j, closed[m], closed_cov[m])
                 events[n] = j
                 n += 1
                 m += 1
@@ -376,15 +397,15 @@ def _warm_up() -> None:
     i, j = s.add(0), s.add(0)
     odometry_packet(
         s.ints, s.hist_i, s.hist_f, i, 1, np.zeros(3), np.zeros((3, 3)), 1.0, 1.0, math.nan, 10,
-        s.closed,
+        s.closed, s.closed_cov,
     )  # fmt: skip
-    close_keyframe(s.ints, s.hist_i, s.hist_f, i, s.closed)
+    close_keyframe(s.ints, s.hist_i, s.hist_f, i, s.closed, s.closed_cov)
     s.serial += 1
     odometry, agents = np.zeros((2, 12)), np.array([i, j, i, j])
     odometry.flags.writeable = agents.flags.writeable = False
     step(
         s.ints, s.hist_i, s.hist_f, s.last_range_us, s.count, s.serial, 2, odometry, agents, 2,
-        1.0, 1.0, math.nan, 10, 10, s.events, s.closed,
+        1.0, 1.0, math.nan, 10, 10, s.events, s.closed, s.closed_cov,
     )  # fmt: skip
     _find(s.hist_i, 1, i, 1)
 

@@ -21,7 +21,6 @@ import numpy as np
 from graph import noise, range_bearing
 from graph.factor_specs import plain_factor
 from graph.lie import pose2
-from graph.odometry_chain import Increment, cov_of
 
 _TEN_OVER_LN10 = 10.0 / math.log(10.0)
 
@@ -44,15 +43,16 @@ def odometry_factor(
 
 
 def keyframe_odometry_factor(
-    key_from: int, key_to: int, delta: gtsam.Pose2, odometry: Increment
+    key_from: int, key_to: int, delta: gtsam.Pose2, cov_xyt: np.ndarray
 ) -> gtsam.BetweenFactorPose2:
     """eq. (1)/(16) motion term between two keyframes: the odometry composed between them.
 
-    `odometry` comes from graph.odometry_chain (`delta` is its pose, made once by the caller,
-    who also needs it for the initial guess); its covariance is symmetric by construction, so it
-    goes to GTSAM as it is. This runs once per keyframe, on the per-packet path.
+    `delta` and `cov_xyt` come from graph.odometry_chain through graph/agent_state.py (the
+    caller makes the pose once: it also needs it for the initial guess); the covariance is
+    symmetric by construction, so it goes to GTSAM as it is. This runs once per keyframe, on
+    the per-packet path.
     """
-    model = gtsam.noiseModel.Gaussian.Covariance(cov_of(odometry))
+    model = gtsam.noiseModel.Gaussian.Covariance(cov_xyt)
     return gtsam.BetweenFactorPose2(key_from, key_to, delta, model)
 
 

@@ -73,6 +73,7 @@ _INLIER_KINDS = frozenset({"prior", "gauge", "anchor", "odometry", "range", "rss
 RANGE_BEARING_MERGE_MIN = 4
 
 _F = TypeVar("_F", bound=Callable[..., Any])
+_UPDATE_ENTRY = ("update", (), None)
 # a journal entry: (method name, positional args, keyword args), plus "raised" if the call raised
 JournalEntry = tuple[Any, ...]
 
@@ -319,6 +320,7 @@ class FleetGraph:
                 self._keyframe_max_interval_s,
                 self._history_us,
                 st.closed,
+                st.closed_cov,
             )
         except (TypeError, ValueError):  # any other input (~100 us: numba's dispatch error)
             delta_xyt, cov_xyt = _odometry_arrays(delta_xyt, cov_xyt)
@@ -334,7 +336,7 @@ class FleetGraph:
         # journaled inline, once it cannot raise (it never nests; a decorator costs ~0.5 us)
         self._journal.append(("add_odometry", (agent_id, stamp_s, delta_xyt, cov_xyt), None))
         if status:
-            self._new_keyframe(agent, stamp_us, tuple(st.closed[0].tolist()))
+            self._new_keyframe(agent, stamp_us, st.closed[0], st.closed_cov[0])
 
     def add_step(self, packets: StepPackets) -> list[str]:
         """One stamp of a fleet in one call: `add_odometry` for each odometry row, then
@@ -374,6 +376,7 @@ class FleetGraph:
                 self._range_min_interval_us,
                 events,
                 st.closed,
+                st.closed_cov,
             )
             if status != HISTORY_FULL:
                 break
@@ -400,13 +403,13 @@ class FleetGraph:
         self, packets: StepPackets, stamp_us: int, events: list[int], outcomes: list[str]
     ) -> None:
         """The GTSAM side of a step's events (graph/agent_state.py `step`), in their order."""
-        agents, closed = self._agent_list, self._state.closed
+        agents, closed, closed_cov = self._agent_list, self._state.closed, self._state.closed_cov
         first_range = len(packets.odometry)
         pairs, ranges, sigmas = packets.agents, packets.range_m, packets.range_sigma_m
         m = 0
         for e in events:
             if e >= 0:
-                self._new_keyframe(agents[e], stamp_us, tuple(closed[m].tolist()))
+                self._new_keyframe(agents[e], stamp_us, closed[m], closed_cov[m])
                 m += 1
                 continue
             r = -1 - e
@@ -473,7 +476,9 @@ class FleetGraph:
             "first (an odometry row in the step, or an earlier add_odometry at that stamp)"
         )
 
-    def _new_keyframe(self, agent: _Agent, stamp_us: int, odometry: Increment) -> int:
+    def _new_keyframe(
+        self, agent: _Agent, stamp_us: int, odometry_xyt: np.ndarray, cov_xyt: np.ndarray
+    ) -> int:
         """The GTSAM side of a keyframe just closed at `stamp_us` (the agent's state already
         says so): the between factor of the closed odometry and the new pose's guess."""
         key_prev = agent.latest_key
@@ -482,23 +487,23 @@ class FleetGraph:
         stamps.append(stamp_us)
         agent.keyframe_by_stamp[stamp_us] = index
         key = agent.latest_key = pose_key(agent.index, index)
-        delta = gtsam.Pose2(odometry[0], odometry[1], odometry[2])
+        x, y, theta = odometry_xyt.tolist()
+        delta = gtsam.Pose2(x, y, theta)
         guess = self._new_guesses.get(key_prev)
         if guess is None:
             guess = self._estimate(key_prev)
         guess = guess.compose(delta)
         self._new_values.insert(j=key, pose2=guess)  # `_insert_guess`, inlined
         self._new_guesses[key] = guess
-        factor = factors.keyframe_odometry_factor(key_prev, key, delta, odometry)
+        factor = factors.keyframe_odometry_factor(key_prev, key, delta, cov_xyt)
         self._new_records.append(_Record(factor, "odometry"))  # `_commit`, inlined
         return key
 
     def _add_keyframe(self, agent: _Agent) -> int:
         """Close the pending odometry into a between factor to a new keyframe at the last stamp."""
         st = self._state
-        close_keyframe(st.ints, st.hist_i, st.hist_f, agent.index, st.closed)
-        odometry: Increment = tuple(st.closed[0].tolist())
-        return self._new_keyframe(agent, st.last_us(agent.index), odometry)
+        close_keyframe(st.ints, st.hist_i, st.hist_f, agent.index, st.closed, st.closed_cov)
+        return self._new_keyframe(agent, st.last_us(agent.index), st.closed[0], st.closed_cov[0])
 
     def _key_at(self, agent: _Agent, stamp_us: int) -> int | None:
         """Keyframe key at exactly this stamp, making one at the agent's latest stamp if needed."""
@@ -1173,11 +1178,27 @@ class FleetGraph:
         """Push the factors and values added since the last call into iSAM2 (one step).
 
         With nothing new it returns at once, unjournaled (on a replay it would do nothing).
+        Journaled inline, as `_journaled` would (it runs once per stamp).
         """
-        if self._new_records or self._new_guesses:
+        if not (self._new_records or self._new_guesses):
+            return
+        if self._journal_depth:
             self._update()
+            return
+        journal = self._journal
+        journal.append(_UPDATE_ENTRY)
+        self._journal_depth = 1
+        try:
+            self._update()
+        except BaseException:
+            journal[-1] = (*_UPDATE_ENTRY, "raised")
+            raise
+        finally:
+            self._journal_depth = 0
+        at = self._rebase_at
+        if at is not None and len(self._records) >= at:
+            self._rebase()  # only in an outermost update(): the journal restarts after it
 
-    @_journaled_as("update")
     def _update(self) -> None:
         graph = gtsam.NonlinearFactorGraph()
         for record in self._new_records:
@@ -1188,9 +1209,6 @@ class FleetGraph:
             self._isam.update()
         self._records.extend(self._new_records)
         self._new_records, self._new_values, self._new_guesses = [], gtsam.Values(), {}
-        at = self._rebase_at
-        if at is not None and len(self._records) >= at and self._journal[-1][0] == "update":
-            self._rebase()  # only in an outermost update(): the journal restarts after it
 
     @_journaled
     def latest_estimates(self) -> dict[str, PoseEstimate]:

@@ -381,7 +381,7 @@ def _decode(obj: Any) -> Any:
         _memo.decoded[obj["id"]] = inst
         for k, v in obj["fields"].items():
             object.__setattr__(inst, k, _decode(v))
-        if cls is StepPackets:  # its arrays go to compiled code unchecked: check them again
+        if isinstance(inst, StepPackets):  # its arrays go to compiled code unchecked: recheck
             inst.__post_init__()
         return inst
     raise NotSnapshotable(f"unknown snapshot node with keys {sorted(obj)[:5]}")
