@@ -19,7 +19,7 @@ install() {
     "$VENV/bin/python" -m pip install -q "${GPC_INSTALL_TARGET:-.}"
     # compile the odometry kernels (numba) once now, into the install's cache, not on the first
     # request
-    "$VENV/bin/python" -I -c "import graph.odometry_chain"  # -I: the installed copy, not ./graph
+    "$VENV/bin/python" -I -c "import graph.agent_state"  # -I: the installed copy, not ./graph
 }
 
 serve() {

@@ -10,15 +10,16 @@ perturbation, GTSAM's convention). This is `gtsam.Pose2.compose` with its Jacobi
 H1 = Ad(D^-1) and H2 = I, written out in scalars (tests/graph/test_odometry_chain.py checks the
 identity on seeded random inputs).
 
-It runs once per odometry packet, so its arithmetic is compiled (numba: `compose_c`, the
-per-packet call, and `compose_f64`, see below): an
-`Increment` is the 9-tuple (x, y, theta, c_xx, c_xy, c_xt, c_yy, c_yt, c_tt) of a pose and the
-upper triangle of its covariance, immutable, so a history can keep it without a copy. Compiled,
-a packet costs about 0.8 us here against about 1.7-2.4 us in CPython floats (and about 9 us with
-gtsam.Pose2 objects and 3x3 numpy products); with two smaller trims it took the 6-agent `ratio`
-of `gpc bench graph` from 1.348 to 1.279 (docs/graph.md). The kernel is IEEE arithmetic and
-libm's cos/sin/atan2 without fast-math, so it gives the floats that the same expressions give
-in CPython, bit for bit (a test checks it against the kernel's own interpreted source).
+It runs once per odometry packet, so its arithmetic is compiled (numba): `_compose` is the
+kernel, called inside graph/agent_state.py's per-packet and per-stamp kernels, and
+`compose_f64` / `compose_arrays` the entry points from Python. An `Increment` is the 9-tuple
+(x, y, theta, c_xx, c_xy, c_xt, c_yy, c_yt, c_tt) of a pose and the upper triangle of its
+covariance, immutable. Compiled, a composition costs about 0.8 us here against about 1.7-2.4 us
+in CPython floats (and about 9 us with gtsam.Pose2 objects and 3x3 numpy products); in session 5
+it took the 6-agent `ratio` of `gpc bench graph` from 1.348 to 1.279 (docs/graph.md). The kernel
+is IEEE arithmetic and libm's cos/sin/atan2 without fast-math, so it gives the floats that the
+same expressions give in CPython, bit for bit (a test checks it against the kernel's own
+interpreted source).
 """
 
 from __future__ import annotations
@@ -33,11 +34,6 @@ Increment = tuple[float, float, float, float, float, float, float, float, float]
 IDENTITY: Increment = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
-# Compiled twice: `compose_c` has one eager signature (float64 C-ordered arrays, writable: what
-# the odometry models give), the fastest call numba has (about 0.8 us here); `compose_f64` is
-# compiled lazily, once for each other argument type it meets (GTSAM hands back Fortran-ordered
-# matrices; read-only arrays), and cached on disk by numba. An eager signature alone would send
-# every other type through numba's TypeError for an unmatched signature, about 100 us a call.
 @njit(cache=True, nogil=True)
 def _compose(T, d, q):  # numba types it from the arguments
     if d.shape[0] != 3 or q.shape[0] != 3 or q.shape[1] != 3:
@@ -66,20 +62,8 @@ def _compose(T, d, q):  # numba types it from the arguments
     )
 
 
-@njit(
-    "UniTuple(float64, 9)(UniTuple(float64, 9), float64[::1], float64[:, ::1])",
-    cache=True,
-    nogil=True,
-)
-def compose_c(T, d, q):  # the per-packet call: see above
-    """`compose` on a 9-tuple of floats and float64 C-ordered writable arrays (3,) and (3, 3).
-
-    The cheapest call: FleetGraph.add_odometry makes it directly and falls back on
-    `compose_arrays` on its TypeError (another type) or ValueError (another size).
-    """
-    return _compose(T, d, q)
-
-
+# compiled lazily, once for each argument type it meets (C- or Fortran-ordered, read-only
+# arrays), and cached on disk by numba
 @njit(cache=True, nogil=True)
 def compose_f64(T, d, q):  # any float64 arrays (3,) and (3, 3)
     """`compose` on a 9-tuple of floats, a float64 delta (3,) and Q (3, 3) (numpy arrays, any
@@ -105,8 +89,7 @@ def compose_arrays(T: Increment, delta_xyt: np.ndarray, cov_xyt: np.ndarray) -> 
     """`compose` with D and Q given as arrays (3,) and (3, 3) (or anything that reshapes so).
 
     float64 numpy arrays go to `compose_f64` as they are (any layout); anything else (lists,
-    other dtypes, a flat Q) is converted first. The per-packet caller, `FleetGraph.add_odometry`,
-    calls `compose_c` itself and comes here only for other inputs.
+    other dtypes, a flat Q) is converted first.
     """
     if (
         type(delta_xyt) is np.ndarray

@@ -86,8 +86,7 @@ def test_any_array_layout_gives_the_compiled_kernels_floats() -> None:
     rng = np.random.default_rng(11)
     T = oc.from_arrays(_random_xyt(rng), _random_spd(rng))
     delta, q = _random_xyt(rng), _random_spd(rng)
-    want = oc.compose_c(T, delta, q)
-    assert oc.compose_f64(T, delta, q) == want  # the two compilations of one kernel
+    want = oc.compose_f64(T, delta, q)
     readonly_delta, readonly_q = delta.copy(), q.copy()
     readonly_delta.flags.writeable = readonly_q.flags.writeable = False
     strided = np.zeros(6)
@@ -113,9 +112,7 @@ def test_wrong_sizes_are_a_clear_error() -> None:
     with pytest.raises(ValueError, match="delta of 3 and a covariance of 3x3"):
         oc.compose_arrays(oc.IDENTITY, np.zeros(3), np.eye(2))
     with pytest.raises(ValueError, match="delta of 3 and a covariance of 3x3"):
-        oc.compose_c(oc.IDENTITY, np.zeros(4), np.eye(3))
-    with pytest.raises(TypeError):  # another layout: FleetGraph.add_odometry then converts
-        oc.compose_c(oc.IDENTITY, np.zeros(3), np.asfortranarray(np.eye(3)))
+        oc.compose_f64(oc.IDENTITY, np.zeros(4), np.eye(3))
 
 
 def test_fleet_graph_takes_any_array_layout_and_refuses_wrong_sizes_unchanged() -> None:
@@ -150,5 +147,5 @@ def test_compiled_kernel_gives_cpythons_floats_bit_for_bit() -> None:
     for _ in range(2000):
         delta, q = _random_xyt(rng) * 0.3, _random_spd(rng) * 1e-2
         want = tuple(float(v) for v in oc._compose.py_func(pose, delta, q))  # noqa: SLF001
-        pose = oc.compose_c(pose, delta, q)
+        pose = oc.compose_f64(pose, delta, q)
         assert pose == want
