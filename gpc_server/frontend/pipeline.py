@@ -39,6 +39,17 @@ hypothesis only: its matches are verified like any other, so it merges nothing b
 finds the true neighbour where repeated rooms give the descriptor and the ring search aliased
 answers (dev seed 2001 indoor: every a0-a5 match of the other searches was one room over).
 
+Range-only frame hypotheses confirmed by free space (`frame_hypothesis.py`): every
+`frame_hypothesis.every_s`, each graph frame that ranges with the world group is fitted against
+the whole group on the ranges alone; a fit within tight gates, that puts no keyframes of the two
+frames within the learned search's reach (shared views are left to the scans), whose scans do
+not contradict the world group's free space (`free_space.py`) and that agrees with two earlier
+such fits, gives two relative poses from one world agent to one agent of the frame: the graph's
+PCM rule merges on them. It would be the one path that merges on ranges in the front-end, for
+agents that never share a view with another (mixed test seed 3003's a1); off by default
+(`FrameHypothesisSettings.enabled`): on the test seeds it merged nothing new (a1 got two of the
+three agreeing fits it needs before the run ended) and on dev indoor 2003 it cost RMSE.
+
 Radio: a radio keyframe is located once in the *beacon* (world) frame
 (`Calibrator.locate_radio`, cached per keyframe); with `radio_factors` on, two agents located at
 the same stamp and both merged into the world frame give a translation-only relative pose
@@ -72,12 +83,21 @@ from api.schemas import (
 )
 from gpc_server import se2
 from gpc_server.config import GPCConfig
+from gpc_server.frontend.frame_hypothesis import (
+    FrameHypothesis,
+    FrameHypothesisSettings,
+    agreeing,
+    fit_verdict,
+    free_space_verdict,
+)
+from gpc_server.frontend.free_space import free_space_consistency
 from gpc_server.frontend.icp import icp_refine_planar, planar
 from gpc_server.frontend.radio import radio_relative_pose
 from gpc_server.frontend.range_hypothesis import (
     HypothesisSettings,
     RangeHypothesis,
     fit_range_hypothesis,
+    point_sigma_m,
 )
 from gpc_server.frontend.verification import (
     FleetEvidence,
@@ -90,6 +110,7 @@ from gpc_server.frontend.verification import (
 from gpc_server.frontend.wide_search import RingSearchSettings, ring_search
 from gpc_server.methods.graph_method import GraphEstimator
 from gpc_server.runlog import RunMeta
+from graph.gating import align_frames_from_ranges
 from graph.types import WORLD_FRAME, RelativePoseMeasurement, own_frame
 
 log = logging.getLogger(__name__)
@@ -148,6 +169,10 @@ class FrontEndSettings:
     hypothesis_k: int = 1
     hypothesis_every_s: float = 4.0
     hypothesis: HypothesisSettings = HypothesisSettings()
+    # Range-only fits of a graph frame against the world group that free space and agreement
+    # over time confirm (`frame_hypothesis.py`), for agents that never share a view; off by
+    # default (`FrameHypothesisSettings.enabled`, module docstring)
+    frame_hypothesis: FrameHypothesisSettings = FrameHypothesisSettings()
     verify: VerifySettings = VerifySettings()
 
 
@@ -195,8 +220,15 @@ class GPCFrontEnd:
     _hypotheses: dict[tuple[str, str], tuple[float, int, RangeHypothesis | None]] = field(
         default_factory=dict
     )
+    # (world frame, frame B) -> the frame hypotheses that passed tests (1) and (2), oldest first
+    _frame_passed: dict[tuple[str, str], list[FrameHypothesis]] = field(default_factory=dict)
+    # (world frame, frame B) -> the ranges between them at the last fit; the last round's stamp
+    _frame_fitted: dict[tuple[str, str], int] = field(default_factory=dict)
+    _frame_round_s: float = -np.inf
+    frame_log: list[FrameHypothesis] = field(default_factory=list)  # every fit, for diagnosis
     _budget: tuple[float, float] = (0.0, -np.inf)  # (credit in searches, stamp of the credit)
     _busy_s: float = 0.0
+    _frame_busy_s: float = 0.0  # of which the frame hypotheses (`_frame_hypothesis_merges`)
     _radio_fix: dict[str, tuple[float, np.ndarray, np.ndarray, float]] = field(
         default_factory=dict
     )  # agent -> (stamp, position (2,), covariance (2, 2), g) of its latest radio keyframe
@@ -255,6 +287,9 @@ class GPCFrontEnd:
             self._last_s[agent_id] = stamp_s
             self._add_keyframe(self._keyframe(agent_id, stamp_s, scan.values(), spec))
         out = self._spend_budget(stamp_s)
+        t1 = time.perf_counter()
+        out += self._frame_hypothesis_merges(stamp_s)
+        self._frame_busy_s += time.perf_counter() - t1
         self._busy_s += time.perf_counter() - t0
         return out
 
@@ -303,6 +338,7 @@ class GPCFrontEnd:
         return {
             **self.counts,
             "busy_s": round(self._busy_s, 4),
+            "frame_hypothesis_busy_s": round(self._frame_busy_s, 4),
             "queued": len(self._queue),
             "pairs": {k: dict(v) for k, v in sorted(self._pair_counts.items())},
         }
@@ -488,6 +524,177 @@ class GPCFrontEnd:
         """An estimate at from_s carried to to_s by the agent's own-frame odometry."""
         ev = self.evidence
         return se2.compose(xyt, se2.between(ev.pose(agent, from_s), ev.pose(agent, to_s)))
+
+    # --- range-only frame hypotheses that free space confirms (`frame_hypothesis.py`)
+    def _frame_hypothesis_merges(self, now_s: float) -> list[RelativePoseMeasurement]:
+        """Every `every_s`, fit each graph frame that ranges with the world group against it;
+        a frame whose fits pass the gates, the free-space check and agree over time gets two
+        relative poses to the world group (the graph's merge rule takes two consistent ones)."""
+        s, ev = self.settings.frame_hypothesis, self.evidence
+        if not s.enabled or now_s - self._frame_round_s < s.every_s or not ev.ranges:
+            return []
+        self._frame_round_s = now_s
+        est = self.estimates()
+        groups: dict[str, list[str]] = {}
+        for agent, e in est.items():
+            if agent in ev.tracks:
+                groups.setdefault(e.frame, []).append(agent)
+        world = groups.get(WORLD_FRAME)
+        out: list[RelativePoseMeasurement] = []
+        for frame_b, members in groups.items():
+            if world is None or frame_b == WORLD_FRAME:
+                continue
+            fitted = self._fit_frames(now_s, est, world, members, frame_b)
+            if fitted is None:
+                continue
+            h, (g, b) = fitted
+            self.frame_log.append(h)
+            self._count(f"frame_{h.verdict}")
+            if h.verdict != "passed":
+                continue
+            passed = self._frame_passed.setdefault((WORLD_FRAME, frame_b), [])
+            passed.append(h)
+            if agreeing(passed, h.ref_pose_b, s):
+                out.extend(self._frame_measurements(h, est, g, b))
+                passed.clear()
+        return out
+
+    def _placed(self, e: Any, agent: str, stamps_s: np.ndarray) -> np.ndarray:
+        """(n, 3) poses of an agent in its graph frame at the stamps: its latest estimate `e`
+        carried by its own-frame odometry (as `_moved`, vectorised)."""
+        ev = self.evidence
+        anchor = se2.compose(e.xyt, se2.inverse(ev.pose(agent, e.stamp_s)))
+        return se2.compose(anchor, ev.poses_at(agent, np.asarray(stamps_s, float)))
+
+    def _fit_frames(
+        self, now_s: float, est: dict[str, Any], world: list[str], members: list[str], frame_b: str
+    ) -> tuple[FrameHypothesis, tuple[str, str]] | None:
+        """The range-only T_world_B over the last `window_s` of ranges between the world group
+        and frame B's agents, with tests (1) and (2) of `frame_hypothesis.py`, and the agent pair
+        that ranged most; None when there are too few ranges or none new since the last fit."""
+        s, ev = self.settings.frame_hypothesis, self.evidence
+        p_a, p_b, values, sigmas = [], [], [], []
+        most: tuple[int, str, str] = (0, "", "")
+        for g in world:
+            for b in members:
+                stamps, ranges = ev.ranges_between(g, b)
+                keep = (stamps >= now_s - s.window_s) & (stamps <= now_s + 1e-6)
+                if not keep.any():
+                    continue
+                p_a.append(self._placed(est[g], g, stamps[keep]))
+                p_b.append(self._placed(est[b], b, stamps[keep]))
+                values.append(ranges[keep])
+                sigma = 0.5 * (ev.tracks[g].spec.range_sigma_m + ev.tracks[b].spec.range_sigma_m)
+                sigmas.append(np.full(int(keep.sum()), sigma))
+                most = max(most, (int(keep.sum()), g, b))
+        n = sum(len(v) for v in values)
+        total = sum(ev.range_count(g, b) for g in world for b in members)  # new ranges?
+        key = (WORLD_FRAME, frame_b)
+        if n < s.min_ranges or self._frame_fitted.get(key) == total:
+            return None
+        self._frame_fitted[key] = total
+        self._count("frame_fits")
+        A, B = np.concatenate(p_a), np.concatenate(p_b)
+        fit = align_frames_from_ranges(
+            A[:, :2], B[:, :2], np.concatenate(values), np.concatenate(sigmas)
+        )
+        T = np.array([fit.T_A_B.x(), fit.T_A_B.y(), fit.T_A_B.theta()])
+        sigma_m = point_sigma_m(fit.cov_xyt, B[:, :2].mean(axis=0))
+        sigma_rad = float(np.sqrt(max(fit.cov_xyt[2, 2], 0.0)))
+        verdict = fit_verdict(fit.rms_whitened, sigma_m, sigma_rad, fit.runner_up_gap, s)
+        free, nearest_m = None, float("inf")
+        if verdict == "passed":
+            scans_a = self._placed_scans(now_s, est, world, None)
+            scans_b = self._placed_scans(now_s, est, members, T)
+            nearest_m = _nearest_m(scans_a, scans_b)
+            if s.leave_shared_views_to_scans and nearest_m <= self._reach_m():
+                verdict = "near"
+            elif s.leave_shared_views_to_scans and self._scan_matches_pending(
+                world, members, now_s - s.window_s
+            ):
+                verdict = "scans"
+            else:
+                free = free_space_consistency(scans_a, scans_b, s.free_space)
+                verdict = free_space_verdict(free, s)
+        _, g, b = most
+        ref = self._placed(est[b], b, np.array([now_s]))[0]
+        h = FrameHypothesis(
+            frame_a=WORLD_FRAME,
+            frame_b=frame_b,
+            stamp_s=now_s,
+            T_A_B=T,
+            cov_xyt=np.asarray(fit.cov_xyt, float),
+            ranges=n,
+            rms_whitened=float(fit.rms_whitened),
+            sigma_m=sigma_m,
+            sigma_rad=sigma_rad,
+            runner_up_gap=float(fit.runner_up_gap),
+            free=free,
+            verdict=verdict,
+            ref_pose_b=ref,
+            ref_agent_b=b,
+            nearest_m=nearest_m,
+        )
+        return h, (g, b)
+
+    def _scan_matches_pending(self, world: list[str], members: list[str], since_s: float) -> bool:
+        """Does a kept scan match between the two groups, taken since `since_s`, wait in
+        verification? (Then the scans have something to say, and the verified path is the more
+        exact one: `FrameHypothesisSettings.leave_shared_views_to_scans`.)"""
+        for g in world:
+            for b in members:
+                pending = self._pending.get((g, b) if g <= b else (b, g))
+                if pending and any(
+                    max(m.stamp_a_s, m.stamp_b_s) >= since_s for m in pending.matches
+                ):
+                    return True
+        return False
+
+    def _placed_scans(
+        self, now_s: float, est: dict[str, Any], agents: list[str], T: np.ndarray | None
+    ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The agents' keyframe scans of the last `scan_window_s`, placed in their graph frame
+        (then moved by T, when given)."""
+        window = self.settings.frame_hypothesis.scan_window_s
+        out: list[tuple[np.ndarray, np.ndarray]] = []
+        for agent in agents:
+            kfs = [k for k in self._keyframes.get(agent, []) if k.stamp_s >= now_s - window]
+            if not kfs:
+                continue
+            poses = self._placed(est[agent], agent, np.array([k.stamp_s for k in kfs]))
+            if T is not None:
+                poses = se2.compose(T, poses)
+            out.extend(zip(poses, (k.points_xy for k in kfs), strict=True))
+        return out
+
+    def _frame_measurements(
+        self, h: FrameHypothesis, est: dict[str, Any], g: str, b: str
+    ) -> list[RelativePoseMeasurement]:
+        """Two relative poses between g (world group) and b (frame B) implied by h, 4 s apart:
+        T_g_b = X_g^-1 T_A_B X_b; T_A_B Exp(xi) X_b = T_A_B X_b Exp(Ad(X_b^-1) xi)."""
+        s = self.settings
+        t1 = min(est[g].stamp_s, est[b].stamp_s)
+        out = []
+        for t in (t1 - 4.0, t1):
+            X_g = self._placed(est[g], g, np.array([t]))[0]
+            X_b = self._placed(est[b], b, np.array([t]))[0]
+            ad = se2.adjoint(se2.inverse(X_b))
+            floor = np.diag([s.min_sigma_xy_m**2, s.min_sigma_xy_m**2, s.min_sigma_rad**2])
+            cov = s.frame_hypothesis.cov_inflation * ad @ h.cov_xyt @ ad.T + floor
+            out.append(
+                RelativePoseMeasurement(
+                    agent_a=g,
+                    agent_b=b,
+                    stamp_a_s=t,
+                    stamp_b_s=t,
+                    T_a_b_xyt=se2.between(X_g, se2.compose(h.T_A_B, X_b)),
+                    cov_xyt=0.5 * (cov + cov.T),
+                    confidence=1.0 - (h.free.violation_frac if h.free else 0.0),
+                    provenance="gpc:range+free_space",
+                )
+            )
+        self._count("frame_emitted", len(out), pair=(g, b))
+        return out
 
     def _reach_m(self) -> float:
         """Largest keyframe distance the search can align: its translation box, plus ICP's reach."""
@@ -683,3 +890,14 @@ def _append_within_reach(
     d = float(np.hypot(T[0], T[1]))
     if d <= min(ka.ring_reach_m, kb.ring_reach_m):
         out.append((d, ka, T))
+
+
+def _nearest_m(
+    scans_a: list[tuple[np.ndarray, np.ndarray]], scans_b: list[tuple[np.ndarray, np.ndarray]]
+) -> float:
+    """Smallest distance between a scan pose of one list and one of the other (inf: none)."""
+    if not scans_a or not scans_b:
+        return float("inf")
+    pa = np.array([p[:2] for p, _ in scans_a])
+    pb = np.array([p[:2] for p, _ in scans_b])
+    return float(np.sqrt(((pa[:, None, :] - pb[None, :, :]) ** 2).sum(axis=-1).min()))

@@ -1,0 +1,142 @@
+"""Range-only frame hypotheses confirmed by free space: merging an agent that shares no view.
+
+An agent whose scans never overlap another agent's (mixed test seed 3003's a1: at most 7 % of its
+points near another's scan) cannot be merged by a scan match; its only evidence is UWB ranges.
+Range-only fits are no safe merge rule on their own (docs/frontend.md: on the dev seeds 15 of
+1624 kept pairwise fits were more than 2 m / 20 degrees off at small sigmas, one the mirror
+solution), so here a fit must pass three independent tests before it may merge two graph frames:
+
+1. **The fit's gates.** The least-squares T_A_B of eq. (3) between graph frame A (the world
+   group: every agent merged into the world, at once, not one pair) and frame B over the ranges
+   of the last `window_s` (`graph.gating.align_frames_from_ranges`), with at least `min_ranges`
+   ranges, whitened RMS at most `max_rms`, the sigma where B's agents ranged within
+   `max_sigma_m` (`range_hypothesis.point_sigma_m`) and the heading sigma within
+   `max_sigma_rad`, and no distinct local minimum within chi-square `min_gap`.
+2. **Free space** (`free_space.free_space_consistency`): under the hypothesis, B's scan endpoints
+   must not fall where A's beams passed, nor A's where B's passed, nor B's poses on A's walls:
+   at most `max_violation_frac` of the endpoints that land in space the other side observed, and
+   at least `min_support` such endpoints (disjoint views say nothing, so they do not pass).
+3. **Agreement over time**: `min_agreeing` fits that passed (1) and (2), each on new ranges and at
+   least `every_s` apart within `agree_window_s`, put B's latest pose within `agree_m` and
+   `agree_rad` of each other.
+
+Besides, a fit that puts keyframes of the two frames within the learned search's reach, or whose
+frames have scan matches waiting in verification, is left to the scans (`near`, `scans`).
+`fit_verdict` applies (1) and `free_space_verdict` (2) to one fit; `agreeing` applies (3) to the
+passed fits of one frame pair. The front-end then emits two relative poses between a ranging
+agent of each frame (`pipeline.GPCFrontEnd._frame_hypothesis_merges`): the graph's PCM merge
+rule takes two consistent relative poses, and both come from the one confirmed T_A_B.
+
+Off by default (`enabled`): measured on the dev and test seeds in docs/frontend.md (session 6),
+it merged no agent that was not merged before, and cost RMSE on dev indoor 2003.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gpc_server import se2
+from gpc_server.frontend.free_space import FreeSpaceCheck, FreeSpaceSettings
+
+
+@dataclass(frozen=True)
+class FrameHypothesisSettings:
+    # off by default: on the test seeds it did not merge mixed 3003's a1 (2 of the 3 agreeing
+    # fits it needs) and on dev indoor 2003 it cost RMSE (docs/frontend.md, session 6)
+    enabled: bool = False
+    every_s: float = 2.0  # refit a frame pair at most this often (when it has new ranges)
+    window_s: float = 30.0  # ranges this recent
+    scan_window_s: float = 30.0  # keyframe scans this recent, for the free-space check
+    min_ranges: int = 20
+    max_rms: float = 2.0
+    max_sigma_m: float = 0.5
+    max_sigma_rad: float = 0.15
+    min_gap: float = 11.34  # chi-square, 3 dof, 99 %
+    # a fit that puts keyframes of the two frames within the learned search's reach ("near"),
+    # or whose frames have kept scan matches waiting in verification ("scans"), is left to the
+    # scans (the range-hypothesis box searches aim there, and a verified scan match is more
+    # exact): this path is for agents that share no view. Measured on dev indoor 2003 without
+    # "scans": a2 merged on a fit 3.9 degrees off and the run's RMSE went 0.071 -> 0.134 m
+    leave_shared_views_to_scans: bool = True
+    min_support: int = 100
+    max_violation_frac: float = 0.1
+    min_agreeing: int = 3
+    agree_window_s: float = 12.0
+    agree_m: float = 1.0
+    agree_rad: float = math.radians(5.0)
+    cov_inflation: float = 25.0  # x the fit covariance: it merges, ranges and scans refine
+    free_space: FreeSpaceSettings = FreeSpaceSettings()
+
+
+@dataclass(frozen=True)
+class FrameHypothesis:
+    """One range-only fit of frame B in frame A and what the tests said of it."""
+
+    frame_a: str
+    frame_b: str
+    stamp_s: float
+    T_A_B: np.ndarray  # (3,)
+    cov_xyt: np.ndarray  # (3, 3), right-perturbation tangent at B's origin
+    ranges: int
+    rms_whitened: float
+    sigma_m: float
+    sigma_rad: float
+    runner_up_gap: float
+    free: FreeSpaceCheck | None
+    # "passed" or the first test failed: "rms", "sigma", "gap", "near" or "scans" (left to
+    # the scans), "support", "free"
+    verdict: str
+    # B's latest pose in its frame (agreement over time compares where each fit puts it)
+    ref_pose_b: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    ref_agent_b: str = ""
+    nearest_m: float = float("inf")  # closest keyframes of the two frames under the hypothesis
+
+
+def fit_verdict(
+    rms: float, sigma_m: float, sigma_rad: float, gap: float, s: FrameHypothesisSettings
+) -> str:
+    """Test (1) of the module docstring: "passed" or the gate that refuses the fit."""
+    if rms > s.max_rms:
+        return "rms"
+    if sigma_m > s.max_sigma_m or sigma_rad > s.max_sigma_rad:
+        return "sigma"
+    if gap < s.min_gap:
+        return "gap"
+    return "passed"
+
+
+def free_space_verdict(free: FreeSpaceCheck, s: FrameHypothesisSettings) -> str:
+    """Test (2) of the module docstring: "passed", "support" or "free"."""
+    if free.support < s.min_support:
+        return "support"
+    if free.violation_frac > s.max_violation_frac:
+        return "free"
+    return "passed"
+
+
+def agreeing(
+    passed: list[FrameHypothesis], ref_pose_b: np.ndarray, s: FrameHypothesisSettings
+) -> list[FrameHypothesis]:
+    """Test (3): the latest passed fit and the earlier ones within `agree_window_s` (at least
+    `every_s` apart) that put B's pose `ref_pose_b` where it does; returned when there are
+    `min_agreeing` of them (newest first), else []."""
+    if not passed:
+        return []
+    last = passed[-1]
+    p_last = se2.compose(last.T_A_B, ref_pose_b)
+    out = [last]
+    for h in reversed(passed[:-1]):
+        if last.stamp_s - h.stamp_s > s.agree_window_s:
+            break
+        if out[-1].stamp_s - h.stamp_s < s.every_s - 1e-6:
+            continue
+        p = se2.compose(h.T_A_B, ref_pose_b)
+        if (
+            float(np.hypot(*(p[:2] - p_last[:2]))) <= s.agree_m
+            and abs(float(se2.wrap_angle(p[2] - p_last[2]))) <= s.agree_rad
+        ):
+            out.append(h)
+    return out if len(out) >= s.min_agreeing else []
