@@ -36,7 +36,7 @@ import numpy as np
 from numba import njit
 from numba import types as nb_types
 
-from graph.odometry_chain import Increment, _compose
+from graph.odometry_chain import Increment, _compose, fill_cov
 
 LAST_US, KF_US, KF_INDEX, HIST_LEN, SEEN = range(5)
 NO_STAMP = np.iinfo(np.int64).min
@@ -192,12 +192,7 @@ def _make_room(ints, hist_i, hist_f, i, horizon_us):
 def _put(T, out, out_cov):
     """An Increment (9,) as the pose (3,) and covariance (3, 3) of a keyframe's factor."""
     out[0], out[1], out[2] = T[0], T[1], T[2]
-    out_cov[0, 0] = T[3]
-    out_cov[0, 1] = out_cov[1, 0] = T[4]
-    out_cov[0, 2] = out_cov[2, 0] = T[5]
-    out_cov[1, 1] = T[6]
-    out_cov[1, 2] = out_cov[2, 1] = T[7]
-    out_cov[2, 2] = T[8]
+    fill_cov(T, out_cov)
 
 
 @njit(cache=True, nogil=True)

@@ -53,6 +53,7 @@ from graph.odometry_chain import (
     compose_increments,
     cov_of,
     from_arrays,
+    odometry_arrays,
 )
 from graph.types import (
     WORLD_FRAME,
@@ -178,21 +179,6 @@ class _PendingRangeBearing:
     bearing_rad: float
     sigma_range_m: float
     sigma_bearing_rad: float
-
-
-def _odometry_arrays(delta_xyt: Any, cov_xyt: Any) -> tuple[np.ndarray, np.ndarray]:
-    """A delta (3,) and covariance (3, 3) as float64 C-ordered arrays (what the compiled
-    kernels take), from anything that reshapes so; a ValueError that says what is wrong."""
-    d = np.ascontiguousarray(delta_xyt, dtype=np.float64)
-    q = np.ascontiguousarray(cov_xyt, dtype=np.float64)
-    if d.size != 3 or q.size != 9:
-        raise ValueError(
-            f"odometry needs a delta of 3 and a covariance of 3x3 values, got shapes "
-            f"{d.shape} and {q.shape}"
-        )
-    if not (d.flags.writeable and q.flags.writeable):
-        d, q = d.copy(), q.copy()
-    return d.reshape(3), q.reshape(3, 3)
 
 
 class FleetGraph:
@@ -323,7 +309,7 @@ class FleetGraph:
                 st.closed_cov,
             )
         except (TypeError, ValueError):  # any other input (~100 us: numba's dispatch error)
-            delta_xyt, cov_xyt = _odometry_arrays(delta_xyt, cov_xyt)
+            delta_xyt, cov_xyt = odometry_arrays(delta_xyt, cov_xyt)
             return self.add_odometry(agent_id, stamp_s, delta_xyt, cov_xyt)
         if status > 0:
             if status == HISTORY_FULL:
@@ -437,7 +423,7 @@ class FleetGraph:
             rows += (self._agent(a).index, self._agent(b).index)
         packed = np.empty((len(odometry), 12))
         for row, (_, d, q) in zip(packed, odometry, strict=True):
-            delta, cov = _odometry_arrays(d, q)
+            delta, cov = odometry_arrays(d, q)
             row[:3], row[3:] = delta, cov.reshape(9)
         default = self.config.range_sigma_m
         return StepPackets(

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -100,14 +101,22 @@ def compose_arrays(T: Increment, delta_xyt: np.ndarray, cov_xyt: np.ndarray) -> 
         and cov_xyt.ndim == 2
     ):
         return compose_f64(T, delta_xyt, cov_xyt)
-    d = np.asarray(delta_xyt, dtype=np.float64)
-    q = np.asarray(cov_xyt, dtype=np.float64)
+    return compose_f64(T, *odometry_arrays(delta_xyt, cov_xyt))
+
+
+def odometry_arrays(delta_xyt: Any, cov_xyt: Any) -> tuple[np.ndarray, np.ndarray]:
+    """A delta (3,) and covariance (3, 3) as writable float64 C-ordered arrays (what every
+    compiled kernel takes), from anything that reshapes so; a ValueError says what is wrong."""
+    d = np.ascontiguousarray(delta_xyt, dtype=np.float64)
+    q = np.ascontiguousarray(cov_xyt, dtype=np.float64)
     if d.size != 3 or q.size != 9:
         raise ValueError(
             f"odometry needs a delta of 3 and a covariance of 3x3 values, got shapes "
             f"{d.shape} and {q.shape}"
         )
-    return compose_f64(T, d.reshape(3), q.reshape(3, 3))
+    if not (d.flags.writeable and q.flags.writeable):
+        d, q = d.copy(), q.copy()
+    return d.reshape(3), q.reshape(3, 3)
 
 
 def compose_increments(T: Increment, D: Increment) -> Increment:
@@ -126,16 +135,22 @@ def xyt_of(T: Increment) -> np.ndarray:
 
 @njit(cache=True, nogil=True)
 def cov_of(T):  # numba types it from the argument
-    """The 3x3 covariance of an Increment, a new array (compiled: once per keyframe, on the
-    per-packet path; `np.array(...).reshape` cost about 4 us there, cold in the cache)."""
+    """The 3x3 covariance of an Increment, a new array (compiled: `np.array(...).reshape` cost
+    about 4 us, cold in the cache)."""
     out = np.empty((3, 3))
+    fill_cov(T, out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def fill_cov(T, out):  # numba types it from the arguments
+    """Write the covariance of an Increment (or of any 9 numbers laid out so) into `out`."""
     out[0, 0] = T[3]
     out[0, 1] = out[1, 0] = T[4]
     out[0, 2] = out[2, 0] = T[5]
     out[1, 1] = T[6]
     out[1, 2] = out[2, 1] = T[7]
     out[2, 2] = T[8]
-    return out
 
 
 # compile (or load from numba's cache) the types the graph meets, at import rather than on the
