@@ -249,11 +249,15 @@ def plain_updates(updates: list[tuple[Any, Any]]) -> list[tuple[list[Any], list[
 def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> dict[str, Any]:
     """Per-stamp cost of `graph.FleetGraph` and of a bare iSAM2 given the same updates.
 
-    Timed for ours, per stamp: `add_odometry` for every agent (keyframe decision, composition of
-    the increments and their covariance, odometry history), `add_range` for every range (thinning,
-    forced keyframes with their initial guesses read from iSAM2, factor building) and `update()`
-    (graph assembly and the iSAM2 update). Not timed: simulation, packet decoding and the
-    odometry increment with its covariance (`odometry_increment`), done before the loop.
+    Timed for ours, per stamp (`ratio`): `FleetGraph.add_step` with the stamp's packets (the
+    compiled per-packet work of graph/agent_state.py: composition of the increments and their
+    covariance, odometry history, keyframe decisions, range thinning; then the keyframes and
+    the ranges kept, with their initial guesses read from iSAM2 and their factors built) and
+    `update()` (graph assembly and the iSAM2 update). The same layer through its per-packet
+    calls (`add_odometry` for every agent, `add_range` for every range, `update()`), on a graph
+    of its own, is a fourth side (`ratio_per_packet`). Not timed: simulation, packet decoding,
+    the odometry increment with its covariance (`odometry_increment`) and packing a stamp's
+    packets (`FleetGraph.step_packets`), done before the loop.
 
     Two bare sides, each its own iSAM2 with our parameters, fed what our layer handed its iSAM2
     at that stamp (recorded by reference), so the factors, their order and the linearisation
@@ -270,13 +274,13 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
     The sides run interleaved, stamp by stamp, so that a shared, noisy machine slows all alike;
     the clock is the thread's CPU time (`time.thread_time`), which leaves out time the process
     spends descheduled (wall-clock figures are kept under `*_wall`). Their order within a stamp
-    cycles through all six permutations, stamp after stamp: whichever side runs right after
+    cycles through all 24 permutations of the four, stamp after stamp: whichever side runs after
     another finds some of the same code and data in the caches, and a fixed order gave that to
     the same side every time (with ours always first, `ratio` read about 0.07 higher than with
     ours last at 6 agents; docs/graph.md). So the bare sides cannot wait for what ours makes at
     that stamp: they are fed the updates recorded by the `ours_phases` pass that runs first, and
-    our layer, run again here, must make the same ones (checked per stamp, untimed, and its
-    final estimates against the update-only side's, bit for bit).
+    our layer, run again here through either API, must make the same ones (checked per stamp,
+    untimed, and both final estimates against the update-only side's, bit for bit).
 
     After every stamp all sides read the latest pose and joint marginal of every agent, untimed
     for the ratio (ours: `latest_estimates()`, bare: the same iSAM2 calls on the same keys), so
@@ -291,7 +295,7 @@ def _speed(agents: int, steps: int, seed: int, *, with_rebase: bool = False) -> 
     loop still count where they happen.
 
     `ours_phases` (see `_ours_phases`) says where our side's time goes: a first pass of our
-    layer alone, its odometry, range and update calls timed apart.
+    layer alone, its `add_step` and `update` calls timed apart.
 
     Rebases (`graph.rebase_every_factors`, snapshots) are off in the interleaved loop; with
     `with_rebase` (and rebases on in the config) ours runs once more alone afterwards, rebases
