@@ -116,7 +116,12 @@ def test_agreement_over_time_needs_distinct_agreeing_fits():
     assert agreeing(old, ref, s) == []
 
 
-def _run_front_end(b_world: np.ndarray) -> tuple[list, dict, dict[str, np.ndarray]]:
+B_FAR = ((15.5, 7.5, 0.0), 0.35, -0.1)  # circles about (15.5, 4): 5.7 m from a's at the least
+
+
+def _run_front_end(
+    b_world: np.ndarray, b_motion: tuple = B_FAR
+) -> tuple[list, dict, dict[str, np.ndarray]]:
     """Agent a (known start) and b (unknown frame) circle 9-15 m apart in the hall for 40 s,
     ranging at 10 Hz; scans every 2 s, b's taken in `b_world` (the hall, or a contradicting
     room); the world group's estimate is the truth, b's its dead reckoning. The learned, ring
@@ -130,7 +135,7 @@ def _run_front_end(b_world: np.ndarray) -> tuple[list, dict, dict[str, np.ndarra
     from gpc_server.frontend.pipeline import FrontEndSettings, GPCFrontEnd
     from graph.types import WORLD_FRAME, PoseEstimate
 
-    motion = {"a": ((4.0, 5.0, 0.0), 0.3, 0.1), "b": ((15.5, 7.5, 0.0), 0.35, -0.1)}
+    motion = {"a": ((4.0, 5.0, 0.0), 0.3, 0.1), "b": b_motion}
     truth = unicycle_truth(motion, 400)
     off = dict(top_k=0, in_reach_k=0, ring_k=0, hypothesis_k=0, prior_k=0)
     settings = dataclasses.replace(
@@ -194,3 +199,11 @@ def test_the_same_ranges_do_not_merge_when_the_scans_contradict_them():
     emitted, counts, _ = _run_front_end(turned)
     assert emitted == []
     assert counts.get("frame_free", 0) >= 3 and counts.get("frame_passed", 0) == 0
+
+
+def test_a_hypothesis_that_brings_the_views_together_is_left_to_the_scans():
+    # b circles about (6, 4.4), a about (4, 8): their keyframes come within the learned search's
+    # reach, where a verified scan match is the more exact evidence
+    emitted, counts, _ = _run_front_end(HALL, ((6.0, 6.5, 0.0), 0.25, -0.12))
+    assert emitted == [] and counts.get("frame_near", 0) >= 3
+    assert counts.get("frame_passed", 0) == 0
