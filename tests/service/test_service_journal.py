@@ -94,10 +94,11 @@ ICP_ATOL_M = 1e-6
 
 
 def _without_timing(stats: dict[str, Any]) -> dict[str, Any]:
-    """Stats less the front-end's busy seconds: a wall-clock time, not state."""
+    """Stats less the front-end's busy seconds (`busy_s`, `frame_hypothesis_busy_s`):
+    wall-clock times, not state."""
     out = dict(stats)
     if "frontend" in out:
-        out["frontend"] = {k: v for k, v in out["frontend"].items() if k != "busy_s"}
+        out["frontend"] = {k: v for k, v in out["frontend"].items() if not k.endswith("busy_s")}
     return out
 
 
