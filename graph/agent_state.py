@@ -96,7 +96,7 @@ class AgentState:
 
     def events_for(self, ranges: int) -> np.ndarray:
         """The `events` output array, with room for a step with `ranges` ranges."""
-        if self.capacity + ranges > len(self.events):
+        if self.count + ranges > len(self.events):
             self.events = np.zeros(2 * (self.capacity + ranges), dtype=np.int64)
         return self.events
 

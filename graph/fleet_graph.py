@@ -341,7 +341,9 @@ class FleetGraph:
         stamp_us = round(packets.stamp_s * 1e6)  # to_stamp_us, inlined
         odometry, agents = packets.odometry, packets.agents
         n_ranges = len(packets.range_m)
-        events = st.events_for(n_ranges)
+        events = st.events
+        if st.count + n_ranges > len(events):  # room for every keyframe and range it may list
+            events = st.events_for(n_ranges)
         while True:
             st.serial += 1
             status, where, n_events = step_unchecked(  # the arrays' types: see agent_state
@@ -567,10 +569,12 @@ class FleetGraph:
     ) -> str:
         """A range that is not thinned, between two keyframes: committed, or buffered while the
         agents are in different frames (then it may merge them)."""
-        pending = _PendingRange(a.agent_id, b.agent_id, key_a, key_b, range_m, sigma_m)
-        if a.frame == b.frame:
-            self._commit_range(pending)
+        if a.frame == b.frame:  # `_commit_range` without its _PendingRange (once per range)
+            factor = factors.range_factor(key_a, key_b, range_m, sigma_m=sigma_m)
+            self._new_records.append(_Record(factor, "range"))
+            self._counts["ranges"] += 1
             return "committed"
+        pending = _PendingRange(a.agent_id, b.agent_id, key_a, key_b, range_m, sigma_m)
         self._pending_ranges.append(pending)
         self._counts["ranges_buffered"] += 1
         if len(self._pending_ranges) > self.config.merge_buffer_size:
