@@ -327,7 +327,8 @@ def step(ints, hist_i, hist_f, last_range_us, n_agents, serial, stamp_us, odomet
     then `events[:n]` lists what the caller builds in GTSAM, in order: an agent index a >= 0
     for a keyframe closed (its odometry in `closed` and `closed_cov`, one row per keyframe, in
     order), -1 - r for range r kept (after its keyframes). Otherwise a status code, and
-    nothing changed.
+    nothing changed that anything reads (a full history row may have dropped entries older
+    than the horizon, which `FleetGraph._attach` refuses anyway).
     """
     if odometry.shape[0] != k or odometry.shape[1] != 12 or (agents.shape[0] - k) % 2:
         raise ValueError("a step needs k odometry rows of 12 and k + 2 r agents")

@@ -276,10 +276,6 @@ class FleetGraph:
         self._insert_guess(key, guess)
         self._commit(first, kind, gauge_of=gauge_of)
 
-    def agent_ids(self) -> list[str]:
-        """The registered agents, in the order they were added."""
-        return [a.agent_id for a in self._agent_list]
-
     def add_odometry(
         self, agent_id: str, stamp_s: float, delta_xyt: np.ndarray, cov_xyt: np.ndarray
     ) -> None:
