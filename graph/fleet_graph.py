@@ -565,10 +565,8 @@ class FleetGraph:
     ) -> str:
         """A range that is not thinned, between two keyframes: committed, or buffered while the
         agents are in different frames (then it may merge them)."""
-        if a.frame == b.frame:  # `_commit_range` without its _PendingRange (once per range)
-            factor = factors.range_factor(key_a, key_b, range_m, sigma_m=sigma_m)
-            self._new_records.append(_Record(factor, "range"))
-            self._counts["ranges"] += 1
+        if a.frame == b.frame:  # no _PendingRange for a range committed at once
+            self._commit_range(key_a, key_b, range_m, sigma_m)
             return "committed"
         pending = _PendingRange(a.agent_id, b.agent_id, key_a, key_b, range_m, sigma_m)
         self._pending_ranges.append(pending)
@@ -1093,19 +1091,20 @@ class FleetGraph:
             return
         for r in ranges:
             self._pending_ranges.remove(r)
-            self._commit_range(r)
+            self._commit_range(r.key_a, r.key_b, r.range_m, r.sigma_m)
         self._merge(frame_a, frame_b, fit.T_A_B, f"{len(ranges)} ranges")
         self._settle_after_merge()
 
-    def _commit_range(self, r: _PendingRange) -> None:
-        self._commit(factors.range_factor(r.key_a, r.key_b, r.range_m, sigma_m=r.sigma_m), "range")
+    def _commit_range(self, key_a: int, key_b: int, range_m: float, sigma_m: float) -> None:
+        factor = factors.range_factor(key_a, key_b, range_m, sigma_m=sigma_m)
+        self._new_records.append(_Record(factor, "range"))  # `_commit`, inlined
         self._counts["ranges"] += 1
 
     def _settle_after_merge(self) -> None:
         """Buffered ranges and relative poses whose ends now share a frame go the normal way."""
         for r in [r for r in self._pending_ranges if self._same_frame(r.agent_a, r.agent_b)]:
             self._pending_ranges.remove(r)
-            self._commit_range(r)
+            self._commit_range(r.key_a, r.key_b, r.range_m, r.sigma_m)
         for c in [c for c in self._candidates if self._same_frame(c.agent_a, c.agent_b)]:
             self._candidates.remove(c)
             self._gate_and_commit(c)
