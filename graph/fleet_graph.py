@@ -1139,6 +1139,11 @@ class FleetGraph:
             # that robust kernels down-weighting every inter-agent factor of an agent never
             # leave its frame nearly free: iSAM2 then stops with IndeterminateLinearSystem
             # (seen with `gpc` on 4 agents). Against 10 Hz odometry it adds next to nothing.
+            # It is the agent's (`gauge_of`), so that a later merge drops it with the gauge:
+            # until session 7 an agent merged twice kept its first anchor in its first frame's
+            # coordinates (mixed sim seed 2010: a4's, 75 m and 63 degrees off once its frame
+            # joined the world, turned the world group by 5-7 degrees and put a3 and a4 2.2-2.7
+            # m off).
             key = pose_key(agent.index, 0)
             weak = factors.prior_factor(
                 key,
@@ -1146,7 +1151,7 @@ class FleetGraph:
                 sigma_xy_m=self.config.merged_anchor_sigma_xy_m,
                 sigma_theta_rad=self.config.merged_anchor_sigma_theta_rad,
             )
-            self._records.append(_Record(weak, "anchor"))
+            self._records.append(_Record(weak, "anchor", gauge_of=agent.agent_id))
         graph = gtsam.NonlinearFactorGraph()
         for record in self._records:
             if not record.removed:

@@ -144,6 +144,33 @@ def test_unmerged_agent_merges_after_consistent_relative_poses(
     assert np.all(np.linalg.eigvalsh(after.cov_xyt) > 0)
 
 
+def test_an_agent_merged_twice_keeps_no_anchor_of_its_first_frame() -> None:
+    """c joins b's frame, then b's frame joins the world: on noiseless data every estimate is
+    then the truth, which a weak anchor left in c's first merged coordinates would pull off
+    (found on mixed sim seed 2010: it turned the world group by 5-7 degrees)."""
+    from graph_scenarios import make_scenario, square_controls
+
+    square = square_controls()
+    starts = {"a": [0.0, 0.0, 0.0], "b": [0.5, 3.0, 0.3], "c": [-4.0, 1.0, -1.0]}
+    controls = {"a": square, "b": [(v, -w) for v, w in square], "c": [(0.8, 0.35)] * len(square)}
+    scenario = make_scenario({k: np.array(v) for k, v in starts.items()}, controls)
+    graph = FleetGraph(GraphConfig(merge_min_consistent=2))
+    graph.add_agent("a", scenario.truth["a"][0])
+    graph.add_agent("b")
+    graph.add_agent("c")
+    feed(graph, scenario, odom_sigmas=np.array([0.01, 0.01, 0.01]), range_sigma_m=None, steps=60)
+    assert graph.add_relative_pose(_relative(scenario, "b", "c", 20)) == "pending"
+    assert graph.add_relative_pose(_relative(scenario, "b", "c", 40)) == "merged"
+    assert graph.merge_info("c").frame == graph.merge_info("b").frame != WORLD_FRAME
+    assert graph.add_relative_pose(_relative(scenario, "a", "b", 30)) == "pending"
+    assert graph.add_relative_pose(_relative(scenario, "a", "b", 50)) == "merged"
+    assert graph.merge_info("c").merged_by == ["2 consistent relative poses"] * 2
+    estimates = graph.latest_estimates()
+    for agent in "abc":
+        assert estimates[agent].frame == WORLD_FRAME
+        assert_poses_close(estimates[agent].xyt, scenario.truth[agent][60], atol=1e-6)
+
+
 def test_unmerged_agent_merges_after_ranges(square_and_arc: Scenario) -> None:
     graph = FleetGraph(GraphConfig(range_min_interval_s=0.3))
     graph.add_agent("a", square_and_arc.truth["a"][0])
