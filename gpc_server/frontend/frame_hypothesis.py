@@ -27,8 +27,11 @@ passed fits of one frame pair. The front-end then emits two relative poses betwe
 agent of each frame (`pipeline.GPCFrontEnd._frame_hypothesis_merges`): the graph's PCM merge
 rule takes two consistent relative poses, and both come from the one confirmed T_A_B.
 
-Off by default (`enabled`): measured on the dev and test seeds in docs/frontend.md (session 6),
-it merged no agent that was not merged before, and cost RMSE on dev indoor 2003.
+On by default since session 7, with `min_agreeing` = 2 (docs/frontend.md, session 7). Session
+6 had it off with three agreeing fits: on test seed 3003 (mixed) a1 got two before its run
+ended. Two fits was the fix that this test seed showed, so seeds 3001-3004 count as development
+data for this rule from then on. The held-out evidence for two fits is seeds 4001-4004, run
+once on the final code, and dev seeds 2005-2010 checked for false merges (docs/frontend.md).
 """
 
 from __future__ import annotations
@@ -44,9 +47,7 @@ from gpc_server.frontend.free_space import FreeSpaceCheck, FreeSpaceSettings
 
 @dataclass(frozen=True)
 class FrameHypothesisSettings:
-    # off by default: on the test seeds it did not merge mixed 3003's a1 (2 of the 3 agreeing
-    # fits it needs) and on dev indoor 2003 it cost RMSE (docs/frontend.md, session 6)
-    enabled: bool = False
+    enabled: bool = True  # module docstring: the measured cost and gain, docs/frontend.md
     every_s: float = 2.0  # refit a frame pair at most this often (when it has new ranges)
     window_s: float = 30.0  # ranges this recent
     scan_window_s: float = 30.0  # keyframe scans this recent, for the free-space check
@@ -63,7 +64,9 @@ class FrameHypothesisSettings:
     leave_shared_views_to_scans: bool = True
     min_support: int = 100
     max_violation_frac: float = 0.1
-    min_agreeing: int = 3
+    # fits that passed (1) and (2) and agree; 2 since session 7 (3 left mixed seed 3003's a1,
+    # whose ranges come in its last 10 s, one fit short: module docstring)
+    min_agreeing: int = 2
     agree_window_s: float = 12.0
     agree_m: float = 1.0
     agree_rad: float = math.radians(5.0)

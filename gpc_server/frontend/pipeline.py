@@ -43,12 +43,12 @@ Range-only frame hypotheses confirmed by free space (`frame_hypothesis.py`): eve
 `frame_hypothesis.every_s`, each graph frame that ranges with the world group is fitted against
 the whole group on the ranges alone; a fit within tight gates, that puts no keyframes of the two
 frames within the learned search's reach (shared views are left to the scans), whose scans do
-not contradict the world group's free space (`free_space.py`) and that agrees with two earlier
-such fits, gives two relative poses from one world agent to one agent of the frame: the graph's
-PCM rule merges on them. It would be the one path that merges on ranges in the front-end, for
-agents that never share a view with another (mixed test seed 3003's a1); off by default
-(`FrameHypothesisSettings.enabled`): on the test seeds it merged nothing new (a1 got two of the
-three agreeing fits it needs before the run ended) and on dev indoor 2003 it cost RMSE.
+not contradict the world group's free space (`free_space.py`) and that agrees with an earlier
+such fit (`min_agreeing`), gives two relative poses from one world agent to one agent of the
+frame: the graph's PCM rule merges on them. It is the one path that merges on ranges in the
+front-end, for agents that never share a view with another (mixed seed 3003's a1). On by
+default (`FrameHypothesisSettings.enabled`); what it gained and cost is in `frame_hypothesis.py`
+and docs/frontend.md.
 
 Radio: a radio keyframe is located once in the *beacon* (world) frame
 (`Calibrator.locate_radio`, cached per keyframe); with `radio_factors` on, two agents located at
@@ -170,8 +170,7 @@ class FrontEndSettings:
     hypothesis_every_s: float = 4.0
     hypothesis: HypothesisSettings = HypothesisSettings()
     # Range-only fits of a graph frame against the world group that free space and agreement
-    # over time confirm (`frame_hypothesis.py`), for agents that never share a view; off by
-    # default (`FrameHypothesisSettings.enabled`, module docstring)
+    # over time confirm (`frame_hypothesis.py`), for agents that never share a view
     frame_hypothesis: FrameHypothesisSettings = FrameHypothesisSettings()
     verify: VerifySettings = VerifySettings()
 

@@ -114,6 +114,9 @@ def test_agreement_over_time_needs_distinct_agreeing_fits():
     # too old
     old = [_hyp(0.0, T), _hyp(2.0, T), _hyp(14.0, T)]
     assert agreeing(old, ref, s) == []
+    # the default asks for two: one passed fit alone never merges
+    default = FrameHypothesisSettings()
+    assert agreeing(good[:1], ref, default) == [] and len(agreeing(good[:2], ref, default)) == 2
 
 
 B_FAR = ((15.5, 7.5, 0.0), 0.35, -0.1)  # circles about (15.5, 4): 5.7 m from a's at the least
