@@ -18,17 +18,20 @@ real relations of a CARMEN log, and the front-end's speed. Returns a `FrontendBe
 methods (default `gpc` beside `odom-range` and `odom-range-icp`, same runs, same process), per
 seed: RMSE (eq. 20, over the agents in the world frame), agents merged into the world frame, the
 worst agent's RMSE, ms per packet of the ingest loop (graph update included, estimator setup and
-model loading excluded) and, for `gpc`, the front-end's share. `reachable` is the data's upper
-bound of "merged" (`range_linked`): the agents whose frames join the known-start agents' through
+model loading excluded) and, for `gpc`, the front-end's share. `reachable` is what the data can
+merge by this test (`range_linked`): the agents whose frames join the known-start agents' through
 agent pairs that saw the same place from near enough (`scan_linked_pairs`: keyframes, one per 2 s,
 within `OVERLAP_M` of each other in truth, in line of sight) or through UWB ranges that fix the
 transform between two frames (`range_alignment_observable`: the graph's own range-alignment test,
 conditioning and mirror / rival minima, on the truth's positions). `reachable_scan` counts the
 first kind of link only; `reachable_ranged` counts every pair with at least
 `graph.range_merge_min_count` ranges as a link (`ranged_pairs`; the figure before 2026-12-13,
-too generous: 12 ranges along nearly straight paths leave the frames free). An agent outside
-`reachable` cannot be merged from this run's ranges and near views (the range ring search can
-still join ranged agents whose scans overlap beyond `OVERLAP_M`: none on the seeds measured).
+too generous: 12 ranges along nearly straight paths leave the frames free). It is meant as an
+upper bound of "merged". It is not one: on held-out seeds 4004 (mixed and outdoor, session 7)
+more agents merged than it counts (3 and 1, 4 and 3), all within 0.38 m of the truth. The
+range test on the truth's thinned ranges refuses some frames that the live graph aligns
+correctly (docs/frontend.md). The range ring search can also join ranged agents whose scans
+overlap beyond `OVERLAP_M`.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Range-only frame hypotheses confirmed by free space: merging an agent that shares no view.
 
-An agent whose scans never overlap another agent's (mixed test seed 3003's a1: at most 7 % of its
+An agent whose scans never overlap another agent's (mixed seed 3003's a1: at most 7 % of its
 points near another's scan) cannot be merged by a scan match; its only evidence is UWB ranges.
 Range-only fits are no safe merge rule on their own (docs/frontend.md: on the dev seeds 15 of
 1624 kept pairwise fits were more than 2 m / 20 degrees off at small sigmas, one the mirror
