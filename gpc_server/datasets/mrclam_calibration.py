@@ -36,11 +36,8 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import least_squares
 
-from api.schemas import OdometryNoise
 from gpc_server import se2
 from gpc_server.datasets.common import TwistTrack, interpolate_poses, load_table
-from gpc_server.odometry import odometry_increment
-from gpc_server.runlog import RunLog
 from gpc_server.trajectory import Trajectory
 
 # sightings this far off the estimate are outliers (misread barcodes), kept out of every fit
@@ -422,29 +419,6 @@ def fit_odometry_noise(
         chosen_window_s=chosen_window_s,
         chosen_factor=factors[lengths.index(chosen_window_s)],
     )
-
-
-def run_odometry_windows(
-    run: RunLog,
-    estimates: Mapping[str, Trajectory],
-    noise: OdometryNoise,
-    windows_s: tuple[float, ...] = (1.0, 3.0, 10.0),
-) -> dict[float, list[OdometryWindows]]:
-    """`odometry_windows` of every agent of `run` that has an estimate (with covariances), the
-    increments and covariances from `noise` (factor 1), for `fit_odometry_noise`."""
-    out: dict[float, list[OdometryWindows]] = {s: [] for s in windows_s}
-    for agent, reference in estimates.items():
-        packets = [p for p in run.packets if p.agent_id == agent]
-        odo = [p.odometry for p in packets[1:]]
-        if not odo or any(o is None for o in odo):
-            continue
-        pairs = [odometry_increment(o, noise) for o in odo if o is not None]
-        stamps = np.array([p.stamp_s for p in packets])
-        increments = np.array([d for d, _ in pairs])
-        covariances = np.array([q for _, q in pairs])
-        for s in windows_s:
-            out[s].append(odometry_windows(stamps, increments, covariances, reference, s))
-    return out
 
 
 # --- the calibration file the loader reads (written by `gpc calibrate mrclam`) ---
