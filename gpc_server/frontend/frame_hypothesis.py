@@ -67,6 +67,9 @@ class FrameHypothesisSettings:
     # fits that passed (1) and (2) and agree; 2 since session 7 (3 left mixed seed 3003's a1,
     # whose ranges come in its last 10 s, one fit short: module docstring)
     min_agreeing: int = 2
+    # a frame whose agents carry no lidar (radio: RSSI to beacons, no shared view) leaves free
+    # space nothing to test: its fits pass on the gates, and this many must agree
+    min_agreeing_without_scans: int = 3
     agree_window_s: float = 12.0
     agree_m: float = 1.0
     agree_rad: float = math.radians(5.0)

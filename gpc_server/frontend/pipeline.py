@@ -68,7 +68,7 @@ import heapq
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -295,13 +295,24 @@ class GPCFrontEnd:
     def _observe_radio(
         self, agent_id: str, stamp_s: float, scan: Scan, sensor: RadioParams
     ) -> list[RelativePoseMeasurement]:
-        """Locate a radio keyframe; pair it with the other agents located at the same stamp."""
+        """Locate a radio keyframe and pair it with the other agents located at the same stamp
+        (`radio_factors`); then the frame hypotheses (`_frame_hypothesis_merges`)."""
+        t0 = time.perf_counter()
         due = stamp_s - self._last_s.get(agent_id, -np.inf) >= self.settings.keyframe_every_s
-        if not self.settings.radio_factors or not due:
+        out = self._radio_pairs(agent_id, stamp_s, scan, sensor) if due else []
+        t1 = time.perf_counter()
+        out += self._frame_hypothesis_merges(stamp_s)
+        self._frame_busy_s += time.perf_counter() - t1
+        self._busy_s += time.perf_counter() - t0
+        return out
+
+    def _radio_pairs(
+        self, agent_id: str, stamp_s: float, scan: Scan, sensor: RadioParams
+    ) -> list[RelativePoseMeasurement]:
+        if not self.settings.radio_factors:
             return []
         from frontend_model.calibrator import observe
 
-        t0 = time.perf_counter()
         self._last_s[agent_id] = stamp_s
         obs = observe(scan.values(), sensor, bins=self.calibrator.config.polar_bins)
         p, cov, g = self.calibrator.locate_radio(obs)
@@ -328,7 +339,6 @@ class GPCFrontEnd:
                 )
             )
         self._count("radio_emitted", len(out))
-        self._busy_s += time.perf_counter() - t0
         return out
 
     def stats(self) -> dict[str, Any]:
@@ -553,7 +563,9 @@ class GPCFrontEnd:
                 continue
             passed = self._frame_passed.setdefault((WORLD_FRAME, frame_b), [])
             passed.append(h)
-            if agreeing(passed, h.ref_pose_b, s):
+            # no scans to test (radio, `free` None): more fits must agree
+            rule = replace(s, min_agreeing=s.min_agreeing_without_scans) if h.free is None else s
+            if agreeing(passed, h.ref_pose_b, rule):
                 out.extend(self._frame_measurements(h, est, g, b))
                 passed.clear()
         return out
@@ -602,7 +614,9 @@ class GPCFrontEnd:
         sigma_rad = float(np.sqrt(max(fit.cov_xyt[2, 2], 0.0)))
         verdict = fit_verdict(fit.rms_whitened, sigma_m, sigma_rad, fit.runner_up_gap, s)
         free, nearest_m = None, float("inf")
-        if verdict == "passed":
+        if verdict == "passed" and not any(self._keyframes.get(m) for m in members):
+            pass  # B carries no lidar (radio): free space has nothing to test
+        elif verdict == "passed":
             scans_a = self._placed_scans(now_s, est, world, None)
             scans_b = self._placed_scans(now_s, est, members, T)
             nearest_m = _nearest_m(scans_a, scans_b)
@@ -689,7 +703,8 @@ class GPCFrontEnd:
                     T_a_b_xyt=se2.between(X_g, se2.compose(h.T_A_B, X_b)),
                     cov_xyt=0.5 * (cov + cov.T),
                     confidence=1.0 - (h.free.violation_frac if h.free else 0.0),
-                    provenance="gpc:range+free_space",
+                    # radio frames (no scans, `free` None) pass on agreeing fits instead
+                    provenance="gpc:range+free_space" if h.free else "gpc:range+agreement",
                 )
             )
         self._count("frame_emitted", len(out), pair=(g, b))
