@@ -32,6 +32,10 @@ On by default since session 7, with `min_agreeing` = 2 (docs/frontend.md, sessio
 ended. Two fits was the fix that this test seed showed, so seeds 3001-3004 count as development
 data for this rule from then on. The held-out evidence for two fits is seeds 4001-4004, run
 once on the final code, and dev seeds 2005-2010 checked for false merges (docs/frontend.md).
+
+A frame whose agents carry no lidar (radio) gives free space nothing to test: its fits pass on
+the gates (1), and `min_agreeing_without_scans` (3) of them must agree (test (3)). Measured on
+radio dev seeds 2001-2010 and held-out 4001-4004 in docs/frontend.md (session 7, item 5).
 """
 
 from __future__ import annotations
