@@ -277,17 +277,19 @@ class GPCFrontEnd:
         self, agent_id: str, stamp_s: float, scan: Scan, spec: AgentSpec
     ) -> list[RelativePoseMeasurement]:
         sensor = spec.sensor
-        if isinstance(sensor, RadioParams):
-            return self._observe_radio(agent_id, stamp_s, scan, sensor)
-        if not isinstance(sensor, Lidar2DParams | Lidar3DParams):
-            return []
         t0 = time.perf_counter()
-        if stamp_s - self._last_s.get(agent_id, -np.inf) >= self.settings.keyframe_every_s:
-            self._last_s[agent_id] = stamp_s
-            self._add_keyframe(self._keyframe(agent_id, stamp_s, scan.values(), spec))
-        out = self._spend_budget(stamp_s)
+        due = stamp_s - self._last_s.get(agent_id, -np.inf) >= self.settings.keyframe_every_s
+        if isinstance(sensor, RadioParams):
+            out = self._observe_radio(agent_id, stamp_s, scan, sensor) if due else []
+        elif isinstance(sensor, Lidar2DParams | Lidar3DParams):
+            if due:
+                self._last_s[agent_id] = stamp_s
+                self._add_keyframe(self._keyframe(agent_id, stamp_s, scan.values(), spec))
+            out = self._spend_budget(stamp_s)
+        else:
+            return []
         t1 = time.perf_counter()
-        out += self._frame_hypothesis_merges(stamp_s)
+        out += self._frame_hypothesis_merges(stamp_s)  # radio frames too (no free space there)
         self._frame_busy_s += time.perf_counter() - t1
         self._busy_s += time.perf_counter() - t0
         return out
@@ -295,20 +297,7 @@ class GPCFrontEnd:
     def _observe_radio(
         self, agent_id: str, stamp_s: float, scan: Scan, sensor: RadioParams
     ) -> list[RelativePoseMeasurement]:
-        """Locate a radio keyframe and pair it with the other agents located at the same stamp
-        (`radio_factors`); then the frame hypotheses (`_frame_hypothesis_merges`)."""
-        t0 = time.perf_counter()
-        due = stamp_s - self._last_s.get(agent_id, -np.inf) >= self.settings.keyframe_every_s
-        out = self._radio_pairs(agent_id, stamp_s, scan, sensor) if due else []
-        t1 = time.perf_counter()
-        out += self._frame_hypothesis_merges(stamp_s)
-        self._frame_busy_s += time.perf_counter() - t1
-        self._busy_s += time.perf_counter() - t0
-        return out
-
-    def _radio_pairs(
-        self, agent_id: str, stamp_s: float, scan: Scan, sensor: RadioParams
-    ) -> list[RelativePoseMeasurement]:
+        """Locate a radio keyframe; pair it with the other agents located at the same stamp."""
         if not self.settings.radio_factors:
             return []
         from frontend_model.calibrator import observe
