@@ -603,9 +603,9 @@ class GPCFrontEnd:
         sigma_rad = float(np.sqrt(max(fit.cov_xyt[2, 2], 0.0)))
         verdict = fit_verdict(fit.rms_whitened, sigma_m, sigma_rad, fit.runner_up_gap, s)
         free, nearest_m = None, float("inf")
-        if verdict == "passed" and not any(self._keyframes.get(m) for m in members):
-            pass  # B carries no lidar (radio): free space has nothing to test
-        elif verdict == "passed":
+        # a frame B that carries no lidar (radio) gives free space nothing to test: its fit
+        # stays "passed" with `free` None, and more fits must agree (`_frame_hypothesis_merges`)
+        if verdict == "passed" and any(self._keyframes.get(m) for m in members):
             scans_a = self._placed_scans(now_s, est, world, None)
             scans_b = self._placed_scans(now_s, est, members, T)
             nearest_m = _nearest_m(scans_a, scans_b)
