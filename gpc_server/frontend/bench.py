@@ -573,6 +573,24 @@ def merge_errors(trajectories: dict[str, Any], truth: dict[str, Any]) -> dict[st
     return out
 
 
+def latest_nees(latest: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+    """Eq. (21)'s summand (chi2(3) when consistent, `metrics.nees_xyt`) of every world-frame
+    agent's latest estimate against the truth at its stamp: a merge that lands far off with a
+    covariance that says so reads small, an overconfident one large."""
+    from gpc_server.metrics import nees_xyt
+    from graph.types import WORLD_FRAME
+
+    out = {}
+    for agent, e in latest.items():
+        if e.frame != WORLD_FRAME or agent not in truth:
+            continue
+        t = truth[agent]
+        k = int(np.argmin(np.abs(np.asarray(t.stamps_s) - e.stamp_s)))
+        gt = np.asarray(t.xyt)[k]
+        out[agent] = float(nees_xyt(e.xyt[None], gt[None], np.asarray(e.cov_xyt)[None])[0])
+    return out
+
+
 def bench_fleet(
     cfg: GPCConfig,
     spec: str = "agents=6,steps=600,known_start=first",
@@ -618,6 +636,7 @@ def bench_fleet(
             per_agent = [v for v in rmse.per_agent_m.values() if v is not None]
             frontend = stats.get("frontend", {})
             errors = merge_errors(trajectories, truth)
+            nees = latest_nees(est.latest(), truth)
             rows.append(
                 {
                     "seed": seed,
@@ -632,6 +651,8 @@ def bench_fleet(
                     # merges checked against the truth, unknown frames included (`merge_errors`)
                     "merge_error_m": {a: round(e, 3) for a, e in sorted(errors.items())},
                     "false_merges": sorted(a for a, e in errors.items() if e > FALSE_MERGE_M),
+                    # is a merge as far off as its covariance says? (`latest_nees`)
+                    "merged_nees": {a: round(v, 2) for a, v in sorted(nees.items())},
                     "ms_per_packet": 1000 * wall_s / len(run.packets),
                     "frontend_ms_per_packet": 1000 * frontend.get("busy_s", 0.0) / len(run.packets),
                     "frontend": frontend,

@@ -7,7 +7,8 @@ Range-only fits are no safe merge rule on their own (docs/frontend.md: on the de
 solution), so here a fit must pass three independent tests before it may merge two graph frames:
 
 1. **The fit's gates.** The least-squares T_A_B of eq. (3) between graph frame A (the world
-   group: every agent merged into the world, at once, not one pair) and frame B over the ranges
+   group: every agent merged into the world, at once, not one pair; or another unknown frame,
+   below) and frame B over the ranges
    of the last `window_s` (`graph.gating.align_frames_from_ranges`), with at least `min_ranges`
    ranges, whitened RMS at most `max_rms`, the sigma where B's agents ranged within
    `max_sigma_m` (`range_hypothesis.point_sigma_m`) and the heading sigma within
@@ -32,6 +33,15 @@ On by default since session 7, with `min_agreeing` = 2 (docs/frontend.md, sessio
 ended. Two fits was the fix that this test seed showed, so seeds 3001-3004 count as development
 data for this rule from then on. The held-out evidence for two fits is seeds 4001-4004, run
 once on the final code, and dev seeds 2005-2010 checked for false merges (docs/frontend.md).
+
+**Unknown frames** (`between_unknown_frames`, session 8): the unknown frames are also fitted
+against each other, by the same three tests, and a pair that passes merges into one unknown
+frame. Before, a frame was only ever fitted against the world group, so a chain of agents that
+range with each other but only one of them with the world merged link by link, each link
+waiting `min_agreeing` rounds after the one before it: held-out radio 4002's a1, a3 and a4
+(ranging with each other from the start, with the world group only through a5, merged at 24 s)
+were still unmerged when the 30 s run ended. Fitted among themselves, they form one frame by
+16 s, and that frame then links to the world on all its members' ranges at once.
 
 A frame whose agents carry no lidar (radio) gives free space nothing to test: its fits pass on
 the gates (1), and `min_agreeing_without_scans` (3) of them must agree (test (3)). Measured on
@@ -74,6 +84,10 @@ class FrameHypothesisSettings:
     # a frame whose agents carry no lidar (radio: RSSI to beacons, no shared view) leaves free
     # space nothing to test: its fits pass on the gates, and this many must agree
     min_agreeing_without_scans: int = 3
+    # also fit the unknown frames against each other, not only against the world group
+    # (module docstring, "Unknown frames"): a chain of them merges into one, which then links
+    # to the world on all its ranges at once
+    between_unknown_frames: bool = True
     agree_window_s: float = 12.0
     agree_m: float = 1.0
     agree_rad: float = math.radians(5.0)

@@ -45,8 +45,10 @@ the whole group on the ranges alone; a fit within tight gates, that puts no keyf
 frames within the learned search's reach (shared views are left to the scans), whose scans do
 not contradict the world group's free space (`free_space.py`) and that agrees with an earlier
 such fit (`min_agreeing`), gives two relative poses from one world agent to one agent of the
-frame: the graph's PCM rule merges on them. It is the one path that merges on ranges in the
-front-end, for agents that never share a view with another (mixed seed 3003's a1). On by
+frame: the graph's PCM rule merges on them. The unknown frames are fitted against each other
+the same way, so that a chain of them merges as one (`between_unknown_frames`). It is the one
+path that merges on ranges in the front-end, for agents that never share a view with another
+(mixed seed 3003's a1). On by
 default (`FrameHypothesisSettings.enabled`); what it gained and cost is in `frame_hypothesis.py`
 and docs/frontend.md.
 
@@ -219,9 +221,10 @@ class GPCFrontEnd:
     _hypotheses: dict[tuple[str, str], tuple[float, int, RangeHypothesis | None]] = field(
         default_factory=dict
     )
-    # (world frame, frame B) -> the frame hypotheses that passed tests (1) and (2), oldest first
+    # (frame A, frame B), A the world or an unknown frame -> the frame hypotheses that passed
+    # tests (1) and (2), oldest first
     _frame_passed: dict[tuple[str, str], list[FrameHypothesis]] = field(default_factory=dict)
-    # (world frame, frame B) -> the ranges between them at the last fit; the last round's stamp
+    # (frame A, frame B) -> the ranges between them at the last fit; the last round's stamp
     _frame_fitted: dict[tuple[str, str], int] = field(default_factory=dict)
     _frame_round_s: float = -np.inf
     frame_log: list[FrameHypothesis] = field(default_factory=list)  # every fit, for diagnosis
@@ -525,9 +528,11 @@ class GPCFrontEnd:
 
     # --- range-only frame hypotheses that free space confirms (`frame_hypothesis.py`)
     def _frame_hypothesis_merges(self, now_s: float) -> list[RelativePoseMeasurement]:
-        """Every `every_s`, fit each graph frame that ranges with the world group against it;
-        a frame whose fits pass the gates, the free-space check and agree over time gets two
-        relative poses to the world group (the graph's merge rule takes two consistent ones)."""
+        """Every `every_s`, fit each pair of graph frames that range with each other: every
+        frame against the world group, then the unknown frames against each other (a chain
+        of unknown frames that only one of them links to the world merges as one); a pair
+        whose fits pass the gates, the free-space check and agree over time gets two relative
+        poses between them (the graph's merge rule takes two consistent ones)."""
         s, ev = self.settings.frame_hypothesis, self.evidence
         if not s.enabled or now_s - self._frame_round_s < s.every_s or not ev.ranges:
             return []
@@ -537,12 +542,17 @@ class GPCFrontEnd:
         for agent, e in est.items():
             if agent in ev.tracks:
                 groups.setdefault(e.frame, []).append(agent)
-        world = groups.get(WORLD_FRAME)
+        if WORLD_FRAME not in groups:
+            return []
+        unknown = sorted(f for f in groups if f != WORLD_FRAME)
+        pairs = [(WORLD_FRAME, f) for f in unknown]
+        if s.between_unknown_frames:
+            pairs += [(a, b) for i, a in enumerate(unknown) for b in unknown[i + 1 :]]
         out: list[RelativePoseMeasurement] = []
-        for frame_b, members in groups.items():
-            if world is None or frame_b == WORLD_FRAME:
-                continue
-            fitted = self._fit_frames(now_s, est, world, members, frame_b)
+        for frame_a, frame_b in pairs:
+            fitted = self._fit_frames(
+                now_s, est, frame_a, groups[frame_a], frame_b, groups[frame_b]
+            )
             if fitted is None:
                 continue
             h, (g, b) = fitted
@@ -550,7 +560,7 @@ class GPCFrontEnd:
             self._count(f"frame_{h.verdict}")
             if h.verdict != "passed":
                 continue
-            passed = self._frame_passed.setdefault((WORLD_FRAME, frame_b), [])
+            passed = self._frame_passed.setdefault((frame_a, frame_b), [])
             passed.append(h)
             # no scans to test (radio, `free` None): more fits must agree
             rule = replace(s, min_agreeing=s.min_agreeing_without_scans) if h.free is None else s
@@ -567,16 +577,22 @@ class GPCFrontEnd:
         return se2.compose(anchor, ev.poses_at(agent, np.asarray(stamps_s, float)))
 
     def _fit_frames(
-        self, now_s: float, est: dict[str, Any], world: list[str], members: list[str], frame_b: str
+        self,
+        now_s: float,
+        est: dict[str, Any],
+        frame_a: str,
+        group_a: list[str],
+        frame_b: str,
+        group_b: list[str],
     ) -> tuple[FrameHypothesis, tuple[str, str]] | None:
-        """The range-only T_world_B over the last `window_s` of ranges between the world group
-        and frame B's agents, with tests (1) and (2) of `frame_hypothesis.py`, and the agent pair
-        that ranged most; None when there are too few ranges or none new since the last fit."""
+        """The range-only T_A_B over the last `window_s` of ranges between the agents of graph
+        frames A and B, with tests (1) and (2) of `frame_hypothesis.py`, and the agent pair that
+        ranged most; None when there are too few ranges or none new since the last fit."""
         s, ev = self.settings.frame_hypothesis, self.evidence
         p_a, p_b, values, sigmas = [], [], [], []
         most: tuple[int, str, str] = (0, "", "")
-        for g in world:
-            for b in members:
+        for g in group_a:
+            for b in group_b:
                 stamps, ranges = ev.ranges_between(g, b)
                 keep = (stamps >= now_s - s.window_s) & (stamps <= now_s + 1e-6)
                 if not keep.any():
@@ -588,8 +604,8 @@ class GPCFrontEnd:
                 sigmas.append(np.full(int(keep.sum()), sigma))
                 most = max(most, (int(keep.sum()), g, b))
         n = sum(len(v) for v in values)
-        total = sum(ev.range_count(g, b) for g in world for b in members)  # new ranges?
-        key = (WORLD_FRAME, frame_b)
+        total = sum(ev.range_count(g, b) for g in group_a for b in group_b)  # new ranges?
+        key = (frame_a, frame_b)
         if n < s.min_ranges or self._frame_fitted.get(key) == total:
             return None
         self._frame_fitted[key] = total
@@ -605,14 +621,14 @@ class GPCFrontEnd:
         free, nearest_m = None, float("inf")
         # a frame B that carries no lidar (radio) gives free space nothing to test: its fit
         # stays "passed" with `free` None, and more fits must agree (`_frame_hypothesis_merges`)
-        if verdict == "passed" and any(self._keyframes.get(m) for m in members):
-            scans_a = self._placed_scans(now_s, est, world, None)
-            scans_b = self._placed_scans(now_s, est, members, T)
+        if verdict == "passed" and any(self._keyframes.get(m) for m in group_b):
+            scans_a = self._placed_scans(now_s, est, group_a, None)
+            scans_b = self._placed_scans(now_s, est, group_b, T)
             nearest_m = _nearest_m(scans_a, scans_b)
             if s.leave_shared_views_to_scans and nearest_m <= self._reach_m():
                 verdict = "near"
             elif s.leave_shared_views_to_scans and self._scan_matches_pending(
-                world, members, now_s - s.window_s
+                group_a, group_b, now_s - s.window_s
             ):
                 verdict = "scans"
             else:
@@ -621,7 +637,7 @@ class GPCFrontEnd:
         _, g, b = most
         ref = self._placed(est[b], b, np.array([now_s]))[0]
         h = FrameHypothesis(
-            frame_a=WORLD_FRAME,
+            frame_a=frame_a,
             frame_b=frame_b,
             stamp_s=now_s,
             T_A_B=T,
@@ -672,7 +688,7 @@ class GPCFrontEnd:
     def _frame_measurements(
         self, h: FrameHypothesis, est: dict[str, Any], g: str, b: str
     ) -> list[RelativePoseMeasurement]:
-        """Two relative poses between g (world group) and b (frame B) implied by h, 4 s apart:
+        """Two relative poses between g (of frame A) and b (of frame B) implied by h, 4 s apart:
         T_g_b = X_g^-1 T_A_B X_b; T_A_B Exp(xi) X_b = T_A_B X_b Exp(Ad(X_b^-1) xi)."""
         s = self.settings
         t1 = min(est[g].stamp_s, est[b].stamp_s)

@@ -98,6 +98,22 @@ def test_bench_fleet_reports_merges_and_ms_per_packet():
     assert 1 <= row["reachable"] <= 2
 
 
+def test_latest_nees_is_the_whitened_squared_error_of_world_agents_only():
+    from gpc_server.frontend.bench import latest_nees
+    from gpc_server.methods.base import AgentEstimate
+    from gpc_server.trajectory import Trajectory
+
+    truth = {a: Trajectory(stamps_s=np.array([0.0, 1.0]), xyt=np.zeros((2, 3))) for a in "ab"}
+    cov = np.diag([0.5**2, 2.0**2, 0.1**2])
+    latest = {
+        "a": AgentEstimate("a", 1.0, np.array([1.0, 2.0, 0.0]), cov, "world", "merged"),
+        "b": AgentEstimate("b", 1.0, np.array([1.0, 2.0, 0.0]), cov, "start:b", "unmerged"),
+    }
+    nees = latest_nees(latest, truth)
+    assert set(nees) == {"a"}  # an agent outside the world frame has no world truth to meet
+    assert nees["a"] == pytest.approx((1.0 / 0.5) ** 2 + (2.0 / 2.0) ** 2)
+
+
 def test_reachable_agents_follow_chains_of_keyframes_that_came_close():
     from gpc_server.frontend.bench import reachable_agents
     from gpc_server.trajectory import Trajectory
