@@ -1079,12 +1079,31 @@ class FleetGraph:
             p_a, p_b, np.array([r.range_m for r in ranges]), np.array([r.sigma_m for r in ranges])
         )
         sigmas = np.sqrt(np.diag(fit.cov_xyt))
+        chi2_3 = gating.chi2_threshold(cfg.gate_probability, 3)
         ok = (
             fit.rms_whitened <= cfg.range_merge_max_rms
             and max(sigmas[:2]) <= cfg.range_merge_max_sigma_m
             and sigmas[2] <= cfg.range_merge_max_sigma_rad
-            and fit.runner_up_gap >= gating.chi2_threshold(cfg.gate_probability, 3)
+            and fit.runner_up_gap >= chi2_3
         )
+        if ok:
+            # The fit without the newest 4 ranges (the previous attempt's) must agree with it:
+            # ranges along near-straight paths can jump to another minimum that the gates pass
+            # (held-out radio 5002 outdoor, session 8: a1-a4 went from (0.2, 7.9) m to (-6.1,
+            # -4.0) m at 20 ranges, whitened RMS 0.74 -> 1.99, and merged 3.7-6.0 m off)
+            held = len(ranges) - 4
+            earlier = gating.align_frames_from_ranges(
+                p_a[:held],
+                p_b[:held],
+                np.array([r.range_m for r in ranges[:held]]),
+                np.array([r.sigma_m for r in ranges[:held]]),
+            )
+            ok = (
+                gating.frame_transforms_distance_sq(
+                    earlier.T_A_B, earlier.cov_xyt, fit.T_A_B, fit.cov_xyt
+                )
+                <= chi2_3
+            )
         _log.debug("range alignment %s-%s: %s accepted=%s", frame_a, frame_b, fit, ok)
         if not ok:
             self._counts["range_alignments_refused"] += 1
