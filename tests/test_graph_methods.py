@@ -161,3 +161,21 @@ def test_gate_rejected_factors_handed_to_the_final_gnc_stay_rejected(six_agent_r
     dirty = rmse_m(res.estimates, six_agent_run.truth_trajectories()).rmse_m
     assert res.stats["counts"]["batch_rejected_loops_added"] > 50
     assert dirty <= 1.10 * clean
+
+
+def test_a_range_alignment_that_jumps_minima_does_not_merge() -> None:
+    """Regression (radio, outdoor, seed 5002): a1 and a4 range along near-straight paths; at 20
+    ranges their alignment jumped from (0.2, 7.9) m to (-6.1, -4.0) m, passed the gates and
+    merged 3.7-6.0 m off. The fit without the newest ranges must now agree first."""
+    from gpc_server.datasets import load_dataset
+    from gpc_server.frontend.bench import FALSE_MERGE_M, merge_errors
+
+    cfg = GPCConfig()
+    run = load_dataset(
+        "sim:world=outdoor,sensor=radio,agents=6,steps=300,known_start=first,seed=5002", cfg
+    )
+    assert run.header.agents[1].start_pose is None  # a1, a4 start in unknown frames
+    res = run_method("odom-range", run, cfg)
+    errors = merge_errors(res.estimates, run.truth_trajectories())
+    assert {"a1", "a4"} <= set(errors)  # they still merge with each other, correctly
+    assert max(errors.values()) < FALSE_MERGE_M, errors
