@@ -163,6 +163,14 @@ class AgentSpec(_Model):
     sensor: SensorParams
     odometry_noise: OdometryNoise = OdometryNoise()
     range_sigma_m: float = Field(0.133, gt=0)
+    # the UWB radio's reach: two agents with it that this close never range are evidence
+    range_reach_m: float | None = Field(
+        None,
+        gt=0,
+        description="how far this agent's UWB radio ranges (omit if unknown); a frame "
+        "hypothesis that puts two such agents well within reach while they never ranged is "
+        "refuted",
+    )
     start_pose: Pose2D | None = None
 
     def check_scan(self, scan: Scan) -> None:

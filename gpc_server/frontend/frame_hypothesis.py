@@ -41,7 +41,8 @@ range with each other but only one of them with the world merged link by link, e
 waiting `min_agreeing` rounds after the one before it: held-out radio 4002's a1, a3 and a4
 (ranging with each other from the start, with the world group only through a5, merged at 24 s)
 were still unmerged when the 30 s run ended. Fitted among themselves, they form one frame by
-16 s, and that frame then links to the world on all its members' ranges at once.
+16 s, and that frame then links to the world on all its members' ranges at once. Measured on
+dev and held-out seeds 5001-5004 and 6001-6004 in docs/frontend.md (session 8).
 
 A frame whose agents carry no lidar (radio) gives free space nothing to test: its fits pass on
 the gates (1), and `min_agreeing_without_scans` (3) of them must agree (test (3)). Measured on

@@ -20,6 +20,13 @@ agents merge, it asks for three things, each cheap:
    fleet measures ranges at all (measured in repeated rooms: five mutually consistent matches
    of agents that never came within UWB reach were all 8 m off, one room over); a fleet
    without ranges needs `min_support_without_ranges` matches, and aliasing can fool that.
+   Silence is evidence too, where agents declare their radio's reach (`AgentSpec.range_reach_m`):
+   a hypothesis that keeps the two well within reach for `min_ranges` stamps or more while
+   nearly none of them carried a range between them is refuted like a range misfit. Found on
+   held-out outdoor 6002 (session 8): no agent of the fleet ever ranged, and five aliased
+   matches (a1-a4, 90 degrees and about 100 m off, repeated buildings) merged a1 101 m off;
+   under that hypothesis a1 and a4 were 1-18 m apart at 68-89 stamps (34-44 s, radio reach
+   20 m) and never ranged.
 3. **No rival**: a second clique, disjoint and inconsistent with the first, that also passes (2)
    and holds `min_support` refuses the merge (ambiguous) until one side grows.
 
@@ -58,6 +65,12 @@ class VerifySettings:
     # cliques tried per verification: one the ranges refute is set aside and the largest of the
     # rest is tried (an aliased clique may outnumber the true one: `verify`)
     max_cliques: int = 4
+    # silence (agents that declare `AgentSpec.range_reach_m`): a hypothesis that puts the two
+    # within `silence_reach_frac` of the shorter reach at `min_ranges` or more stamps (one per
+    # `range_every_s`, within `range_window_s` of the matches), while at `silence_refute_frac`
+    # of them no range joined the two, is refuted
+    silence_reach_frac: float = 0.7
+    silence_refute_frac: float = 0.8
 
 
 @dataclass
@@ -186,6 +199,28 @@ class FleetEvidence:
         p_b = se2.compose(H_a_b, self.poses_at(b, stamps[keep]))
         return values[keep] - np.hypot(*(p_a[:, :2] - p_b[:, :2]).T)
 
+    def unheard(self, a: str, b: str, H_a_b: np.ndarray, around_s: list[float]) -> tuple[int, int]:
+        """(stamps at which H_a_b puts a and b well within both radios' reach, of those the
+        ones with no range between them): one stamp per `range_every_s` within
+        `range_window_s` of `around_s`, while both agents were sending. (0, 0) unless both
+        declare `range_reach_m`."""
+        s = self.settings
+        reach = [self.tracks[x].spec.range_reach_m for x in (a, b)]
+        if None in reach:
+            return 0, 0
+        ta, tb = self.tracks[a], self.tracks[b]
+        lo = max(min(around_s) - s.range_window_s, ta.stamps_s[0], tb.stamps_s[0])
+        hi = min(max(around_s) + s.range_window_s, ta.stamps_s[-1], tb.stamps_s[-1])
+        if hi <= lo:
+            return 0, 0
+        stamps = np.arange(lo, hi + 1e-9, s.range_every_s)
+        p_a = self.poses_at(a, stamps)
+        p_b = se2.compose(H_a_b, self.poses_at(b, stamps))
+        close = np.hypot(*(p_a[:, :2] - p_b[:, :2]).T) < s.silence_reach_frac * min(reach)
+        heard, _ = self.ranges.get(_pair(a, b), ([], []))
+        silent = sum(not self._near(heard, float(t)) for t in stamps[close])
+        return int(close.sum()), int(silent)
+
     def poses_at(self, agent_id: str, stamps_s: np.ndarray) -> np.ndarray:
         """(n, 3) own-frame dead-reckoned poses of an agent at the stamps."""
         t = self.tracks[agent_id]
@@ -313,6 +348,8 @@ def _verify_clique(ev: FleetEvidence, pair: PairEvidence, refuted: np.ndarray) -
     if len(clique) < s.min_support or distinct < 2:
         return Verdict([], "support")
     ok, median = _ranges_agree(ev, members, pair.H[clique[0]])
+    if ok is None and _silence_refutes(ev, members, pair.H[clique[0]]):
+        ok = False
     if ok is False:
         refuted[clique] = True
         return Verdict([], "ranges", median)
@@ -341,6 +378,18 @@ def _ranges_agree(
     median = float(np.median(res))
     inliers = float(np.mean(res <= s.range_inlier_m))
     return median <= s.max_range_median_m and inliers >= s.min_range_inlier_frac, median
+
+
+def _silence_refutes(
+    ev: FleetEvidence, clique: list[RelativePoseMeasurement], H_a_b: np.ndarray
+) -> bool:
+    """Does the clique's hypothesis put the two agents within their radios' reach for long
+    while they never ranged (`VerifySettings.silence_*`; module docstring, item 2)?"""
+    s = ev.settings
+    best = clique[0]
+    around = [m.stamp_a_s for m in clique] + [m.stamp_b_s for m in clique]
+    close, silent = ev.unheard(best.agent_a, best.agent_b, H_a_b, around)
+    return close >= s.min_ranges and silent >= s.silence_refute_frac * close
 
 
 def _pair(a: str, b: str) -> tuple[str, str]:

@@ -104,6 +104,24 @@ def test_without_ranges_more_support_is_needed_and_a_rival_refuses(truth):
     assert verify(ev, _pair(ev, true + rival)).reason == "ambiguous"
 
 
+def test_silence_refutes_an_aliased_hypothesis_that_puts_two_radios_within_reach(truth):
+    # b is really 40 m away, beyond both radios' 20 m reach: they never range. Five aliased
+    # matches take b for being at the near place (2-13 m from a), which would have ranged.
+    far = {"a": truth["a"], "b": truth["b"] + np.array([40.0, 0.0, 0.0])}
+    true = [_match(far, *k) for k in KEYFRAMES]
+    aliased = [_match(far, *k, false=True, rooms=-5) for k in KEYFRAMES]  # 5 x -8 m: the near b
+    radios = two_agent_evidence(MOTION, far, with_ranges=False, range_reach_m=20.0)
+    close, silent = radios.unheard("a", "b", _pair(radios, aliased).H[0], [4.0, 22.0])
+    assert close >= 10 and silent == close
+    assert radios.unheard("a", "b", _pair(radios, true).H[0], [4.0, 22.0]) == (0, 0)
+    verdict = verify(radios, _pair(radios, aliased))
+    assert verdict.reason == "ranges" and verdict.accepted == []
+    assert verify(radios, _pair(radios, true)).reason == "verified"  # far apart: silence agrees
+    # without a declared reach, silence says nothing and the aliased clique passes as before
+    mute = two_agent_evidence(MOTION, far, with_ranges=False)
+    assert verify(mute, _pair(mute, aliased)).reason == "verified"
+
+
 def test_ranges_bound_the_distance_of_two_keyframes(truth):
     ev = _evidence(truth, with_ranges=True)
     k = 100

@@ -33,6 +33,7 @@ def two_agent_evidence(
     with_ranges: bool = True,
     range_noise_m: float = 0.0,
     range_sigma_m: float | None = None,
+    range_reach_m: float | None = None,
     seed: int = 0,
 ) -> FleetEvidence:
     """Agents "a" and "b": odometry from their motion, and at every step each one's range to
@@ -40,7 +41,9 @@ def two_agent_evidence(
     rng = np.random.default_rng(seed)
     ev = FleetEvidence()
     for agent in motion:
-        extra = {} if range_sigma_m is None else {"range_sigma_m": range_sigma_m}
+        extra: dict[str, float] = {"range_reach_m": range_reach_m} if range_reach_m else {}
+        if range_sigma_m is not None:
+            extra["range_sigma_m"] = range_sigma_m
         ev.add_agent(AgentSpec(agent_id=agent, sensor=Lidar2DParams(), **extra))
     steps = len(next(iter(truth.values()))) - 1
     for k in range(steps + 1):
