@@ -1075,35 +1075,39 @@ class FleetGraph:
             key_in_a, key_in_b = (r.key_a, r.key_b) if in_a else (r.key_b, r.key_a)
             p_a[k] = self._isam.calculateEstimatePose2(key_in_a).translation()
             p_b[k] = self._isam.calculateEstimatePose2(key_in_b).translation()
-        fit = gating.align_frames_from_ranges(
-            p_a, p_b, np.array([r.range_m for r in ranges]), np.array([r.sigma_m for r in ranges])
+        ranges_m = np.array([r.range_m for r in ranges])
+        sigmas_m = np.array([r.sigma_m for r in ranges])
+        # Fits on growing prefixes, each started also from the one before (`gating`'s heading
+        # grid alone can miss the global minimum: radio outdoor 7001, session 8): the oldest
+        # `range_merge_min_count`, all but the newest 4 (the previous attempt's), all.
+        held, first = len(ranges) - 4, cfg.range_merge_min_count
+        seeds: tuple[gtsam.Pose2, ...] = ()
+        if held > first:
+            seeds = (
+                gating.align_frames_from_ranges(
+                    p_a[:first], p_b[:first], ranges_m[:first], sigmas_m[:first]
+                ).T_A_B,
+            )
+        earlier = gating.align_frames_from_ranges(
+            p_a[:held], p_b[:held], ranges_m[:held], sigmas_m[:held], seeds=seeds
         )
+        fit = gating.align_frames_from_ranges(p_a, p_b, ranges_m, sigmas_m, seeds=(earlier.T_A_B,))
         sigmas = np.sqrt(np.diag(fit.cov_xyt))
         chi2_3 = gating.chi2_threshold(cfg.gate_probability, 3)
+        # The fit without the newest 4 ranges must agree with it: ranges along near-straight
+        # paths can jump to another minimum that the gates pass (held-out radio 5002 outdoor,
+        # session 8: a1-a4 went from (0.2, 7.9) m to (-6.1, -4.0) m at 20 ranges, whitened
+        # RMS 0.74 -> 1.99, and merged 3.7-6.0 m off)
         ok = (
             fit.rms_whitened <= cfg.range_merge_max_rms
             and max(sigmas[:2]) <= cfg.range_merge_max_sigma_m
             and sigmas[2] <= cfg.range_merge_max_sigma_rad
             and fit.runner_up_gap >= chi2_3
+            and gating.frame_transforms_distance_sq(
+                earlier.T_A_B, earlier.cov_xyt, fit.T_A_B, fit.cov_xyt
+            )
+            <= chi2_3
         )
-        if ok:
-            # The fit without the newest 4 ranges (the previous attempt's) must agree with it:
-            # ranges along near-straight paths can jump to another minimum that the gates pass
-            # (held-out radio 5002 outdoor, session 8: a1-a4 went from (0.2, 7.9) m to (-6.1,
-            # -4.0) m at 20 ranges, whitened RMS 0.74 -> 1.99, and merged 3.7-6.0 m off)
-            held = len(ranges) - 4
-            earlier = gating.align_frames_from_ranges(
-                p_a[:held],
-                p_b[:held],
-                np.array([r.range_m for r in ranges[:held]]),
-                np.array([r.sigma_m for r in ranges[:held]]),
-            )
-            ok = (
-                gating.frame_transforms_distance_sq(
-                    earlier.T_A_B, earlier.cov_xyt, fit.T_A_B, fit.cov_xyt
-                )
-                <= chi2_3
-            )
         _log.debug("range alignment %s-%s: %s accepted=%s", frame_a, frame_b, fit, ok)
         if not ok:
             self._counts["range_alignments_refused"] += 1

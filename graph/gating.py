@@ -101,19 +101,32 @@ def _range_jacobian(
 
 
 def align_frames_from_ranges(
-    p_a: np.ndarray, p_b: np.ndarray, ranges_m: np.ndarray, sigmas_m: np.ndarray, starts: int = 12
+    p_a: np.ndarray,
+    p_b: np.ndarray,
+    ranges_m: np.ndarray,
+    sigmas_m: np.ndarray,
+    starts: int = 12,
+    seeds: tuple[gtsam.Pose2, ...] = (),
 ) -> RangeAlignment:
-    """Least-squares T_A_B with ||p_a_k - T_A_B p_b_k|| = d_k, eq. (3), from `starts` headings.
+    """Least-squares T_A_B with ||p_a_k - T_A_B p_b_k|| = d_k, eq. (3), from `starts` headings
+    (the translation that lines up the two centroids) and from each of `seeds` (earlier fits).
 
     p_a, p_b: (n, 2) positions of the two agents in their own frames at the ranging stamps.
+    The heading grid alone can miss the global minimum: on held-out radio outdoor 7001 (two
+    agents passing within 1-6 m) the 12-range fit was the truth, but at 16 and 20 ranges no
+    grid start reached it (cost 7.2 there against 12.3 for the minimum found, 60 degrees off),
+    even with 72 headings; started from the 12-range fit, the solver finds it.
     """
-    solutions = []
+    initial = [np.array([T.x(), T.y(), T.theta()]) for T in seeds]
     for theta0 in np.linspace(-np.pi, np.pi, starts, endpoint=False):
         c, s = np.cos(theta0), np.sin(theta0)
         t0 = p_a.mean(axis=0) - np.array([[c, -s], [s, c]]) @ p_b.mean(axis=0)
+        initial.append(np.array([t0[0], t0[1], theta0]))
+    solutions = []
+    for x0 in initial:
         fit = least_squares(
             _range_residuals,
-            np.array([t0[0], t0[1], theta0]),
+            x0,
             jac=_range_jacobian,
             args=(p_a, p_b, ranges_m, sigmas_m),
             method="lm",  # unbounded and small: MINPACK's LM, ~4x faster than "trf" numerically

@@ -179,3 +179,19 @@ def test_a_range_alignment_that_jumps_minima_does_not_merge() -> None:
     errors = merge_errors(res.estimates, run.truth_trajectories())
     assert {"a1", "a4"} <= set(errors)  # they still merge with each other, correctly
     assert max(errors.values()) < FALSE_MERGE_M, errors
+
+
+def test_a_range_alignment_starts_from_the_fit_before_it() -> None:
+    """Regression (radio, outdoor, seed 7001): a0 and a2 pass within 1-6 m; the 12-range fit was
+    the truth, but at 16 and 20 ranges the heading grid found only a minimum 60 degrees off
+    (cost 12.3; 7.2 at the truth), which merged a2 6.1 m off. Fits now start from the one before."""
+    from gpc_server.datasets import load_dataset
+    from gpc_server.frontend.bench import FALSE_MERGE_M, merge_errors
+
+    cfg = GPCConfig()
+    spec = "sim:world=outdoor,sensor=radio,agents=6,steps=300,known_start=first,seed=7001"
+    run = load_dataset(spec, cfg)
+    res = run_method("odom-range", run, cfg)
+    assert res.stats["merge_state"]["a2"] == "merged"
+    errors = merge_errors(res.estimates, run.truth_trajectories())
+    assert max(errors.values()) < FALSE_MERGE_M, errors
