@@ -42,7 +42,7 @@ waiting `min_agreeing` rounds after the one before it: held-out radio 4002's a1,
 (ranging with each other from the start, with the world group only through a5, merged at 24 s)
 were still unmerged when the 30 s run ended. Fitted among themselves, they form one frame by
 16 s, and that frame then links to the world on all its members' ranges at once. Measured on
-dev and held-out seeds 5001-5004 and 6001-6004 in docs/frontend.md (session 8).
+dev seeds and on held-out seeds 5001-8004 in docs/frontend.md (session 8).
 
 A frame whose agents carry no lidar (radio) gives free space nothing to test: its fits pass on
 the gates (1), and `min_agreeing_without_scans` (3) of them must agree (test (3)). Measured on
