@@ -205,8 +205,8 @@ class FleetEvidence:
         `range_window_s` of `around_s`, while both agents were sending. (0, 0) unless both
         declare `range_reach_m`."""
         s = self.settings
-        reach = [self.tracks[x].spec.range_reach_m for x in (a, b)]
-        if None in reach:
+        reach_a, reach_b = (self.tracks[x].spec.range_reach_m for x in (a, b))
+        if reach_a is None or reach_b is None:
             return 0, 0
         ta, tb = self.tracks[a], self.tracks[b]
         lo = max(min(around_s) - s.range_window_s, ta.stamps_s[0], tb.stamps_s[0])
@@ -216,7 +216,7 @@ class FleetEvidence:
         stamps = np.arange(lo, hi + 1e-9, s.range_every_s)
         p_a = self.poses_at(a, stamps)
         p_b = se2.compose(H_a_b, self.poses_at(b, stamps))
-        close = np.hypot(*(p_a[:, :2] - p_b[:, :2]).T) < s.silence_reach_frac * min(reach)
+        close = np.hypot(*(p_a[:, :2] - p_b[:, :2]).T) < s.silence_reach_frac * min(reach_a, reach_b)
         heard, _ = self.ranges.get(_pair(a, b), ([], []))
         silent = sum(not self._near(heard, float(t)) for t in stamps[close])
         return int(close.sum()), int(silent)
