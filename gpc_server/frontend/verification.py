@@ -216,7 +216,9 @@ class FleetEvidence:
         stamps = np.arange(lo, hi + 1e-9, s.range_every_s)
         p_a = self.poses_at(a, stamps)
         p_b = se2.compose(H_a_b, self.poses_at(b, stamps))
-        close = np.hypot(*(p_a[:, :2] - p_b[:, :2]).T) < s.silence_reach_frac * min(reach_a, reach_b)
+        close = np.hypot(*(p_a[:, :2] - p_b[:, :2]).T) < s.silence_reach_frac * min(
+            reach_a, reach_b
+        )
         heard, _ = self.ranges.get(_pair(a, b), ([], []))
         silent = sum(not self._near(heard, float(t)) for t in stamps[close])
         return int(close.sum()), int(silent)
