@@ -195,9 +195,14 @@ class FleetEvidence:
         stamps, values = np.asarray(stamps_l), np.asarray(values_l)
         near = np.abs(stamps[:, None] - np.asarray(around_s)[None]).min(axis=1, initial=np.inf)
         keep = near <= self.settings.range_window_s
-        p_a = self.poses_at(a, stamps[keep])
-        p_b = se2.compose(H_a_b, self.poses_at(b, stamps[keep]))
-        return values[keep] - np.hypot(*(p_a[:, :2] - p_b[:, :2]).T)
+        return values[keep] - self.predicted_m(a, b, H_a_b, stamps[keep])
+
+    def predicted_m(self, a: str, b: str, H_a_b: np.ndarray, stamps_s: np.ndarray) -> np.ndarray:
+        """|p_a(t) - H_a_b p_b(t)| at the stamps: the distance of a and b under H (a's frame <-
+        b's), from their dead reckoning."""
+        p_a = self.poses_at(a, stamps_s)
+        p_b = se2.compose(H_a_b, self.poses_at(b, stamps_s))
+        return np.hypot(*(p_a[:, :2] - p_b[:, :2]).T)
 
     def unheard(self, a: str, b: str, H_a_b: np.ndarray, around_s: list[float]) -> tuple[int, int]:
         """(stamps at which H_a_b puts a and b well within both radios' reach, of those the
@@ -214,11 +219,8 @@ class FleetEvidence:
         if hi <= lo:
             return 0, 0
         stamps = np.arange(lo, hi + 1e-9, s.range_every_s)
-        p_a = self.poses_at(a, stamps)
-        p_b = se2.compose(H_a_b, self.poses_at(b, stamps))
-        close = np.hypot(*(p_a[:, :2] - p_b[:, :2]).T) < s.silence_reach_frac * min(
-            reach_a, reach_b
-        )
+        reach_m = s.silence_reach_frac * min(reach_a, reach_b)
+        close = self.predicted_m(a, b, H_a_b, stamps) < reach_m
         heard, _ = self.ranges.get(_pair(a, b), ([], []))
         silent = sum(not self._near(heard, float(t)) for t in stamps[close])
         return int(close.sum()), int(silent)
