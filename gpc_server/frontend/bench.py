@@ -469,11 +469,20 @@ def range_alignment_observable(
     d = np.array([r.range_m for r in between])
     sig = np.array([r.sigma_m for r in between])
     threshold = gating.chi2_threshold(graph_cfg.gate_probability, 3)
-    # with the truth's positions (no drift) a window holds the information of every window
-    # inside it: the full buffers, half a buffer apart, are enough
-    ends = list(range(min(n_max, len(between)), len(between) + 1, max(1, n_max // 2)))
-    if ends[-1] != len(between):
-        ends.append(len(between))
+    # The graph fits at n_min ranges, then at every 4 more, and on every new range once its
+    # buffer is full (`FleetGraph._try_range_merge`, excess % 4). Below a full buffer the newest
+    # 1-3 ranges wait for the next fit, so the last window ends at a multiple of 4 past n_min.
+    # Until 2026-12-14 it ended at the run's last range, a window the graph never fits
+    # (held-out radio indoor 8001: a1, a3 and a4 counted reachable on 15 ranges; the graph
+    # fits 12). With the truth's positions (no drift) a window holds the information of every
+    # window inside it: the last prefix, or the full buffers half a buffer apart, are enough.
+    n = len(between)
+    if n >= n_max and (n_max - n_min) % 4 == 0:
+        ends = list(range(n_max, n + 1, max(1, n_max // 2)))
+        if ends[-1] != n:
+            ends.append(n)
+    else:
+        ends = [n_min + 4 * ((min(n, n_max) - n_min) // 4)]
     for end in ends:
         w = slice(max(0, end - n_max), end)
         fit = gating.align_frames_from_ranges(p_a[w], p_b[w], d[w], sig[w])

@@ -93,6 +93,37 @@ def test_too_few_ranges_are_never_observable():
     assert ranged_pairs([], 0.5, cfg.range_merge_min_count) == set()
 
 
+def test_the_range_test_fits_only_the_windows_the_graph_fits(monkeypatch):
+    # the graph fits at range_merge_min_count ranges, then at every 4 more: with 15 ranges its
+    # last fit saw 12, and the bench may not count the 3 it never fitted (until 2026-12-14 it
+    # fitted all 15: held-out radio indoor 8001 counted a frame the graph never could merge)
+    truth = {"a": _line(0.0, 0.0), "b": _loop(8.0, 6.0, 4.0)}
+    cfg = GraphConfig()
+    pair = (frozenset({"a"}), frozenset({"b"}))
+    origins = (np.zeros(3), truth["b"].xyt[0])
+    seen: list[int] = []
+    fit = gating.align_frames_from_ranges
+
+    def recording(p_a, p_b, ranges_m, sigmas_m, *args, **kwargs):
+        seen.append(len(ranges_m))
+        return fit(p_a, p_b, ranges_m, sigmas_m, *args, **kwargs)
+
+    monkeypatch.setattr(gating, "align_frames_from_ranges", recording)
+    n_min, n_max = cfg.range_merge_min_count, cfg.merge_buffer_size
+    for n, windows in ((15, [n_min]), (n_min + 7, [n_min + 4]), (n_max + 5, [n_max])):
+        seen.clear()
+        ranges = _ranges(truth, "a", "b", seed=5)[:n]
+        assert len(ranges) == n
+        range_alignment_observable(truth, pair, origins, ranges, cfg)
+        assert seen[:1] == windows, (n, seen)
+    # a full buffer is fitted on every new range: its last window ends at the last range
+    seen.clear()
+    cfg_fail = cfg.model_copy(update={"range_merge_max_sigma_m": 1e-6})  # no window passes
+    full = _ranges(truth, "a", "b", seed=5)[: n_max + 6]
+    range_alignment_observable(truth, pair, origins, full, cfg_fail)
+    assert seen == [n_max, n_max], seen
+
+
 def test_merge_errors_check_unknown_frames_after_their_alignment():
     from gpc_server.frontend.bench import FALSE_MERGE_M, merge_errors
 
