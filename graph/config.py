@@ -92,6 +92,12 @@ class GraphConfig(BaseModel):
         ge=4,
         description="cross-frame ranges and relative poses kept while waiting for a merge",
     )
+    merge_overflow_size: int = Field(
+        default=4096,
+        ge=0,
+        description="cross-frame ranges pushed out of that buffer, kept to commit once their"
+        " agents share a frame (oldest dropped first)",
+    )
     range_merge_max_sigma_m: float = Field(default=0.5, gt=0)
     range_merge_max_sigma_rad: float = Field(default=0.1, gt=0)
 

@@ -210,6 +210,9 @@ class FleetGraph:
         self._counts: defaultdict[str, int] = defaultdict(int)
         self._candidates: list[_Candidate] = []
         self._pending_ranges: list[_PendingRange] = []
+        # ranges pushed out of `_pending_ranges` (the alignment's bounded buffer): kept, up to
+        # `config.merge_overflow_size`, and committed once their agents share a frame
+        self._overflow_ranges: list[_PendingRange] = []
         self._pending_range_bearings: list[_PendingRangeBearing] = []
         self._last_range_bearing_us: dict[tuple[str, str], int] = {}
         self._journal: list[JournalEntry] = []  # see `_journaled`
@@ -572,8 +575,16 @@ class FleetGraph:
         self._pending_ranges.append(pending)
         self._counts["ranges_buffered"] += 1
         if len(self._pending_ranges) > self.config.merge_buffer_size:
-            self._pending_ranges.pop(0)  # oldest first: bounded cost of the alignment
-            self._counts["ranges_dropped_unmerged"] += 1
+            # oldest first out of the alignment's buffer (bounded cost of the fit), but kept for
+            # the graph: until 2026-12-14 it was dropped, so a frame merged after more than
+            # `merge_buffer_size` cross-frame ranges lost the older ones. On radio (ranges are
+            # all there is) the merged agents then sat 2-4 m off: held-out radio outdoor 9003's
+            # a5 2.07 m, dev indoor 4002's a1, a3, a4 2.6-3.8 m (docs/frontend.md, session 9)
+            self._overflow_ranges.append(self._pending_ranges.pop(0))
+            self._counts["ranges_overflowed"] += 1
+            if len(self._overflow_ranges) > self.config.merge_overflow_size:
+                self._overflow_ranges.pop(0)
+                self._counts["ranges_dropped_unmerged"] += 1
         self._try_range_merge(a.frame, b.frame)
         return "committed" if a.frame == b.frame else "buffered"
 
@@ -1125,9 +1136,10 @@ class FleetGraph:
 
     def _settle_after_merge(self) -> None:
         """Buffered ranges and relative poses whose ends now share a frame go the normal way."""
-        for r in [r for r in self._pending_ranges if self._same_frame(r.agent_a, r.agent_b)]:
-            self._pending_ranges.remove(r)
-            self._commit_range(r.key_a, r.key_b, r.range_m, r.sigma_m)
+        for buffer in (self._pending_ranges, self._overflow_ranges):
+            for r in [r for r in buffer if self._same_frame(r.agent_a, r.agent_b)]:
+                buffer.remove(r)
+                self._commit_range(r.key_a, r.key_b, r.range_m, r.sigma_m)
         for c in [c for c in self._candidates if self._same_frame(c.agent_a, c.agent_b)]:
             self._candidates.remove(c)
             self._gate_and_commit(c)

@@ -75,6 +75,7 @@ _STORED = frozenset(
         "_counts",
         "_candidates",
         "_pending_ranges",
+        "_overflow_ranges",
         "_state",  # agents' per-packet state and each pair's last range (graph/agent_state.py)
         "_pending_range_bearings",
         "_last_range_bearing_us",
@@ -308,10 +309,10 @@ def export_state(graph: FleetGraph) -> dict[str, Any]:
         )
         for c in graph._candidates
     ]
-    ranges = [
-        (r.agent_a, r.agent_b, r.key_a, r.key_b, float(r.range_m), float(r.sigma_m))
-        for r in graph._pending_ranges
-    ]
+    ranges, overflow = (
+        [(r.agent_a, r.agent_b, r.key_a, r.key_b, float(r.range_m), float(r.sigma_m)) for r in rs]
+        for rs in (graph._pending_ranges, graph._overflow_ranges)
+    )
     range_bearings = [
         (
             m.observer,
@@ -345,6 +346,7 @@ def export_state(graph: FleetGraph) -> dict[str, Any]:
         "counts": list(graph._counts.items()),
         "candidates": candidates,
         "pending_ranges": ranges,
+        "overflow_ranges": overflow,
         "last_range_us": last_range_us,
         "pending_range_bearings": range_bearings,
         "last_range_bearing_us": [(a, b, s) for (a, b), s in graph._last_range_bearing_us.items()],
@@ -456,10 +458,11 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
         _Candidate(a, b, int(ka), int(kb), gtsam.Pose2(*xyt), np.array(cov), kind, label, m)
         for a, b, ka, kb, xyt, cov, kind, label, m in state["candidates"]
     ]
-    pending_ranges = [
-        _PendingRange(a, b, int(ka), int(kb), float(r), float(s))
-        for a, b, ka, kb, r, s in state["pending_ranges"]
-    ]
+    pending_ranges, overflow_ranges = (
+        [_PendingRange(a, b, int(ka), int(kb), float(r), float(s)) for a, b, ka, kb, r, s in rows]
+        # states written before 2026-12-14 have no overflow: their graphs dropped those ranges
+        for rows in (state["pending_ranges"], state.get("overflow_ranges", []))
+    )
     for a, b, s in state["last_range_us"]:
         i, j = agents[a].index, agents[b].index
         st.last_range_us[i, j] = st.last_range_us[j, i] = int(s)
@@ -492,6 +495,7 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
     graph._counts.clear()
     graph._counts.update(counts)
     graph._candidates, graph._pending_ranges = candidates, pending_ranges
+    graph._overflow_ranges = overflow_ranges
     graph._pending_range_bearings = pending_range_bearings
     graph._last_range_bearing_us = last_range_bearing_us
     graph._new_records, graph._new_values, graph._new_guesses = [], gtsam.Values(), {}

@@ -7,6 +7,7 @@ from scipy.stats import chi2
 from api.errors import GraphError, InputError
 from graph.config import GraphConfig
 from graph.fleet_graph import FleetGraph
+from graph.graph_state import export_state
 from graph.types import WORLD_FRAME, RelativePoseMeasurement
 
 TINY_COV = np.diag([1e-6, 1e-6, 1e-6])
@@ -192,6 +193,42 @@ def test_ambiguous_range_alignment_is_refused(two_agent_square: Scenario) -> Non
     assert graph.merge_info("b").state == "unmerged"
     assert graph.counts()["range_alignments_refused"] > 0
     assert graph.latest_estimates()["b"].frame == "start:b"
+
+
+@pytest.mark.parametrize("overflow", [0, 1000])
+def test_ranges_pushed_out_of_the_merge_buffer_are_committed_after_the_merge(
+    two_agent_square: Scenario, overflow: int
+) -> None:
+    """Mirror-symmetric squares never align on ranges, so b's ranges pile up unmerged; once two
+    relative poses merge b, every one of them becomes a factor, not only the newest
+    `merge_buffer_size` (held-out radio outdoor 9003, 2026-12-14: the dropped ones left a5
+    2.07 m off). `merge_overflow_size` 0 is the old behaviour: the rest are dropped."""
+    config = GraphConfig(
+        range_min_interval_s=0.3, merge_buffer_size=8, merge_overflow_size=overflow
+    )
+    graph = FleetGraph(config)
+    graph.add_agent("a", two_agent_square.truth["a"][0])
+    graph.add_agent("b")
+    feed(graph, two_agent_square, odom_sigmas=np.array([0.01, 0.01, 0.01]), range_sigma_m=0.02)
+    counts = graph.counts()
+    buffered = counts["ranges_buffered"]
+    assert graph.merge_info("b").state == "unmerged" and counts.get("ranges", 0) == 0
+    assert buffered > 2 * config.merge_buffer_size
+    assert counts["ranges_overflowed"] == buffered - config.merge_buffer_size
+    # a graph restored from the plain-data state of a rebase carries the overflow too
+    graph.update()
+    restored = FleetGraph.from_state(export_state(graph), config=config)
+    last = len(two_agent_square.stamps_s) - 1
+    kept = min(buffered, config.merge_buffer_size + overflow)
+    for g in (graph, restored):
+        g.add_relative_pose(_relative(two_agent_square, "a", "b", last - 10))
+        assert g.add_relative_pose(_relative(two_agent_square, "a", "b", last)) == "merged"
+        counts = g.counts()
+        assert counts["ranges"] == kept
+        assert counts.get("ranges_dropped_unmerged", 0) == buffered - kept
+    np.testing.assert_allclose(
+        restored.latest_estimates()["b"].xyt, graph.latest_estimates()["b"].xyt, atol=1e-9
+    )
 
 
 def test_input_errors_say_how_to_fix_them(two_agent_square: Scenario) -> None:
