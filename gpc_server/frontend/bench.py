@@ -31,7 +31,10 @@ upper bound of "merged". It is not one: on held-out seeds 4004 (mixed and outdoo
 more agents merged than it counts (3 and 1, 4 and 3), all within 0.38 m of the truth. The
 range test on the truth's thinned ranges refuses some frames that the live graph aligns
 correctly (docs/frontend.md). The range ring search can also join ranged agents whose scans
-overlap beyond `OVERLAP_M`.
+overlap beyond `OVERLAP_M`. It also overcounts: the truth's positions and a range window per
+frame pair are more than the live graph has (dead reckoning, one `merge_buffer_size` buffer for
+all frame pairs). Held-out radio mixed 10001's a4 and lidar mixed 10003's a1 (session 9) pass
+the bench's test, and the live fits are refused, rightly (docs/frontend.md).
 """
 
 from __future__ import annotations
