@@ -1136,13 +1136,21 @@ class FleetGraph:
 
     def _settle_after_merge(self) -> None:
         """Buffered ranges and relative poses whose ends now share a frame go the normal way."""
-        for buffer in (self._pending_ranges, self._overflow_ranges):
-            for r in [r for r in buffer if self._same_frame(r.agent_a, r.agent_b)]:
-                buffer.remove(r)
-                self._commit_range(r.key_a, r.key_b, r.range_m, r.sigma_m)
+        self._pending_ranges = self._commit_settled(self._pending_ranges)
+        self._overflow_ranges = self._commit_settled(self._overflow_ranges)
         for c in [c for c in self._candidates if self._same_frame(c.agent_a, c.agent_b)]:
             self._candidates.remove(c)
             self._gate_and_commit(c)
+
+    def _commit_settled(self, buffer: list[_PendingRange]) -> list[_PendingRange]:
+        """Commit the buffered ranges whose agents now share a frame, in order; the rest."""
+        rest = []
+        for r in buffer:
+            if self._same_frame(r.agent_a, r.agent_b):
+                self._commit_range(r.key_a, r.key_b, r.range_m, r.sigma_m)
+            else:
+                rest.append(r)
+        return rest
 
     def _same_frame(self, agent_a: str, agent_b: str) -> bool:
         return self._agents[agent_a].frame == self._agents[agent_b].frame
