@@ -41,7 +41,7 @@ def two_agent_evidence(
     rng = np.random.default_rng(seed)
     ev = FleetEvidence()
     for agent in motion:
-        extra: dict[str, float] = {"range_reach_m": range_reach_m} if range_reach_m else {}
+        extra: dict[str, float] = {} if range_reach_m is None else {"range_reach_m": range_reach_m}
         if range_sigma_m is not None:
             extra["range_sigma_m"] = range_sigma_m
         ev.add_agent(AgentSpec(agent_id=agent, sensor=Lidar2DParams(), **extra))
