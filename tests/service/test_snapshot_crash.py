@@ -23,8 +23,11 @@ def test_sigkills_of_a_rebasing_fleet_lose_nothing_and_end_at_the_uninterrupted_
     monkeypatch.setenv("GPC_SERVER__SNAPSHOT_EVERY", "40")
     assert GPCConfig().graph.rebase_every_factors == 15  # the replay below rebases too
     run = simulate(SimConfig(agents=3, steps=120, seed=8, threads=1))
+    # timeout_s only stops a hung trial; it is no speed claim (`gpc bench crash` times restarts).
+    # Each restart is a fresh `gpc serve` (5-8 s of imports here, more under load): CI's run at
+    # 2cc3d40 spent over 120 s on this one with a second worker busy.
     res = crash_trial(
-        run, tmp_path / "store", kills=5, seed=2, batch=6, method=graph_method, timeout_s=180
+        run, tmp_path / "store", kills=5, seed=2, batch=6, method=graph_method, timeout_s=480
     )
     assert res.kills == 5
     assert res.lost_acked == 0
