@@ -24,6 +24,7 @@ from pydantic_settings import (
 from api.errors import InputError
 from api.schemas import Lidar2DParams, Lidar3DParams, OdometryNoise
 from frontend_model.config import ModelConfig
+from gpc_server.frontend.settings import FrontEndSettings
 from graph.config import GraphConfig
 
 WorldKind = Literal["indoor", "outdoor", "mixed"]
@@ -232,6 +233,7 @@ class GPCConfig(BaseSettings):
     sim: SimConfig = SimConfig()
     graph: GraphConfig = GraphConfig()
     model: ModelConfig = ModelConfig()
+    frontend: FrontEndSettings = FrontEndSettings()  # the front-end's stages (frontend/settings)
     fusion: FusionConfig = FusionConfig()
     server: ServerConfig = ServerConfig()
     eval: EvalConfig = EvalConfig()

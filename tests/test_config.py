@@ -14,7 +14,9 @@ from gpc_server.config import GPCConfig, dump_config, load_config
 
 def test_defaults_have_every_section() -> None:
     cfg = GPCConfig()
-    assert {"sim", "graph", "model", "server", "eval", "data_dir"} <= set(cfg.model_dump())
+    assert {"sim", "graph", "model", "frontend", "server", "eval", "data_dir"} <= set(
+        cfg.model_dump()
+    )
     assert cfg.data_dir == Path("../shared/data")
 
 
@@ -24,6 +26,26 @@ def test_env_overrides_nested_fields(monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = load_config()
     assert cfg.sim.agents == 9
     assert cfg.data_dir == Path("/tmp/data")
+
+
+def test_front_end_settings_come_from_the_tree(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The front-end's stages read the `frontend` section: from the environment and a YAML
+    file like every other section, and a misspelt key is refused, not ignored."""
+    from gpc_server.frontend.pipeline import GPCFrontEnd
+
+    f = tmp_path / "c.yaml"
+    f.write_text(yaml.safe_dump({"frontend": {"top_k": 3, "verify": {"min_support": 5}}}))
+    monkeypatch.setenv("GPC_FRONTEND__VERIFY__MIN_SUPPORT", "4")
+    cfg = load_config(f)
+    front_end = GPCFrontEnd(cfg)
+    assert front_end.settings.top_k == 3
+    assert front_end.evidence.settings.min_support == 4  # the environment beats the file
+    with pytest.raises(ValidationError, match="min_suport"):
+        GPCConfig(frontend={"verify": {"min_suport": 4}})
+    with pytest.raises(ValidationError, match="frozen"):
+        cfg.frontend.top_k = 1  # type: ignore[misc]
 
 
 def test_yaml_file_is_read_and_env_beats_it(

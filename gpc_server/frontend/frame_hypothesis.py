@@ -51,49 +51,13 @@ radio dev seeds 2001-2010 and held-out 4001-4004 in docs/frontend.md (session 7,
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from gpc_server import se2
-from gpc_server.frontend.free_space import FreeSpaceCheck, FreeSpaceSettings
-
-
-@dataclass(frozen=True)
-class FrameHypothesisSettings:
-    enabled: bool = True  # module docstring: the measured cost and gain, docs/frontend.md
-    every_s: float = 2.0  # refit a frame pair at most this often (when it has new ranges)
-    window_s: float = 30.0  # ranges this recent
-    scan_window_s: float = 30.0  # keyframe scans this recent, for the free-space check
-    min_ranges: int = 20
-    max_rms: float = 2.0
-    max_sigma_m: float = 0.5
-    max_sigma_rad: float = 0.15
-    min_gap: float = 11.34  # chi-square, 3 dof, 99 %
-    # a fit that puts keyframes of the two frames within the learned search's reach ("near"),
-    # or whose frames have kept scan matches waiting in verification ("scans"), is left to the
-    # scans (the range-hypothesis box searches aim there, and a verified scan match is more
-    # exact): this path is for agents that share no view. Measured on dev indoor 2003 without
-    # "scans": a2 merged on a fit 3.9 degrees off and the run's RMSE went 0.071 -> 0.134 m
-    leave_shared_views_to_scans: bool = True
-    min_support: int = 100
-    max_violation_frac: float = 0.1
-    # fits that passed (1) and (2) and agree; 2 since session 7 (3 left mixed seed 3003's a1,
-    # whose ranges come in its last 10 s, one fit short: module docstring)
-    min_agreeing: int = 2
-    # a frame whose agents carry no lidar (radio: RSSI to beacons, no shared view) leaves free
-    # space nothing to test: its fits pass on the gates, and this many must agree
-    min_agreeing_without_scans: int = 3
-    # also fit the unknown frames against each other, not only against the world group
-    # (module docstring, "Unknown frames"): a chain of them merges into one, which then links
-    # to the world on all its ranges at once
-    between_unknown_frames: bool = True
-    agree_window_s: float = 12.0
-    agree_m: float = 1.0
-    agree_rad: float = math.radians(5.0)
-    cov_inflation: float = 25.0  # x the fit covariance: it merges, ranges and scans refine
-    free_space: FreeSpaceSettings = FreeSpaceSettings()
+from gpc_server.frontend.free_space import FreeSpaceCheck
+from gpc_server.frontend.settings import FrameHypothesisSettings
 
 
 @dataclass(frozen=True)

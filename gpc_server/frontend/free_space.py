@@ -37,13 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gpc_server import se2
-
-
-@dataclass(frozen=True)
-class FreeSpaceSettings:
-    cell_m: float = 0.5
-    endpoint_clear_m: float = 0.75  # the end of each beam is not counted as free (noise, grazing)
-    max_beams: int = 90  # per scan, evenly subsampled
+from gpc_server.frontend.settings import FreeSpaceSettings
 
 
 @dataclass(frozen=True)

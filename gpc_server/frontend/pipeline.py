@@ -70,7 +70,7 @@ import heapq
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -87,7 +87,6 @@ from gpc_server import se2
 from gpc_server.config import GPCConfig
 from gpc_server.frontend.frame_hypothesis import (
     FrameHypothesis,
-    FrameHypothesisSettings,
     agreeing,
     fit_verdict,
     free_space_verdict,
@@ -96,85 +95,25 @@ from gpc_server.frontend.free_space import free_space_consistency
 from gpc_server.frontend.icp import icp_refine_planar, planar
 from gpc_server.frontend.radio import radio_relative_pose
 from gpc_server.frontend.range_hypothesis import (
-    HypothesisSettings,
     RangeHypothesis,
     fit_range_hypothesis,
     point_sigma_m,
 )
+from gpc_server.frontend.settings import FrontEndSettings
 from gpc_server.frontend.verification import (
     FleetEvidence,
     PairEvidence,
-    VerifySettings,
     agree,
     oriented,
     verify,
 )
-from gpc_server.frontend.wide_search import RingSearchSettings, ring_search
+from gpc_server.frontend.wide_search import ring_search
 from gpc_server.methods.graph_method import GraphEstimator
 from gpc_server.runlog import RunMeta
 from graph.gating import align_frames_from_ranges
 from graph.types import WORLD_FRAME, RelativePoseMeasurement, own_frame
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class FrontEndSettings:
-    keyframe_every_s: float = 2.0
-    window: int = 40  # keyframes kept per agent
-    top_k: int = 2  # pairs queued per new keyframe, best cosine first
-    # and beyond those, the best-cosine pairs that the ranges prove within reach (`_matches`)
-    in_reach_k: int = 2
-    # the budget of eq. (14) searches per second, whole fleet; on dev seeds 2001-2003 (6 agents,
-    # 60 s) 3/s merged as many agents as 5/s with a third fewer searches
-    calibrations_per_s: float = 3.0
-    queue_max_age_s: float = 10.0
-    min_confidence: float = 0.85  # g of the alignment; measured: pair precision 0.66 -> 0.81
-    # stop a search after its coarse level below this g: on 292 searches of two unseen runs it
-    # cut 28 % of the searches that ended below min_confidence and lost 1 of 109 that passed
-    min_coarse_g: float = 0.72
-    icp_gate_m: float = 0.5
-    icp_gate_rad: float = float(np.radians(5.0))
-    cov_inflation: float = 10.0
-    min_sigma_xy_m: float = 0.05
-    min_sigma_rad: float = float(np.radians(1.0))
-    max_pending: int = 30  # unverified matches kept per agent pair
-    radio_factors: bool = False  # translation-only radio relative poses (module docstring)
-    # Beyond the learned search's reach: the range ring search (`wide_search.py`) for keyframe
-    # pairs whose distance the ranges bound to a band of at most `ring_max_band_m`, up to a
-    # reach that scales with the sensor and the place: `ring_reach_frac` of the sensor's
-    # range_max_m, and no farther than what both scans see (the `ring_extent_q` quantile of
-    # their returns' ranges). Indoors (rooms of 4-8 m) that is about the learned reach; outdoors
-    # with a 30 m lidar, 18 m.
-    ring_reach_frac: float = 0.6
-    ring_extent_q: float = 0.75
-    ring_max_band_m: float = 3.0
-    ring_max_dt_s: float = 2.0  # keyframes at most this far apart in time (ranges are local)
-    ring_k: int = 1  # ring candidates queued per new keyframe (nearest upper bound first)
-    ring_min_overlap: float = 0.4  # of b's points on a's cells after ICP (the match confidence)
-    ring: RingSearchSettings = RingSearchSettings()
-    # keep searching agent pairs that the graph put into one frame without a verified scan
-    # match between them (its range-only alignments): their verified matches then refine it.
-    # Optionally, `prior_k` more per new keyframe searched in a box (+-`prior_box_m`,
-    # +-`prior_yaw_rad`) around the graph's current estimate of the pair (`_prior_matches`);
-    # off: on dev seeds it changed nothing (indoor 2003 0.067 -> 0.066 m, mixed 2003 / 2004 never
-    # queued one: range-aligned agents were farther apart than the scans reach)
-    refine_range_merges: bool = True
-    prior_k: int = 0
-    prior_box_m: float = 2.0
-    prior_yaw_rad: float = float(np.radians(20.0))
-    # Range hypotheses (`range_hypothesis.py`): per open agent pair, a range-only fit of its
-    # frame transform (refitted at most every `hypothesis_every_s`) aims up to `hypothesis_k`
-    # box searches per new keyframe (+-`prior_box_m`, +-`prior_yaw_rad`) at the keyframes it puts
-    # within both scans' reach; their matches are verified like any other (never merged on the
-    # fit itself)
-    hypothesis_k: int = 1
-    hypothesis_every_s: float = 4.0
-    hypothesis: HypothesisSettings = HypothesisSettings()
-    # Range-only fits of a graph frame against the world group that free space and agreement
-    # over time confirm (`frame_hypothesis.py`), for agents that never share a view
-    frame_hypothesis: FrameHypothesisSettings = FrameHypothesisSettings()
-    verify: VerifySettings = VerifySettings()
 
 
 @dataclass
@@ -193,8 +132,7 @@ class _Keyframe:
 class GPCFrontEnd:
     """Place recognition + calibration + ICP + verification over other agents' keyframes."""
 
-    cfg: GPCConfig
-    settings: FrontEndSettings = FrontEndSettings()
+    cfg: GPCConfig  # its `frontend` section is `settings`
     model: Any = None  # a GPCModel; default: the shipped weights
     variant: str | None = None  # an ablation at inference: "no_gumbel" or "no_gestalt"
     # graph frame of an agent; same frame = nothing left to associate (GPCEstimator sets it)
@@ -246,6 +184,10 @@ class GPCFrontEnd:
         # on 40 unseen pairs: yaw median 0.5 vs 8.4 degrees with the 16-row lidar3d encoder)
         self.calibrator = Calibrator(model=model, lidar3d_planar=True)
         self.evidence = FleetEvidence(self.settings.verify)
+
+    @property
+    def settings(self) -> FrontEndSettings:
+        return self.cfg.frontend
 
     # --- fed by GPCEstimator
     def add_agent(self, spec: AgentSpec) -> None:
@@ -563,7 +505,11 @@ class GPCFrontEnd:
             passed = self._frame_passed.setdefault((frame_a, frame_b), [])
             passed.append(h)
             # no scans to test (radio, `free` None): more fits must agree
-            rule = replace(s, min_agreeing=s.min_agreeing_without_scans) if h.free is None else s
+            rule = (
+                s.model_copy(update={"min_agreeing": s.min_agreeing_without_scans})
+                if h.free is None
+                else s
+            )
             if agreeing(passed, h.ref_pose_b, rule):
                 out.extend(self._frame_measurements(h, est, g, b))
                 passed.clear()
@@ -892,13 +838,11 @@ def make_gpc_estimator(
     *,
     variant: str | None = None,
     model: Any = None,
-    settings: FrontEndSettings | None = None,
 ) -> GPCEstimator:
     """Method `gpc`; `variant` "no_gumbel" / "no_gestalt" runs the shipped weights as those
-    ablations; `model` replaces the shipped weights (e.g. the no_perceiver checkpoint)."""
-    frontend = GPCFrontEnd(
-        cfg, settings=settings or FrontEndSettings(), model=model, variant=variant
-    )
+    ablations; `model` replaces the shipped weights (e.g. the no_perceiver checkpoint). The
+    front-end's settings are the config's `frontend` section."""
+    frontend = GPCFrontEnd(cfg, model=model, variant=variant)
     return GPCEstimator(meta, cfg, frontend=frontend)
 
 

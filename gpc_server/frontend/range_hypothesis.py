@@ -31,20 +31,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gpc_server.frontend.settings import HypothesisSettings
 from gpc_server.frontend.verification import FleetEvidence
 from graph.gating import align_frames_from_ranges
-
-
-@dataclass(frozen=True)
-class HypothesisSettings:
-    window_s: float = 30.0  # ranges this recent (dead-reckoning drift stays small)
-    min_ranges: int = 12
-    max_rms: float = 2.0  # whitened RMS, as the graph's `range_merge_max_rms`
-    max_sigma_m: float = 1.0  # at b's mean ranging position (module docstring)
-    max_sigma_rad: float = 0.25
-    # a distinct local minimum within this chi-square of the best (the mirror, or a flat
-    # direction that the Fisher information's pseudo-inverse reports as certain) refuses the fit
-    min_gap: float = 11.34  # chi-square, 3 dof, 99 %
 
 
 @dataclass(frozen=True)

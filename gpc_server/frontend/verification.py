@@ -45,32 +45,9 @@ import numpy as np
 
 from api.schemas import AgentSpec, MeasurementPacket
 from gpc_server import se2
+from gpc_server.frontend.settings import VerifySettings
 from gpc_server.odometry import odometry_increment
 from graph.types import RelativePoseMeasurement
-
-
-@dataclass(frozen=True)
-class VerifySettings:
-    min_support: int = 3
-    min_support_without_ranges: int = 5
-    agree_m: float = 0.6
-    agree_rad: float = math.radians(6.0)
-    drift_frac: float = 0.05  # of the path walked between two matches' keyframes
-    min_ranges: int = 10
-    range_window_s: float = 20.0  # ranges this close to the matches' stamps are checked
-    max_range_median_m: float = 0.35
-    range_inlier_m: float = 0.75
-    min_range_inlier_frac: float = 0.8
-    range_every_s: float = 0.5  # ranges kept per agent pair (thinning)
-    # cliques tried per verification: one the ranges refute is set aside and the largest of the
-    # rest is tried (an aliased clique may outnumber the true one: `verify`)
-    max_cliques: int = 4
-    # silence (agents that declare `AgentSpec.range_reach_m`): a hypothesis that puts the two
-    # within `silence_reach_frac` of the shorter reach at `min_ranges` or more stamps (one per
-    # `range_every_s`, within `range_window_s` of the matches), while at `silence_refute_frac`
-    # of them no range joined the two, is refuted
-    silence_reach_frac: float = 0.7
-    silence_refute_frac: float = 0.8
 
 
 @dataclass

@@ -25,22 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from gpc_server import se2
+from gpc_server.frontend.settings import RingSearchSettings
 from graph.config import ScanMatchConfig
 from graph.scan_matching import match_scans
-
-
-@dataclass(frozen=True)
-class RingSearchSettings:
-    arc_step_m: float = 1.0  # bearing step along the ring, as an arc length
-    radial_step_m: float = 0.75
-    yaw_bins: int = 90
-    cell_m: float = 0.5  # occupancy grid of scan a (dilated by one cell)
-    max_points: int = 120  # of scan b, evenly subsampled
-    top_k: int = 6  # distinct hypotheses refined by ICP
-    distinct_m: float = 2.0  # hypotheses closer than this (and `distinct_rad`) are one
-    distinct_rad: float = math.radians(15.0)
-    min_overlap: float = 0.25  # fraction of b's points on a's cells, before ICP
-    icp_min_fitness: float = 0.35  # far scans share less: ICP's matched fraction to accept
 
 
 @dataclass(frozen=True)

@@ -11,12 +11,12 @@ from frontend_model.scans import lidar2d_points
 from gpc_server import se2
 from gpc_server.frontend.frame_hypothesis import (
     FrameHypothesis,
-    FrameHypothesisSettings,
     agreeing,
     fit_verdict,
     free_space_verdict,
 )
 from gpc_server.frontend.free_space import free_space_consistency
+from gpc_server.frontend.settings import FrameHypothesisSettings
 
 # an L-shaped hall: 20 m x 8 m with a 8 m x 6 m wing on its left
 HALL = np.array([[0.0, 0.0], [20.0, 0.0], [20.0, 8.0], [8.0, 8.0], [8.0, 14.0], [0.0, 14.0]])
@@ -129,22 +129,19 @@ def _run_front_end(
     ranging at 10 Hz; scans every 2 s, b's taken in `b_world` (the hall, or a contradicting
     room); the world group's estimate is the truth, b's its dead reckoning. The learned, ring
     and hypothesis searches are off: only the frame hypotheses can emit anything."""
-    import dataclasses
-
     from two_agent_evidence import DT_S, unicycle_truth
 
     from api.schemas import AgentSpec, MeasurementPacket, Odometry, Pose2D, RangeMeasurement, Scan
     from gpc_server.config import GPCConfig
-    from gpc_server.frontend.pipeline import FrontEndSettings, GPCFrontEnd
+    from gpc_server.frontend.pipeline import GPCFrontEnd
+    from gpc_server.frontend.settings import FrontEndSettings
     from graph.types import WORLD_FRAME, PoseEstimate
 
     motion = {"a": ((4.0, 5.0, 0.0), 0.3, 0.1), "b": b_motion}
     truth = unicycle_truth(motion, 400)
     off = dict(top_k=0, in_reach_k=0, ring_k=0, hypothesis_k=0, prior_k=0)
-    settings = dataclasses.replace(
-        FrontEndSettings(), frame_hypothesis=FrameHypothesisSettings(enabled=True), **off
-    )
-    fe = GPCFrontEnd(GPCConfig(), settings=settings)
+    settings = FrontEndSettings(frame_hypothesis=FrameHypothesisSettings(enabled=True), **off)
+    fe = GPCFrontEnd(GPCConfig(frontend=settings))
     specs = {
         "a": AgentSpec(agent_id="a", sensor=PARAMS, start_pose=Pose2D(x=4.0, y=5.0, theta=0.0)),
         "b": AgentSpec(agent_id="b", sensor=PARAMS),

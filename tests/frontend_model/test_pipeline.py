@@ -64,7 +64,7 @@ def test_radio_relative_pose_carries_translation_only():
 
 
 def test_radio_factors_are_emitted_only_when_switched_on_and_both_agents_merged():
-    from gpc_server.frontend.pipeline import FrontEndSettings
+    from gpc_server.frontend.settings import FrontEndSettings
     from graph.types import WORLD_FRAME, PoseEstimate
 
     radio = RadioParams(
@@ -75,7 +75,7 @@ def test_radio_factors_are_emitted_only_when_switched_on_and_both_agents_merged(
     def estimate(agent, frame):
         return PoseEstimate(agent, 0.0, np.array([2.0, 3.0, 0.5]), np.eye(3), frame, "merged")
 
-    fe = GPCFrontEnd(GPCConfig(), settings=FrontEndSettings(radio_factors=True))
+    fe = GPCFrontEnd(GPCConfig(frontend=FrontEndSettings(radio_factors=True)))
     specs = {a: AgentSpec(agent_id=a, sensor=radio) for a in ("a", "b")}
     fe.estimates = lambda: {a: estimate(a, WORLD_FRAME) for a in specs}
     assert fe.observe("a", 0.0, scan, specs["a"]) == []
@@ -148,9 +148,8 @@ def _bounds_near_4s(a, b):
 def test_range_proven_neighbours_are_queued_beyond_the_top_cosines():
     """In repeated rooms the descriptor ranks aliased rooms first; a keyframe that the ranges
     prove within the search's reach is queued too (`in_reach_k`), first in the queue."""
-    import dataclasses
-
-    from gpc_server.frontend.pipeline import FrontEndSettings, _Keyframe
+    from gpc_server.frontend.pipeline import _Keyframe
+    from gpc_server.frontend.settings import FrontEndSettings
 
     def unit(cos: float) -> np.ndarray:
         return np.array([cos, np.sqrt(1 - cos**2)])
@@ -159,8 +158,8 @@ def test_range_proven_neighbours_are_queued_beyond_the_top_cosines():
         return _Keyframe(agent, t, None, None, unit(cos), np.zeros((0, 2)))
 
     for k_reach in (2, 0):
-        settings = dataclasses.replace(FrontEndSettings(), top_k=2, in_reach_k=k_reach)
-        fe = GPCFrontEnd(GPCConfig(), settings=settings)
+        settings = FrontEndSettings(top_k=2, in_reach_k=k_reach)
+        fe = GPCFrontEnd(GPCConfig(frontend=settings))
         fe._keyframes = {"b": [kf("b", t, c) for t, c in ((1, 0.99), (2, 0.95), (3, 0.9))]}
         fe._keyframes["b"].append(kf("b", 4.0, 0.85))  # the true neighbour, ranked last
         fe._distance_bounds = _bounds_near_4s  # type: ignore[method-assign]
@@ -173,18 +172,15 @@ def test_range_aligned_agents_stay_open_to_searches_until_a_verified_match_joins
     """The graph may put two agents in one frame on ranges alone; the front-end keeps searching
     that pair (`refine_range_merges`) until a verified scan match joins them; agents with known
     starts are joined from the start."""
-    import dataclasses
-
     from api.schemas import Lidar2DParams, Pose2D
-    from gpc_server.frontend.pipeline import FrontEndSettings
+    from gpc_server.frontend.settings import FrontEndSettings
 
     def spec(agent: str, known: bool) -> AgentSpec:
         start = Pose2D(x=0.0, y=0.0, theta=0.0) if known else None
         return AgentSpec(agent_id=agent, sensor=Lidar2DParams(), start_pose=start)
 
     for refine in (True, False):
-        settings = dataclasses.replace(FrontEndSettings(), refine_range_merges=refine)
-        fe = GPCFrontEnd(GPCConfig(), settings=settings)
+        fe = GPCFrontEnd(GPCConfig(frontend=FrontEndSettings(refine_range_merges=refine)))
         for agent, known in (("k1", True), ("k2", True), ("u", False), ("v", False)):
             fe.add_agent(spec(agent, known))
         fe.frame_of = lambda agent: "world"  # everyone aligned, e.g. by ranges

@@ -4,8 +4,6 @@ by the ranges, true ones pass, and a fleet without ranges needs more support and
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 from two_agent_evidence import DT_S, Motion, two_agent_evidence, unicycle_truth
@@ -148,7 +146,7 @@ def test_a_larger_aliased_clique_that_the_ranges_refute_does_not_hide_the_true_o
     assert verdict.reason == "verified"
     assert {m.stamp_a_s for m in verdict.accepted} == {m.stamp_a_s for m in true}
     # with one clique per verification (as before) the refuted one hides it
-    one = FleetEvidence(dataclasses.replace(ev.settings, max_cliques=1))
+    one = FleetEvidence(ev.settings.model_copy(update={"max_cliques": 1}))
     one.tracks, one.ranges, one.ranging_s = ev.tracks, ev.ranges, ev.ranging_s
     assert verify(one, _pair(one, false + true)).reason == "ranges"
 

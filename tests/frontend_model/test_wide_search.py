@@ -9,8 +9,9 @@ import pytest
 from frontend_model.scan_context import points_of
 from gpc_server.frontend.evaluation import pose_errors
 from gpc_server.frontend.icp import planar
+from gpc_server.frontend.settings import RingSearchSettings
 from gpc_server.frontend.training_data import BENCH_SEEDS, relative_poses, simulate_keyframes
-from gpc_server.frontend.wide_search import RingSearchSettings, ring_hypotheses, ring_search
+from gpc_server.frontend.wide_search import ring_hypotheses, ring_search
 from gpc_server.sim.sensors import walls_crossed
 
 
