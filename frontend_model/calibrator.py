@@ -358,8 +358,9 @@ class Calibrator:
         offs = np.stack([dx.ravel(), dy.ravel(), dyaw.ravel()], axis=1)
         hyps = (best[:, None, :] + offs[None]).reshape(-1, 3)
         moves = np.unique(split_yaw(hyps, per)[0], axis=0)
-        done = {tuple(r) for r in np.round(np.concatenate(seen), 9)}
-        fresh = [r for r in moves if tuple(np.round(r, 9)) not in done]
+        done = {tuple(r) for r in np.round(np.concatenate(seen), 9).tolist()}
+        keys = np.round(moves, 9).tolist()
+        fresh = [r for r, key in zip(moves, keys, strict=True) if tuple(key) not in done]
         return np.array(fresh).reshape(-1, 3)
 
     @torch.no_grad()

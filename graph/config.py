@@ -98,8 +98,15 @@ class GraphConfig(BaseModel):
         description="cross-frame ranges pushed out of that buffer, kept to commit once their"
         " agents share a frame (oldest dropped first)",
     )
-    range_merge_max_sigma_m: float = Field(default=0.5, gt=0)
-    range_merge_max_sigma_rad: float = Field(default=0.1, gt=0)
+    range_merge_max_sigma_m: float = Field(
+        default=0.5,
+        gt=0,
+        description="largest translation sigma of an accepted range alignment, where frame B's"
+        " agents ranged (for range-bearings: at B's origin)",
+    )
+    range_merge_max_sigma_rad: float = Field(
+        default=0.1, gt=0, description="largest heading sigma of an accepted alignment"
+    )
 
     scan_matching: ScanMatchConfig = Field(default_factory=ScanMatchConfig)
 

@@ -1108,10 +1108,15 @@ class FleetGraph:
         # The fit without the newest 4 ranges must agree with it: ranges along near-straight
         # paths can jump to another minimum that the gates pass (held-out radio 5002 outdoor,
         # session 8: a1-a4 went from (0.2, 7.9) m to (-6.1, -4.0) m at 20 ranges, whitened
-        # RMS 0.74 -> 1.99, and merged 3.7-6.0 m off)
+        # RMS 0.74 -> 1.99, and merged 3.7-6.0 m off).
+        # The translation sigma is taken where B's agents ranged (`point_sigma_m`, as the
+        # front-end's frame rule), not at B's origin, which is wherever B's first keyframe was:
+        # a heading sigma of 0.04 rad is 1.6 m at an origin 40 m away. Until session 11 it was
+        # taken at the origin; held-out lidar mixed 10003's a1 (heading sigma 0.042 rad, 0.33 m
+        # where it ranged, 1.56 m at its start) then stayed unmerged (docs/frontend.md)
         ok = (
             fit.rms_whitened <= cfg.range_merge_max_rms
-            and max(sigmas[:2]) <= cfg.range_merge_max_sigma_m
+            and gating.point_sigma_m(fit.cov_xyt, p_b.mean(axis=0)) <= cfg.range_merge_max_sigma_m
             and sigmas[2] <= cfg.range_merge_max_sigma_rad
             and fit.runner_up_gap >= chi2_3
             and gating.frame_transforms_distance_sq(

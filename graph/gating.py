@@ -67,6 +67,14 @@ def frame_transforms_distance_sq(
     return float(error @ np.linalg.solve(cov, error))
 
 
+def point_sigma_m(cov_xyt: np.ndarray, p_b: np.ndarray) -> float:
+    """Largest sigma of where T_A_B Exp(xi) puts the point p_b of frame B: the translation
+    sigma of a frame transform measured at p_b, not at B's origin (cov_xyt is the
+    right-perturbation covariance at B's origin; a heading error moves p_b by |p_b| times it)."""
+    A = np.array([[1.0, 0.0, -p_b[1]], [0.0, 1.0, p_b[0]]])  # [I, J p], J = [[0, -1], [1, 0]]
+    return float(np.sqrt(max(np.linalg.eigvalsh(A @ cov_xyt @ A.T))))
+
+
 @dataclass(frozen=True)
 class RangeAlignment:
     """T_A_B from ranges between two frames, its covariance, and the fit quality."""

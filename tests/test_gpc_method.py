@@ -70,3 +70,19 @@ def test_gpc_merges_a_radio_fleet_on_agreeing_range_fits() -> None:
     assert fe["frame_emitted"] >= 2 and "frame_free" not in fe and "frame_support" not in fe
     per_agent = rmse_m(res.estimates, truth).per_agent_m
     assert all(v is not None and v < 0.5 for v in per_agent.values()), per_agent
+
+
+@pytest.mark.slow  # about 45-60 s: a 3600-packet lidar replay with the learned front-end
+def test_gpc_merges_an_agent_whose_ranges_fix_it_far_from_its_start() -> None:
+    """Held-out lidar mixed 10003 (session 9): a1 shares no verified view and merges on ranges
+    alone. Its fit's heading sigma is 0.042 rad and its translation sigma 0.33 m where it
+    ranged, but 1.56 m at its start; the graph gated the latter until session 11 and left a1
+    unmerged (2 of 3 reachable). Now the gate is where B ranged (`gating.point_sigma_m`)."""
+    cfg = GPCConfig()
+    run = load_dataset("sim:world=mixed,agents=6,steps=600,known_start=first,seed=10003", cfg)
+    truth = run.truth_trajectories()
+    res = run_method("gpc", run, cfg)
+    state = res.stats["merge_state"]
+    assert {a for a, s in state.items() if s == "merged"} >= {"a0", "a1", "a5"}, state
+    per_agent = rmse_m(res.estimates, truth).per_agent_m
+    assert per_agent["a1"] is not None and per_agent["a1"] < 0.5, per_agent

@@ -442,11 +442,11 @@ def range_alignment_observable(
     (`gating.align_frames_from_ranges`), on the windows the graph sees (the first
     `range_merge_min_count` ranges, then every 4 more, at most `merge_buffer_size` of the most
     recent; without drift, only the full buffers need checking, half a buffer apart); observable
-    when, in one window, the translation and heading sigmas from the fit's
-    Fisher information (its conditioning) are within `range_merge_max_sigma_m` / `_rad`, the
-    whitened RMS within `range_merge_max_rms`, and no second local minimum (a mirror or rival
-    solution) lies within the chi-square gap (`runner_up_gap`). Each group's frame is the truth
-    pose `frame_origins[i]` (x, y, theta): the sigmas of T_A_B depend on where B's origin is.
+    when, in one window, the translation sigma where B's agents ranged and the heading sigma
+    from the fit's Fisher information (its conditioning) are within `range_merge_max_sigma_m` /
+    `_rad`, the whitened RMS within `range_merge_max_rms`, and no second local minimum (a mirror
+    or rival solution) lies within the chi-square gap (`runner_up_gap`). Each group's frame is
+    the truth pose `frame_origins[i]` (x, y, theta), as in the graph.
     Without drift this is the most the ranges can give: a pair it refuses, the graph refuses too.
     """
     from graph import gating
@@ -492,7 +492,8 @@ def range_alignment_observable(
         sigmas = np.sqrt(np.abs(np.diag(fit.cov_xyt)))
         if (
             fit.rms_whitened <= graph_cfg.range_merge_max_rms
-            and max(sigmas[:2]) <= graph_cfg.range_merge_max_sigma_m
+            and gating.point_sigma_m(fit.cov_xyt, p_b[w].mean(axis=0))
+            <= graph_cfg.range_merge_max_sigma_m
             and sigmas[2] <= graph_cfg.range_merge_max_sigma_rad
             and fit.runner_up_gap >= threshold
         ):

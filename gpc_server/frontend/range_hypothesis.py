@@ -1,17 +1,17 @@
 """Range-only hypotheses of an agent pair's frame transform, to aim a scan search (never to merge).
 
 The graph merges two frames on ranges alone only when the range-only fit is well conditioned
-(`FleetGraph._try_range_merge`: Fisher-information sigmas within 0.5 m / 0.1 rad, no rival
-minimum), and even those gates are not a safe merge rule (docs/frontend.md, session 4: a looser
-variant passed 12 dev runs and merged a test run 5 m off). A fit just outside them is still a
-good guess of *where* agent b is in agent a's frame. This module makes that guess per agent pair
-from what the front-end already records (`verification.FleetEvidence`: own-frame dead reckoning
-and the thinned ranges): the least-squares H_a_b of eq. (3) over the ranges of the last
-`window_s` (`graph.gating.align_frames_from_ranges`, 12 starting headings), kept as a hypothesis
-when its whitened RMS is at most `max_rms`, its sigmas where the agents ranged are within
-`max_sigma_m` / `max_sigma_rad`, and no distinct local minimum comes within `min_gap` of it
-(parallel straight paths leave a circle of solutions; the Fisher information's pseudo-inverse
-gives its flat direction a zero sigma, so the sigma test alone passes them).
+(`FleetGraph._try_range_merge`: Fisher-information sigmas within 0.5 m where b ranged and 0.1
+rad, no rival minimum), and even those gates are not a safe merge rule (docs/frontend.md,
+session 4: a looser variant passed 12 dev runs and merged a test run 5 m off). A fit just
+outside them is still a good guess of *where* agent b is in agent a's frame. This module makes
+that guess per agent pair from what the front-end already records (`verification.FleetEvidence`:
+own-frame dead reckoning and the thinned ranges): the least-squares H_a_b of eq. (3) over the
+ranges of the last `window_s` (`graph.gating.align_frames_from_ranges`, 12 starting headings),
+kept as a hypothesis when its whitened RMS is at most `max_rms`, its sigmas where the agents
+ranged are within `max_sigma_m` / `max_sigma_rad`, and no distinct local minimum comes within
+`min_gap` of it (parallel straight paths leave a circle of solutions; the Fisher information's
+pseudo-inverse gives its flat direction a zero sigma, so the sigma test alone passes them).
 
 The front-end then searches scan pairs that the hypothesis puts within the scans' reach, in a box
 around the pose it predicts (`wide_search.ring_search(around=...)`), and every match found goes
@@ -33,7 +33,7 @@ import numpy as np
 
 from gpc_server.frontend.settings import HypothesisSettings
 from gpc_server.frontend.verification import FleetEvidence
-from graph.gating import align_frames_from_ranges
+from graph.gating import align_frames_from_ranges, point_sigma_m
 
 
 @dataclass(frozen=True)
@@ -49,12 +49,6 @@ class RangeHypothesis:
     runner_up_gap: float
     ranges: int
     last_stamp_s: float
-
-
-def point_sigma_m(cov_xyt: np.ndarray, p_b: np.ndarray) -> float:
-    """Largest sigma of where T_A_B Exp(xi) puts the point p_b (module docstring)."""
-    A = np.array([[1.0, 0.0, -p_b[1]], [0.0, 1.0, p_b[0]]])  # [I, J p], J = [[0, -1], [1, 0]]
-    return float(np.sqrt(max(np.linalg.eigvalsh(A @ cov_xyt @ A.T))))
 
 
 def fit_range_hypothesis(

@@ -52,13 +52,14 @@ def test_parallel_straight_lines_leave_the_mirror_solution_open():
     origins = (np.zeros(3), truth["b"].xyt[0])
     pair = (frozenset({"a"}), frozenset({"b"}))
     assert not range_alignment_observable(truth, pair, origins, ranges, cfg)
-    # it is the mirror that fails the test, not the conditioning: the sigmas pass, the gap not
+    # the mirror fails the test: the heading sigma passes, the gap not (the translation sigma
+    # where b ranged, 0.79 m, fails too: before session 11 the gate took it at b's origin, 0.44 m)
     p_a = truth["a"].xyt[::10, :2]
     p_b = truth["b"].xyt[::10, :2] - truth["b"].xyt[0, :2]
     fit = gating.align_frames_from_ranges(
         p_a, p_b, np.array([r.range_m for r in ranges]), np.full(len(ranges), 0.133)
     )
-    assert max(np.sqrt(np.diag(fit.cov_xyt))[:2]) <= cfg.range_merge_max_sigma_m
+    assert np.sqrt(fit.cov_xyt[2, 2]) <= cfg.range_merge_max_sigma_rad
     assert fit.runner_up_gap < gating.chi2_threshold(cfg.gate_probability, 3)
     assert range_linked(truth, ["a"], ranges, cfg, scan_linked=set()) == ["a"]
 

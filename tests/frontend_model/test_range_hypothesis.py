@@ -9,9 +9,10 @@ import pytest
 from two_agent_evidence import Motion, two_agent_evidence, unicycle_truth
 
 from gpc_server import se2
-from gpc_server.frontend.range_hypothesis import fit_range_hypothesis, point_sigma_m
+from gpc_server.frontend.range_hypothesis import fit_range_hypothesis
 from gpc_server.frontend.settings import HypothesisSettings
 from gpc_server.frontend.verification import FleetEvidence
+from graph.gating import point_sigma_m
 
 TURNING: Motion = {"a": ((0.0, 0.0, 0.0), 0.5, 0.1), "b": ((6.0, 2.0, 1.0), 0.4, -0.15)}
 # two agents side by side on parallel straight lines: the ranges are all the same number

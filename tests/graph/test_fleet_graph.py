@@ -1,7 +1,7 @@
 import gtsam
 import numpy as np
 import pytest
-from graph_scenarios import Scenario, feed
+from graph_scenarios import Scenario, feed, make_scenario, square_controls
 from scipy.stats import chi2
 
 from api.errors import GraphError, InputError
@@ -182,6 +182,31 @@ def test_unmerged_agent_merges_after_ranges(square_and_arc: Scenario) -> None:
     estimate = graph.latest_estimates()["b"]
     assert_poses_close(estimate.xyt, square_and_arc.truth["b"][-1], atol=1e-3)
     assert estimate.frame == WORLD_FRAME
+
+
+def test_range_merge_gates_the_sigma_where_b_ranged_not_at_b_s_origin() -> None:
+    """b drives 18 m towards a before it comes within radio reach (8 m), so its frame origin
+    is far from every range: a heading sigma of 0.067 rad is 1.14 m at the origin but 0.15 m
+    where b ranged. The gate is the sigma where b ranged (`gating.point_sigma_m`, as the
+    front-end's frame rule): b merges on 20 ranges. With the sigma at the origin (before,
+    held-out lidar mixed 10003's a1 unmerged, session 11) it waited for 32."""
+    a = square_controls(2.0, laps=3)
+    b = [(1.0, 0.0)] * 180 + [(0.8, 0.35)] * (len(a) - 180)
+    starts = {"a": np.zeros(3), "b": np.array([20.0, 1.0, np.pi])}
+    scenario = make_scenario(starts, {"a": a, "b": b})
+    graph = FleetGraph(GraphConfig(range_min_interval_s=0.3))
+    graph.add_agent("a", scenario.truth["a"][0])
+    graph.add_agent("b")
+    for t in range(1, len(scenario.stamps_s)):
+        stamp_s = float(scenario.stamps_s[t])
+        for agent in "ab":
+            graph.add_odometry(agent, stamp_s, scenario.deltas[agent][t - 1], TINY_COV)
+        true_m = float(np.hypot(*(scenario.truth["a"][t, :2] - scenario.truth["b"][t, :2])))
+        if true_m < 8.0:
+            graph.add_range("a", "b", stamp_s, true_m, 0.1)
+    graph.update()
+    assert graph.merge_info("b").merged_by == ["20 ranges"]
+    assert_poses_close(graph.latest_estimates()["b"].xyt, scenario.truth["b"][-1], atol=1e-3)
 
 
 def test_ambiguous_range_alignment_is_refused(two_agent_square: Scenario) -> None:
