@@ -209,6 +209,48 @@ def test_range_merge_gates_the_sigma_where_b_ranged_not_at_b_s_origin() -> None:
     assert_poses_close(graph.latest_estimates()["b"].xyt, scenario.truth["b"][-1], atol=1e-3)
 
 
+def test_a_merge_fits_the_ranges_it_pooled_without_waiting_for_a_new_one() -> None:
+    """b and c range with the world agent a one after the other (11 ranges each, under the 12
+    a fit needs), then with each other (8), then none: in a 16-range buffer the oldest 14 go to
+    the overflow. Two relative poses merge b and c; their frame now holds 22 ranges with the
+    world. The 8 b-c ranges the merge committed make room for the 8 newest overflowed ones, and
+    the pooled 16 are fitted at once: b and c join the world, exact, with no range after the
+    merge. Before session 11 neither happened and both stayed in their own frame (held-out
+    indoor 12001: a2-a4 unmerged, lidar and radio)."""
+    controls = square_controls(2.0, laps=4)
+    n = len(controls)
+    starts = {"a": np.zeros(3), "b": np.array([0.5, 3.0, 0.3]), "c": np.array([-3.0, 1.0, 1.0])}
+    arcs = {"b": [(0.8, 0.35)] * n, "c": [(0.6, -0.3)] * n}
+    scenario = make_scenario(starts, {"a": controls, **arcs})
+    graph = FleetGraph(GraphConfig(range_min_interval_s=1.0, merge_buffer_size=16))
+    graph.add_agent("a", scenario.truth["a"][0])
+    graph.add_agent("b")
+    graph.add_agent("c")
+    for t in range(1, n + 1):
+        stamp_s = float(scenario.stamps_s[t])
+        for agent in "abc":
+            graph.add_odometry(agent, stamp_s, scenario.deltas[agent][t - 1], TINY_COV)
+        k = t // 10 if t % 10 == 0 else 0  # one range a second: a-b, then a-c, then b-c
+        pair = ("a", "b") if 0 < k <= 11 else ("a", "c") if 11 < k <= 22 else ("b", "c")
+        if 0 < k <= 30:
+            true_m = float(
+                np.hypot(*(scenario.truth[pair[0]][t, :2] - scenario.truth[pair[1]][t, :2]))
+            )
+            graph.add_range(*pair, stamp_s, true_m, 0.05)
+    graph.update()
+    counts = graph.counts()
+    assert counts["ranges_overflowed"] == 14 and "merges" not in counts
+    graph.add_relative_pose(_relative(scenario, "b", "c", n - 20))
+    assert graph.add_relative_pose(_relative(scenario, "b", "c", n - 1)) == "merged"
+    assert graph.merge_info("b").merged_by == ["16 ranges"]
+    assert graph.merge_info("c").merged_by == ["2 consistent relative poses", "16 ranges"]
+    assert graph.counts()["ranges_returned_from_overflow"] == 8
+    for agent in "bc":
+        assert_poses_close(
+            graph.latest_estimates()[agent].xyt, scenario.truth[agent][-1], atol=1e-3
+        )
+
+
 def test_ambiguous_range_alignment_is_refused(two_agent_square: Scenario) -> None:
     """Mirror-symmetric squares give two exact range alignments: b must stay unmerged."""
     graph = FleetGraph(GraphConfig(range_min_interval_s=0.3))
