@@ -1164,7 +1164,8 @@ class FleetGraph:
         self._retry_pooled_ranges(WORLD_FRAME if WORLD_FRAME in (frame_a, frame_b) else frame_a)
 
     def _retry_pooled_ranges(self, joined: str) -> None:
-        """Fit the joined frame against each other frame it now shares buffered ranges with.
+        """Fit the joined frame against the world (or, if it is the world, the world against
+        each frame) where they now share enough buffered ranges.
 
         A merge pools the ranges its two frames had with a third, and no new range need come to
         fit them (a new range fits only at `range_merge_min_count` + 4 k). Held-out indoor 12001
@@ -1172,11 +1173,14 @@ class FleetGraph:
         against the world, whose ranges with them had gone to the overflow (160 ranges in
         all). a2-a4 stayed unmerged (merged 3 of `reachable` 6, radio and
         lidar alike). With the overflow returned (`_settle_after_merge`) and this fit, one
-        fit of 50 ranges merged all three, 0.37-0.41 m off (radio)."""
+        fit of 50 ranges merged all three, 0.37-0.41 m off (radio). Only fits with the world:
+        pooled fits between two unknown frames made a false merge on dev radio indoor 2009 (a1
+        into a3 and a4's frame at 20 ranges; a3 and a4 ended 21 m off), and such a merge
+        places nobody in the world."""
         counts: dict[str, int] = defaultdict(int)
         for r in self._pending_ranges:
             frames = {self._agents[r.agent_a].frame, self._agents[r.agent_b].frame}
-            if joined in frames and len(frames) == 2:
+            if joined in frames and len(frames) == 2 and WORLD_FRAME in frames:
                 counts[(frames - {joined}).pop()] += 1
         merges = self._counts["merges"]
         for other, n in sorted(counts.items()):
