@@ -54,8 +54,9 @@ def _fed(method: str, run: RunLog, n: int, cfg: GPCConfig = REBASING) -> Any:
 
 @pytest.fixture(scope="module")
 def unknown_frames() -> RunLog:
-    """3 agents (603 packets), 2 in their own frames: ranges are buffered (37 at packet 527),
-    then the frames merge by range alignment at packets 527 and 557."""
+    """3 agents (603 packets), 2 in their own frames: ranges are buffered (the 64-range buffer
+    is full from packet 500), then both frames merge by range alignment at packet 527 (the
+    second fits the ranges the first pooled; until session 11 it waited until packet 557)."""
     return load_dataset("sim:agents=3,steps=200,known_start=first,seed=2", GPCConfig())
 
 
@@ -77,7 +78,7 @@ def test_estimators_restored_from_a_rebased_snapshot_equal_the_never_stopped(
     unknown_frames: RunLog, method: str
 ) -> None:
     run = unknown_frames
-    for cut in (400, 540):  # ranges buffered; one frame merged, the other's buffered
+    for cut in (400, 520):  # ranges buffered; the buffer full, both merges after the cut
         never_stopped = _fed(method, run, cut)
         assert never_stopped._graph.base_state() is not None
         assert never_stopped._graph._pending_ranges
