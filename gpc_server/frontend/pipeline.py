@@ -94,11 +94,7 @@ from gpc_server.frontend.frame_hypothesis import (
 from gpc_server.frontend.free_space import free_space_consistency
 from gpc_server.frontend.icp import icp_refine_planar, planar
 from gpc_server.frontend.radio import radio_relative_pose
-from gpc_server.frontend.range_hypothesis import (
-    RangeHypothesis,
-    fit_range_hypothesis,
-    point_sigma_m,
-)
+from gpc_server.frontend.range_hypothesis import RangeHypothesis, fit_range_hypothesis
 from gpc_server.frontend.settings import FrontEndSettings
 from gpc_server.frontend.verification import (
     FleetEvidence,
@@ -110,7 +106,7 @@ from gpc_server.frontend.verification import (
 from gpc_server.frontend.wide_search import ring_search
 from gpc_server.methods.graph_method import GraphEstimator
 from gpc_server.runlog import RunMeta
-from graph.gating import align_frames_from_ranges
+from graph.gating import align_frames_from_ranges, point_sigma_m
 from graph.types import WORLD_FRAME, RelativePoseMeasurement, own_frame
 
 log = logging.getLogger(__name__)
