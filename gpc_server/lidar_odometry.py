@@ -22,11 +22,12 @@ from gpc_server import se2
 from graph.config import ScanMatchConfig
 from graph.scan_matching import ScanMatch, match_scans, ranges_to_points
 
-# open3d's ICP is not bit-repeatable: one match run twice in a process differs by ~1e-17 (its
-# parallel reductions sum in a varying order), and the yes/no decisions downstream (fallbacks,
-# keyframes, gates, merges) amplify that into different maps from run to run. A fit is
-# therefore rounded far below its accuracy: the pose to 1e-9 m / rad, the covariance and RMSE
-# to 30 significant bits.
+# A fit is rounded far below its accuracy: the pose to 1e-9 m / rad, the covariance and RMSE to
+# 30 significant bits. This dates from when open3d's ICP ran multi-threaded and one match run
+# twice in a process differed by ~1e-17 (its reductions summed in a varying order), which the
+# yes/no decisions downstream (fallbacks, keyframes, gates, merges) amplified into different maps.
+# graph.scan_matching now runs it on one thread, which repeats bit for bit; the rounding is kept
+# so that the odometry's outputs, and the figures measured on them, stay as they were.
 POSE_QUANTUM = 1e-9
 _MANTISSA_BITS = 30
 

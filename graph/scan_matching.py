@@ -6,11 +6,20 @@ H = sum J^T J of the point-to-line residuals at the solution, scaled by the resi
 sigma^2 = sum r^2 / (n - 3), cov = sigma^2 H^-1 (it is small where the geometry constrains the
 match and large along a corridor). It ignores correlations between neighbouring residuals and
 is therefore optimistic for dense scans; the caller may inflate it.
+
+Open3D runs the ICP on one thread (`_one_open3d_thread`). Its TBB reductions sum in scheduling
+order, so with two threads the same inputs gave different fits in the last bits: 7 distinct
+results in 200 calls on one 500-point pair, 17 on a 3,100-point one, and a restored `gpc`
+estimator drifted from the never-stopped one (a CI failure, covariances 5e-4 relative apart).
+One thread gives one result and cost 10-15% more time per call on that pair (2-core machine).
 """
 
 from __future__ import annotations
 
 import logging
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,6 +71,29 @@ def _cloud(points_xy: np.ndarray, normals_xy: np.ndarray | None = None) -> o3d.g
     return cloud
 
 
+_threads_lock = threading.Lock()
+_icp_calls_running = 0
+
+
+@contextmanager
+def _one_open3d_thread() -> Iterator[None]:
+    """Open3D limited to one thread while any ICP runs (calls in several Python threads count
+    up and down, so one's exit does not lift the limit under another's solve). Open3D's limit is
+    process-wide; it is lifted (0) when the last ICP returns."""
+    global _icp_calls_running
+    with _threads_lock:
+        if _icp_calls_running == 0:
+            o3d.utility.set_max_threads(1)
+        _icp_calls_running += 1
+    try:
+        yield
+    finally:
+        with _threads_lock:
+            _icp_calls_running -= 1
+            if _icp_calls_running == 0:
+                o3d.utility.set_max_threads(0)
+
+
 def _se2_matrix(xyt: np.ndarray) -> np.ndarray:
     c, s = np.cos(xyt[2]), np.sin(xyt[2])
     matrix = np.eye(4)
@@ -111,9 +143,10 @@ def match_scans(
         criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
             max_iteration=cfg.max_iterations_per_level
         )
-        result = o3d.pipelines.registration.registration_icp(
-            source, target, cfg.max_correspondence_voxels * voxel_m, T, estimation, criteria
-        )
+        with _one_open3d_thread():
+            result = o3d.pipelines.registration.registration_icp(
+                source, target, cfg.max_correspondence_voxels * voxel_m, T, estimation, criteria
+            )
         T = result.transformation
     assert result is not None, "voxel_sizes_m is empty"
     xyt = np.array([T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])])

@@ -37,8 +37,9 @@ def _sim(agents: int, steps: int, seed: int, config: Path | None) -> Any:
 
 
 def _uses_icp(method: str) -> bool:
-    """open3d's multi-threaded ICP sums in scheduling order: any replay of these methods (the
-    whole log, or the events after a snapshot) may differ from the live run by ~1e-8 m."""
+    """Methods with ICP, held to 1e-6 m across processes: their replays differed from the live
+    run by ~1e-8 m while open3d's ICP ran multi-threaded (one thread since session 12,
+    docs/service.md)."""
     return method == "odom-range-icp" or method.startswith("gpc")
 
 

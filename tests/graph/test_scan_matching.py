@@ -74,3 +74,18 @@ def test_degenerate_geometry_gives_no_pose_instead_of_an_error() -> None:
     wall = np.stack([np.linspace(-3, 3, 200), np.full(200, 2.0)], axis=1)
     res = match_scans(wall, wall + [0.0, 0.0])
     assert not res.accepted
+
+
+def test_the_same_pair_matched_again_gives_the_same_fit_bit_for_bit() -> None:
+    """Open3D's multi-threaded ICP summed in scheduling order: on two threads this pair gave
+    several distinct fits in 60 calls, which broke restored-equals-never-stopped estimators
+    (graph.scan_matching runs it on one thread)."""
+    rng = np.random.default_rng(3)
+    target = wall_points(ROOM_CORNERS_M, 0.02, rng)
+    source = in_frame(wall_points(ROOM_CORNERS_M, 0.02, rng), gtsam.Pose2(0.2, -0.1, 0.05))
+    source += rng.normal(0, 0.005, source.shape)
+    fits = {
+        (m.T_target_source_xyt.tobytes(), m.cov_xyt.tobytes(), m.num_correspondences)
+        for m in (match_scans(source, target) for _ in range(60))
+    }
+    assert len(fits) == 1

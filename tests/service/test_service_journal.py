@@ -5,9 +5,9 @@ stores that journal instead of the iSAM2 object, and a restore re-issues the cal
 graph. Shown here: the rebuilt graph equals the recording one bit for bit (estimates, marginals,
 counts), also after a raised call and a frame merge; a journal entry naming anything else is
 refused; `odom-range`, `odom-range-icp` and `gpc` estimators restored from a snapshot and fed
-the rest equal the never-stopped ones (bit for bit without ICP, to 1e-9 m with it: see
-`ICP_ATOL_M`); and the session layer on a real SQLite file restarts a graph fleet from its
-snapshot (replaying nothing) to the never-stopped fleet's estimates.
+the rest equal the never-stopped ones bit for bit, ICP included; and the session layer on a
+real SQLite file restarts a graph fleet from its snapshot (replaying nothing) to the
+never-stopped fleet's estimates, bit for bit.
 """
 
 from __future__ import annotations
@@ -84,13 +84,10 @@ def test_a_journal_entry_naming_anything_else_is_refused() -> None:
         FleetGraph.from_journal(raised_then_fine)
 
 
-# Methods with ICP: often bit-identical, but open3d's multi-threaded ICP reductions sum in
-# scheduling order, so two feeds of one run can differ on a loaded machine (docs/service.md:
-# 1.1e-8 m for a plain replay; seen here: two never-stopped `gpc` feeds 1.4e-8 m apart, a
-# restored one up to 2.9e-8 m and covariances 2.2e-10 apart, every count equal). Held to the
-# crash tests' 1e-6 m (covariances 1e-6 relative or 1e-9 absolute), as `gpc bench restart`
-# holds them. Without ICP (`odom-range`), and the rebuilt graph itself: bit for bit.
-ICP_ATOL_M = 1e-6
+# Methods with ICP, too, bit for bit: graph.scan_matching runs open3d's ICP on one thread. On
+# several, its reductions summed in scheduling order, and CI once saw a restored `gpc` estimator
+# 3e-9 (5e-4 relative) off the never-stopped one's covariances, over the 1e-6 m / 1e-6 relative
+# tolerance this file then had for ICP methods.
 
 
 def _without_timing(stats: dict[str, Any]) -> dict[str, Any]:
@@ -102,9 +99,7 @@ def _without_timing(stats: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _restart_equals_never_stopped(
-    method: str, run: RunLog, cut: int, atol_m: float = 0.0
-) -> tuple[Any, Any]:
+def _restart_equals_never_stopped(method: str, run: RunLog, cut: int) -> tuple[Any, Any]:
     never_stopped = fed(method, run, cut)
     fresh = make_estimator(method, run.header.meta, GPCConfig())
     restarted = restore(fresh, capture(never_stopped))
@@ -114,12 +109,8 @@ def _restart_equals_never_stopped(
     want, got = never_stopped.trajectories(), restarted.trajectories()
     assert set(got) == set(want) == set(run.agents)
     for a, t in want.items():
-        if atol_m == 0.0:
-            np.testing.assert_array_equal(got[a].xyt, t.xyt)
-            np.testing.assert_array_equal(got[a].cov_xyt, t.cov_xyt)
-        else:
-            np.testing.assert_allclose(got[a].xyt, t.xyt, rtol=0, atol=atol_m)
-            np.testing.assert_allclose(got[a].cov_xyt, t.cov_xyt, rtol=ICP_ATOL_M, atol=1e-9)
+        np.testing.assert_array_equal(got[a].xyt, t.xyt)
+        np.testing.assert_array_equal(got[a].cov_xyt, t.cov_xyt)
         np.testing.assert_array_equal(got[a].stamps_s, t.stamps_s)
     assert _without_timing(restarted.stats()) == _without_timing(never_stopped.stats())
     return never_stopped, restarted
@@ -130,9 +121,7 @@ def test_graph_methods_restored_then_fed_the_rest_equal_fed_everything(
     method: str, three_agent_fleet: RunLog
 ) -> None:
     half = len(three_agent_fleet.packets) // 2
-    _restart_equals_never_stopped(
-        method, three_agent_fleet, half, ICP_ATOL_M if "icp" in method else 0.0
-    )
+    _restart_equals_never_stopped(method, three_agent_fleet, half)
 
 
 @pytest.mark.slow  # about 30 s: the learned front-end runs on 1.5 runs of 1200 packets
@@ -144,7 +133,7 @@ def test_gpc_with_frontend_searches_restored_equals_never_stopped() -> None:
     cut = len(run.packets) // 2
     half = fed("gpc", run, cut).stats()
     assert half["frontend"]["keyframes"] > 0 and half["frontend"].get("calibrations", 0) > 0
-    never_stopped, _ = _restart_equals_never_stopped("gpc", run, cut, atol_m=ICP_ATOL_M)
+    never_stopped, _ = _restart_equals_never_stopped("gpc", run, cut)
     assert set(never_stopped.stats()["merge_state"].values()) == {"merged"}
 
 
@@ -211,10 +200,8 @@ def test_a_graph_fleet_restarts_from_its_snapshot_to_the_never_stopped_estimates
     assert f["restored_from"] == cut + len(run.agents)  # nothing replayed
     for a in run.agents:
         np.testing.assert_array_equal(got[a]["stamps_s"], want[a]["stamps_s"])
-        np.testing.assert_allclose(got[a]["xyt"], want[a]["xyt"], rtol=0, atol=ICP_ATOL_M)
-        np.testing.assert_allclose(
-            got[a]["cov_xyt"], want[a]["cov_xyt"], rtol=ICP_ATOL_M, atol=1e-12
-        )
+        np.testing.assert_array_equal(got[a]["xyt"], want[a]["xyt"])
+        np.testing.assert_array_equal(got[a]["cov_xyt"], want[a]["cov_xyt"])
 
 
 def test_the_graph_of_an_icp_fleet_rebuilt_from_its_journal_is_the_live_graph_bit_for_bit(

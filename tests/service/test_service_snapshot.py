@@ -141,7 +141,7 @@ def test_a_sigkilled_server_restarts_from_the_snapshot_and_ends_where_replay_end
             # the graph fleet, too, restarts from its snapshot (the FleetGraph journal)
             assert g.restored_from is not None and 20 <= g.restored_from <= 33
             assert g.not_snapshotable is None and g.applied == 33
-            for a, t in graph_before.items():  # to 1e-6 m: ICP_ATOL_M, test_service_journal
+            for a, t in graph_before.items():  # to 1e-6 m, as the crash trials hold a restart
                 got = client.trajectory(graph[0], a)
                 np.testing.assert_allclose(np.asarray(got.xyt), np.asarray(t.xyt), atol=1e-6)
                 np.testing.assert_allclose(
