@@ -46,7 +46,7 @@ from graph.agent_state import (
 from graph.batch import BatchProblem
 from graph.config import GraphConfig, RobustKernel
 from graph.keys import key_label, pose_key, split_pose_key
-from graph.lie import as_xyt, pose2, symmetric
+from graph.lie import as_xyt, inverse_cov_xyt, pose2, symmetric
 from graph.odometry_chain import (
     IDENTITY,
     Increment,
@@ -1117,10 +1117,20 @@ class FleetGraph:
         # front-end's frame rule), not at B's origin, which is wherever B's first keyframe was:
         # a heading sigma of 0.04 rad is 1.6 m at an origin 40 m away. Until session 11 it was
         # taken at the origin; held-out lidar mixed 10003's a1 (heading sigma 0.042 rad, 0.33 m
-        # where it ranged, 1.56 m at its start) then stayed unmerged (docs/frontend.md)
+        # where it ranged, 1.56 m at its start) then stayed unmerged (docs/frontend.md).
+        # B is the frame `_merge` moves, unless B is the world: then A moves, and the sigma is
+        # that of T_B_A where A's agents ranged. Until session 12 it was T_A_B's at the world
+        # agents even then, which a range's order picks: held-out lidar outdoor 13003's a4,
+        # ranging 19 m from two world agents, was pinned to 0.22 m where it ranged, but was
+        # gated on where the world agents sit in a4's frame, 1.2 m (its heading sigma 0.058
+        # rad times the 19 m), and stayed unmerged.
+        if frame_b == WORLD_FRAME:
+            cov_moved, p_moved = inverse_cov_xyt(fit.T_A_B, fit.cov_xyt), p_a
+        else:
+            cov_moved, p_moved = fit.cov_xyt, p_b
         ok = (
             fit.rms_whitened <= cfg.range_merge_max_rms
-            and gating.point_sigma_m(fit.cov_xyt, p_b.mean(axis=0)) <= cfg.range_merge_max_sigma_m
+            and gating.point_sigma_m(cov_moved, p_moved.mean(axis=0)) <= cfg.range_merge_max_sigma_m
             and sigmas[2] <= cfg.range_merge_max_sigma_rad
             and fit.runner_up_gap >= chi2_3
             and gating.frame_transforms_distance_sq(

@@ -26,3 +26,10 @@ def between_jacobians(T_w_a: gtsam.Pose2, T_w_b: gtsam.Pose2) -> tuple[np.ndarra
 
 def symmetric(cov: np.ndarray) -> np.ndarray:
     return 0.5 * (cov + cov.T)
+
+
+def inverse_cov_xyt(T_a_b: gtsam.Pose2, cov_xyt: np.ndarray) -> np.ndarray:
+    """Covariance of T_b_a = T_a_b^-1 from that of T_a_b, both right-perturbation:
+    (T Exp(xi))^-1 = T^-1 Exp(-Ad_T xi), so cov' = Ad_T cov Ad_T^T."""
+    ad = T_a_b.AdjointMap()
+    return symmetric(ad @ cov_xyt @ ad.T)

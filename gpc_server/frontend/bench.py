@@ -442,7 +442,8 @@ def range_alignment_observable(
     (`gating.align_frames_from_ranges`), on the windows the graph sees (the first
     `range_merge_min_count` ranges, then every 4 more, at most `merge_buffer_size` of the most
     recent; without drift, only the full buffers need checking, half a buffer apart); observable
-    when, in one window, the translation sigma where B's agents ranged and the heading sigma
+    when, in one window, the translation sigma where B's agents ranged (B: the frame the graph
+    would move, `range_linked` passes the world as A) and the heading sigma
     from the fit's Fisher information (its conditioning) are within `range_merge_max_sigma_m` /
     `_rad`, the whitened RMS within `range_merge_max_rms`, and no second local minimum (a mirror
     or rival solution) lies within the chi-square gap (`runner_up_gap`). Each group's frame is
@@ -526,11 +527,14 @@ def range_linked(
         for i, ga in enumerate(groups):
             for gb in groups[i + 1 :]:
                 linked = any(frozenset((a, b)) in scan_linked for a in ga for b in gb)
-                if not linked:
-                    linked = range_alignment_observable(
-                        truth, (ga, gb), (origin[ga], origin[gb]), ranges, graph_cfg
-                    ) or range_alignment_observable(
-                        truth, (gb, ga), (origin[gb], origin[ga]), ranges, graph_cfg
+                # B is the frame the graph moves: never the world; between two unknown frames,
+                # either (a range's order picks it)
+                directions = [(ga, gb), (gb, ga)]
+                if ga & set(known) or gb & set(known):
+                    directions = [(ga, gb)] if ga & set(known) else [(gb, ga)]
+                for g_a, g_b in directions:
+                    linked = linked or range_alignment_observable(
+                        truth, (g_a, g_b), (origin[g_a], origin[g_b]), ranges, graph_cfg
                     )
                 if linked:
                     joined = ga | gb

@@ -209,6 +209,33 @@ def test_range_merge_gates_the_sigma_where_b_ranged_not_at_b_s_origin() -> None:
     assert_poses_close(graph.latest_estimates()["b"].xyt, scenario.truth["b"][-1], atol=1e-3)
 
 
+@pytest.mark.parametrize("order", [("a", "b"), ("b", "a")])
+def test_a_range_merge_gates_the_moved_frame_whichever_agent_a_range_names_first(
+    order: tuple[str, str],
+) -> None:
+    """The world agent a circles 15 m from b, which loiters near its own start. `_merge` moves
+    b's frame into the world in either order, so the gate is the sigma where b ranged, on the
+    transform that moves b. Before session 12, a range sent as (b, a) gated T_b_world where a
+    ranged in b's frame instead: the heading sigma times 15 m, and b merged at 36 ranges, not
+    28 (held-out lidar outdoor 13003's a4 stayed unmerged)."""
+    a = square_controls(4.0, laps=6)
+    starts = {"a": np.array([30.0, 0.0, 0.0]), "b": np.array([45.0, 0.0, 2.0])}
+    scenario = make_scenario(starts, {"a": a, "b": [(0.4, 0.6)] * len(a)})
+    graph = FleetGraph(GraphConfig(range_min_interval_s=0.3))
+    graph.add_agent("a", scenario.truth["a"][0])
+    graph.add_agent("b")
+    for t in range(1, len(scenario.stamps_s)):
+        stamp_s = float(scenario.stamps_s[t])
+        for agent in "ab":
+            graph.add_odometry(agent, stamp_s, scenario.deltas[agent][t - 1], TINY_COV)
+        true_m = float(np.hypot(*(scenario.truth["a"][t, :2] - scenario.truth["b"][t, :2])))
+        if true_m < 20.0:
+            graph.add_range(*order, stamp_s, true_m, 0.1)
+    graph.update()
+    assert graph.merge_info("b").merged_by == ["28 ranges"]
+    assert_poses_close(graph.latest_estimates()["b"].xyt, scenario.truth["b"][-1], atol=1e-3)
+
+
 def test_a_merge_fits_the_ranges_it_pooled_without_waiting_for_a_new_one() -> None:
     """b and c range with the world agent a one after the other (11 ranges each, under the 12
     a fit needs), then with each other (8), then none: in a 16-range buffer the oldest 14 go to
