@@ -86,3 +86,19 @@ def test_gpc_merges_an_agent_whose_ranges_fix_it_far_from_its_start() -> None:
     assert {a for a, s in state.items() if s == "merged"} >= {"a0", "a1", "a5"}, state
     per_agent = rmse_m(res.estimates, truth).per_agent_m
     assert per_agent["a1"] is not None and per_agent["a1"] < 0.5, per_agent
+
+
+@pytest.mark.slow  # about 45-60 s: a 3600-packet lidar replay with the learned front-end
+def test_gpc_merges_an_agent_whose_range_names_the_world_agent_second() -> None:
+    """Held-out lidar outdoor 13003 (session 11's unstudied miss): a4 ranges 19 m from the world
+    agents a0 and a5 and stays near its own start. The graph fitted (start:a4, world) and, until
+    session 12, gated the sigma where the world agents sit in a4's frame (1.2-1.6 m), not where
+    a4 sits in the world (0.2-0.4 m), and a4 stayed unmerged (2 of 3 reachable)."""
+    cfg = GPCConfig()
+    run = load_dataset("sim:world=outdoor,agents=6,steps=600,known_start=first,seed=13003", cfg)
+    truth = run.truth_trajectories()
+    res = run_method("gpc", run, cfg)
+    state = res.stats["merge_state"]
+    assert {a for a, s in state.items() if s == "merged"} >= {"a0", "a4", "a5"}, state
+    per_agent = rmse_m(res.estimates, truth).per_agent_m
+    assert per_agent["a4"] is not None and per_agent["a4"] < 0.5, per_agent
