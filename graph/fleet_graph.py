@@ -1122,7 +1122,7 @@ class FleetGraph:
         # that of T_B_A where A's agents ranged. Until session 12 it was T_A_B's at the world
         # agents even then, which a range's order picks: held-out lidar outdoor 13003's a4,
         # ranging 19 m from two world agents, was pinned to 0.22 m where it ranged, but was
-        # gated on where the world agents sit in a4's frame, 1.2 m (its heading sigma 0.058
+        # gated on where the world agents sit in a4's frame, 1.23 m (about its heading sigma 0.058
         # rad times the 19 m), and stayed unmerged.
         if frame_b == WORLD_FRAME:
             cov_moved, p_moved = inverse_cov_xyt(fit.T_A_B, fit.cov_xyt), p_a

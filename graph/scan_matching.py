@@ -11,7 +11,7 @@ Open3D runs the ICP on one thread (`_one_open3d_thread`). Its TBB reductions sum
 order, so with two threads the same inputs gave different fits in the last bits: 7 distinct
 results in 200 calls on one 500-point pair, 17 on a 3,100-point one, and a restored `gpc`
 estimator drifted from the never-stopped one (a CI failure, covariances 5e-4 relative apart).
-One thread gives one result and cost 10-15% more time per call on that pair (2-core machine).
+One thread gives one result and cost 13-16% more time per call on those pairs (2-core machine).
 """
 
 from __future__ import annotations

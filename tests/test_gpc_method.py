@@ -78,14 +78,7 @@ def test_gpc_merges_an_agent_whose_ranges_fix_it_far_from_its_start() -> None:
     alone. Its fit's heading sigma is 0.042 rad and its translation sigma 0.33 m where it
     ranged, but 1.56 m at its start; the graph gated the latter until session 11 and left a1
     unmerged (2 of 3 reachable). Now the gate is where B ranged (`gating.point_sigma_m`)."""
-    cfg = GPCConfig()
-    run = load_dataset("sim:world=mixed,agents=6,steps=600,known_start=first,seed=10003", cfg)
-    truth = run.truth_trajectories()
-    res = run_method("gpc", run, cfg)
-    state = res.stats["merge_state"]
-    assert {a for a, s in state.items() if s == "merged"} >= {"a0", "a1", "a5"}, state
-    per_agent = rmse_m(res.estimates, truth).per_agent_m
-    assert per_agent["a1"] is not None and per_agent["a1"] < 0.5, per_agent
+    _assert_merged_within_half_a_metre("world=mixed", 10003, "a1", with_=("a0", "a5"))
 
 
 @pytest.mark.slow  # about 45-60 s: a 3600-packet lidar replay with the learned front-end
@@ -94,11 +87,17 @@ def test_gpc_merges_an_agent_whose_range_names_the_world_agent_second() -> None:
     agents a0 and a5 and stays near its own start. The graph fitted (start:a4, world) and, until
     session 12, gated the sigma where the world agents sit in a4's frame (1.2-1.6 m), not where
     a4 sits in the world (0.2-0.4 m), and a4 stayed unmerged (2 of 3 reachable)."""
+    _assert_merged_within_half_a_metre("world=outdoor", 13003, "a4", with_=("a0", "a5"))
+
+
+def _assert_merged_within_half_a_metre(
+    world: str, seed: int, agent: str, with_: tuple[str, ...]
+) -> None:
+    """`gpc` on a 6-agent, 60 s lidar run: `agent` and `with_` end merged, `agent` within 0.5 m."""
     cfg = GPCConfig()
-    run = load_dataset("sim:world=outdoor,agents=6,steps=600,known_start=first,seed=13003", cfg)
-    truth = run.truth_trajectories()
+    run = load_dataset(f"sim:{world},agents=6,steps=600,known_start=first,seed={seed}", cfg)
     res = run_method("gpc", run, cfg)
     state = res.stats["merge_state"]
-    assert {a for a, s in state.items() if s == "merged"} >= {"a0", "a4", "a5"}, state
-    per_agent = rmse_m(res.estimates, truth).per_agent_m
-    assert per_agent["a4"] is not None and per_agent["a4"] < 0.5, per_agent
+    assert {a for a, s in state.items() if s == "merged"} >= {agent, *with_}, state
+    per_agent = rmse_m(res.estimates, run.truth_trajectories()).per_agent_m
+    assert per_agent[agent] is not None and per_agent[agent] < 0.5, per_agent

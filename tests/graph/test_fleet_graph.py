@@ -184,6 +184,25 @@ def test_unmerged_agent_merges_after_ranges(square_and_arc: Scenario) -> None:
     assert estimate.frame == WORLD_FRAME
 
 
+def _world_a_and_unknown_b_ranging(
+    scenario: Scenario, *, reach_m: float, order: tuple[str, str]
+) -> FleetGraph:
+    """a anchored at its true start, b in its own frame; exact odometry, and a range (sigma
+    0.1 m, named in `order`) at every step where they are within reach_m."""
+    graph = FleetGraph(GraphConfig(range_min_interval_s=0.3))
+    graph.add_agent("a", scenario.truth["a"][0])
+    graph.add_agent("b")
+    for t in range(1, len(scenario.stamps_s)):
+        stamp_s = float(scenario.stamps_s[t])
+        for agent in "ab":
+            graph.add_odometry(agent, stamp_s, scenario.deltas[agent][t - 1], TINY_COV)
+        true_m = float(np.hypot(*(scenario.truth["a"][t, :2] - scenario.truth["b"][t, :2])))
+        if true_m < reach_m:
+            graph.add_range(*order, stamp_s, true_m, 0.1)
+    graph.update()
+    return graph
+
+
 def test_range_merge_gates_the_sigma_where_b_ranged_not_at_b_s_origin() -> None:
     """b drives 18 m towards a before it comes within radio reach (8 m), so its frame origin
     is far from every range: a heading sigma of 0.067 rad is 1.14 m at the origin but 0.15 m
@@ -194,17 +213,7 @@ def test_range_merge_gates_the_sigma_where_b_ranged_not_at_b_s_origin() -> None:
     b = [(1.0, 0.0)] * 180 + [(0.8, 0.35)] * (len(a) - 180)
     starts = {"a": np.zeros(3), "b": np.array([20.0, 1.0, np.pi])}
     scenario = make_scenario(starts, {"a": a, "b": b})
-    graph = FleetGraph(GraphConfig(range_min_interval_s=0.3))
-    graph.add_agent("a", scenario.truth["a"][0])
-    graph.add_agent("b")
-    for t in range(1, len(scenario.stamps_s)):
-        stamp_s = float(scenario.stamps_s[t])
-        for agent in "ab":
-            graph.add_odometry(agent, stamp_s, scenario.deltas[agent][t - 1], TINY_COV)
-        true_m = float(np.hypot(*(scenario.truth["a"][t, :2] - scenario.truth["b"][t, :2])))
-        if true_m < 8.0:
-            graph.add_range("a", "b", stamp_s, true_m, 0.1)
-    graph.update()
+    graph = _world_a_and_unknown_b_ranging(scenario, reach_m=8.0, order=("a", "b"))
     assert graph.merge_info("b").merged_by == ["20 ranges"]
     assert_poses_close(graph.latest_estimates()["b"].xyt, scenario.truth["b"][-1], atol=1e-3)
 
@@ -221,17 +230,7 @@ def test_a_range_merge_gates_the_moved_frame_whichever_agent_a_range_names_first
     a = square_controls(4.0, laps=6)
     starts = {"a": np.array([30.0, 0.0, 0.0]), "b": np.array([45.0, 0.0, 2.0])}
     scenario = make_scenario(starts, {"a": a, "b": [(0.4, 0.6)] * len(a)})
-    graph = FleetGraph(GraphConfig(range_min_interval_s=0.3))
-    graph.add_agent("a", scenario.truth["a"][0])
-    graph.add_agent("b")
-    for t in range(1, len(scenario.stamps_s)):
-        stamp_s = float(scenario.stamps_s[t])
-        for agent in "ab":
-            graph.add_odometry(agent, stamp_s, scenario.deltas[agent][t - 1], TINY_COV)
-        true_m = float(np.hypot(*(scenario.truth["a"][t, :2] - scenario.truth["b"][t, :2])))
-        if true_m < 20.0:
-            graph.add_range(*order, stamp_s, true_m, 0.1)
-    graph.update()
+    graph = _world_a_and_unknown_b_ranging(scenario, reach_m=20.0, order=order)
     assert graph.merge_info("b").merged_by == ["28 ranges"]
     assert_poses_close(graph.latest_estimates()["b"].xyt, scenario.truth["b"][-1], atol=1e-3)
 
