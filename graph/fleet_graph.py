@@ -1066,8 +1066,7 @@ class FleetGraph:
         )
         if self._agents[c.agent_a].frame == frame_a:
             return T, cov
-        ad = T.AdjointMap()
-        return T.inverse(), symmetric(ad @ cov @ ad.T)
+        return T.inverse(), inverse_cov_xyt(T, cov)
 
     def _try_range_merge(self, frame_a: str, frame_b: str, *, pooled: bool = False) -> None:
         """Align two frames from buffered ranges once there are enough, and merge if unambiguous.

@@ -55,7 +55,7 @@ from graph import factors, gating
 from graph.batch import solve_gnc, solve_lm
 from graph.config import ScanMatchConfig
 from graph.fleet_graph import FleetGraph
-from graph.lie import as_xyt, pose2, symmetric
+from graph.lie import as_xyt, inverse_cov_xyt, pose2, symmetric
 from graph.scan_matching import ScanMatch, ranges_to_points
 from graph.types import RelativePoseMeasurement, to_stamp_us
 
@@ -1122,8 +1122,7 @@ class _EndPoses:
         )
         if self._est._graph.merge_info(m.agent_a).frame == frame_a:
             return T, cov
-        ad = T.AdjointMap()
-        return T.inverse(), symmetric(ad @ cov @ ad.T)
+        return T.inverse(), inverse_cov_xyt(T, cov)
 
 
 def _chain(
