@@ -518,9 +518,8 @@ def range_linked(
         frozenset((a,)) for a in truth if a not in known
     ]
     groups = [g for g in groups if g]
-    origin = {
-        g: np.zeros(3) if g & set(known) else np.asarray(truth[min(g)].xyt)[0] for g in groups
-    }
+    world = set(known)
+    origin = {g: np.zeros(3) if g & world else np.asarray(truth[min(g)].xyt)[0] for g in groups}
     changed = True
     while changed:
         changed = False
@@ -529,24 +528,26 @@ def range_linked(
                 linked = any(frozenset((a, b)) in scan_linked for a in ga for b in gb)
                 # B is the frame the graph moves: never the world; between two unknown frames,
                 # either (a range's order picks it)
-                directions = [(ga, gb), (gb, ga)]
-                if ga & set(known) or gb & set(known):
-                    directions = [(ga, gb)] if ga & set(known) else [(gb, ga)]
-                for g_a, g_b in directions:
-                    linked = linked or range_alignment_observable(
-                        truth, (g_a, g_b), (origin[g_a], origin[g_b]), ranges, graph_cfg
+                directions = (
+                    [(ga, gb)] if ga & world else [(gb, ga)] if gb & world else [(ga, gb), (gb, ga)]
+                )
+                linked = linked or any(
+                    range_alignment_observable(
+                        truth, d, (origin[d[0]], origin[d[1]]), ranges, graph_cfg
                     )
+                    for d in directions
+                )
                 if linked:
                     joined = ga | gb
                     origin[joined] = origin[ga]
                     groups = [g for g in groups if g not in (ga, gb)] + [joined]
-                    if gb & set(known):
+                    if gb & world:
                         origin[joined] = origin[gb]
                     changed = True
                     break
             if changed:
                 break
-    reached = [g for g in groups if g & set(known)]
+    reached = [g for g in groups if g & world]
     return sorted(reached[0]) if reached else []
 
 
