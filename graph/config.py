@@ -101,8 +101,8 @@ class GraphConfig(BaseModel):
     range_merge_max_sigma_m: float = Field(
         default=0.5,
         gt=0,
-        description="largest translation sigma of an accepted range alignment, where frame B's"
-        " agents ranged (for range-bearings: at B's origin)",
+        description="largest translation sigma of an accepted range or range-bearing alignment,"
+        " where the agents of the frame it moves measured",
     )
     range_merge_max_sigma_rad: float = Field(
         default=0.1, gt=0, description="largest heading sigma of an accepted alignment"

@@ -79,6 +79,22 @@ _UPDATE_ENTRY = ("update", (), None)
 JournalEntry = tuple[Any, ...]
 
 
+def _moved_frame_sigma_m(
+    frame_b: str, T_A_B: gtsam.Pose2, cov_xyt: np.ndarray, p_a: np.ndarray, p_b: np.ndarray
+) -> float:
+    """Translation sigma of a frame alignment where the agents of the frame it moves measured.
+
+    `_merge` moves B (the sigma of T_A_B at the mean of p_b, B's ends of the measurements),
+    unless B is the world: then A moves, by T_B_A (its sigma at the mean of p_a). The range and
+    range-bearing merges gate on it, so neither a measurement's order nor where a frame's origin
+    lies decides a merge (session 12 for ranges, session 13 for range-bearings, which until then
+    gated at B's origin: a world origin 300 m from the agents refused a merge,
+    `test_a_range_bearing_merge_gates_the_moved_frame_whichever_agent_observes`)."""
+    if frame_b == WORLD_FRAME:
+        return gating.point_sigma_m(inverse_cov_xyt(T_A_B, cov_xyt), p_a.mean(axis=0))
+    return gating.point_sigma_m(cov_xyt, p_b.mean(axis=0))
+
+
 def _journaled(method: _F) -> _F:
     """Append the call (name + arguments, by reference) to the graph's journal, outermost only.
 
@@ -966,7 +982,8 @@ class FleetGraph:
 
         Accepted when at least `RANGE_BEARING_MERGE_MIN` measurements are inliers, they are 3/4
         of the buffer, their whitened RMS is at most `range_merge_max_rms`, and the transform's
-        sigmas are within `range_merge_max_sigma_m` / `_rad`. Outliers are dropped.
+        sigmas are within `range_merge_max_sigma_m` (where the moved frame's agents measured,
+        `_moved_frame_sigma_m`) / `_rad`. Outliers are dropped.
         """
         cfg = self.config
         group = [
@@ -991,11 +1008,15 @@ class FleetGraph:
         sigmas = np.array([[m.sigma_range_m, m.sigma_bearing_rad] for m in group])
         fit = range_bearing.align_frames(observer_xyt, in_a, target_xy, z, sigmas)
         sig = np.sqrt(np.abs(np.diag(fit.cov_xyt)))
+        # each measurement's end in A and its end in B, in their own frames
+        p_a = np.where(in_a[:, None], observer_xyt[:, :2], target_xy)
+        p_b = np.where(in_a[:, None], target_xy, observer_xyt[:, :2])
         ok = (
             int(fit.inliers.sum()) >= RANGE_BEARING_MERGE_MIN
             and fit.inliers.mean() >= 0.75
             and fit.rms_whitened <= cfg.range_merge_max_rms
-            and max(sig[:2]) <= cfg.range_merge_max_sigma_m
+            and _moved_frame_sigma_m(frame_b, fit.T_A_B, fit.cov_xyt, p_a, p_b)
+            <= cfg.range_merge_max_sigma_m
             and sig[2] <= cfg.range_merge_max_sigma_rad
         )
         _log.debug("range-bearing alignment %s-%s: %s accepted=%s", frame_a, frame_b, fit, ok)
@@ -1123,13 +1144,10 @@ class FleetGraph:
         # ranging 19 m from two world agents, was pinned to 0.22 m where it ranged, but was
         # gated on where the world agents sit in a4's frame, 1.23 m (about its heading sigma 0.058
         # rad times the 19 m), and stayed unmerged.
-        if frame_b == WORLD_FRAME:
-            cov_moved, p_moved = inverse_cov_xyt(fit.T_A_B, fit.cov_xyt), p_a
-        else:
-            cov_moved, p_moved = fit.cov_xyt, p_b
         ok = (
             fit.rms_whitened <= cfg.range_merge_max_rms
-            and gating.point_sigma_m(cov_moved, p_moved.mean(axis=0)) <= cfg.range_merge_max_sigma_m
+            and _moved_frame_sigma_m(frame_b, fit.T_A_B, fit.cov_xyt, p_a, p_b)
+            <= cfg.range_merge_max_sigma_m
             and sigmas[2] <= cfg.range_merge_max_sigma_rad
             and fit.runner_up_gap >= chi2_3
             and gating.frame_transforms_distance_sq(

@@ -17,7 +17,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.stats import chi2
 
-from graph.lie import between_jacobians, symmetric
+from graph.lie import between_jacobians, right_cov_from_xyt_cov, symmetric
 
 
 @lru_cache(maxsize=64)
@@ -143,12 +143,8 @@ def align_frames_from_ranges(
     solutions.sort(key=lambda fit: fit.cost)
     best = solutions[0]
     information = best.jac.T @ best.jac
-    cov_t_theta = np.linalg.pinv(information)  # covariance of (tx, ty, theta), world-side
     T = gtsam.Pose2(best.x[0], best.x[1], best.x[2])
-    # express in GTSAM's right-perturbation tangent: d(t) = R dxy  =>  dxy = R^T d(t)
-    rot = np.eye(3)
-    rot[:2, :2] = T.rotation().matrix().T
-    cov = symmetric(rot @ cov_t_theta @ rot.T)
+    cov = right_cov_from_xyt_cov(T, np.linalg.pinv(information))
     runner_up_gap = np.inf
     for other in solutions[1:]:
         delta = gtsam.Pose2.Logmap(T.between(gtsam.Pose2(*other.x)))

@@ -33,3 +33,13 @@ def inverse_cov_xyt(T_a_b: gtsam.Pose2, cov_xyt: np.ndarray) -> np.ndarray:
     (T Exp(xi))^-1 = T^-1 Exp(-Ad_T xi), so cov' = Ad_T cov Ad_T^T."""
     ad = T_a_b.AdjointMap()
     return symmetric(ad @ cov_xyt @ ad.T)
+
+
+def right_cov_from_xyt_cov(T: gtsam.Pose2, cov_t_theta: np.ndarray) -> np.ndarray:
+    """Right-perturbation covariance of T from that of its parameters (tx, ty, theta), as a
+    least-squares fit over Pose2(tx, ty, theta) gives it: Pose2(p + d) = T Exp(xi) with
+    xi = (R^T d_t, d_theta) to first order, so cov' = M cov M^T, M = diag(R^T, 1). The two differ
+    where it matters: a translation sigma away from the origin (`gating.point_sigma_m`)."""
+    m = np.eye(3)
+    m[:2, :2] = T.rotation().matrix().T
+    return symmetric(m @ cov_t_theta @ m.T)

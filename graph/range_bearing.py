@@ -17,6 +17,8 @@ import gtsam
 import numpy as np
 from scipy.optimize import least_squares
 
+from graph.lie import right_cov_from_xyt_cov
+
 # below this range the bearing is undefined; the Jacobian is clamped there
 _MIN_RANGE_M = 1e-6
 
@@ -57,7 +59,7 @@ class RangeBearingAlignment:
     """T_A_B from range-bearings between two frames, its covariance and the fit quality."""
 
     T_A_B: gtsam.Pose2
-    cov_xyt: np.ndarray  # of (tx, ty, theta) of T_A_B, world side
+    cov_xyt: np.ndarray  # of T_A_B, right perturbation (at B's origin)
     rms_whitened: float  # over the inliers
     inliers: np.ndarray  # (n,) bool, |whitened residual| <= 3 in both components
 
@@ -110,6 +112,15 @@ def align_frames(
     res = fit.fun.reshape(-1, 2)
     inliers = np.all(np.abs(res) <= 3.0, axis=1)
     jac = fit.jac.reshape(-1, 2, 3)[inliers].reshape(-1, 3)
-    cov = np.linalg.pinv(jac.T @ jac) if inliers.any() else np.full((3, 3), np.inf)
+    T = gtsam.Pose2(*fit.x)
+    # the fit's parameters are (tx, ty, theta); until session 13 their covariance was returned
+    # as T_A_B's, which rotates the lever arm of a heading error by theta: a sigma taken 300 m
+    # from B's origin came out 0.67 m instead of 0.01 m
+    # (`test_a_range_bearing_merge_gates_the_moved_frame_whichever_agent_observes`)
+    cov = (
+        right_cov_from_xyt_cov(T, np.linalg.pinv(jac.T @ jac))
+        if inliers.any()
+        else np.full((3, 3), np.inf)
+    )
     rms = float(np.sqrt(np.mean(res[inliers] ** 2))) if inliers.any() else np.inf
-    return RangeBearingAlignment(gtsam.Pose2(*fit.x), cov, rms, inliers)
+    return RangeBearingAlignment(T, cov, rms, inliers)

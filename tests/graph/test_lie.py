@@ -4,7 +4,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from graph.lie import inverse_cov_xyt
+from graph.lie import inverse_cov_xyt, right_cov_from_xyt_cov
 
 
 def _pose_and_cov(seed: int) -> tuple[gtsam.Pose2, np.ndarray]:
@@ -25,3 +25,16 @@ def test_inverse_cov_maps_a_right_perturbation_of_t_to_that_of_its_inverse(seed:
     back = inverse_cov_xyt(T.inverse(), inverse_cov_xyt(T, cov))
     np.testing.assert_allclose(back, cov, rtol=1e-9, atol=1e-9)
     assert inverse_cov_xyt(T, cov)[2, 2] == pytest.approx(cov[2, 2])  # heading: unchanged
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_a_parameter_covariance_maps_to_the_right_perturbation_of_the_pose(seed: int) -> None:
+    """Pose2(p + d) = T Exp(xi) with xi = M d to first order: the map under
+    `right_cov_from_xyt_cov`, checked on finite differences; the heading is unchanged."""
+    T, cov = _pose_and_cov(seed)
+    p, eps = np.array([T.x(), T.y(), T.theta()]), 1e-7
+    M = np.column_stack(
+        [gtsam.Pose2.Logmap(T.between(gtsam.Pose2(*(p + eps * e)))) / eps for e in np.eye(3)]
+    )
+    np.testing.assert_allclose(right_cov_from_xyt_cov(T, cov), M @ cov @ M.T, rtol=1e-5, atol=1e-6)
+    assert right_cov_from_xyt_cov(T, cov)[2, 2] == pytest.approx(cov[2, 2])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
+from graph_scenarios import make_scenario, square_controls
 
 from graph import factors, range_bearing
 from graph.config import GraphConfig
@@ -173,3 +174,46 @@ def test_robot_to_robot_range_bearing_merges_and_gates(square_and_arc, noisy_odo
         sigma_bearing_rad=SIGMA_BEARING_RAD,
     )
     assert wild == "rejected" and graph.rejections[-1].kind == "range_bearing"
+
+
+@pytest.mark.parametrize("world_offset_m", [0.0, 300.0])
+@pytest.mark.parametrize("observer", ["a", "b"])
+def test_a_range_bearing_merge_gates_the_moved_frame_whichever_agent_observes(
+    observer: str, world_offset_m: float, noisy_odometry
+) -> None:
+    """The merge's sigma is taken where the moved frame's agents are, so neither which end
+    observes nor where the world's origin lies decides it: with b (unknown frame) observing a
+    (the world), the moved frame is b's, and a far world origin must not inflate the gate (it
+    did until session 13, when the sigma was taken at the world's origin in b's frame)."""
+    starts = {
+        "a": np.array([world_offset_m, -0.4 * world_offset_m, 0.0]),
+        "b": np.array([world_offset_m + 0.5, -0.4 * world_offset_m + 3.0, 0.3]),
+    }
+    square = square_controls()
+    sc = make_scenario(starts, {"a": square, "b": [(0.8, 0.35)] * len(square)})
+    target = "b" if observer == "a" else "a"
+    graph = FleetGraph(GraphConfig(range_min_interval_s=0.0))
+    graph.add_agent("a", sc.truth["a"][0])
+    graph.add_agent("b")
+    cov = np.diag(noisy_odometry**2)
+    outcomes = []
+    for t in range(1, len(sc.stamps_s)):
+        _odometry(graph, sc, t, cov)
+        if t % 4 == 0:
+            r, b = _observe(sc.truth[observer][t], sc.truth[target][t][:2])
+            outcomes.append(
+                graph.add_range_bearing(
+                    observer,
+                    target,
+                    float(sc.stamps_s[t]),
+                    r,
+                    b,
+                    sigma_range_m=SIGMA_RANGE_M,
+                    sigma_bearing_rad=SIGMA_BEARING_RAD,
+                )
+            )
+        graph.update()
+    assert outcomes.count("merged") == 1
+    est = graph.latest_estimates()["b"]
+    assert est.frame == "world"
+    np.testing.assert_allclose(est.xyt, sc.truth["b"][-1], atol=2e-3)
