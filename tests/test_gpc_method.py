@@ -16,7 +16,7 @@ from gpc_server.methods import run_method
 from gpc_server.metrics import rmse_m
 
 
-@pytest.mark.slow  # about 10-17 s: a 1200-packet replay with the learned front-end
+@pytest.mark.slow  # about 10-20 s: a 1200-packet replay with the learned front-end
 def test_gpc_merges_four_unknown_frames_on_true_hypotheses_only() -> None:
     cfg = GPCConfig()
     run = load_dataset("sim:agents=4,steps=300,known_start=first,seed=1001", cfg)
@@ -72,7 +72,7 @@ def test_gpc_merges_a_radio_fleet_on_agreeing_range_fits() -> None:
     assert all(v is not None and v < 0.5 for v in per_agent.values()), per_agent
 
 
-@pytest.mark.slow  # about 45-60 s: a 3600-packet lidar replay with the learned front-end
+@pytest.mark.slow  # 35 s alone, 85-133 s in `make test` on 2 cores: a 3600-packet lidar replay
 def test_gpc_merges_an_agent_whose_ranges_fix_it_far_from_its_start() -> None:
     """Held-out lidar mixed 10003 (session 9): a1 shares no verified view and merges on ranges
     alone. Its fit's heading sigma is 0.042 rad and its translation sigma 0.33 m where it
@@ -81,7 +81,7 @@ def test_gpc_merges_an_agent_whose_ranges_fix_it_far_from_its_start() -> None:
     _assert_merged_within_half_a_metre("world=mixed", 10003, "a1", with_=("a0", "a5"))
 
 
-@pytest.mark.slow  # about 45-60 s: a 3600-packet lidar replay with the learned front-end
+@pytest.mark.slow  # 21 s alone, 85-133 s in `make test` on 2 cores: a 3600-packet lidar replay
 def test_gpc_merges_an_agent_whose_range_names_the_world_agent_second() -> None:
     """Held-out lidar outdoor 13003 (session 11's unstudied miss): a4 ranges 19 m from the world
     agents a0 and a5 and stays near its own start. The graph fitted (start:a4, world) and, until

@@ -1,5 +1,3 @@
-import time
-
 import gtsam
 import numpy as np
 import pytest
@@ -32,14 +30,13 @@ def test_icp_recovers_a_known_se2_offset(seed: int) -> None:
     target = in_frame(wall_points(ROOM_CORNERS_M, 0.02, rng), T_world_target)
     source = in_frame(wall_points(ROOM_CORNERS_M, 0.02, rng), T_world_source)
     source += rng.normal(0, 0.005, source.shape)
-    start = time.perf_counter()
     match = match_scans(source, target)
-    elapsed_s = time.perf_counter() - start
     error = gtsam.Pose2(*match.T_target_source_xyt).localCoordinates(T_target_source)
     assert match.accepted and match.fitness > 0.9
     assert np.all(np.abs(error) < [0.01, 0.01, 0.003]), error
     assert np.all(np.linalg.eigvalsh(match.cov_xyt) > 0)
-    assert elapsed_s < 0.5
+    # no timing here (until session 13: < 0.5 s, a timed unit test on a shared machine); the
+    # ICP's cost is measured per packet by `gpc bench service --method odom-range-icp --json`
 
 
 def test_icp_covariance_is_large_along_a_corridor() -> None:
