@@ -133,23 +133,25 @@ def test_landmarks_merge_an_unknown_start_and_hold_it(two_agent_square, noisy_od
     assert graph.counts()["landmark_range_bearing"] > 20
 
 
-def test_robot_to_robot_range_bearing_merges_and_gates(square_and_arc, noisy_odometry) -> None:
-    sc = square_and_arc
+def _a_known_b_observed(
+    sc, observer: str, target: str, odom_sigmas: np.ndarray
+) -> tuple[FleetGraph, list[str]]:
+    """a starts known, b unknown; odometry for both and, every 4th step, a noise-free
+    range-bearing from `observer` to `target`. The graph and the range-bearings' outcomes."""
     graph = FleetGraph(GraphConfig(range_min_interval_s=0.0))
     graph.add_agent("a", sc.truth["a"][0])
     graph.add_agent("b")
-    cov = np.diag(noisy_odometry**2)
+    cov = np.diag(odom_sigmas**2)
     outcomes = []
     for t in range(1, len(sc.stamps_s)):
         _odometry(graph, sc, t, cov)
         if t % 4 == 0:
-            stamp_s = float(sc.stamps_s[t])
-            r, b = _observe(sc.truth["a"][t], sc.truth["b"][t][:2])
+            r, b = _observe(sc.truth[observer][t], sc.truth[target][t][:2])
             outcomes.append(
                 graph.add_range_bearing(
-                    "a",
-                    "b",
-                    stamp_s,
+                    observer,
+                    target,
+                    float(sc.stamps_s[t]),
                     r,
                     b,
                     sigma_range_m=SIGMA_RANGE_M,
@@ -157,6 +159,12 @@ def test_robot_to_robot_range_bearing_merges_and_gates(square_and_arc, noisy_odo
                 )
             )
         graph.update()
+    return graph, outcomes
+
+
+def test_robot_to_robot_range_bearing_merges_and_gates(square_and_arc, noisy_odometry) -> None:
+    sc = square_and_arc
+    graph, outcomes = _a_known_b_observed(sc, "a", "b", noisy_odometry)
     assert outcomes.count("merged") == 1 and outcomes[-1] == "committed"
     est = graph.latest_estimates()
     assert est["b"].frame == "world"
@@ -192,27 +200,7 @@ def test_a_range_bearing_merge_gates_the_moved_frame_whichever_agent_observes(
     square = square_controls()
     sc = make_scenario(starts, {"a": square, "b": [(0.8, 0.35)] * len(square)})
     target = "b" if observer == "a" else "a"
-    graph = FleetGraph(GraphConfig(range_min_interval_s=0.0))
-    graph.add_agent("a", sc.truth["a"][0])
-    graph.add_agent("b")
-    cov = np.diag(noisy_odometry**2)
-    outcomes = []
-    for t in range(1, len(sc.stamps_s)):
-        _odometry(graph, sc, t, cov)
-        if t % 4 == 0:
-            r, b = _observe(sc.truth[observer][t], sc.truth[target][t][:2])
-            outcomes.append(
-                graph.add_range_bearing(
-                    observer,
-                    target,
-                    float(sc.stamps_s[t]),
-                    r,
-                    b,
-                    sigma_range_m=SIGMA_RANGE_M,
-                    sigma_bearing_rad=SIGMA_BEARING_RAD,
-                )
-            )
-        graph.update()
+    graph, outcomes = _a_known_b_observed(sc, observer, target, noisy_odometry)
     assert outcomes.count("merged") == 1
     est = graph.latest_estimates()["b"]
     assert est.frame == "world"
