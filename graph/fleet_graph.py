@@ -1007,7 +1007,7 @@ class FleetGraph:
         z = np.array([[m.range_m, m.bearing_rad] for m in group])
         sigmas = np.array([[m.sigma_range_m, m.sigma_bearing_rad] for m in group])
         fit = range_bearing.align_frames(observer_xyt, in_a, target_xy, z, sigmas)
-        sig = np.sqrt(np.abs(np.diag(fit.cov_xyt)))
+        sigma_theta_rad = np.sqrt(np.abs(fit.cov_xyt[2, 2]))
         # each measurement's end in A and its end in B, in their own frames
         p_a = np.where(in_a[:, None], observer_xyt[:, :2], target_xy)
         p_b = np.where(in_a[:, None], target_xy, observer_xyt[:, :2])
@@ -1017,7 +1017,7 @@ class FleetGraph:
             and fit.rms_whitened <= cfg.range_merge_max_rms
             and _moved_frame_sigma_m(frame_b, fit.T_A_B, fit.cov_xyt, p_a, p_b)
             <= cfg.range_merge_max_sigma_m
-            and sig[2] <= cfg.range_merge_max_sigma_rad
+            and sigma_theta_rad <= cfg.range_merge_max_sigma_rad
         )
         _log.debug("range-bearing alignment %s-%s: %s accepted=%s", frame_a, frame_b, fit, ok)
         if not ok:
@@ -1127,7 +1127,7 @@ class FleetGraph:
             p_a[:held], p_b[:held], ranges_m[:held], sigmas_m[:held], seeds=seeds
         )
         fit = gating.align_frames_from_ranges(p_a, p_b, ranges_m, sigmas_m, seeds=(earlier.T_A_B,))
-        sigmas = np.sqrt(np.diag(fit.cov_xyt))
+        sigma_theta_rad = np.sqrt(fit.cov_xyt[2, 2])
         chi2_3 = gating.chi2_threshold(cfg.gate_probability, 3)
         # The fit without the newest 4 ranges must agree with it: ranges along near-straight
         # paths can jump to another minimum that the gates pass (held-out radio 5002 outdoor,
@@ -1148,7 +1148,7 @@ class FleetGraph:
             fit.rms_whitened <= cfg.range_merge_max_rms
             and _moved_frame_sigma_m(frame_b, fit.T_A_B, fit.cov_xyt, p_a, p_b)
             <= cfg.range_merge_max_sigma_m
-            and sigmas[2] <= cfg.range_merge_max_sigma_rad
+            and sigma_theta_rad <= cfg.range_merge_max_sigma_rad
             and fit.runner_up_gap >= chi2_3
             and gating.frame_transforms_distance_sq(
                 earlier.T_A_B, earlier.cov_xyt, fit.T_A_B, fit.cov_xyt
