@@ -140,6 +140,15 @@ class FusionConfig(_Section):
     )
     range_bearing_sigma_range_m: float = Field(0.1, gt=0)
     range_bearing_sigma_bearing_rad: float = Field(0.05, gt=0)
+    world_anchor: Literal["auto", "start_poses", "first_agent"] = Field(
+        "auto",
+        description="what defines the world frame. start_poses: the agents' registered start "
+        "poses (a fleet without one has no world frame, and nothing merges into it); "
+        "first_agent: the first agent to start, if it registered no start pose, starts at the "
+        "world origin, and every world-frame input is read in that frame; auto: first_agent when "
+        "the fleet has no world reference when the first agent starts (no registered start "
+        "pose, no known landmarks, use_map and frontend.radio_factors off), else start_poses",
+    )
 
 
 class BaselineConfig(_Section):

@@ -13,6 +13,10 @@ Choices where the paper (sect. 5.2) is vague, made once here:
 - The ANEES bounds are the two-sided 95 % interval of the mean of n independent chi2(3)
   variables, chi2.ppf([0.025, 0.975], 3 n) / n. Poses of one trajectory are correlated, so
   the interval is narrower than the truth: read it as a guide, not as a test.
+- A fleet whose world frame is its first agent's start (`fusion.world_anchor`: no agent knew
+  its start pose) is scored against the truth seen from that agent's true pose at that stamp
+  (`truth_in_world_of`), evo's `--align_origin` with the anchor's start as the origin. No fit
+  to the estimate is involved, so a merge that is off stays off.
 - RMSE and NEES use no alignment, and only agents whose estimate is in the world frame;
   agents still in their own frame are counted as `n_poses_own_frame`. APE is reported under
   two alignment policies side by side, an SE(2) Umeyama fit (no scale) for the whole fleet
@@ -49,6 +53,30 @@ NEES_NOTE = (
 )
 
 Fleet = Mapping[str, Trajectory]
+
+
+def truth_in_world_of(
+    truth: Fleet, world_anchor: Mapping[str, Any] | None
+) -> dict[str, Trajectory]:
+    """The ground truth in the estimate's world frame: unchanged, or, when an agent's start
+    defined it (`stats()["world_anchor"]` = {"agent", "stamp_s"}), every pose seen from that
+    agent's true pose at that stamp, T_anchor^-1 T (module docstring)."""
+    if world_anchor is None:
+        return dict(truth)
+    agent, stamp_s = str(world_anchor["agent"]), float(world_anchor["stamp_s"])
+    if agent not in truth:
+        raise InputError(f"no ground truth for the world anchor {agent!r}: pass its trajectory")
+    t = truth[agent]
+    k = int(np.argmin(np.abs(t.stamps_s - stamp_s)))
+    if abs(float(t.stamps_s[k]) - stamp_s) > MAX_STAMP_DIFF_S:
+        raise InputError(
+            f"ground truth of the world anchor {agent!r} has no pose at its start, {stamp_s} s"
+        )
+    origin_inv = se2.inverse(t.xyt[k])
+    return {
+        a: Trajectory(g.stamps_s, se2.compose(origin_inv, g.xyt), g.cov_xyt, g.frame)
+        for a, g in truth.items()
+    }
 
 
 @dataclass(frozen=True, eq=False)

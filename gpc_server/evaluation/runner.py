@@ -38,7 +38,7 @@ from api.schemas import MeasurementPacket
 from gpc_server.config import GPCConfig, SimConfig
 from gpc_server.methods import METHODS, make_estimator
 from gpc_server.methods.base import Estimator, EstimatorFactory, MethodResult
-from gpc_server.metrics import NEES_DOF, WORLD_FRAME, evaluate
+from gpc_server.metrics import NEES_DOF, WORLD_FRAME, evaluate, truth_in_world_of
 from gpc_server.runlog import RunLog
 from gpc_server.service.wire import encode_packet
 from gpc_server.sim import simulate
@@ -192,7 +192,8 @@ def score_episode(
     )
     result, merged_at = run_polling_merges(est, run)
     wall_s = time.perf_counter() - t0
-    truth = run.truth_trajectories()
+    anchor = result.stats.get("world_anchor") if isinstance(result.stats, dict) else None
+    truth = truth_in_world_of(run.truth_trajectories(), anchor)
     m = evaluate(result.estimates, truth, alignment=cfg.eval.alignment)
     peer = result.stats.get("peer_bytes", {}) if isinstance(result.stats, dict) else {}
     peer_per_agent = sum(peer.values()) / max(len(run.agents), 1) if peer else 0.0
@@ -208,7 +209,11 @@ def score_episode(
     fe_emitted = (
         None if fe is None else float(fe.get("emitted", 0) + fe.get("emitted_unverified", 0))
     )
-    unknown = [a.agent_id for a in run.header.agents if a.start_pose is None]
+    unknown = [
+        a.agent_id
+        for a in run.header.agents
+        if a.start_pose is None and (anchor is None or a.agent_id != anchor["agent"])
+    ]
     unknown_merged = [
         a for a in unknown if a in result.estimates and result.estimates[a].frame == WORLD_FRAME
     ]

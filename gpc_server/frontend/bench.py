@@ -609,6 +609,27 @@ def latest_nees(latest: dict[str, Any], truth: dict[str, Any]) -> dict[str, floa
     return out
 
 
+def _reachable(
+    run: Any, truth: dict[str, Any], known: list[str], cfg: GPCConfig
+) -> tuple[int, int, int]:
+    """`bench_fleet`'s reachable counts from the agents in the world at the start, `known`:
+    by ranges and scans (`range_linked`), by scans alone, by scans and ranged pairs."""
+    walls = run.header.meta.map_walls_xy_m
+    scan_links = scan_linked_pairs(truth, walls_xy_m=walls)
+    reachable_scan = len(reachable_agents(truth, known, walls_xy_m=walls))
+    ranged = ranged_pairs(
+        run.packets, cfg.graph.range_min_interval_s, cfg.graph.range_merge_min_count
+    )
+    reachable_ranged = len(reachable_agents(truth, known, walls_xy_m=walls, ranged_pairs=ranged))
+    ranges = thinned_ranges(
+        run.packets,
+        cfg.graph.range_min_interval_s,
+        {a.agent_id: a.range_sigma_m for a in run.header.agents},
+    )
+    reachable = len(range_linked(truth, known, ranges, cfg.graph, scan_links))
+    return reachable, reachable_scan, reachable_ranged
+
+
 def bench_fleet(
     cfg: GPCConfig,
     spec: str = "agents=6,steps=600,known_start=first",
@@ -618,28 +639,11 @@ def bench_fleet(
     """One row per (seed, method) on `sim:<spec>,seed=<seed>` (module docstring)."""
     from gpc_server.datasets import load_dataset
     from gpc_server.methods import make_estimator
-    from gpc_server.metrics import rmse_m
+    from gpc_server.metrics import rmse_m, truth_in_world_of
 
     rows = []
     for seed in seeds:
         run = load_dataset(f"sim:{spec},seed={seed}", cfg)
-        truth = run.truth_trajectories()
-        known = [a.agent_id for a in run.header.agents if a.start_pose is not None]
-        walls = run.header.meta.map_walls_xy_m
-        scan_links = scan_linked_pairs(truth, walls_xy_m=walls)
-        reachable_scan = len(reachable_agents(truth, known, walls_xy_m=walls))
-        ranged = ranged_pairs(
-            run.packets, cfg.graph.range_min_interval_s, cfg.graph.range_merge_min_count
-        )
-        reachable_ranged = len(
-            reachable_agents(truth, known, walls_xy_m=walls, ranged_pairs=ranged)
-        )
-        ranges = thinned_ranges(
-            run.packets,
-            cfg.graph.range_min_interval_s,
-            {a.agent_id: a.range_sigma_m for a in run.header.agents},
-        )
-        reachable = len(range_linked(truth, known, ranges, cfg.graph, scan_links))
         for method in methods:
             est = make_estimator(method, run.header.meta, cfg)
             t0 = time.perf_counter()
@@ -650,6 +654,12 @@ def bench_fleet(
             trajectories = est.trajectories()
             wall_s = time.perf_counter() - t0
             stats = est.stats()
+            # the estimate's world frame: its first agent's start, where no agent knew its own
+            anchor = stats.get("world_anchor")
+            truth = truth_in_world_of(run.truth_trajectories(), anchor)
+            known = [a.agent_id for a in run.header.agents if a.start_pose is not None]
+            known += [anchor["agent"]] if anchor is not None else []
+            reachable, reachable_scan, reachable_ranged = _reachable(run, truth, known, cfg)
             rmse = rmse_m(trajectories, truth)
             per_agent = [v for v in rmse.per_agent_m.values() if v is not None]
             frontend = stats.get("frontend", {})

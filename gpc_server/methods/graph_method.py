@@ -17,6 +17,15 @@ marginal covariance become the prior of a fresh graph and the finished window's 
 frozen. Re-anchoring drops the cross-agent correlations of the marginals (each agent gets an
 independent prior), which is the price of constant memory; `gpc bench long` measures both.
 
+The world frame (`fusion.world_anchor`): registered start poses define it. A fleet with no
+world reference at all (no start pose, no known landmark, no map) would have none, and so
+nothing to merge into; under `auto` (the default) its first agent to start is then put at the
+world origin with the prior of a known start, as evo's `--align_origin` and multi-robot SLAM
+systems put the first robot (Swarm-SLAM, Kimera-Multi). The others merge into its frame as they
+would into a surveyed one; `stats()["world_anchor"]` names it, and the metrics compare against
+the truth seen from that agent's true pose at that stamp (`metrics.truth_in_world_of`). A start
+pose registered after that would be read in the wrong frame, so `add_agent` refuses it.
+
 Packets from different agents arrive interleaved; the graph needs every agent's odometry up to a
 stamp before the ranges of that stamp. Packets are therefore buffered by stamp and a stamp is
 applied once every agent has reached it, or once the newest stamp seen is `sync_window_s` later
@@ -139,6 +148,9 @@ class GraphEstimator:
         self._frozen: dict[str, list[Trajectory]] = defaultdict(list)
         self._window_start_s: float | None = None
         self._retired_counts: dict[str, int] = defaultdict(int)
+        # (agent, stamp_s): the agent whose start pose there defines the world frame, when no
+        # start pose did (`fusion.world_anchor`, module docstring)
+        self._world_anchor: tuple[str, float] | None = None
         self._map_xy = (
             _map_points(np.asarray(meta.map_walls_xy_m), self._fusion.map_point_spacing_m)
             if self._fusion.use_map and meta.map_walls_xy_m
@@ -156,6 +168,19 @@ class GraphEstimator:
     def add_agent(self, spec: AgentSpec) -> None:
         if spec.agent_id in self._agents:
             raise InputError(f"agent {spec.agent_id!r} is already registered")
+        if (
+            spec.start_pose is not None
+            and self._world_anchor is not None
+            and self._fusion.world_anchor == "auto"
+        ):
+            anchor = self._world_anchor[0]
+            raise InputError(
+                f"agent {spec.agent_id!r} registers a start pose, but this fleet's world frame is "
+                f"agent {anchor!r}'s start: no agent had registered a start pose when {anchor!r} "
+                "started (fusion.world_anchor=auto). Register agents with start poses before the "
+                "first packet, set fusion.world_anchor=first_agent to read start poses in "
+                f"{anchor!r}'s frame, or register {spec.agent_id!r} without a start pose"
+            )
         log = _AgentLog(spec)
         if self._fusion.odometry_source == "kiss-icp" and isinstance(spec.sensor, Lidar3DParams):
             log.kiss = KissOdometry(spec.sensor)
@@ -202,7 +227,31 @@ class GraphEstimator:
         # merge_state says "merged" only in the world frame: agents of a split log that merged
         # into one another's frame stay "unmerged" there, `frames` shows which frame each is in
         frames = {a: self._graph.merge_info(a).frame for a in started}
-        return {"counts": counts, "merge_state": merges, "frames": frames}
+        anchor = self._world_anchor
+        return {
+            "counts": counts,
+            "merge_state": merges,
+            "frames": frames,
+            "world_anchor": None if anchor is None else {"agent": anchor[0], "stamp_s": anchor[1]},
+        }
+
+    def _anchors_world(self, spec: AgentSpec) -> bool:
+        """Does this agent, starting now without a start pose, define the world frame?
+        (`fusion.world_anchor`, module docstring: only the first agent to start can.)"""
+        mode = self._fusion.world_anchor
+        if spec.start_pose is not None or mode == "start_poses":
+            return False
+        if any(log.started for log in self._agents.values()):
+            return False
+        if mode == "first_agent":
+            return True
+        world_reference = (
+            any(log.spec.start_pose is not None for log in self._agents.values())
+            or bool(self._landmarks)
+            or self._fusion.use_map
+            or self._cfg.frontend.radio_factors
+        )
+        return not world_reference
 
     # --- applying stamps ---------------------------------------------------------------------
 
@@ -312,6 +361,9 @@ class GraphEstimator:
         if not log.started:
             sp = log.spec.start_pose
             start = None if sp is None else np.array([sp.x, sp.y, sp.theta])
+            if self._anchors_world(log.spec):
+                start = np.zeros(3)
+                self._world_anchor = (p.agent_id, stamp_s)
             if rows:  # the odometry before it first, in packet order (the graph's factor order)
                 self._graph.add_step(self._graph.step_packets(stamp_s, rows))
                 rows.clear()
