@@ -23,6 +23,7 @@ from gpc_server.metrics import (
     nees_xyt,
     rmse_m,
     rpe,
+    truth_in_world_of,
 )
 from gpc_server.trajectory import Trajectory, read_tum, write_tum
 
@@ -261,3 +262,26 @@ def test_bad_input_raises_input_error(
 ) -> None:
     with pytest.raises(InputError, match=message):
         call(two_agent_square, two_agent_square)
+
+
+def test_truth_in_world_of_an_anchor_is_the_truth_seen_from_its_start() -> None:
+    """T_anchor0 o (truth in the anchor's frame) is the truth again, and the anchor's own pose
+    at its start is the origin; with no anchor the truth is returned as it is."""
+    rng = np.random.default_rng(7)
+    stamps = np.arange(20) * 0.1
+    truth = {
+        a: Trajectory(stamps, np.column_stack([rng.normal(0, 30, (20, 2)), rng.uniform(-3, 3, 20)]))
+        for a in ("a0", "a1")
+    }
+    out = truth_in_world_of(truth, {"agent": "a1", "stamp_s": 0.5})
+    np.testing.assert_allclose(out["a1"].xyt[5], [0.0, 0.0, 0.0], atol=1e-12)
+    origin = truth["a1"].xyt[5]
+    for a in truth:
+        back = se2.compose(origin, out[a].xyt)
+        np.testing.assert_allclose(back[:, :2], truth[a].xyt[:, :2], atol=1e-9)
+        np.testing.assert_allclose(se2.wrap_angle(back[:, 2] - truth[a].xyt[:, 2]), 0.0, atol=1e-12)
+    assert truth_in_world_of(truth, None) == truth
+    with pytest.raises(InputError, match="world anchor 'a9'"):
+        truth_in_world_of(truth, {"agent": "a9", "stamp_s": 0.0})
+    with pytest.raises(InputError, match="no pose at its start"):
+        truth_in_world_of(truth, {"agent": "a0", "stamp_s": 0.55})

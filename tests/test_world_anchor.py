@@ -1,0 +1,120 @@
+"""A fleet with no world reference is anchored at its first agent's start (`fusion.world_anchor`,
+`gpc_server/methods/graph_method.py`): a change of frame, nothing else."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from api.errors import InputError
+from api.schemas import Pose2D
+from gpc_server import se2
+from gpc_server.config import GPCConfig, SimConfig
+from gpc_server.methods import make_estimator, run_method
+from gpc_server.replay import replay
+from gpc_server.runlog import RunLog, RunMeta
+from gpc_server.sim import simulate
+
+
+def _sim(known_start: str) -> RunLog:
+    return simulate(SimConfig(agents=3, steps=300, seed=1001, known_start=known_start, threads=1))
+
+
+@pytest.fixture(scope="module")
+def runs() -> dict[str, RunLog]:
+    return {k: _sim(k) for k in ("first", "none")}
+
+
+def test_a_fleet_without_start_poses_is_the_known_start_fleet_in_its_first_agents_frame(
+    runs: dict[str, RunLog],
+) -> None:
+    """Same packets; a0's start known (first) or not (none). Anchored at a0's start, the
+    estimate is the known-start one seen from a0's true start, and so are its metrics."""
+    first, none = runs["first"], runs["none"]
+    assert none.packets == first.packets
+    assert all(a.start_pose is None for a in none.header.agents)
+    res_first = replay(first, "odom-range", GPCConfig())
+    res_none = replay(none, "odom-range", GPCConfig())
+    stats = res_none.result.stats
+    assert stats["world_anchor"] == {"agent": "a0", "stamp_s": none.packets[0].stamp_s}
+    assert res_first.result.stats["world_anchor"] is None
+    assert set(stats["merge_state"].values()) == {"merged"}
+    assert stats["merge_state"] == res_first.result.stats["merge_state"]
+    sp = first.header.agents[0].start_pose
+    assert sp is not None
+    T_w_a0 = np.array([sp.x, sp.y, sp.theta])
+    for agent, est in res_none.result.estimates.items():
+        seen_from_world = se2.compose(T_w_a0, est.xyt)
+        known = res_first.result.estimates[agent].xyt
+        np.testing.assert_allclose(seen_from_world[:, :2], known[:, :2], atol=1e-6)
+    assert res_none.metrics is not None and res_first.metrics is not None
+    assert res_none.metrics.rmse.rmse_m == pytest.approx(res_first.metrics.rmse.rmse_m, abs=1e-6)
+    assert res_none.metrics.rmse.rmse_m < 0.5  # scored against the truth, not against itself
+
+
+def test_start_poses_mode_leaves_a_fleet_without_them_unmerged(runs: dict[str, RunLog]) -> None:
+    cfg = GPCConfig(fusion={"world_anchor": "start_poses"})
+    stats = run_method("odom-range", runs["none"], cfg).stats
+    assert stats["world_anchor"] is None
+    assert set(stats["merge_state"].values()) == {"unmerged"}
+
+
+def _started(known_start: str, cfg: GPCConfig, meta: RunMeta | None = None):  # type: ignore[no-untyped-def]
+    """An odom-range estimator that has applied the first 40 packets of a fleet of a0, a1."""
+    run = _sim(known_start)
+    est = make_estimator("odom-range", meta or run.header.meta, cfg)
+    for spec in run.header.agents[:2]:
+        est.add_agent(spec)
+    packets = [p for p in run.packets if p.agent_id in ("a0", "a1")]
+    for p in packets[:40]:
+        est.ingest(p)
+    return est, run, packets
+
+
+def test_a_start_pose_after_the_first_agent_anchored_the_world_is_refused_and_nothing_is_lost() -> (
+    None
+):
+    est, run, packets = _started("none", GPCConfig())
+    assert est.stats()["world_anchor"]["agent"] == "a0"
+    late = run.header.agents[2].model_copy(update={"start_pose": Pose2D(x=1.0, y=2.0, theta=0.0)})
+    with pytest.raises(InputError, match=r"world frame is agent 'a0'.s start.*world_anchor"):
+        est.add_agent(late)
+    for p in packets[40:]:
+        est.ingest(p)
+    traj = est.trajectories()
+    assert set(traj) == {"a0", "a1"}
+    assert len(traj["a0"]) == sum(p.agent_id == "a0" for p in packets)
+    # read in a0's frame when asked for
+    est, _, _ = _started("none", GPCConfig(fusion={"world_anchor": "first_agent"}))
+    est.add_agent(late)
+
+
+def test_known_landmarks_are_a_world_reference_so_auto_does_not_anchor() -> None:
+    run = _sim("none")
+    meta = run.header.meta.model_copy(update={"landmarks_xy_m": {"L1": (1.0, 2.0)}})
+    est, _, _ = _started("none", GPCConfig(), meta)
+    assert est.stats()["world_anchor"] is None
+
+
+def test_the_anchor_survives_a_snapshot_restore(runs: dict[str, RunLog]) -> None:
+    """The service restarts an anchored fleet from its snapshot (`service/snapshot.py`) to the
+    same estimates and the same anchor as never stopping."""
+    from gpc_server.service.snapshot import capture, restore
+
+    run = runs["none"]
+    half = len(run.packets) // 2
+    never_stopped = make_estimator("odom-range", run.header.meta, GPCConfig())
+    for spec in run.header.agents:
+        never_stopped.add_agent(spec)
+    for p in run.packets[:half]:
+        never_stopped.ingest(p)
+    fresh = make_estimator("odom-range", run.header.meta, GPCConfig())
+    restarted = restore(fresh, capture(never_stopped))
+    for p in run.packets[half:]:
+        never_stopped.ingest(p)
+        restarted.ingest(p)
+    want, got = never_stopped.trajectories(), restarted.trajectories()
+    for a, t in want.items():
+        np.testing.assert_array_equal(got[a].xyt, t.xyt)
+    assert restarted.stats() == never_stopped.stats()
+    assert restarted.stats()["world_anchor"]["agent"] == "a0"
