@@ -118,3 +118,19 @@ def test_config_dump_shows_env_overrides(tmp_path: Path, monkeypatch: pytest.Mon
     monkeypatch.setenv("GPC_SIM__AGENTS", "8")
     out = gpc("config", "dump", cwd=tmp_path).stdout
     assert "agents: 8" in out and "graph:" in out and "eval:" in out
+
+
+@pytest.mark.slow  # 58 s of CPU (102 s here beside two bench processes): 1200 packets, gpc
+def test_gpc_replay_merges_a_fleet_where_no_agent_knows_its_start(tmp_path: Path) -> None:
+    """Issue 4's command on a run whose four agents all start in unknown frames: the first agent's
+    start becomes the world (`fusion.world_anchor`), the other three merge into it, and the
+    metrics score them against the truth seen from a0's true start (`truth_in_world_of`)."""
+    spec = "sim:agents=4,steps=300,known_start=none,seed=1001"
+    m = json.loads(
+        gpc("replay", "--dataset", spec, "--method", "gpc", "--json", cwd=tmp_path).stdout
+    )
+    assert m["stats"]["world_anchor"] == {"agent": "a0", "stamp_s": 0.0}
+    assert m["stats"]["merge_state"] == dict.fromkeys(("a0", "a1", "a2", "a3"), "merged")
+    assert m["n_poses_own_frame"] == 0
+    per_agent = {a: v["rmse_m"] for a, v in m["per_agent"].items()}
+    assert all(v < 0.2 for v in per_agent.values()), per_agent
