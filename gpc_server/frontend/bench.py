@@ -659,7 +659,10 @@ def bench_fleet(
             truth = truth_in_world_of(run.truth_trajectories(), anchor)
             known = [a.agent_id for a in run.header.agents if a.start_pose is not None]
             known += [anchor["agent"]] if anchor is not None else []
-            reachable, reachable_scan, reachable_ranged = _reachable(run, truth, known, cfg)
+            # in the world frame of the run's walls (reachability does not depend on the frame)
+            reachable, reachable_scan, reachable_ranged = _reachable(
+                run, run.truth_trajectories(), known, cfg
+            )
             rmse = rmse_m(trajectories, truth)
             per_agent = [v for v in rmse.per_agent_m.values() if v is not None]
             frontend = stats.get("frontend", {})
