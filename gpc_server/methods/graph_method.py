@@ -669,7 +669,13 @@ class GraphEstimator:
         self._stored_since_refresh += 1
         merges = self._graph.counts().get("merges", 0)
         merged_since = merges != self._merges_at_refresh
-        if every == 0 or (self._stored_since_refresh < every and not merged_since):
+        # After a merge always: the merged agents' stored scans still sat in their old frame's
+        # coordinates, so the proximity search compared them with world positions. Until
+        # session 14, `icp_refresh_every` 0 (the default) skipped this too: on lidar indoor
+        # 17002 the stale scans took the two candidate slots of a0's loops (`gpc`, ICP failed
+        # 24 of 102 with a0's start known, 46 of 84 with it anchored at the origin, RMSE
+        # 0.266 vs 1.059 m: the stale coordinates differ between the two frames).
+        if not merged_since and (every == 0 or self._stored_since_refresh < every):
             return
         self._merges_at_refresh = merges
         self._refresh_scan_poses()
