@@ -118,3 +118,28 @@ def test_the_anchor_survives_a_snapshot_restore(runs: dict[str, RunLog]) -> None
         np.testing.assert_array_equal(got[a].xyt, t.xyt)
     assert restarted.stats() == never_stopped.stats()
     assert restarted.stats()["world_anchor"]["agent"] == "a0"
+
+
+def test_stored_scans_follow_their_agent_into_the_frame_it_merges_into(
+    runs: dict[str, RunLog],
+) -> None:
+    """After a merge the proximity search of ICP loops (`fusion.icp_radius_m`) compares stored
+    scans with poses of the frame merged into, so the merged agents' scans must move there too.
+    Until session 14 they kept their old frame's coordinates, tens of metres away, unless
+    `icp_refresh_every` was set; found because the anchored fleet then differed from the
+    known-start one (lidar indoor 17002 with `gpc`: 1.059 vs 0.266 m)."""
+    run = runs["first"]
+    est = make_estimator("odom-range-icp", run.header.meta, GPCConfig())
+    for spec in run.header.agents:
+        est.add_agent(spec)
+    for p in run.packets:
+        est.ingest(p)
+    trajectories = est.trajectories()
+    assert est.stats()["merge_state"] == {"a0": "merged", "a1": "merged", "a2": "merged"}
+    for agent in ("a1", "a2"):
+        traj = trajectories[agent]
+        scans = est._agent_scans[agent]  # noqa: SLF001 - the stored scans are the subject
+        assert scans
+        for sc in scans:
+            k = int(np.argmin(np.abs(traj.stamps_s - sc.stamp_s)))
+            assert np.hypot(*(sc.xyt_at_store[:2] - traj.xyt[k, :2])) < 1.0, (agent, sc.stamp_s)
