@@ -146,8 +146,9 @@ class FusionConfig(_Section):
         "poses (a fleet without one has no world frame, and nothing merges into it); "
         "first_agent: the first agent to start, if it registered no start pose, starts at the "
         "world origin, and every world-frame input is read in that frame; auto: first_agent when "
-        "the fleet has no world reference when the first agent starts (no registered start "
-        "pose, no known landmarks, use_map and frontend.radio_factors off), else start_poses",
+        "the fleet has no world reference at its first packet (no registered start pose, no "
+        "known landmarks, use_map and frontend.radio_factors off), else start_poses; a start "
+        "pose registered after such a first packet is then refused",
     )
 
 

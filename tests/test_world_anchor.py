@@ -77,7 +77,7 @@ def test_a_start_pose_after_the_first_agent_anchored_the_world_is_refused_and_no
     est, run, packets = _started("none", GPCConfig())
     assert est.stats()["world_anchor"]["agent"] == "a0"
     late = run.header.agents[2].model_copy(update={"start_pose": Pose2D(x=1.0, y=2.0, theta=0.0)})
-    with pytest.raises(InputError, match=r"world frame is agent 'a0'.s start.*world_anchor"):
+    with pytest.raises(InputError, match=r"after the fleet's first packet.*'a0'.*world_anchor"):
         est.add_agent(late)
     for p in packets[40:]:
         est.ingest(p)
@@ -87,6 +87,27 @@ def test_a_start_pose_after_the_first_agent_anchored_the_world_is_refused_and_no
     # read in a0's frame when asked for
     est, _, _ = _started("none", GPCConfig(fusion={"world_anchor": "first_agent"}))
     est.add_agent(late)
+
+
+def test_the_anchor_is_decided_at_the_first_packet_not_when_its_stamp_is_applied() -> None:
+    """One packet ingested and still buffered (a1 has not reached its stamp): the fleet is
+    anchored already, so a start pose is refused; registered before that packet, it is the world
+    reference and nothing is anchored."""
+    run = _sim("none")
+    late = run.header.agents[2].model_copy(update={"start_pose": Pose2D(x=1.0, y=2.0, theta=0.0)})
+    est = make_estimator("odom-range", run.header.meta, GPCConfig())
+    for spec in run.header.agents[:2]:
+        est.add_agent(spec)
+    est.ingest(run.packets[0])
+    assert est.stats()["world_anchor"] is None  # not applied yet
+    with pytest.raises(InputError, match="after the fleet's first packet"):
+        est.add_agent(late)
+    est = make_estimator("odom-range", run.header.meta, GPCConfig())
+    for spec in [*run.header.agents[:2], late]:
+        est.add_agent(spec)
+    for p in run.packets[:40]:
+        est.ingest(p)
+    assert est.stats()["world_anchor"] is None
 
 
 def test_known_landmarks_are_a_world_reference_so_auto_does_not_anchor() -> None:

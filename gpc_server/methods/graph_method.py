@@ -23,8 +23,10 @@ nothing to merge into; under `auto` (the default) its first agent to start is th
 world origin with the prior of a known start, as evo's `--align_origin` and multi-robot SLAM
 systems put the first robot (Swarm-SLAM, Kimera-Multi). The others merge into its frame as they
 would into a surveyed one; `stats()["world_anchor"]` names it, and the metrics compare against
-the truth seen from that agent's true pose at that stamp (`metrics.truth_in_world_of`). A start
-pose registered after that would be read in the wrong frame, so `add_agent` refuses it.
+the truth seen from that agent's true pose at that stamp (`metrics.truth_in_world_of`). Whether
+a fleet is anchored is decided at its first packet, from the agents registered by then
+(`world_anchored_by`); a start pose registered later would be read in the wrong frame, so
+`add_agent` refuses it (`start_pose_refusal`), and the service refuses it before storing it.
 
 Packets from different agents arrive interleaved; the graph needs every agent's odometry up to a
 stamp before the ranges of that stamp. Packets are therefore buffered by stamp and a stamp is
@@ -38,6 +40,7 @@ import bisect
 import itertools
 import logging
 from collections import defaultdict
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -148,8 +151,10 @@ class GraphEstimator:
         self._frozen: dict[str, list[Trajectory]] = defaultdict(list)
         self._window_start_s: float | None = None
         self._retired_counts: dict[str, int] = defaultdict(int)
-        # (agent, stamp_s): the agent whose start pose there defines the world frame, when no
-        # start pose did (`fusion.world_anchor`, module docstring)
+        # decided at the first packet (`world_anchored_by`): is the first agent to start the
+        # world? Then (agent, stamp_s) names it once it started (`fusion.world_anchor`)
+        self._anchored = False
+        self._first_packet_seen = False
         self._world_anchor: tuple[str, float] | None = None
         self._map_xy = (
             _map_points(np.asarray(meta.map_walls_xy_m), self._fusion.map_point_spacing_m)
@@ -168,19 +173,9 @@ class GraphEstimator:
     def add_agent(self, spec: AgentSpec) -> None:
         if spec.agent_id in self._agents:
             raise InputError(f"agent {spec.agent_id!r} is already registered")
-        if (
-            spec.start_pose is not None
-            and self._world_anchor is not None
-            and self._fusion.world_anchor == "auto"
-        ):
-            anchor = self._world_anchor[0]
-            raise InputError(
-                f"agent {spec.agent_id!r} registers a start pose, but this fleet's world frame is "
-                f"agent {anchor!r}'s start: no agent had registered a start pose when {anchor!r} "
-                "started (fusion.world_anchor=auto). Register agents with start poses before the "
-                "first packet, set fusion.world_anchor=first_agent to read start poses in "
-                f"{anchor!r}'s frame, or register {spec.agent_id!r} without a start pose"
-            )
+        refusal = self.start_pose_refusal(spec, self._anchored)
+        if refusal is not None:
+            raise InputError(refusal)
         log = _AgentLog(spec)
         if self._fusion.odometry_source == "kiss-icp" and isinstance(spec.sensor, Lidar3DParams):
             log.kiss = KissOdometry(spec.sensor)
@@ -198,6 +193,9 @@ class GraphEstimator:
                 f"packet of {packet.agent_id!r} at {packet.stamp_s} s is older than its last "
                 "applied stamp: send each agent's packets in stamp order"
             )
+        if not self._first_packet_seen:
+            self._first_packet_seen = True
+            self._anchored = self.world_anchored_by(log.spec for log in self._agents.values())
         self._pending[stamp_us][packet.agent_id] = packet
         self._newest_us = max(self._newest_us, stamp_us)
         self._apply_ready()
@@ -235,23 +233,47 @@ class GraphEstimator:
             "world_anchor": None if anchor is None else {"agent": anchor[0], "stamp_s": anchor[1]},
         }
 
-    def _anchors_world(self, spec: AgentSpec) -> bool:
-        """Does this agent, starting now without a start pose, define the world frame?
-        (`fusion.world_anchor`, module docstring: only the first agent to start can.)"""
+    def world_anchored_by(self, registered: Iterable[AgentSpec]) -> bool:
+        """Is a fleet whose first packet comes with `registered` agents put in its first agent's
+        start frame (`fusion.world_anchor`, module docstring)? `auto`: when none of them has a
+        start pose, the run knows no landmark, and neither the map nor radio factors are used.
+        It reads only the config and the run's meta, so the service asks it as it accepts the
+        first packet, before the estimator sees it."""
         mode = self._fusion.world_anchor
-        if spec.start_pose is not None or mode == "start_poses":
-            return False
-        if any(log.started for log in self._agents.values()):
-            return False
-        if mode == "first_agent":
-            return True
+        if mode != "auto":
+            return mode == "first_agent"
         world_reference = (
-            any(log.spec.start_pose is not None for log in self._agents.values())
+            any(spec.start_pose is not None for spec in registered)
             or bool(self._landmarks)
             or self._fusion.use_map
             or self._cfg.frontend.radio_factors
         )
         return not world_reference
+
+    def start_pose_refusal(self, spec: AgentSpec, anchored: bool) -> str | None:
+        """Why registering `spec` is refused, or None: under `auto`, a fleet anchored at its first
+        packet (`world_anchored_by`) reads every pose in its first agent's start frame, so a start
+        pose registered after that packet, given in some other world frame, would be misread.
+        `anchored` is `world_anchored_by`'s answer at the first packet (False before it), so the
+        service can check a registration before storing it."""
+        if spec.start_pose is None or not anchored or self._fusion.world_anchor != "auto":
+            return None
+        first = "" if self._world_anchor is None else f" ({self._world_anchor[0]!r})"
+        return (
+            f"agent {spec.agent_id!r} registers a start pose after the fleet's first packet, and "
+            "no agent registered before that packet had one: the fleet's world frame is the start "
+            f"of its first agent to start{first} (fusion.world_anchor=auto), where a start pose "
+            "given in another frame would be misread. Register agents with start poses before "
+            "the first packet, set fusion.world_anchor=first_agent to read start poses in the "
+            f"first agent's frame, or register {spec.agent_id!r} without a start pose"
+        )
+
+    def _anchors_world(self, spec: AgentSpec) -> bool:
+        """Does this agent, starting now without a start pose, define the world frame?
+        (`fusion.world_anchor`, module docstring: only the first agent to start can.)"""
+        if spec.start_pose is not None or not self._anchored:
+            return False
+        return not any(log.started for log in self._agents.values())
 
     # --- applying stamps ---------------------------------------------------------------------
 

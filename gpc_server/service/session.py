@@ -15,6 +15,7 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -78,6 +79,9 @@ class FleetSession:
         self._store, self._cfg, self._metrics = store, cfg, metrics
         self._estimator = make_estimator(self.method, self.meta, cfg)
         self._specs: dict[str, AgentSpec] = {}
+        # the estimator's world-anchor decision at the fleet's first packet, taken here in store
+        # order so a registration it refuses is refused before it is stored
+        self._first_packet_stored = self._anchored = False
         self._seq: Sequencer[_Job] = Sequencer(cfg.server.reorder_window)
         self._accept_lock, self._est_lock = threading.Lock(), threading.Lock()
         self._queue: queue.Queue[_Job] = queue.Queue()
@@ -109,8 +113,13 @@ class FleetSession:
         for body in self._store.agent_bodies(self.fleet_id):
             spec = AgentSpec.model_validate_json(body)
             self._specs[spec.agent_id] = spec
+        registered: list[str] = []  # in store order, for the first packet's anchor decision
         for idx, kind, agent_id, seq in self._store.event_keys(self.fleet_id):
             self.n_stored += 1
+            if kind == "agent":
+                registered.append(agent_id)
+            else:
+                self._note_first_packet(self._specs[a] for a in registered)
             if kind == "agent" or seq is None:
                 self._replay.append(idx)
             else:
@@ -148,12 +157,24 @@ class FleetSession:
                     f"agent {spec.agent_id!r} is already registered in fleet {self.fleet_id} "
                     "with a different spec: register it under a new agent_id"
                 )
+            refusal = _start_pose_refusal(self._estimator, spec, self._anchored)
+            if refusal is not None:
+                raise AgentConflict(f"fleet {self.fleet_id}: {refusal}")
             body = spec.model_dump_json().encode()
             [idx] = self._store.append(self.fleet_id, [("agent", spec.agent_id, None, body)])
             self._specs[spec.agent_id] = spec
             self.n_stored += 1
             self._put(_Job(idx, "agent", spec))
         return True
+
+    def _note_first_packet(self, registered: Iterable[AgentSpec]) -> None:
+        """At the first stored packet: is the fleet anchored at its first agent's start
+        (`GraphEstimator.world_anchored_by`; methods without the rule never are)?"""
+        if self._first_packet_stored:
+            return
+        self._first_packet_stored = True
+        anchored_by = getattr(self._estimator, "world_anchored_by", None)
+        self._anchored = bool(anchored_by(list(registered))) if anchored_by else False
 
     def accept(self, packets: list[MeasurementPacket]) -> Ack:
         """Store and queue a batch of packets, all or none; repeats are acknowledged only."""
@@ -178,6 +199,7 @@ class FleetSession:
                     self._cfg.server.retry_after_s,
                 )
             if new:
+                self._note_first_packet(self._specs.values())
                 rows = [("packet", p.agent_id, p.seq, bodies[(p.agent_id, p.seq)]) for p in new]
                 idx = self._store.append(self.fleet_id, rows)  # type: ignore[arg-type]
                 now = time.perf_counter()
@@ -521,3 +543,10 @@ def _estimates_from_json(text: str) -> dict[str, AgentEstimate]:
         )
         for a, e in json.loads(text).items()
     }
+
+
+def _start_pose_refusal(estimator: Any, spec: AgentSpec, anchored: bool) -> str | None:
+    """The estimator's reason to refuse `spec` (`GraphEstimator.start_pose_refusal`), if it has
+    the rule."""
+    refusal = getattr(estimator, "start_pose_refusal", None)
+    return None if refusal is None else refusal(spec, anchored)
