@@ -9,7 +9,7 @@ from pathlib import Path
 from fastapi.testclient import TestClient
 
 from api.app import create_app
-from api.schemas import MeasurementPacket, Pose2D
+from api.schemas import AgentSpec, MeasurementPacket, Pose2D
 from gpc_server.config import GPCConfig
 from gpc_server.runlog import RunLog
 from gpc_server.service.wire import MSGPACK, encode_batch
@@ -20,6 +20,26 @@ def _without_a2(p: MeasurementPacket) -> MeasurementPacket:
     return p.model_copy(update={"ranges": [r for r in p.ranges if r.to_agent != "a2"]})
 
 
+def _odom_range_fleet(c: TestClient, run: RunLog) -> tuple[str, dict[str, str]]:
+    """A new odom-range fleet on `run`'s meta: (fleet_id, its auth headers)."""
+    admin = {"Authorization": f"Bearer {c.app.state.service.admin_token}"}  # type: ignore[attr-defined]
+    meta = run.header.meta.model_dump(mode="json")
+    r = c.post("/v1/fleets", json={"method": "odom-range", "meta": meta}, headers=admin)
+    assert r.status_code == 201, r.text
+    return r.json()["fleet_id"], {"Authorization": f"Bearer {r.json()['token']}"}
+
+
+def _specs(run: RunLog) -> tuple[list[AgentSpec], AgentSpec]:
+    """The run's agents without start poses, and a2 with one."""
+    unknown = [a.model_copy(update={"start_pose": None}) for a in run.header.agents]
+    return unknown, unknown[2].model_copy(update={"start_pose": Pose2D(x=1.0, y=2.0, theta=0.0)})
+
+
+def _push(c: TestClient, fid: str, headers: dict[str, str], packets: list[MeasurementPacket]):  # type: ignore[no-untyped-def]
+    url, ctype = f"/v1/fleets/{fid}/measurements", {"Content-Type": MSGPACK}
+    return c.post(url, content=encode_batch(packets), headers={**headers, **ctype})
+
+
 def _register(c: TestClient, fid: str, headers: dict[str, str], spec):  # type: ignore[no-untyped-def]
     return c.post(f"/v1/fleets/{fid}/agents", json=spec.model_dump(mode="json"), headers=headers)
 
@@ -28,24 +48,14 @@ def test_a_start_pose_after_an_anchored_fleets_first_packet_is_refused_before_it
     tmp_path: Path, three_agent_fleet: RunLog
 ) -> None:
     run = three_agent_fleet
-    unknown = [a.model_copy(update={"start_pose": None}) for a in run.header.agents]
-    late = unknown[2].model_copy(update={"start_pose": Pose2D(x=1.0, y=2.0, theta=0.0)})
+    unknown, late = _specs(run)
     packets = [_without_a2(p) for p in run.packets if p.agent_id in ("a0", "a1")]
     cfg = GPCConfig()
     with TestClient(create_app(cfg, data_dir=tmp_path)) as c:
-        admin = {"Authorization": f"Bearer {c.app.state.service.admin_token}"}  # type: ignore[attr-defined]
-        meta = run.header.meta.model_dump(mode="json")
-        r = c.post("/v1/fleets", json={"method": "odom-range", "meta": meta}, headers=admin)
-        assert r.status_code == 201, r.text
-        fid, headers = r.json()["fleet_id"], {"Authorization": f"Bearer {r.json()['token']}"}
+        fid, headers = _odom_range_fleet(c, run)
         for spec in unknown[:2]:
             assert _register(c, fid, headers, spec).status_code == 201
-        body = encode_batch(packets[:10])
-        r = c.post(
-            f"/v1/fleets/{fid}/measurements",
-            content=body,
-            headers={**headers, "Content-Type": MSGPACK},
-        )
+        r = _push(c, fid, headers, packets[:10])
         assert r.status_code == 200 and r.json()["accepted"] == 10
         stored = c.get(f"/v1/fleets/{fid}", headers=headers).json()["stored"]
         r = _register(c, fid, headers, late)
@@ -65,20 +75,13 @@ def test_a_start_pose_after_an_anchored_fleets_first_packet_is_refused_before_it
 def test_a_start_pose_registered_before_the_first_packet_is_the_world_reference(
     tmp_path: Path, three_agent_fleet: RunLog
 ) -> None:
-    """The same late agent, registered before any packet: accepted, and nothing is anchored."""
+    """The same late agent, registered before any packet: accepted, and so are the packets
+    (the estimator's side, nothing anchored, is `tests/test_world_anchor.py`'s)."""
     run = three_agent_fleet
-    unknown = [a.model_copy(update={"start_pose": None}) for a in run.header.agents]
-    late = unknown[2].model_copy(update={"start_pose": Pose2D(x=1.0, y=2.0, theta=0.0)})
+    unknown, late = _specs(run)
     with TestClient(create_app(GPCConfig(), data_dir=tmp_path)) as c:
-        admin = {"Authorization": f"Bearer {c.app.state.service.admin_token}"}  # type: ignore[attr-defined]
-        meta = run.header.meta.model_dump(mode="json")
-        r = c.post("/v1/fleets", json={"method": "odom-range", "meta": meta}, headers=admin)
-        fid, headers = r.json()["fleet_id"], {"Authorization": f"Bearer {r.json()['token']}"}
+        fid, headers = _odom_range_fleet(c, run)
         for spec in [*unknown[:2], late]:
             assert _register(c, fid, headers, spec).status_code == 201
-        r = c.post(
-            f"/v1/fleets/{fid}/measurements",
-            content=encode_batch(run.packets[:10]),
-            headers={**headers, "Content-Type": MSGPACK},
-        )
-        assert r.status_code == 200, r.text
+        r = _push(c, fid, headers, run.packets[:10])
+        assert r.status_code == 200 and r.json()["accepted"] == 10
