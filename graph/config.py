@@ -107,11 +107,6 @@ class GraphConfig(BaseModel):
     range_merge_max_sigma_rad: float = Field(
         default=0.1, gt=0, description="largest heading sigma of an accepted alignment"
     )
-    range_merge_position_errors: bool = Field(
-        default=True,
-        description="gate a range alignment on its covariance with the staying frame's position"
-        " errors (their marginals, one offset per agent) carried through the fit",
-    )
 
     scan_matching: ScanMatchConfig = Field(default_factory=ScanMatchConfig)
 

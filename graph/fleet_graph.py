@@ -1127,11 +1127,7 @@ class FleetGraph:
             p_a[:held], p_b[:held], ranges_m[:held], sigmas_m[:held], seeds=seeds
         )
         fit = gating.align_frames_from_ranges(p_a, p_b, ranges_m, sigmas_m, seeds=(earlier.T_A_B,))
-        gate_cov = fit.cov_xyt
-        if cfg.range_merge_position_errors:
-            extra = self._staying_position_cov(frame_a, frame_b, ranges, fit, p_a, p_b)
-            gate_cov = gate_cov + extra
-        sigma_theta_rad = np.sqrt(gate_cov[2, 2])
+        sigma_theta_rad = np.sqrt(fit.cov_xyt[2, 2])
         chi2_3 = gating.chi2_threshold(cfg.gate_probability, 3)
         # The fit without the newest 4 ranges must agree with it: ranges along near-straight
         # paths can jump to another minimum that the gates pass (held-out radio 5002 outdoor,
@@ -1150,7 +1146,7 @@ class FleetGraph:
         # rad times the 19 m), and stayed unmerged.
         ok = (
             fit.rms_whitened <= cfg.range_merge_max_rms
-            and _moved_frame_sigma_m(frame_b, fit.T_A_B, gate_cov, p_a, p_b)
+            and _moved_frame_sigma_m(frame_b, fit.T_A_B, fit.cov_xyt, p_a, p_b)
             <= cfg.range_merge_max_sigma_m
             and sigma_theta_rad <= cfg.range_merge_max_sigma_rad
             and fit.runner_up_gap >= chi2_3
@@ -1168,43 +1164,6 @@ class FleetGraph:
             self._commit_range(r.key_a, r.key_b, r.range_m, r.sigma_m)
         self._merge(frame_a, frame_b, fit.T_A_B, f"{len(ranges)} ranges")
         self._settle_after_merge(frame_a, frame_b)
-
-    def _staying_position_cov(
-        self,
-        frame_a: str,
-        frame_b: str,
-        ranges: list[_PendingRange],
-        fit: gating.RangeAlignment,
-        p_a: np.ndarray,
-        p_b: np.ndarray,
-    ) -> np.ndarray:
-        """What the staying frame's position errors add to a range fit's covariance
-        (`gating.range_fit_position_cov_xyt`): `_merge` moves B unless B is the world, and the
-        fit took the staying agents' estimated positions as exact. Each staying agent's error
-        is its marginal at the middle of its ranges (in the staying frame), one offset for all
-        its ranges."""
-        stay_a = frame_b != WORLD_FRAME
-        staying = frame_a if stay_a else frame_b
-        keys_of: dict[str, list[int]] = defaultdict(list)
-        groups = np.zeros(len(ranges), dtype=int)
-        order: list[str] = []
-        for k, r in enumerate(ranges):
-            a_stays = self._agents[r.agent_a].frame == staying
-            agent, key = (r.agent_a, r.key_a) if a_stays else (r.agent_b, r.key_b)
-            if agent not in keys_of:
-                order.append(agent)
-            keys_of[agent].append(key)
-            groups[k] = order.index(agent)
-        covs = []
-        for agent in order:
-            keys = keys_of[agent]
-            key = keys[len(keys) // 2]
-            R = self._isam.calculateEstimatePose2(key).rotation().matrix()
-            covs.append(R @ self._isam.marginalCovariance(key)[:2, :2] @ R.T)
-        side = "a" if stay_a else "b"
-        return gating.range_fit_position_cov_xyt(
-            fit.T_A_B, p_a, p_b, np.array([r.sigma_m for r in ranges]), side, groups, covs
-        )
 
     def _commit_range(self, key_a: int, key_b: int, range_m: float, sigma_m: float) -> None:
         factor = factors.range_factor(key_a, key_b, range_m, sigma_m=sigma_m)

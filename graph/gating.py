@@ -108,39 +108,6 @@ def _range_jacobian(
     return J / sigmas_m[:, None]
 
 
-def range_fit_position_cov_xyt(
-    T_A_B: gtsam.Pose2,
-    p_a: np.ndarray,
-    p_b: np.ndarray,
-    sigmas_m: np.ndarray,
-    side: str,
-    groups: np.ndarray,
-    group_cov_xy: list[np.ndarray],
-) -> np.ndarray:
-    """The part of a range fit's covariance (`align_frames_from_ranges`, right perturbation of
-    T_A_B) that errors of one side's positions cause, which the fit itself takes as exact.
-
-    `side` ("a" or "b") is the side whose positions are uncertain; range k's position there
-    belongs to `groups[k]` (an agent), whose error is one offset over all its ranges with
-    covariance `group_cov_xy[groups[k]]` (2x2, in that side's frame). One offset, not one per
-    range: an agent's position error is correlated over a fit's window, so more ranges do not
-    average it out. First order: d params = -(J^T J)^-1 J^T d r, d r = (dr/dp) d p."""
-    x = np.array([T_A_B.x(), T_A_B.y(), T_A_B.theta()])
-    J = _range_jacobian(x, p_a, p_b, np.zeros(len(p_a)), sigmas_m)
-    H = np.linalg.pinv(J.T @ J)
-    c, s = np.cos(x[2]), np.sin(x[2])
-    R = np.array([[c, -s], [s, c]])
-    u = p_b @ R.T + x[:2] - p_a
-    unit = u / np.maximum(np.linalg.norm(u, axis=1), 1e-9)[:, None]
-    dr_dp = (-unit if side == "a" else unit @ R) / sigmas_m[:, None]  # (n, 2)
-    middle = np.zeros((3, 3))
-    for g, cov in enumerate(group_cov_xy):
-        mask = groups == g
-        A = J[mask].T @ dr_dp[mask]  # (3, 2)
-        middle += A @ cov @ A.T
-    return right_cov_from_xyt_cov(T_A_B, H @ middle @ H)
-
-
 def align_frames_from_ranges(
     p_a: np.ndarray,
     p_b: np.ndarray,
