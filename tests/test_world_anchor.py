@@ -117,30 +117,6 @@ def test_known_landmarks_are_a_world_reference_so_auto_does_not_anchor() -> None
     assert est.stats()["world_anchor"] is None
 
 
-def test_the_anchor_survives_a_snapshot_restore(runs: dict[str, RunLog]) -> None:
-    """The service restarts an anchored fleet from its snapshot (`service/snapshot.py`) to the
-    same estimates and the same anchor as never stopping."""
-    from gpc_server.service.snapshot import capture, restore
-
-    run = runs["none"]
-    half = len(run.packets) // 2
-    never_stopped = make_estimator("odom-range", run.header.meta, GPCConfig())
-    for spec in run.header.agents:
-        never_stopped.add_agent(spec)
-    for p in run.packets[:half]:
-        never_stopped.ingest(p)
-    fresh = make_estimator("odom-range", run.header.meta, GPCConfig())
-    restarted = restore(fresh, capture(never_stopped))
-    for p in run.packets[half:]:
-        never_stopped.ingest(p)
-        restarted.ingest(p)
-    want, got = never_stopped.trajectories(), restarted.trajectories()
-    for a, t in want.items():
-        np.testing.assert_array_equal(got[a].xyt, t.xyt)
-    assert restarted.stats() == never_stopped.stats()
-    assert restarted.stats()["world_anchor"]["agent"] == "a0"
-
-
 def test_stored_scans_follow_their_agent_into_the_frame_it_merges_into(
     runs: dict[str, RunLog],
 ) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -40,24 +41,43 @@ SNAPSHOTABLE = [
 REPLAY_ONLY = ["ccm-slam", "vio-uwb-clsr"]
 
 
-@pytest.mark.parametrize("method", SNAPSHOTABLE)
-def test_restored_then_fed_the_rest_equals_fed_everything_bit_for_bit(
-    method: str, three_agent_fleet: RunLog
-) -> None:
-    half = len(three_agent_fleet.packets) // 2
-    never_stopped = fed(method, three_agent_fleet, half)
+def _restored_equals_never_stopped(method: str, run: RunLog) -> dict[str, Any]:
+    """State after half the packets, restored into a fresh estimator and fed the rest, is the
+    estimator fed everything, bit for bit, stats included; returns those stats."""
+    half = len(run.packets) // 2
+    never_stopped = fed(method, run, half)
     blob = capture(never_stopped)
-    restarted = restore(make_estimator(method, three_agent_fleet.header.meta, GPCConfig()), blob)
-    for p in three_agent_fleet.packets[half:]:
+    restarted = restore(make_estimator(method, run.header.meta, GPCConfig()), blob)
+    for p in run.packets[half:]:
         never_stopped.ingest(p)
         restarted.ingest(p)
     want, got = never_stopped.trajectories(), restarted.trajectories()
-    assert set(got) == set(want) == set(three_agent_fleet.agents)
+    assert set(got) == set(want) == set(run.agents)
     for a, t in want.items():
         np.testing.assert_array_equal(got[a].xyt, t.xyt)
         np.testing.assert_array_equal(got[a].cov_xyt, t.cov_xyt)
         np.testing.assert_array_equal(got[a].stamps_s, t.stamps_s)
     assert restarted.stats() == never_stopped.stats()
+    return restarted.stats()
+
+
+@pytest.mark.parametrize("method", SNAPSHOTABLE)
+def test_restored_then_fed_the_rest_equals_fed_everything_bit_for_bit(
+    method: str, three_agent_fleet: RunLog
+) -> None:
+    _restored_equals_never_stopped(method, three_agent_fleet)
+
+
+def test_a_fleet_anchored_at_its_first_agent_restores_with_its_anchor(
+    three_agent_fleet: RunLog,
+) -> None:
+    """No agent registered a start pose, so the world is a0's start (`fusion.world_anchor`):
+    the snapshot keeps the anchor, and the restored fleet goes on in that frame."""
+    agents = [a.model_copy(update={"start_pose": None}) for a in three_agent_fleet.header.agents]
+    header = three_agent_fleet.header.model_copy(update={"agents": agents})
+    stats = _restored_equals_never_stopped("odom-range", RunLog(header, three_agent_fleet.packets))
+    assert stats["world_anchor"]["agent"] == "a0"
+    assert stats["merge_state"]["a0"] == "merged"  # in the world: without the anchor, no one is
 
 
 @pytest.mark.parametrize("method", REPLAY_ONLY)
