@@ -199,9 +199,9 @@ class FleetSession:
                     self._cfg.server.retry_after_s,
                 )
             if new:
-                self._note_first_packet(self._specs.values())
                 rows = [("packet", p.agent_id, p.seq, bodies[(p.agent_id, p.seq)]) for p in new]
                 idx = self._store.append(self.fleet_id, rows)  # type: ignore[arg-type]
+                self._note_first_packet(self._specs.values())
                 now = time.perf_counter()
                 for p, i in zip(new, idx, strict=True):
                     for job in self._seq.offer(p.agent_id, p.seq, _Job(i, "packet", p, now)):
