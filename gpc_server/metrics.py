@@ -55,6 +55,12 @@ NEES_NOTE = (
 Fleet = Mapping[str, Trajectory]
 
 
+def world_anchor_of(stats: Any) -> Mapping[str, Any] | None:
+    """The agent whose start is an estimate's world frame, as its method's stats give it
+    (`stats()["world_anchor"]`), or None: known start poses define the world."""
+    return stats.get("world_anchor") if isinstance(stats, dict) else None
+
+
 def truth_in_world_of(
     truth: Fleet, world_anchor: Mapping[str, Any] | None
 ) -> dict[str, Trajectory]:

@@ -11,7 +11,7 @@ from typing import Any
 
 from gpc_server.config import GPCConfig, dump_config
 from gpc_server.methods import MethodResult, run_method
-from gpc_server.metrics import FleetMetrics, evaluate, truth_in_world_of
+from gpc_server.metrics import FleetMetrics, evaluate, truth_in_world_of, world_anchor_of
 from gpc_server.runlog import RunLog
 from gpc_server.trajectory import Trajectory, write_tum
 
@@ -50,7 +50,7 @@ def replay(run: RunLog, method: str, cfg: GPCConfig) -> ReplayResult:
     result = run_method(method, run, cfg)
     wall_s = time.perf_counter() - t0
     # in the estimate's world frame: its first agent's start where no agent knew its own
-    truth = truth_in_world_of(run.truth_trajectories(), _world_anchor(result.stats))
+    truth = truth_in_world_of(run.truth_trajectories(), world_anchor_of(result.stats))
     metrics = (
         evaluate(
             result.estimates, truth, alignment=cfg.eval.alignment, rpe_delta_m=cfg.eval.rpe_delta_m
@@ -59,10 +59,6 @@ def replay(run: RunLog, method: str, cfg: GPCConfig) -> ReplayResult:
         else None
     )
     return ReplayResult(method=method, result=result, truth=truth, metrics=metrics, wall_s=wall_s)
-
-
-def _world_anchor(stats: Any) -> Any:
-    return stats.get("world_anchor") if isinstance(stats, dict) else None
 
 
 def save_replay(res: ReplayResult, out_dir: str | Path, cfg: GPCConfig) -> Path:

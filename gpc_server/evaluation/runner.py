@@ -38,7 +38,13 @@ from api.schemas import MeasurementPacket
 from gpc_server.config import GPCConfig, SimConfig
 from gpc_server.methods import METHODS, make_estimator
 from gpc_server.methods.base import Estimator, EstimatorFactory, MethodResult
-from gpc_server.metrics import NEES_DOF, WORLD_FRAME, evaluate, truth_in_world_of
+from gpc_server.metrics import (
+    NEES_DOF,
+    WORLD_FRAME,
+    evaluate,
+    truth_in_world_of,
+    world_anchor_of,
+)
 from gpc_server.runlog import RunLog
 from gpc_server.service.wire import encode_packet
 from gpc_server.sim import simulate
@@ -192,7 +198,7 @@ def score_episode(
     )
     result, merged_at = run_polling_merges(est, run)
     wall_s = time.perf_counter() - t0
-    anchor = result.stats.get("world_anchor") if isinstance(result.stats, dict) else None
+    anchor = world_anchor_of(result.stats)
     truth = truth_in_world_of(run.truth_trajectories(), anchor)
     m = evaluate(result.estimates, truth, alignment=cfg.eval.alignment)
     peer = result.stats.get("peer_bytes", {}) if isinstance(result.stats, dict) else {}

@@ -639,11 +639,13 @@ def bench_fleet(
     """One row per (seed, method) on `sim:<spec>,seed=<seed>` (module docstring)."""
     from gpc_server.datasets import load_dataset
     from gpc_server.methods import make_estimator
-    from gpc_server.metrics import rmse_m, truth_in_world_of
+    from gpc_server.metrics import rmse_m, truth_in_world_of, world_anchor_of
 
     rows = []
     for seed in seeds:
         run = load_dataset(f"sim:{spec},seed={seed}", cfg)
+        run_truth = run.truth_trajectories()  # in the frame of the run's walls
+        reachable_from: dict[tuple[str, ...], tuple[int, int, int]] = {}  # by known agents
         for method in methods:
             est = make_estimator(method, run.header.meta, cfg)
             t0 = time.perf_counter()
@@ -655,14 +657,15 @@ def bench_fleet(
             wall_s = time.perf_counter() - t0
             stats = est.stats()
             # the estimate's world frame: its first agent's start, where no agent knew its own
-            anchor = stats.get("world_anchor")
-            truth = truth_in_world_of(run.truth_trajectories(), anchor)
+            anchor = world_anchor_of(stats)
+            truth = truth_in_world_of(run_truth, anchor)
             known = [a.agent_id for a in run.header.agents if a.start_pose is not None]
             known += [anchor["agent"]] if anchor is not None else []
-            # in the world frame of the run's walls (reachability does not depend on the frame)
-            reachable, reachable_scan, reachable_ranged = _reachable(
-                run, run.truth_trajectories(), known, cfg
-            )
+            # on the run's own truth (reachability does not depend on the frame), once per
+            # set of known agents: the methods of one seed share it unless their anchors differ
+            if tuple(known) not in reachable_from:
+                reachable_from[tuple(known)] = _reachable(run, run_truth, known, cfg)
+            reachable, reachable_scan, reachable_ranged = reachable_from[tuple(known)]
             rmse = rmse_m(trajectories, truth)
             per_agent = [v for v in rmse.per_agent_m.values() if v is not None]
             frontend = stats.get("frontend", {})

@@ -151,10 +151,9 @@ class GraphEstimator:
         self._frozen: dict[str, list[Trajectory]] = defaultdict(list)
         self._window_start_s: float | None = None
         self._retired_counts: dict[str, int] = defaultdict(int)
-        # decided at the first packet (`world_anchored_by`): is the first agent to start the
-        # world? Then (agent, stamp_s) names it once it started (`fusion.world_anchor`)
-        self._anchored = False
-        self._first_packet_seen = False
+        # decided at the first packet (`world_anchored_by`; None before it): is the first agent
+        # to start the world? Then (agent, stamp_s) names it once it started
+        self._anchored: bool | None = None
         self._world_anchor: tuple[str, float] | None = None
         self._map_xy = (
             _map_points(np.asarray(meta.map_walls_xy_m), self._fusion.map_point_spacing_m)
@@ -173,7 +172,7 @@ class GraphEstimator:
     def add_agent(self, spec: AgentSpec) -> None:
         if spec.agent_id in self._agents:
             raise InputError(f"agent {spec.agent_id!r} is already registered")
-        refusal = self.start_pose_refusal(spec, self._anchored)
+        refusal = self.start_pose_refusal(spec, bool(self._anchored))
         if refusal is not None:
             raise InputError(refusal)
         log = _AgentLog(spec)
@@ -193,8 +192,7 @@ class GraphEstimator:
                 f"packet of {packet.agent_id!r} at {packet.stamp_s} s is older than its last "
                 "applied stamp: send each agent's packets in stamp order"
             )
-        if not self._first_packet_seen:
-            self._first_packet_seen = True
+        if self._anchored is None:
             self._anchored = self.world_anchored_by(log.spec for log in self._agents.values())
         self._pending[stamp_us][packet.agent_id] = packet
         self._newest_us = max(self._newest_us, stamp_us)

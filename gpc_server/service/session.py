@@ -79,9 +79,9 @@ class FleetSession:
         self._store, self._cfg, self._metrics = store, cfg, metrics
         self._estimator = make_estimator(self.method, self.meta, cfg)
         self._specs: dict[str, AgentSpec] = {}
-        # the estimator's world-anchor decision at the fleet's first packet, taken here in store
-        # order so a registration it refuses is refused before it is stored
-        self._first_packet_stored = self._anchored = False
+        # the estimator's world-anchor decision at the fleet's first packet (None before it),
+        # taken here in store order so a registration it refuses is refused before it is stored
+        self._anchored: bool | None = None
         self._seq: Sequencer[_Job] = Sequencer(cfg.server.reorder_window)
         self._accept_lock, self._est_lock = threading.Lock(), threading.Lock()
         self._queue: queue.Queue[_Job] = queue.Queue()
@@ -157,7 +157,7 @@ class FleetSession:
                     f"agent {spec.agent_id!r} is already registered in fleet {self.fleet_id} "
                     "with a different spec: register it under a new agent_id"
                 )
-            refusal = _start_pose_refusal(self._estimator, spec, self._anchored)
+            refusal = _start_pose_refusal(self._estimator, spec, bool(self._anchored))
             if refusal is not None:
                 raise AgentConflict(f"fleet {self.fleet_id}: {refusal}")
             body = spec.model_dump_json().encode()
@@ -170,9 +170,8 @@ class FleetSession:
     def _note_first_packet(self, registered: Iterable[AgentSpec]) -> None:
         """At the first stored packet: is the fleet anchored at its first agent's start
         (`GraphEstimator.world_anchored_by`; methods without the rule never are)?"""
-        if self._first_packet_stored:
+        if self._anchored is not None:
             return
-        self._first_packet_stored = True
         anchored_by = getattr(self._estimator, "world_anchored_by", None)
         self._anchored = bool(anchored_by(list(registered))) if anchored_by else False
 
