@@ -59,9 +59,8 @@ def test_start_poses_mode_leaves_a_fleet_without_them_unmerged(runs: dict[str, R
     assert set(stats["merge_state"].values()) == {"unmerged"}
 
 
-def _started(known_start: str, cfg: GPCConfig, meta: RunMeta | None = None):  # type: ignore[no-untyped-def]
-    """An odom-range estimator that has applied the first 40 packets of a fleet of a0, a1."""
-    run = _sim(known_start)
+def _started(run: RunLog, cfg: GPCConfig, meta: RunMeta | None = None):  # type: ignore[no-untyped-def]
+    """An odom-range estimator that has applied the first 40 packets of `run`'s a0 and a1."""
     est = make_estimator("odom-range", meta or run.header.meta, cfg)
     for spec in run.header.agents[:2]:
         est.add_agent(spec)
@@ -71,10 +70,10 @@ def _started(known_start: str, cfg: GPCConfig, meta: RunMeta | None = None):  # 
     return est, run, packets
 
 
-def test_a_start_pose_after_the_first_agent_anchored_the_world_is_refused_and_nothing_is_lost() -> (
-    None
-):
-    est, run, packets = _started("none", GPCConfig())
+def test_a_start_pose_after_the_first_agent_anchored_the_world_is_refused_and_nothing_is_lost(
+    runs: dict[str, RunLog],
+) -> None:
+    est, run, packets = _started(runs["none"], GPCConfig())
     assert est.stats()["world_anchor"]["agent"] == "a0"
     late = run.header.agents[2].model_copy(update={"start_pose": Pose2D(x=1.0, y=2.0, theta=0.0)})
     with pytest.raises(InputError, match=r"after the fleet's first packet.*'a0'.*world_anchor"):
@@ -85,15 +84,17 @@ def test_a_start_pose_after_the_first_agent_anchored_the_world_is_refused_and_no
     assert set(traj) == {"a0", "a1"}
     assert len(traj["a0"]) == sum(p.agent_id == "a0" for p in packets)
     # read in a0's frame when asked for
-    est, _, _ = _started("none", GPCConfig(fusion={"world_anchor": "first_agent"}))
+    est, _, _ = _started(run, GPCConfig(fusion={"world_anchor": "first_agent"}))
     est.add_agent(late)
 
 
-def test_the_anchor_is_decided_at_the_first_packet_not_when_its_stamp_is_applied() -> None:
+def test_the_anchor_is_decided_at_the_first_packet_not_when_its_stamp_is_applied(
+    runs: dict[str, RunLog],
+) -> None:
     """One packet ingested and still buffered (a1 has not reached its stamp): the fleet is
     anchored already, so a start pose is refused; registered before that packet, it is the world
     reference and nothing is anchored."""
-    run = _sim("none")
+    run = runs["none"]
     late = run.header.agents[2].model_copy(update={"start_pose": Pose2D(x=1.0, y=2.0, theta=0.0)})
     est = make_estimator("odom-range", run.header.meta, GPCConfig())
     for spec in run.header.agents[:2]:
@@ -110,10 +111,12 @@ def test_the_anchor_is_decided_at_the_first_packet_not_when_its_stamp_is_applied
     assert est.stats()["world_anchor"] is None
 
 
-def test_known_landmarks_are_a_world_reference_so_auto_does_not_anchor() -> None:
-    run = _sim("none")
+def test_known_landmarks_are_a_world_reference_so_auto_does_not_anchor(
+    runs: dict[str, RunLog],
+) -> None:
+    run = runs["none"]
     meta = run.header.meta.model_copy(update={"landmarks_xy_m": {"L1": (1.0, 2.0)}})
-    est, _, _ = _started("none", GPCConfig(), meta)
+    est, _, _ = _started(run, GPCConfig(), meta)
     assert est.stats()["world_anchor"] is None
 
 
