@@ -14,7 +14,8 @@ for the fleet:
   refused there, and dropped when an agent's row is full (H doubles when a full row holds
   nothing that old);
 - `last_range_us` (agents, agents): the stamp of each pair's latest committed range, both ways
-  (`NO_STAMP`: none), for the thinning of `range_min_interval_s`.
+  (`NO_STAMP`: none), and `range_interval_us` (agents, agents) each pair's thinning interval
+  (`FleetGraph._set_range_intervals`: one for two agents in one frame, one across frames).
 
 The kernels keep the semantics of the Python path they replaced exactly (the same keyframe
 tests, the same floats: `odometry_chain._compose`; `gpc bench graph` checks the updates and the
@@ -62,6 +63,7 @@ class AgentState:
         self.hist_i = np.zeros((agents, history, 2), dtype=np.int64)
         self.hist_f = np.zeros((agents, history, 9))
         self.last_range_us = np.full((agents, agents), NO_STAMP, dtype=np.int64)
+        self.range_interval_us = np.zeros((agents, agents), dtype=np.int64)
         # the odometry of the keyframes a call closed, row by row: pose and covariance
         self.closed = np.zeros((agents, 3))
         self.closed_cov = np.zeros((agents, 3, 3))
@@ -76,12 +78,14 @@ class AgentState:
 
     def _resize(self, agents: int, history: int) -> None:
         ints, hist_i, hist_f, last = self.ints, self.hist_i, self.hist_f, self.last_range_us
+        intervals = self.range_interval_us
         n, h = self.count, min(history, hist_i.shape[1])
         self._alloc(agents, history)
         self.ints[:n] = ints[:n]
         self.hist_i[:n, :h] = hist_i[:n, :h]
         self.hist_f[:n, :h] = hist_f[:n, :h]
         self.last_range_us[:n, :n] = last[:n, :n]
+        self.range_interval_us[:n, :n] = intervals[:n, :n]
 
     def add(self, stamp_us: int) -> int:
         """A new agent at `stamp_us`, its first keyframe there; returns its index."""
@@ -299,7 +303,7 @@ _STEP_SIGNATURE = nb_types.UniTuple(_I64, 3)(
     _F64,  # angle_rad
     _F64,  # max_s
     _I64,  # horizon_us
-    _I64,  # min_range_us
+    _I64[:, ::1],  # min_range_us, per pair
     _I64[::1],  # events
     _F64[:, ::1],  # closed
     _F64[:, :, ::1],  # closed_cov
@@ -319,7 +323,7 @@ def step(ints, hist_i, hist_f, last_range_us, n_agents, serial, stamp_us, odomet
       history; each range between two agents that reach the stamp: in the step, or their last
       packet at it);
     - the odometry is applied in row order, closing keyframes as `odometry_packet` does;
-    - the ranges are thinned in order: one younger than `min_range_us` after its pair's latest
+    - the ranges are thinned in order: one younger than its pair's `min_range_us` after its latest
       is thinned; one that is not becomes its pair's latest and needs a keyframe on both agents
       at the stamp: one is closed for each that has none yet (`FleetGraph._key_at`).
 
@@ -365,7 +369,7 @@ def step(ints, hist_i, hist_f, last_range_us, n_agents, serial, stamp_us, odomet
     for r in range(n_ranges):
         a, b = agents[k + 2 * r], agents[k + 2 * r + 1]
         last = last_range_us[a, b]
-        if last != NO_STAMP and stamp_us - last < min_range_us:
+        if last != NO_STAMP and stamp_us - last < min_range_us[a, b]:
             continue
         last_range_us[a, b] = last_range_us[b, a] = stamp_us
         for j in (a, b):
@@ -401,7 +405,7 @@ def _warm_up() -> None:
     odometry.flags.writeable = agents.flags.writeable = False
     step(
         s.ints, s.hist_i, s.hist_f, s.last_range_us, s.count, s.serial, 2, odometry, agents, 2,
-        1.0, 1.0, math.nan, 10, 10, s.events, s.closed, s.closed_cov,
+        1.0, 1.0, math.nan, 10, s.range_interval_us, s.events, s.closed, s.closed_cov,
     )  # fmt: skip
     _find(s.hist_i, 1, i, 1)
 

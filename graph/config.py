@@ -57,7 +57,21 @@ class GraphConfig(BaseModel):
 
     # --- ranges, eq. (3): a range forces a keyframe on both agents; thin them to bound cost
     range_min_interval_s: float = Field(
-        default=0.5, ge=0, description="per pair; closer ranges are skipped and counted as thinned"
+        default=0.5,
+        ge=0,
+        description="per pair of agents in one frame; closer ranges are skipped and counted as"
+        " thinned (range-bearings too)",
+    )
+    range_min_interval_across_frames_s: float = Field(
+        default=0.1,
+        ge=0,
+        description="the same for two agents in different frames: the ranges a merge commits",
+    )
+    range_merge_interval_s: float = Field(
+        default=0.5,
+        ge=0,
+        description="per pair, the spacing of the cross-frame ranges a range alignment fits (the"
+        " merge buffer's); those in between are kept, and committed once the pair shares a frame",
     )
     range_sigma_m: float = Field(
         default=0.1, gt=0, description="used when a range comes without sigma"
@@ -97,6 +111,12 @@ class GraphConfig(BaseModel):
         ge=0,
         description="cross-frame ranges pushed out of that buffer, kept to commit once their"
         " agents share a frame (oldest dropped first)",
+    )
+    merge_unfitted_size: int = Field(
+        default=16384,
+        ge=0,
+        description="cross-frame ranges between the merge buffer's (range_merge_interval_s),"
+        " kept to commit once their agents share a frame (oldest dropped first)",
     )
     range_merge_max_sigma_m: float = Field(
         default=0.5,

@@ -3,8 +3,9 @@
 One Pose2 variable per agent per keyframe. Measurements arrive per agent and stamp: call
 `add_odometry` for every agent at a stamp first, then `add_range` / `add_relative_pose` for that
 stamp, then `update()` once. A range needs a variable for both agents at its stamp, so it forces
-a keyframe on both (ranges of a pair closer than `range_min_interval_s` are thinned); a relative
-pose at an older stamp is attached to the keyframe before it through the odometry composed since.
+a keyframe on both (ranges of a pair closer than `range_min_interval_s` are thinned, across frames
+`range_min_interval_across_frames_s`); a relative pose at an older stamp is attached to the
+keyframe before it through the odometry composed since.
 Odometry between keyframes is composed in scalars (graph.odometry_chain), so a packet that closes
 no keyframe touches no GTSAM object; `gpc bench graph` measures this layer against bare iSAM2.
 
@@ -212,6 +213,8 @@ class FleetGraph:
         self._keyframe_max_interval_s = math.nan if max_s is None else float(max_s)
         self._history_us = to_stamp_us(cfg.odometry_history_s)
         self._range_min_interval_us = to_stamp_us(cfg.range_min_interval_s)
+        self._range_min_interval_across_us = to_stamp_us(cfg.range_min_interval_across_frames_s)
+        self._range_merge_interval_us = to_stamp_us(cfg.range_merge_interval_s)
         self._isam = self._new_isam()
         self._agents: dict[str, _Agent] = {}
         self._agent_list: list[_Agent] = []  # by index
@@ -229,6 +232,11 @@ class FleetGraph:
         # ranges pushed out of `_pending_ranges` (the alignment's bounded buffer): kept, up to
         # `config.merge_overflow_size`, and committed once their agents share a frame
         self._overflow_ranges: list[_PendingRange] = []
+        # cross-frame ranges closer than `range_merge_interval_s` after their pair's latest
+        # buffered one: never fitted, kept (up to `merge_unfitted_size`) for the graph, and each
+        # pair's latest buffered stamp (`_range_at`)
+        self._unfitted_ranges: list[_PendingRange] = []
+        self._fitted_range_us: dict[tuple[str, str], int] = {}
         self._pending_range_bearings: list[_PendingRangeBearing] = []
         self._last_range_bearing_us: dict[tuple[str, str], int] = {}
         self._journal: list[JournalEntry] = []  # see `_journaled`
@@ -294,6 +302,17 @@ class FleetGraph:
         self._agent_list.append(agent)
         self._insert_guess(key, guess)
         self._commit(first, kind, gauge_of=gauge_of)
+        self._set_range_intervals()
+
+    def _set_range_intervals(self) -> None:
+        """Each pair's range thinning interval, from the agents' frames (after a new agent, a
+        merge, a restore): `range_min_interval_s` in one frame, `..._across_frames_s` across."""
+        frames = [a.frame for a in self._agent_list]
+        same = np.equal.outer(np.array(frames, dtype=object), np.array(frames, dtype=object))
+        n = len(frames)
+        self._state.range_interval_us[:n, :n] = np.where(
+            same, self._range_min_interval_us, self._range_min_interval_across_us
+        )
 
     def add_odometry(
         self, agent_id: str, stamp_s: float, delta_xyt: np.ndarray, cov_xyt: np.ndarray
@@ -376,7 +395,7 @@ class FleetGraph:
                 self._keyframe_angle_rad,
                 self._keyframe_max_interval_s,
                 self._history_us,
-                self._range_min_interval_us,
+                st.range_interval_us,
                 events,
                 st.closed,
                 st.closed_cov,
@@ -420,7 +439,7 @@ class FleetGraph:
             b = agents[pairs[first_range + 2 * r + 1]]
             # both have their latest keyframe at the stamp now (`_key_at` would return them)
             outcomes[r] = self._range_at(
-                a, b, a.latest_key, b.latest_key, float(ranges[r]), float(sigmas[r])
+                a, b, stamp_us, a.latest_key, b.latest_key, float(ranges[r]), float(sigmas[r])
             )
         kept = sum(1 for e in events if e < 0)
         if kept < len(outcomes):
@@ -547,9 +566,13 @@ class FleetGraph:
         agents = self._agents
         a, b = agents.get(agent_a), agents.get(agent_b)
         if a is not None and b is not None:
-            last_us = int(self._state.last_range_us[a.index, b.index])
+            st = self._state
+            last_us = int(st.last_range_us[a.index, b.index])
             # round(...): to_stamp_us, inlined
-            if last_us != NO_STAMP and round(stamp_s * 1e6) - last_us < self._range_min_interval_us:
+            if (
+                last_us != NO_STAMP
+                and round(stamp_s * 1e6) - last_us < st.range_interval_us[a.index, b.index]
+            ):
                 if not self._journal_depth:
                     self._journal.append(
                         ("add_range", (agent_a, agent_b, stamp_s, range_m, sigma_m), None)
@@ -577,17 +600,45 @@ class FleetGraph:
         last = self._state.last_range_us
         last[a.index, b.index] = last[b.index, a.index] = stamp_us
         sigma = sigma_m if sigma_m is not None else self.config.range_sigma_m
-        return self._range_at(a, b, key_a, key_b, range_m, sigma)
+        return self._range_at(a, b, stamp_us, key_a, key_b, range_m, sigma)
 
     def _range_at(
-        self, a: _Agent, b: _Agent, key_a: int, key_b: int, range_m: float, sigma_m: float
+        self,
+        a: _Agent,
+        b: _Agent,
+        stamp_us: int,
+        key_a: int,
+        key_b: int,
+        range_m: float,
+        sigma_m: float,
     ) -> str:
         """A range that is not thinned, between two keyframes: committed, or buffered while the
-        agents are in different frames (then it may merge them)."""
+        agents are in different frames (then it may merge them).
+
+        Across frames the graph keeps a range every `range_min_interval_across_frames_s` (0.1
+        s), but only those `range_merge_interval_s` (0.5 s) apart per pair go to the merge
+        buffer that the alignment fits; the rest wait in `_unfitted_ranges` and become factors
+        with the others once the pair shares a frame. Until session 15 the graph kept one range
+        per 0.5 s per pair across frames, so at 10 Hz it dropped 4 of 5 of the ranges that
+        place a merged frame: batch LM started from the truth over its factors landed on the
+        same estimate, mixed radio 18001's a2, a3 and a5 2.4-2.6 m off (about 1 m now). The fit
+        keeps its 0.5 s: session 13 fitted ranges 0.2 s apart, whose shared dead-reckoning error
+        the rigid fit counts as independent, and merged falsely (docs/frontend.md, sessions 13
+        and 15). In the graph that error is the odometry's, modelled."""
         if a.frame == b.frame:  # no _PendingRange for a range committed at once
             self._commit_range(key_a, key_b, range_m, sigma_m)
             return "committed"
         pending = _PendingRange(a.agent_id, b.agent_id, key_a, key_b, range_m, sigma_m)
+        pair = (a.agent_id, b.agent_id) if a.agent_id < b.agent_id else (b.agent_id, a.agent_id)
+        fitted_us = self._fitted_range_us.get(pair)
+        if fitted_us is not None and stamp_us - fitted_us < self._range_merge_interval_us:
+            self._unfitted_ranges.append(pending)
+            self._counts["ranges_buffered_unfitted"] += 1
+            if len(self._unfitted_ranges) > self.config.merge_unfitted_size:
+                self._unfitted_ranges.pop(0)
+                self._counts["ranges_dropped_unmerged"] += 1
+            return "buffered"
+        self._fitted_range_us[pair] = stamp_us
         self._pending_ranges.append(pending)
         self._counts["ranges_buffered"] += 1
         if len(self._pending_ranges) > self.config.merge_buffer_size:
@@ -1175,6 +1226,7 @@ class FleetGraph:
         then the ranges the merge pooled are fitted (`_retry_pooled_ranges`)."""
         self._pending_ranges = self._commit_settled(self._pending_ranges)
         self._overflow_ranges = self._commit_settled(self._overflow_ranges)
+        self._unfitted_ranges = self._commit_settled(self._unfitted_ranges)
         # the buffer holds the newest `merge_buffer_size` cross-frame ranges: those the merge
         # committed make room for the newest of the overflow, older than every buffered one
         room = min(
@@ -1246,6 +1298,7 @@ class FleetGraph:
                 values.update(key, T_A_B.compose(values.atPose2(key)))
             agent.frame = frame_a
             agent.merged_by.append(reason)
+        self._set_range_intervals()
         moved_ids = {agent.agent_id for agent in moved}
         self._records.extend(self._new_records)
         self._new_records, self._new_values, self._new_guesses = [], gtsam.Values(), {}

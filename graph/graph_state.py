@@ -52,6 +52,8 @@ _DERIVED = frozenset(  # rebuilt from the config or by the rebase itself
         "_keyframe_max_interval_s",
         "_history_us",
         "_range_min_interval_us",
+        "_range_merge_interval_us",
+        "_range_min_interval_across_us",
         "_isam",
         "_new_records",
         "_new_values",
@@ -76,6 +78,8 @@ _STORED = frozenset(
         "_candidates",
         "_pending_ranges",
         "_overflow_ranges",
+        "_unfitted_ranges",
+        "_fitted_range_us",
         "_state",  # agents' per-packet state and each pair's last range (graph/agent_state.py)
         "_pending_range_bearings",
         "_last_range_bearing_us",
@@ -309,9 +313,9 @@ def export_state(graph: FleetGraph) -> dict[str, Any]:
         )
         for c in graph._candidates
     ]
-    ranges, overflow = (
+    ranges, overflow, unfitted = (
         [(r.agent_a, r.agent_b, r.key_a, r.key_b, float(r.range_m), float(r.sigma_m)) for r in rs]
-        for rs in (graph._pending_ranges, graph._overflow_ranges)
+        for rs in (graph._pending_ranges, graph._overflow_ranges, graph._unfitted_ranges)
     )
     range_bearings = [
         (
@@ -347,6 +351,8 @@ def export_state(graph: FleetGraph) -> dict[str, Any]:
         "candidates": candidates,
         "pending_ranges": ranges,
         "overflow_ranges": overflow,
+        "unfitted_ranges": unfitted,
+        "fitted_range_us": [(a, b, s) for (a, b), s in graph._fitted_range_us.items()],
         "last_range_us": last_range_us,
         "pending_range_bearings": range_bearings,
         "last_range_bearing_us": [(a, b, s) for (a, b), s in graph._last_range_bearing_us.items()],
@@ -458,11 +464,17 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
         _Candidate(a, b, int(ka), int(kb), gtsam.Pose2(*xyt), np.array(cov), kind, label, m)
         for a, b, ka, kb, xyt, cov, kind, label, m in state["candidates"]
     ]
-    pending_ranges, overflow_ranges = (
+    pending_ranges, overflow_ranges, unfitted_ranges = (
         [_PendingRange(a, b, int(ka), int(kb), float(r), float(s)) for a, b, ka, kb, r, s in rows]
-        # states written before 2026-12-14 have no overflow: their graphs dropped those ranges
-        for rows in (state["pending_ranges"], state.get("overflow_ranges", []))
+        # states written before 2026-12-14 have no overflow: their graphs dropped those ranges;
+        # before 2026-12-22 none kept ranges between the merge buffer's (`_range_at`)
+        for rows in (
+            state["pending_ranges"],
+            state.get("overflow_ranges", []),
+            state.get("unfitted_ranges", []),
+        )
     )
+    fitted_range_us = {(a, b): int(s) for a, b, s in state.get("fitted_range_us", [])}
     for a, b, s in state["last_range_us"]:
         i, j = agents[a].index, agents[b].index
         st.last_range_us[i, j] = st.last_range_us[j, i] = int(s)
@@ -492,10 +504,12 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
     isam.update(factors, values)  # may raise: then nothing of the graph has changed
     graph._records, graph._agents, graph._rejections = records, agents, rejections
     graph._agent_list, graph._state = agent_list, st
+    graph._set_range_intervals()  # `_state`'s, derived from the frames
     graph._counts.clear()
     graph._counts.update(counts)
     graph._candidates, graph._pending_ranges = candidates, pending_ranges
     graph._overflow_ranges = overflow_ranges
+    graph._unfitted_ranges, graph._fitted_range_us = unfitted_ranges, fitted_range_us
     graph._pending_range_bearings = pending_range_bearings
     graph._last_range_bearing_us = last_range_bearing_us
     graph._new_records, graph._new_values, graph._new_guesses = [], gtsam.Values(), {}

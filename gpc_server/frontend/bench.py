@@ -384,8 +384,8 @@ def ranged_pairs(packets: Any, min_interval_s: float, min_count: int) -> set[fro
 
 
 def _kept_ranges(packets: Any, min_interval_s: float) -> Iterator[tuple[Any, Any]]:
-    """(packet, range) of each range the graph keeps: per unordered pair, `min_interval_s`
-    apart (`graph.range_min_interval_s`)."""
+    """(packet, range) of each range a merge fits: per unordered pair, `min_interval_s`
+    apart (`graph.range_merge_interval_s`, the spacing of the ranges a merge fits)."""
     last: dict[frozenset[str], float] = {}
     for p in packets:
         for r in p.ranges:
@@ -397,7 +397,7 @@ def _kept_ranges(packets: Any, min_interval_s: float) -> Iterator[tuple[Any, Any
 
 @dataclass(frozen=True)
 class ThinnedRange:
-    """One UWB range the graph keeps (`graph.range_min_interval_s` apart per agent pair)."""
+    """One UWB range a merge fits (`graph.range_merge_interval_s` apart per agent pair)."""
 
     stamp_s: float
     agent_a: str
@@ -413,7 +413,7 @@ class ThinnedRange:
 def thinned_ranges(
     packets: Any, min_interval_s: float, sigma_of: dict[str, float] | None = None
 ) -> list[ThinnedRange]:
-    """The ranges of a run as the graph thins them: per unordered pair, `min_interval_s` apart;
+    """The ranges of a run as a merge fits them: per unordered pair, `min_interval_s` apart;
     sigma: the packet's, else the sending agent's `sigma_of` (as `GraphEstimator` does), else 1."""
     sigma_of = sigma_of or {}
     out = []
@@ -618,12 +618,12 @@ def _reachable(
     scan_links = scan_linked_pairs(truth, walls_xy_m=walls)
     reachable_scan = len(reachable_agents(truth, known, walls_xy_m=walls))
     ranged = ranged_pairs(
-        run.packets, cfg.graph.range_min_interval_s, cfg.graph.range_merge_min_count
+        run.packets, cfg.graph.range_merge_interval_s, cfg.graph.range_merge_min_count
     )
     reachable_ranged = len(reachable_agents(truth, known, walls_xy_m=walls, ranged_pairs=ranged))
     ranges = thinned_ranges(
         run.packets,
-        cfg.graph.range_min_interval_s,
+        cfg.graph.range_merge_interval_s,
         {a.agent_id: a.range_sigma_m for a in run.header.agents},
     )
     reachable = len(range_linked(truth, known, ranges, cfg.graph, scan_links))

@@ -120,7 +120,7 @@ def test_a_step_is_its_packets_in_order_bit_for_bit(seed: int) -> None:
 
 
 def test_a_stepped_graph_replays_from_its_journal_and_restores_from_its_state() -> None:
-    cfg = GraphConfig()
+    cfg = GraphConfig(rebase_every_factors=None)  # the journal from the first call on
     graph = _graph(cfg)
     _feed(graph, _inputs(3, 60), step=True)
     assert any(entry[0] == "add_step" for entry in graph.journal())

@@ -13,6 +13,15 @@ from graph.types import WORLD_FRAME, RelativePoseMeasurement
 TINY_COV = np.diag([1e-6, 1e-6, 1e-6])
 
 
+def _one_range_every(interval_s: float) -> dict[str, float]:
+    """GraphConfig fields that keep one range per pair every `interval_s`, and fit them all."""
+    return {
+        "range_min_interval_s": interval_s,
+        "range_min_interval_across_frames_s": interval_s,
+        "range_merge_interval_s": interval_s,
+    }
+
+
 def assert_poses_close(actual: np.ndarray, desired: np.ndarray, atol: float) -> None:
     """Pose arrays (..., 3) agree on the manifold (angles compared modulo 2 pi)."""
     for p, q in zip(np.reshape(actual, (-1, 3)), np.reshape(desired, (-1, 3)), strict=True):
@@ -173,7 +182,7 @@ def test_an_agent_merged_twice_keeps_no_anchor_of_its_first_frame() -> None:
 
 
 def test_unmerged_agent_merges_after_ranges(square_and_arc: Scenario) -> None:
-    graph = FleetGraph(GraphConfig(range_min_interval_s=0.3))
+    graph = FleetGraph(GraphConfig(**_one_range_every(0.3)))
     graph.add_agent("a", square_and_arc.truth["a"][0])
     graph.add_agent("b")
     feed(graph, square_and_arc, odom_sigmas=np.array([0.01, 0.01, 0.01]), range_sigma_m=0.02)
@@ -185,22 +194,43 @@ def test_unmerged_agent_merges_after_ranges(square_and_arc: Scenario) -> None:
 
 
 def _world_a_and_unknown_b_ranging(
-    scenario: Scenario, *, reach_m: float, order: tuple[str, str]
+    scenario: Scenario,
+    *,
+    reach_m: float,
+    order: tuple[str, str],
+    config: GraphConfig | None = None,
 ) -> FleetGraph:
     """a anchored at its true start, b in its own frame; exact odometry, and a range (sigma
     0.1 m, named in `order`) at every step where they are within reach_m."""
-    graph = FleetGraph(GraphConfig(range_min_interval_s=0.3))
+    graph = FleetGraph(config or GraphConfig(**_one_range_every(0.3)))
     graph.add_agent("a", scenario.truth["a"][0])
     graph.add_agent("b")
-    for t in range(1, len(scenario.stamps_s)):
+    _feed_ranging(graph, scenario, range(1, len(scenario.stamps_s)), reach_m, order)
+    return graph
+
+
+def _feed_ranging(
+    graph: FleetGraph, scenario: Scenario, steps: range, reach_m: float, order: tuple[str, str]
+) -> int:
+    """`_world_a_and_unknown_b_ranging`'s packets at `steps`; returns the ranges sent."""
+    sent = 0
+    for t in steps:
         stamp_s = float(scenario.stamps_s[t])
         for agent in "ab":
             graph.add_odometry(agent, stamp_s, scenario.deltas[agent][t - 1], TINY_COV)
         true_m = float(np.hypot(*(scenario.truth["a"][t, :2] - scenario.truth["b"][t, :2])))
         if true_m < reach_m:
             graph.add_range(*order, stamp_s, true_m, 0.1)
+            sent += 1
     graph.update()
-    return graph
+    return sent
+
+
+def _b_drives_18_m_towards_a() -> Scenario:
+    a = square_controls(2.0, laps=3)
+    b = [(1.0, 0.0)] * 180 + [(0.8, 0.35)] * (len(a) - 180)
+    starts = {"a": np.zeros(3), "b": np.array([20.0, 1.0, np.pi])}
+    return make_scenario(starts, {"a": a, "b": b})
 
 
 def test_range_merge_gates_the_sigma_where_b_ranged_not_at_b_s_origin() -> None:
@@ -209,13 +239,47 @@ def test_range_merge_gates_the_sigma_where_b_ranged_not_at_b_s_origin() -> None:
     where b ranged. The gate is the sigma where b ranged (`gating.point_sigma_m`, as the
     front-end's frame rule): b merges on 20 ranges. With the sigma at the origin (before,
     held-out lidar mixed 10003's a1 unmerged, session 11) it waited for 32."""
-    a = square_controls(2.0, laps=3)
-    b = [(1.0, 0.0)] * 180 + [(0.8, 0.35)] * (len(a) - 180)
-    starts = {"a": np.zeros(3), "b": np.array([20.0, 1.0, np.pi])}
-    scenario = make_scenario(starts, {"a": a, "b": b})
+    scenario = _b_drives_18_m_towards_a()
     graph = _world_a_and_unknown_b_ranging(scenario, reach_m=8.0, order=("a", "b"))
     assert graph.merge_info("b").merged_by == ["20 ranges"]
     assert_poses_close(graph.latest_estimates()["b"].xyt, scenario.truth["b"][-1], atol=1e-3)
+
+
+def test_ranges_between_those_a_merge_fits_wait_and_are_committed_with_it() -> None:
+    """b ranges a every 0.1 s. Across frames the graph keeps all of them
+    (`range_min_interval_across_frames_s` 0.1), but the alignment fits only those
+    `range_merge_interval_s` (0.3 s) apart, so b merges on the same 20 ranges as a graph that
+    keeps only those; the ones in between wait, and the merge commits them too. Until session 15
+    the graph dropped them (one range per 0.5 s per pair): on radio, where ranges are all there
+    is, mixed 18001's a2, a3 and a5 then ended 2.4-2.6 m off instead of about 1 m. A graph
+    restored from a state exported while they wait ends the same."""
+    scenario = _b_drives_18_m_towards_a()
+    order, reach_m = ("a", "b"), 8.0
+    sparse = _world_a_and_unknown_b_ranging(scenario, reach_m=reach_m, order=order)
+    config = GraphConfig(
+        range_min_interval_s=0.1,  # in one frame too, so that every range sent is a factor
+        range_min_interval_across_frames_s=0.1,
+        range_merge_interval_s=0.3,
+    )
+    dense = FleetGraph(config)
+    dense.add_agent("a", scenario.truth["a"][0])
+    dense.add_agent("b")
+    half = 150  # b is in reach from step 121 and merges at 178
+    sent = _feed_ranging(dense, scenario, range(1, half), reach_m, order)
+    assert dense.merge_info("b").state == "unmerged"
+    assert dense.counts()["ranges_buffered_unfitted"] > 0
+    restored = FleetGraph.from_state(export_state(dense), config=config)
+    steps = range(half, len(scenario.stamps_s))
+    rest = _feed_ranging(dense, scenario, steps, reach_m, order)
+    assert _feed_ranging(restored, scenario, steps, reach_m, order) == rest
+    sent += rest
+    for graph in (dense, restored):
+        counts = graph.counts()
+        assert graph.merge_info("b").merged_by == ["20 ranges"]
+        assert counts["ranges_buffered"] == sparse.counts()["ranges_buffered"]
+        assert counts["ranges"] == sent and "ranges_thinned" not in counts
+        assert counts["ranges"] > 2.5 * sparse.counts()["ranges"]
+        assert_poses_close(graph.latest_estimates()["b"].xyt, scenario.truth["b"][-1], atol=1e-3)
 
 
 @pytest.mark.parametrize("order", [("a", "b"), ("b", "a")])
@@ -248,7 +312,7 @@ def test_a_merge_fits_the_ranges_it_pooled_without_waiting_for_a_new_one() -> No
     starts = {"a": np.zeros(3), "b": np.array([0.5, 3.0, 0.3]), "c": np.array([-3.0, 1.0, 1.0])}
     arcs = {"b": [(0.8, 0.35)] * n, "c": [(0.6, -0.3)] * n}
     scenario = make_scenario(starts, {"a": controls, **arcs})
-    graph = FleetGraph(GraphConfig(range_min_interval_s=1.0, merge_buffer_size=16))
+    graph = FleetGraph(GraphConfig(**_one_range_every(1.0), merge_buffer_size=16))
     graph.add_agent("a", scenario.truth["a"][0])
     graph.add_agent("b")
     graph.add_agent("c")
@@ -279,7 +343,7 @@ def test_a_merge_fits_the_ranges_it_pooled_without_waiting_for_a_new_one() -> No
 
 def test_ambiguous_range_alignment_is_refused(two_agent_square: Scenario) -> None:
     """Mirror-symmetric squares give two exact range alignments: b must stay unmerged."""
-    graph = FleetGraph(GraphConfig(range_min_interval_s=0.3))
+    graph = FleetGraph(GraphConfig(**_one_range_every(0.3)))
     graph.add_agent("a", two_agent_square.truth["a"][0])
     graph.add_agent("b")
     feed(graph, two_agent_square, odom_sigmas=np.array([0.01, 0.01, 0.01]), range_sigma_m=0.02)
@@ -297,7 +361,9 @@ def test_ranges_pushed_out_of_the_merge_buffer_are_committed_after_the_merge(
     `merge_buffer_size` (held-out radio outdoor 9003, 2026-12-14: the dropped ones left a5
     2.07 m off). `merge_overflow_size` 0 is the old behaviour: the rest are dropped."""
     config = GraphConfig(
-        range_min_interval_s=0.3, merge_buffer_size=8, merge_overflow_size=overflow
+        **_one_range_every(0.3),
+        merge_buffer_size=8,
+        merge_overflow_size=overflow,
     )
     graph = FleetGraph(config)
     graph.add_agent("a", two_agent_square.truth["a"][0])
