@@ -232,6 +232,10 @@ class FleetGraph:
         # ranges pushed out of `_pending_ranges` (the alignment's bounded buffer): kept, up to
         # `config.merge_overflow_size`, and committed once their agents share a frame
         self._overflow_ranges: list[_PendingRange] = []
+        # each agent's frame as the per-pair range thinning sees it (`_set_range_intervals`),
+        # and, after a merge, the stamp after which it follows the agents' frames again
+        self._interval_frames: list[str] = []
+        self._intervals_due_us: int | None = None
         # cross-frame ranges closer than `range_merge_interval_s` after their pair's latest
         # buffered one: never fitted, kept (up to `merge_unfitted_size`) for the graph, and each
         # pair's latest buffered stamp (`_range_at`)
@@ -302,17 +306,29 @@ class FleetGraph:
         self._agent_list.append(agent)
         self._insert_guess(key, guess)
         self._commit(first, kind, gauge_of=gauge_of)
+        self._interval_frames.append(agent.frame)
         self._set_range_intervals()
 
     def _set_range_intervals(self) -> None:
-        """Each pair's range thinning interval, from the agents' frames (after a new agent, a
-        merge, a restore): `range_min_interval_s` in one frame, `..._across_frames_s` across."""
-        frames = [a.frame for a in self._agent_list]
+        """Each pair's range thinning interval from `_interval_frames`: `range_min_interval_s`
+        in one frame, `range_min_interval_across_frames_s` across."""
+        frames = self._interval_frames
         same = np.equal.outer(np.array(frames, dtype=object), np.array(frames, dtype=object))
         n = len(frames)
         self._state.range_interval_us[:n, :n] = np.where(
             same, self._range_min_interval_us, self._range_min_interval_across_us
         )
+
+    def _refresh_range_intervals(self, stamp_us: int) -> None:
+        """After a merge the intervals follow the new frames from the next stamp on, not within
+        the stamp of the merge: `add_step` thins a whole stamp's ranges in one compiled call
+        before any of them can merge, and the per-range path must give the same outcomes
+        (`tests/graph/test_add_step.py`)."""
+        due = self._intervals_due_us
+        if due is not None and stamp_us > due:
+            self._interval_frames = [a.frame for a in self._agent_list]
+            self._set_range_intervals()
+            self._intervals_due_us = None
 
     def add_odometry(
         self, agent_id: str, stamp_s: float, delta_xyt: np.ndarray, cov_xyt: np.ndarray
@@ -371,8 +387,10 @@ class FleetGraph:
             raise GraphError("add_step inside another FleetGraph call")
         entry = ("add_step", (packets,), None)
         self._journal.append(entry)
-        st = self._state
         stamp_us = round(packets.stamp_s * 1e6)  # to_stamp_us, inlined
+        if self._intervals_due_us is not None:
+            self._refresh_range_intervals(stamp_us)
+        st = self._state
         odometry, agents = packets.odometry, packets.agents
         n_ranges = len(packets.range_m)
         events = st.events
@@ -560,19 +578,20 @@ class FleetGraph:
         """Range d_ab at a stamp both agents have reached; returns committed/buffered/thinned.
 
         The per-packet path: most ranges are thinned (a pair's previous range is younger than
-        `range_min_interval_s`); that case is decided first and journaled inline (a pair has a
+        `range_min_interval_s`, across frames `range_min_interval_across_frames_s`; after a
+        merge, the new frames count from the next stamp: `_refresh_range_intervals`); that case
+        is decided first and journaled inline (a pair has a
         previous range only if both agents exist and differ, so nothing below could raise).
         """
         agents = self._agents
         a, b = agents.get(agent_a), agents.get(agent_b)
         if a is not None and b is not None:
+            stamp_us = round(stamp_s * 1e6)  # to_stamp_us, inlined
+            if self._intervals_due_us is not None:
+                self._refresh_range_intervals(stamp_us)
             st = self._state
             last_us = int(st.last_range_us[a.index, b.index])
-            # round(...): to_stamp_us, inlined
-            if (
-                last_us != NO_STAMP
-                and round(stamp_s * 1e6) - last_us < st.range_interval_us[a.index, b.index]
-            ):
+            if last_us != NO_STAMP and stamp_us - last_us < st.range_interval_us[a.index, b.index]:
                 if not self._journal_depth:
                     self._journal.append(
                         ("add_range", (agent_a, agent_b, stamp_s, range_m, sigma_m), None)
@@ -1298,7 +1317,8 @@ class FleetGraph:
                 values.update(key, T_A_B.compose(values.atPose2(key)))
             agent.frame = frame_a
             agent.merged_by.append(reason)
-        self._set_range_intervals()
+        st = self._state
+        self._intervals_due_us = int(st.ints[: st.count, LAST_US].max())  # from the next stamp
         moved_ids = {agent.agent_id for agent in moved}
         self._records.extend(self._new_records)
         self._new_records, self._new_values, self._new_guesses = [], gtsam.Values(), {}

@@ -80,6 +80,8 @@ _STORED = frozenset(
         "_overflow_ranges",
         "_unfitted_ranges",
         "_fitted_range_us",
+        "_interval_frames",
+        "_intervals_due_us",
         "_state",  # agents' per-packet state and each pair's last range (graph/agent_state.py)
         "_pending_range_bearings",
         "_last_range_bearing_us",
@@ -353,6 +355,8 @@ def export_state(graph: FleetGraph) -> dict[str, Any]:
         "overflow_ranges": overflow,
         "unfitted_ranges": unfitted,
         "fitted_range_us": [(a, b, s) for (a, b), s in graph._fitted_range_us.items()],
+        "interval_frames": list(graph._interval_frames),
+        "intervals_due_us": graph._intervals_due_us,
         "last_range_us": last_range_us,
         "pending_range_bearings": range_bearings,
         "last_range_bearing_us": [(a, b, s) for (a, b), s in graph._last_range_bearing_us.items()],
@@ -504,7 +508,12 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
     isam.update(factors, values)  # may raise: then nothing of the graph has changed
     graph._records, graph._agents, graph._rejections = records, agents, rejections
     graph._agent_list, graph._state = agent_list, st
-    graph._set_range_intervals()  # `_state`'s, derived from the frames
+    graph._interval_frames = list(
+        state.get("interval_frames") or [a.frame for a in agent_list]  # none before 2026-12-22
+    )
+    due = state.get("intervals_due_us")
+    graph._intervals_due_us = None if due is None else int(due)
+    graph._set_range_intervals()  # `_state`'s, from those frames
     graph._counts.clear()
     graph._counts.update(counts)
     graph._candidates, graph._pending_ranges = candidates, pending_ranges

@@ -119,6 +119,49 @@ def test_a_step_is_its_packets_in_order_bit_for_bit(seed: int) -> None:
     _same_estimates(by_step, by_packet)
 
 
+def test_a_merge_inside_a_stamp_changes_the_range_thinning_from_the_next_stamp_on() -> None:
+    """a and b know their start, c does not; every stamp from the second has a b-c range, then
+    an a-c range.
+    Across frames the graph keeps ranges 0.1 s apart, within one frame 0.5 s. The stamp's b-c
+    range merges c, and the a-c range after it is still kept, on both paths: `add_step` thins
+    a whole stamp before any range of it can merge, so the intervals follow the new frames from
+    the next stamp on. Before that rule, the per-packet path thinned it and the two paths
+    differed in 53 range outcomes (338 against 312 factors)."""
+    rng = np.random.default_rng(0)
+    starts = {a: STARTS[a] for a in "abc"}
+    controls = {a: square_controls(side_m=1.0 + i, laps=2) for i, a in enumerate(starts)}
+    scenario = make_scenario(starts, controls)
+    inputs = []
+    for t in range(1, 160):
+        odometry = []
+        for a in starts:
+            delta = gtsam.Pose2(*scenario.deltas[a][t - 1]).compose(
+                gtsam.Pose2.Expmap(rng.multivariate_normal(np.zeros(3), COV))
+            )
+            odometry.append((a, np.array([delta.x(), delta.y(), delta.theta()]), COV.copy()))
+        ranges = []
+        for a, b in (("b", "c"), ("a", "c")) if t > 1 else (("a", "c"),):
+            true_m = np.hypot(*(scenario.truth[a][t, :2] - scenario.truth[b][t, :2]))
+            ranges.append((a, b, float(true_m + rng.normal(0, 0.05)), 0.05))
+        inputs.append((float(scenario.stamps_s[t]), odometry, ranges))
+    graphs = []
+    for step in (False, True):
+        graph = FleetGraph(GraphConfig())
+        graph.add_agent("a", STARTS["a"])
+        graph.add_agent("b", STARTS["b"])
+        graph.add_agent("c")
+        graph.update()
+        graphs.append((graph, _feed(graph, inputs, step=step)))
+    (by_packet, out_packet), (by_step, out_step) = graphs
+    assert out_step == out_packet
+    merged_at = out_step.index("committed")  # the b-c range that merged c
+    assert merged_at % 2 == 1 and out_step[merged_at + 1] == "committed"  # a-c, same stamp
+    assert out_step[merged_at + 2 : merged_at + 6] == ["thinned"] * 4  # in one frame: 0.5 s
+    assert by_step.counts() == by_packet.counts() and by_step.counts()["merges"] == 1
+    _same_estimates(by_step, by_packet)
+    _same_state(by_step, by_packet)
+
+
 def test_a_stepped_graph_replays_from_its_journal_and_restores_from_its_state() -> None:
     cfg = GraphConfig(rebase_every_factors=None)  # the journal from the first call on
     graph = _graph(cfg)

@@ -249,37 +249,38 @@ def test_ranges_between_those_a_merge_fits_wait_and_are_committed_with_it() -> N
     """b ranges a every 0.1 s. Across frames the graph keeps all of them
     (`range_min_interval_across_frames_s` 0.1), but the alignment fits only those
     `range_merge_interval_s` (0.3 s) apart, so b merges on the same 20 ranges as a graph that
-    keeps only those; the ones in between wait, and the merge commits them too. Until session 15
-    the graph dropped them (one range per 0.5 s per pair): on radio, where ranges are all there
-    is, mixed 18001's a2, a3 and a5 then ended 2.4-2.6 m off instead of about 1 m. A graph
-    restored from a state exported while they wait ends the same."""
+    keeps only those; the ones in between wait, and the merge commits them too. Then, in one
+    frame, ranges are thinned to 0.5 s again. Until session 15 the graph dropped them (one
+    range per 0.5 s per pair): on radio, where ranges are all there is, mixed 18001's a2, a3
+    and a5 then ended 2.4-2.6 m off instead of about 1 m. A graph restored from a state
+    exported while they wait ends the same."""
     scenario = _b_drives_18_m_towards_a()
     order, reach_m = ("a", "b"), 8.0
     sparse = _world_a_and_unknown_b_ranging(scenario, reach_m=reach_m, order=order)
-    config = GraphConfig(
-        range_min_interval_s=0.1,  # in one frame too, so that every range sent is a factor
-        range_min_interval_across_frames_s=0.1,
-        range_merge_interval_s=0.3,
-    )
+    config = GraphConfig(range_min_interval_across_frames_s=0.1, range_merge_interval_s=0.3)
     dense = FleetGraph(config)
     dense.add_agent("a", scenario.truth["a"][0])
     dense.add_agent("b")
-    half = 150  # b is in reach from step 121 and merges at 178
+    half, merged_at = 150, 178  # b is in reach from step 121 and merges at 178
     sent = _feed_ranging(dense, scenario, range(1, half), reach_m, order)
     assert dense.merge_info("b").state == "unmerged"
     assert dense.counts()["ranges_buffered_unfitted"] > 0
     restored = FleetGraph.from_state(export_state(dense), config=config)
-    steps = range(half, len(scenario.stamps_s))
-    rest = _feed_ranging(dense, scenario, steps, reach_m, order)
-    assert _feed_ranging(restored, scenario, steps, reach_m, order) == rest
-    sent += rest
     for graph in (dense, restored):
+        before = sent + _feed_ranging(graph, scenario, range(half, merged_at + 1), reach_m, order)
         counts = graph.counts()
         assert graph.merge_info("b").merged_by == ["20 ranges"]
-        assert counts["ranges_buffered"] == sparse.counts()["ranges_buffered"]
-        assert counts["ranges"] == sent and "ranges_thinned" not in counts
-        assert counts["ranges"] > 2.5 * sparse.counts()["ranges"]
+        assert counts["ranges_buffered"] == sparse.counts()["ranges_buffered"] == 20
+        assert counts["ranges"] == before and "ranges_thinned" not in counts  # every one
+        after = _feed_ranging(graph, scenario, range(merged_at + 1, len(scenario.stamps_s)),
+                              reach_m, order)  # fmt: skip
+        counts = graph.counts()
+        assert counts["ranges"] + counts["ranges_thinned"] == before + after
+        assert 0.15 * after < counts["ranges"] - before < 0.25 * after  # one in 5: 0.5 s
         assert_poses_close(graph.latest_estimates()["b"].xyt, scenario.truth["b"][-1], atol=1e-3)
+    assert restored.counts() == dense.counts()
+    for agent in "ab":  # a restored iSAM2 is rebuilt from the factors: equal to rounding
+        assert_poses_close(restored.trajectory(agent).xyt, dense.trajectory(agent).xyt, atol=1e-9)
 
 
 @pytest.mark.parametrize("order", [("a", "b"), ("b", "a")])
