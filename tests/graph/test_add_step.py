@@ -7,6 +7,8 @@ histories, plain-data state), and a refused step must change nothing.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import gtsam
 import numpy as np
 import pytest
@@ -27,21 +29,28 @@ STARTS = {
 }
 
 
-def _inputs(seed: int, steps: int) -> list[tuple[float, list, list]]:
-    """Per stamp: (stamp_s, [(agent, delta, cov)], [(agent, other, range_m, sigma)]), noisy."""
+_PAIRS = (("a", "b"), ("b", "a"), ("a", "c"), ("c", "d"), ("b", "d"))
+
+
+def _inputs(
+    seed: int, steps: int, agents: str = "abcd", pairs_at: Callable[[int], tuple] = lambda t: _PAIRS
+) -> list[tuple[float, list, list]]:
+    """Per stamp: (stamp_s, [(agent, delta, cov)], [(agent, other, range_m, sigma)]), noisy;
+    the ranges of stamp t between `pairs_at(t)`."""
     rng = np.random.default_rng(seed)
-    controls = {a: square_controls(side_m=1.0 + i, laps=2) for i, a in enumerate(STARTS)}
-    scenario = make_scenario(STARTS, controls)
+    starts = {a: STARTS[a] for a in agents}
+    controls = {a: square_controls(side_m=1.0 + i, laps=2) for i, a in enumerate(starts)}
+    scenario = make_scenario(starts, controls)
     out = []
     for t in range(1, steps + 1):
         odometry = []
-        for a in STARTS:
+        for a in starts:
             delta = gtsam.Pose2(*scenario.deltas[a][t - 1]).compose(
                 gtsam.Pose2.Expmap(rng.multivariate_normal(np.zeros(3), COV))
             )
             odometry.append((a, np.array([delta.x(), delta.y(), delta.theta()]), COV.copy()))
         ranges = []
-        for a, b in (("a", "b"), ("b", "a"), ("a", "c"), ("c", "d"), ("b", "d")):
+        for a, b in pairs_at(t):
             true_m = np.hypot(*(scenario.truth[a][t, :2] - scenario.truth[b][t, :2]))
             ranges.append((a, b, float(true_m + rng.normal(0.0, 0.05)), 0.05))
         out.append((float(scenario.stamps_s[t]), odometry, ranges))
@@ -127,23 +136,7 @@ def test_a_merge_inside_a_stamp_changes_the_range_thinning_from_the_next_stamp_o
     a whole stamp before any range of it can merge, so the intervals follow the new frames from
     the next stamp on. Before that rule, the per-packet path thinned it and the two paths
     differed in 53 range outcomes (338 against 312 factors)."""
-    rng = np.random.default_rng(0)
-    starts = {a: STARTS[a] for a in "abc"}
-    controls = {a: square_controls(side_m=1.0 + i, laps=2) for i, a in enumerate(starts)}
-    scenario = make_scenario(starts, controls)
-    inputs = []
-    for t in range(1, 160):
-        odometry = []
-        for a in starts:
-            delta = gtsam.Pose2(*scenario.deltas[a][t - 1]).compose(
-                gtsam.Pose2.Expmap(rng.multivariate_normal(np.zeros(3), COV))
-            )
-            odometry.append((a, np.array([delta.x(), delta.y(), delta.theta()]), COV.copy()))
-        ranges = []
-        for a, b in (("b", "c"), ("a", "c")) if t > 1 else (("a", "c"),):
-            true_m = np.hypot(*(scenario.truth[a][t, :2] - scenario.truth[b][t, :2]))
-            ranges.append((a, b, float(true_m + rng.normal(0, 0.05)), 0.05))
-        inputs.append((float(scenario.stamps_s[t]), odometry, ranges))
+    inputs = _inputs(0, 159, "abc", lambda t: (("b", "c"), ("a", "c")) if t > 1 else (("a", "c"),))
     graphs = []
     for step in (False, True):
         graph = FleetGraph(GraphConfig())
