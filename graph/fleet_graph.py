@@ -580,8 +580,8 @@ class FleetGraph:
         The per-packet path: most ranges are thinned (a pair's previous range is younger than
         `range_min_interval_s`, across frames `range_min_interval_across_frames_s`; after a
         merge, the new frames count from the next stamp: `_refresh_range_intervals`); that case
-        is decided first and journaled inline (a pair has a
-        previous range only if both agents exist and differ, so nothing below could raise).
+        is decided first and journaled inline (a pair has a previous range only if both agents
+        exist and differ, so nothing below could raise).
         """
         agents = self._agents
         a, b = agents.get(agent_a), agents.get(agent_b)
