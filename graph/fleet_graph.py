@@ -651,11 +651,8 @@ class FleetGraph:
         pair = (a.agent_id, b.agent_id) if a.agent_id < b.agent_id else (b.agent_id, a.agent_id)
         fitted_us = self._fitted_range_us.get(pair)
         if fitted_us is not None and stamp_us - fitted_us < self._range_merge_interval_us:
-            self._unfitted_ranges.append(pending)
             self._counts["ranges_buffered_unfitted"] += 1
-            if len(self._unfitted_ranges) > self.config.merge_unfitted_size:
-                self._unfitted_ranges.pop(0)
-                self._counts["ranges_dropped_unmerged"] += 1
+            self._keep_unmerged(self._unfitted_ranges, pending, self.config.merge_unfitted_size)
             return "buffered"
         self._fitted_range_us[pair] = stamp_us
         self._pending_ranges.append(pending)
@@ -666,13 +663,19 @@ class FleetGraph:
             # `merge_buffer_size` cross-frame ranges lost the older ones. On radio (ranges are
             # all there is) the merged agents then sat 2-4 m off: held-out radio outdoor 9003's
             # a5 2.07 m, dev indoor 4002's a1, a3, a4 2.6-3.8 m (docs/frontend.md, session 9)
-            self._overflow_ranges.append(self._pending_ranges.pop(0))
             self._counts["ranges_overflowed"] += 1
-            if len(self._overflow_ranges) > self.config.merge_overflow_size:
-                self._overflow_ranges.pop(0)
-                self._counts["ranges_dropped_unmerged"] += 1
+            overflow = self._pending_ranges.pop(0)
+            self._keep_unmerged(self._overflow_ranges, overflow, self.config.merge_overflow_size)
         self._try_range_merge(a.frame, b.frame)
         return "committed" if a.frame == b.frame else "buffered"
+
+    def _keep_unmerged(self, kept: list[_PendingRange], r: _PendingRange, size: int) -> None:
+        """Append a cross-frame range to a list that holds it until a merge, at most `size`:
+        the oldest is dropped (and counted) first."""
+        kept.append(r)
+        if len(kept) > size:
+            kept.pop(0)
+            self._counts["ranges_dropped_unmerged"] += 1
 
     # --- relative poses, eq. (18) --------------------------------------------------------------
 

@@ -385,7 +385,7 @@ def ranged_pairs(packets: Any, min_interval_s: float, min_count: int) -> set[fro
 
 def _kept_ranges(packets: Any, min_interval_s: float) -> Iterator[tuple[Any, Any]]:
     """(packet, range) of each range a merge fits: per unordered pair, `min_interval_s`
-    apart (`graph.range_merge_interval_s`, the spacing of the ranges a merge fits)."""
+    apart (`graph.range_merge_interval_s`)."""
     last: dict[frozenset[str], float] = {}
     for p in packets:
         for r in p.ranges:
