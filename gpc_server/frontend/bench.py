@@ -670,14 +670,18 @@ def bench_fleet(
             per_agent = [v for v in rmse.per_agent_m.values() if v is not None]
             frontend = stats.get("frontend", {})
             errors = merge_errors(trajectories, truth)
-            nees = latest_nees(est.latest(), truth)
+            latest = est.latest()
+            nees = latest_nees(latest, truth)
+            # the graph methods say which agents are in the world frame in their stats; the
+            # others (dead reckoning, the baselines) in each agent's latest estimate
+            merge_state = stats.get("merge_state") or {a: e.merge_state for a, e in latest.items()}
             rows.append(
                 {
                     "seed": seed,
                     "method": method,
                     "rmse_m": rmse.rmse_m,
-                    "merged": sum(v == "merged" for v in stats["merge_state"].values()),
-                    "agents": len(stats["merge_state"]),
+                    "merged": sum(v == "merged" for v in merge_state.values()),
+                    "agents": len(merge_state),
                     "reachable": reachable,
                     "reachable_scan": reachable_scan,
                     "reachable_ranged": reachable_ranged,

@@ -98,6 +98,18 @@ def test_bench_fleet_reports_merges_and_ms_per_packet():
     assert 1 <= row["reachable"] <= 2
 
 
+@pytest.mark.parametrize("method", ["dead-reckoning", "uwb-cl"])
+def test_bench_fleet_rows_methods_whose_stats_carry_no_merge_state(method):
+    from gpc_server.frontend.bench import bench_fleet
+
+    # these say which agents are in the world frame only in their latest estimates
+    spec = "agents=2,steps=20,known_start=first"
+    (row,) = bench_fleet(GPCConfig(), spec, (3001,), (method,))
+    assert row["method"] == method and row["agents"] == 2
+    assert row["merged"] == 1  # a0 knows its start; nothing of these merges a1
+    assert set(row["merge_error_m"]) == {"a0"} and row["false_merges"] == []
+
+
 def test_latest_nees_is_the_whitened_squared_error_of_world_agents_only():
     from gpc_server.frontend.bench import latest_nees
     from gpc_server.methods.base import AgentEstimate
