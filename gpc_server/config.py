@@ -130,7 +130,7 @@ class FusionConfig(_Section):
     map_every_s: float = Field(1.0, gt=0, description="per agent, one map factor this often")
     map_point_spacing_m: float = Field(0.05, gt=0)
     rssi_model_sigma_db: float = Field(
-        2.0, ge=0, description="added to shadowing: the factor ignores wall attenuation"
+        2.0, ge=0, description="added to shadowing: the wall count at a drifted estimate can be off"
     )
     landmark_attach_s: float = Field(
         0.0,

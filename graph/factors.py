@@ -116,8 +116,20 @@ def rssi_factor(
     sigma_db: float,
     tx_power_dbm: float,
     path_loss_exponent: float,
+    wall_loss_db: float = 0.0,
 ) -> gtsam.CustomFactor:
-    """eq. (17) measurement term for a radio: RSSI of a beacon at a known position of the map M."""
+    """eq. (17) measurement term for a radio: RSSI of a beacon at a known position of the map M.
+
+    h(x, M) = P0 - 10 n log10(d / 1 m) - `wall_loss_db`, the loss of the walls of M between the
+    receiver and the beacon. The caller counts those walls once, at the pose estimate when it
+    makes the factor, so the loss is a constant of the factor and its Jacobian that of the path
+    loss alone (a wall count is piecewise constant in the pose; near a wall the count at a
+    drifted estimate can be one off, which `fusion.rssi_model_sigma_db` covers). Without it
+    every reading through a wall reads as a beacon farther away, always the same way: on
+    `sim:world=outdoor,sensor=radio,agents=6,steps=1200,known_start=first,seed=1` the anchor
+    ended 1.11 m off with the map against 0.49 m without it; with the walls counted, 0.30 m
+    (docs/frontend.md, session 16).
+    """
     beacon = np.asarray(beacon_xy_m, dtype=float).copy()
 
     def error(
@@ -129,7 +141,7 @@ def rssi_factor(
         )
         if jacobians is not None:
             jacobians[0] = jacobian
-        return np.array([predicted - rssi_dbm])
+        return np.array([predicted - wall_loss_db - rssi_dbm])
 
     return gtsam.CustomFactor(noise.scalar_sigma(sigma=sigma_db), [key], error)
 

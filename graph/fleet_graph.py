@@ -818,8 +818,10 @@ class FleetGraph:
         sigma_db: float,
         tx_power_dbm: float,
         path_loss_exponent: float,
+        wall_loss_db: float = 0.0,
     ) -> str:
-        """RSSI of a beacon at a known world position (radio agents); needs a merged agent."""
+        """RSSI of a beacon at a known world position (radio agents); needs a merged agent.
+        `wall_loss_db`: the attenuation of the walls between them (`factors.rssi_factor`)."""
         key = self._world_key(agent_id, stamp_s, "rssi")
         if key is None:
             return "skipped"
@@ -830,6 +832,7 @@ class FleetGraph:
             sigma_db=sigma_db,
             tx_power_dbm=tx_power_dbm,
             path_loss_exponent=path_loss_exponent,
+            wall_loss_db=wall_loss_db,
         )
         self._commit(factor, "rssi")
         self._counts["rssi"] += 1

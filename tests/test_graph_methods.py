@@ -105,6 +105,39 @@ def test_rssi_factors_against_known_beacons_are_added_for_radio_agents() -> None
     assert res.stats["counts"]["rssi_factors"] > 0
 
 
+def test_rssi_factors_through_walls_are_unbiased_at_the_true_poses() -> None:
+    # A walled world: every reading through a wall is 3.4 dB weaker. The factors count the walls
+    # of the known map, so at the true poses their residuals are the shadowing alone (4 dB,
+    # zero mean), up to a wall count off by one where the estimate has drifted across a wall.
+    import gtsam
+
+    from graph.factor_specs import spec_of
+
+    run = simulate(
+        SimConfig(world="mixed", agents=3, steps=150, seed=3, sensor="radio", known_start="all")
+    )
+    est = make_estimator("odom-range", run.header.meta, _with_fusion(use_map=True))
+    for agent in run.header.agents:
+        est.add_agent(agent)
+    for packet in run.packets:
+        est.ingest(packet)
+    graph, truth = est.graph, run.truth_trajectories()
+    values = gtsam.Values()
+    for a, t in truth.items():
+        for key, stamp_s in zip(graph.keyframe_keys(a), graph.trajectory(a).stamps_s, strict=True):
+            values.insert(key, gtsam.Pose2(*t.xyt[np.argmin(np.abs(t.stamps_s - stamp_s))]))
+    problem = graph.batch_problem().graph
+    rssi = [problem.at(i) for i in range(problem.size())]
+    rssi = [f for f in rssi if isinstance(f, gtsam.CustomFactor)]
+    rssi = [f for f in rssi if spec_of(f)[0] == "graph.factors.rssi_factor"]
+    walled = [f for f in rssi if spec_of(f)[2]["wall_loss_db"] > 0]
+    assert len(rssi) > 500 and len(walled) > 100
+    residuals_db = np.array([f.unwhitenedError(values)[0] for f in rssi])
+    # 4 dB over n readings: the mean is within 4 standard errors (0.67 dB) of zero. Without
+    # the walls it is the mean wall loss: +6.8 dB on this run (565 readings, 329 through walls)
+    assert abs(residuals_db.mean()) < 4 * 4.0 / np.sqrt(len(rssi))
+
+
 def test_kiss_icp_odometry_replaces_wheel_odometry_for_lidar3d() -> None:
     run = simulate(SimConfig(agents=1, steps=40, seed=2, sensor="lidar3d", threads=1))
     res = run_method("odom-range", run, _with_fusion(odometry_source="kiss-icp"))

@@ -62,6 +62,8 @@ from gpc_server.lidar_odometry import KissOdometry, ScanOdometry, repeatable_mat
 from gpc_server.methods.base import AgentEstimate
 from gpc_server.odometry import odometry_increment
 from gpc_server.runlog import RunMeta
+from gpc_server.sim.sensors import walls_crossed
+from gpc_server.sim.worlds import World
 from gpc_server.trajectory import Trajectory
 from graph import factors, gating
 from graph.batch import solve_gnc, solve_lm
@@ -157,6 +159,12 @@ class GraphEstimator:
         self._world_anchor: tuple[str, float] | None = None
         self._map_xy = (
             _map_points(np.asarray(meta.map_walls_xy_m), self._fusion.map_point_spacing_m)
+            if self._fusion.use_map and meta.map_walls_xy_m
+            else None
+        )
+        # the known map's walls, for the wall loss of the RSSI factors (`_apply_map`)
+        self._map_world = (
+            World("map", np.asarray(meta.map_walls_xy_m, dtype=float), (0.0,) * 4, np.zeros((0, 4)))
             if self._fusion.use_map and meta.map_walls_xy_m
             else None
         )
@@ -730,7 +738,12 @@ class GraphEstimator:
         assert p.scan is not None
         sensor = self._agents[p.agent_id].spec.sensor
         if isinstance(sensor, RadioParams) and p.scan.rssi_dbm is not None:
-            for beacon_xy, rssi in zip(sensor.beacon_xy_m, p.scan.rssi_dbm, strict=True):
+            beacons_xy = np.asarray(sensor.beacon_xy_m, dtype=float)
+            walls = np.zeros(len(beacons_xy), dtype=int)
+            if self._map_world is not None:  # counted at the estimate (`factors.rssi_factor`)
+                at = np.broadcast_to(xyt[:2], beacons_xy.shape)
+                walls = walls_crossed(self._map_world, at, beacons_xy)
+            for beacon_xy, rssi, n_walls in zip(beacons_xy, p.scan.rssi_dbm, walls, strict=True):
                 if rssi <= sensor.floor_dbm:
                     continue
                 self._graph.add_rssi(
@@ -741,6 +754,7 @@ class GraphEstimator:
                     sigma_db=sensor.shadowing_sigma_db + self._fusion.rssi_model_sigma_db,
                     tx_power_dbm=sensor.p0_dbm,
                     path_loss_exponent=sensor.path_loss_exponent,
+                    wall_loss_db=sensor.wall_attenuation_db * int(n_walls),
                 )
                 self._counts["rssi_factors"] += 1
             return

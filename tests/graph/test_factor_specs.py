@@ -29,7 +29,7 @@ KINDS: dict[str, Callable[[], gtsam.NonlinearFactor]] = {
     "range": lambda: factors.range_factor(1, 2, 2.5, sigma_m=0.1),
     "absolute_pose": lambda: factors.absolute_pose_factor(1, np.array([1.0, 2.0, 0.5]), COV),
     "rssi": lambda: factors.rssi_factor(
-        1, LM, -55.0, sigma_db=4.0, tx_power_dbm=-40.0, path_loss_exponent=2.2
+        1, LM, -55.0, sigma_db=4.0, tx_power_dbm=-40.0, path_loss_exponent=2.2, wall_loss_db=3.4
     ),
     "landmark_range": lambda: factors.landmark_range_factor(1, LM, 3.2, sigma_m=0.2),
     "landmark_range_bearing": lambda: factors.landmark_range_bearing_factor(

@@ -43,6 +43,27 @@ def test_rssi_factor_error_is_the_log_distance_model() -> None:
     np.testing.assert_allclose(factor.unwhitenedError(values), [expected_dbm + 60.0])
 
 
+def test_rssi_factor_subtracts_the_wall_loss_and_keeps_the_path_loss_jacobian() -> None:
+    def factor(wall_loss_db: float) -> gtsam.CustomFactor:
+        return factors.rssi_factor(
+            1,
+            np.array([3.0, 4.0]),
+            -60.0,
+            sigma_db=1.0,
+            tx_power_dbm=-40.0,
+            path_loss_exponent=2.0,
+            wall_loss_db=wall_loss_db,
+        )
+
+    values = gtsam.Values()
+    values.insert(1, gtsam.Pose2(0.0, 0.0, 1.0))
+    expected_dbm = -40.0 - 20.0 * np.log10(5.0) - 2 * 3.4  # two walls of 3.4 dB
+    np.testing.assert_allclose(factor(6.8).unwhitenedError(values), [expected_dbm + 60.0])
+    np.testing.assert_array_equal(
+        factor(6.8).linearize(values).jacobian()[0], factor(0.0).linearize(values).jacobian()[0]
+    )
+
+
 def test_range_factor_error_is_eq3() -> None:
     factor = factors.range_factor(1, 2, 4.0, sigma_m=0.5)
     values = gtsam.Values()
