@@ -1,9 +1,10 @@
 """Factor builders of the MAP estimator (paper section 4.3), one small named function each.
 
 eq. (16) prior/motion term -> `odometry_factor`; eq. (17) likelihood: communication term ->
-`range_factor`, measurement term h_i(x, M) -> `absolute_pose_factor` (scan-to-map) and
-`rssi_factor` (radio beacons), `landmark_range_bearing_factor` (a known landmark); between agents
-`range_bearing_factor`; eq. (18)-(19) relative-pose constraints -> `relative_pose_factor`.
+`range_factor`, measurement term h_i(x, M) -> `absolute_pose_factor` (scan-to-map),
+`rssi_scan_factor` (radio beacons; `rssi_factor` one at a time) and
+`landmark_range_bearing_factor` (a known landmark); between agents `range_bearing_factor`;
+eq. (18)-(19) relative-pose constraints -> `relative_pose_factor`.
 
 Paper note: eq. (18) writes the relative pose as a Dirac delta enforced with Lagrange multipliers
 (19). A hard constraint would let one wrong front-end output break the whole estimate, so it is
@@ -144,6 +145,48 @@ def rssi_factor(
         return np.array([predicted - wall_loss_db - rssi_dbm])
 
     return gtsam.CustomFactor(noise.scalar_sigma(sigma=sigma_db), [key], error)
+
+
+@plain_factor
+def rssi_scan_factor(
+    key: int,
+    beacons_xy_m: np.ndarray,
+    rssi_dbm: np.ndarray,
+    *,
+    sigma_db: float,
+    tx_power_dbm: float,
+    path_loss_exponent: float,
+    wall_loss_db: np.ndarray,
+) -> gtsam.CustomFactor:
+    """One radio scan: `rssi_factor` for each of its K beacons (K, 2) in one factor of K rows.
+
+    The same residuals and Jacobians as K `rssi_factor`s (a test checks it on seeded scans), at
+    a fraction of the cost: what a map of beacons cost was iSAM2's work per Python factor, not
+    the arithmetic (docs/frontend.md, session 16, has the bench rows).
+    """
+    beacons = np.asarray(beacons_xy_m, dtype=float).reshape(-1, 2).copy()
+    measured_dbm = np.asarray(rssi_dbm, dtype=float).copy() + np.asarray(wall_loss_db, dtype=float)
+    if measured_dbm.shape != (len(beacons),):
+        raise ValueError(f"{len(beacons)} beacons but {measured_dbm.shape} readings or wall losses")
+
+    def error(
+        this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[np.ndarray] | None
+    ) -> np.ndarray:
+        pose = values.atPose2(this.keys()[0])
+        offset = np.array([pose.x(), pose.y()]) - beacons
+        distance_m = np.maximum(np.hypot(offset[:, 0], offset[:, 1]), 0.1)
+        predicted_dbm = tx_power_dbm - path_loss_exponent * _TEN_OVER_LN10 * np.log(distance_m)
+        if jacobians is not None:
+            d_h_d_distance = -path_loss_exponent * _TEN_OVER_LN10 / distance_m
+            jacobian = np.zeros((len(beacons), 3))
+            jacobian[:, :2] = (d_h_d_distance / distance_m)[:, None] * (
+                offset @ pose.rotation().matrix()
+            )
+            jacobians[0] = jacobian
+        return predicted_dbm - measured_dbm
+
+    model = gtsam.noiseModel.Isotropic.Sigma(len(beacons), sigma_db)
+    return gtsam.CustomFactor(model, [key], error)
 
 
 def landmark_range_prediction(

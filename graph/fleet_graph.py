@@ -838,6 +838,36 @@ class FleetGraph:
         self._counts["rssi"] += 1
         return "committed"
 
+    @_journaled
+    def add_rssi_scan(
+        self,
+        agent_id: str,
+        stamp_s: float,
+        beacons_xy_m: np.ndarray,
+        rssi_dbm: np.ndarray,
+        *,
+        sigma_db: float,
+        tx_power_dbm: float,
+        path_loss_exponent: float,
+        wall_loss_db: np.ndarray,
+    ) -> str:
+        """`add_rssi` for every beacon of one scan, as one factor (`factors.rssi_scan_factor`)."""
+        key = self._world_key(agent_id, stamp_s, "rssi")
+        if key is None:
+            return "skipped"
+        factor = factors.rssi_scan_factor(
+            key,
+            beacons_xy_m,
+            rssi_dbm,
+            sigma_db=sigma_db,
+            tx_power_dbm=tx_power_dbm,
+            path_loss_exponent=path_loss_exponent,
+            wall_loss_db=wall_loss_db,
+        )
+        self._commit(factor, "rssi")
+        self._counts["rssi"] += len(np.atleast_1d(rssi_dbm))
+        return "committed"
+
     # --- range and bearing: to known landmarks (eq. (17) h_i(x, M)) and between agents ---------
 
     @_journaled
@@ -1670,6 +1700,7 @@ JOURNALED_METHODS = frozenset(
         "add_relative_pose",
         "add_absolute_pose",
         "add_rssi",
+        "add_rssi_scan",
         "add_landmark_range",
         "add_landmark_range_bearing",
         "add_range_bearing",

@@ -127,15 +127,16 @@ def test_rssi_factors_through_walls_are_unbiased_at_the_true_poses() -> None:
         for key, stamp_s in zip(graph.keyframe_keys(a), graph.trajectory(a).stamps_s, strict=True):
             values.insert(key, gtsam.Pose2(*t.xyt[np.argmin(np.abs(t.stamps_s - stamp_s))]))
     problem = graph.batch_problem().graph
-    rssi = [problem.at(i) for i in range(problem.size())]
-    rssi = [f for f in rssi if isinstance(f, gtsam.CustomFactor)]
-    rssi = [f for f in rssi if spec_of(f)[0] == "graph.factors.rssi_factor"]
-    walled = [f for f in rssi if spec_of(f)[2]["wall_loss_db"] > 0]
-    assert len(rssi) > 500 and len(walled) > 100
-    residuals_db = np.array([f.unwhitenedError(values)[0] for f in rssi])
+    scans = [problem.at(i) for i in range(problem.size())]
+    scans = [f for f in scans if isinstance(f, gtsam.CustomFactor)]
+    scans = [f for f in scans if spec_of(f)[0] == "graph.factors.rssi_scan_factor"]
+    walls_db = np.concatenate([spec_of(f)[2]["wall_loss_db"] for f in scans])
+    residuals_db = np.concatenate([f.unwhitenedError(values) for f in scans])
+    assert len(residuals_db) > 500 and (walls_db > 0).sum() > 100  # one per reading
     # 4 dB over n readings: the mean is within 4 standard errors (0.67 dB) of zero. Without
     # the walls it is the mean wall loss: +6.8 dB on this run (565 readings, 329 through walls)
-    assert abs(residuals_db.mean()) < 4 * 4.0 / np.sqrt(len(rssi))
+    assert abs(residuals_db.mean()) < 4 * 4.0 / np.sqrt(len(residuals_db))
+    assert abs((residuals_db + walls_db).mean()) > 4 * 4.0 / np.sqrt(len(residuals_db))
 
 
 def test_kiss_icp_odometry_replaces_wheel_odometry_for_lidar3d() -> None:

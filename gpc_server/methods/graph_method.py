@@ -739,24 +739,25 @@ class GraphEstimator:
         sensor = self._agents[p.agent_id].spec.sensor
         if isinstance(sensor, RadioParams) and p.scan.rssi_dbm is not None:
             beacons_xy = np.asarray(sensor.beacon_xy_m, dtype=float)
+            rssi = np.asarray(p.scan.rssi_dbm, dtype=float)
+            heard = rssi > sensor.floor_dbm
+            if not heard.any():
+                return
             walls = np.zeros(len(beacons_xy), dtype=int)
             if self._map_world is not None:  # counted at the estimate (`factors.rssi_factor`)
                 at = np.broadcast_to(xyt[:2], beacons_xy.shape)
                 walls = walls_crossed(self._map_world, at, beacons_xy)
-            for beacon_xy, rssi, n_walls in zip(beacons_xy, p.scan.rssi_dbm, walls, strict=True):
-                if rssi <= sensor.floor_dbm:
-                    continue
-                self._graph.add_rssi(
-                    p.agent_id,
-                    stamp_s,
-                    np.asarray(beacon_xy),
-                    float(rssi),
-                    sigma_db=sensor.shadowing_sigma_db + self._fusion.rssi_model_sigma_db,
-                    tx_power_dbm=sensor.p0_dbm,
-                    path_loss_exponent=sensor.path_loss_exponent,
-                    wall_loss_db=sensor.wall_attenuation_db * int(n_walls),
-                )
-                self._counts["rssi_factors"] += 1
+            self._graph.add_rssi_scan(
+                p.agent_id,
+                stamp_s,
+                beacons_xy[heard],
+                rssi[heard],
+                sigma_db=sensor.shadowing_sigma_db + self._fusion.rssi_model_sigma_db,
+                tx_power_dbm=sensor.p0_dbm,
+                path_loss_exponent=sensor.path_loss_exponent,
+                wall_loss_db=sensor.wall_attenuation_db * walls[heard],
+            )
+            self._counts["rssi_factors"] += int(heard.sum())  # readings, one factor per scan
             return
         if self._map_xy is None or not isinstance(sensor, Lidar2DParams):
             return

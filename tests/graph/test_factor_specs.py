@@ -31,6 +31,15 @@ KINDS: dict[str, Callable[[], gtsam.NonlinearFactor]] = {
     "rssi": lambda: factors.rssi_factor(
         1, LM, -55.0, sigma_db=4.0, tx_power_dbm=-40.0, path_loss_exponent=2.2, wall_loss_db=3.4
     ),
+    "rssi_scan": lambda: factors.rssi_scan_factor(
+        1,
+        np.array([LM, LM + 2.0]),
+        np.array([-55.0, -61.0]),
+        sigma_db=4.0,
+        tx_power_dbm=-40.0,
+        path_loss_exponent=2.2,
+        wall_loss_db=np.array([0.0, 3.4]),
+    ),
     "landmark_range": lambda: factors.landmark_range_factor(1, LM, 3.2, sigma_m=0.2),
     "landmark_range_bearing": lambda: factors.landmark_range_bearing_factor(
         1,

@@ -64,6 +64,38 @@ def test_rssi_factor_subtracts_the_wall_loss_and_keeps_the_path_loss_jacobian() 
     )
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_rssi_scan_factor_is_the_rssi_factors_of_its_beacons_stacked(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    pose = gtsam.Pose2(*rng.uniform(-5, 5, 2), rng.uniform(-np.pi, np.pi))
+    beacons = rng.uniform(-8, 8, (5, 2))
+    beacons[0] = [pose.x() + 0.03, pose.y()]  # within the 0.1 m clamp
+    rssi, walls = rng.uniform(-90, -45, 5), 3.4 * rng.integers(0, 4, 5)
+    model = dict(sigma_db=6.0, tx_power_dbm=-40.0, path_loss_exponent=2.2)
+    scan = factors.rssi_scan_factor(3, beacons, rssi, wall_loss_db=walls, **model)
+    each = [
+        factors.rssi_factor(3, b, float(r), wall_loss_db=float(w), **model)
+        for b, r, w in zip(beacons, rssi, walls, strict=True)
+    ]
+    values = gtsam.Values()
+    values.insert(3, pose)
+    np.testing.assert_allclose(
+        scan.unwhitenedError(values),
+        [f.unwhitenedError(values)[0] for f in each],
+        rtol=0,
+        atol=1e-12,
+    )
+    np.testing.assert_allclose(
+        scan.linearize(values).jacobian()[0],
+        np.vstack([f.linearize(values).jacobian()[0] for f in each]),
+        rtol=0,
+        atol=1e-12,
+    )
+    assert scan.error(values) == pytest.approx(sum(f.error(values) for f in each), rel=1e-12)
+    with pytest.raises(ValueError, match="5 beacons"):
+        factors.rssi_scan_factor(3, beacons, rssi[:4], wall_loss_db=walls[:4], **model)
+
+
 def test_range_factor_error_is_eq3() -> None:
     factor = factors.range_factor(1, 2, 4.0, sigma_m=0.5)
     values = gtsam.Values()

@@ -207,7 +207,7 @@ CUSTOM_RUNS = {
 CUSTOM_BUILDERS = {
     "mrclam": {"landmark_range_bearing_factor", "range_bearing_factor"},
     "tiers": {"landmark_range_factor"},
-    "radio": {"rssi_factor"},
+    "radio": {"rssi_scan_factor"},
 }
 
 
