@@ -822,21 +822,17 @@ class FleetGraph:
     ) -> str:
         """RSSI of a beacon at a known world position (radio agents); needs a merged agent.
         `wall_loss_db`: the attenuation of the walls between them (`factors.rssi_factor`)."""
-        key = self._world_key(agent_id, stamp_s, "rssi")
-        if key is None:
-            return "skipped"
-        factor = factors.rssi_factor(
-            key,
+        model = dict(sigma_db=sigma_db, tx_power_dbm=tx_power_dbm, wall_loss_db=wall_loss_db)
+        return self._commit_rssi(
+            factors.rssi_factor,
+            1,
+            agent_id,
+            stamp_s,
             beacon_xy_m,
             rssi_dbm,
-            sigma_db=sigma_db,
-            tx_power_dbm=tx_power_dbm,
             path_loss_exponent=path_loss_exponent,
-            wall_loss_db=wall_loss_db,
+            **model,
         )
-        self._commit(factor, "rssi")
-        self._counts["rssi"] += 1
-        return "committed"
 
     @_journaled
     def add_rssi_scan(
@@ -852,20 +848,28 @@ class FleetGraph:
         wall_loss_db: np.ndarray,
     ) -> str:
         """`add_rssi` for every beacon of one scan, as one factor (`factors.rssi_scan_factor`)."""
+        model = dict(sigma_db=sigma_db, tx_power_dbm=tx_power_dbm, wall_loss_db=wall_loss_db)
+        return self._commit_rssi(
+            factors.rssi_scan_factor,
+            len(np.atleast_1d(rssi_dbm)),
+            agent_id,
+            stamp_s,
+            beacons_xy_m,
+            rssi_dbm,
+            path_loss_exponent=path_loss_exponent,
+            **model,
+        )
+
+    def _commit_rssi(
+        self, builder: Any, readings: int, agent_id: str, stamp_s: float, *args: Any, **kw: Any
+    ) -> str:
+        """The factor `builder(key, *args, **kw)` at the agent's keyframe of `stamp_s`, if the
+        agent is in the world frame (RSSI of known beacons); `readings` count as RSSI."""
         key = self._world_key(agent_id, stamp_s, "rssi")
         if key is None:
             return "skipped"
-        factor = factors.rssi_scan_factor(
-            key,
-            beacons_xy_m,
-            rssi_dbm,
-            sigma_db=sigma_db,
-            tx_power_dbm=tx_power_dbm,
-            path_loss_exponent=path_loss_exponent,
-            wall_loss_db=wall_loss_db,
-        )
-        self._commit(factor, "rssi")
-        self._counts["rssi"] += len(np.atleast_1d(rssi_dbm))
+        self._commit(builder(key, *args, **kw), "rssi")
+        self._counts["rssi"] += readings
         return "committed"
 
     # --- range and bearing: to known landmarks (eq. (17) h_i(x, M)) and between agents ---------
