@@ -822,7 +822,6 @@ class FleetGraph:
     ) -> str:
         """RSSI of a beacon at a known world position (radio agents); needs a merged agent.
         `wall_loss_db`: the attenuation of the walls between them (`factors.rssi_factor`)."""
-        model = dict(sigma_db=sigma_db, tx_power_dbm=tx_power_dbm, wall_loss_db=wall_loss_db)
         return self._commit_rssi(
             factors.rssi_factor,
             1,
@@ -830,8 +829,10 @@ class FleetGraph:
             stamp_s,
             beacon_xy_m,
             rssi_dbm,
+            sigma_db=sigma_db,
+            tx_power_dbm=tx_power_dbm,
             path_loss_exponent=path_loss_exponent,
-            **model,
+            wall_loss_db=wall_loss_db,
         )
 
     @_journaled
@@ -848,7 +849,6 @@ class FleetGraph:
         wall_loss_db: np.ndarray,
     ) -> str:
         """`add_rssi` for every beacon of one scan, as one factor (`factors.rssi_scan_factor`)."""
-        model = dict(sigma_db=sigma_db, tx_power_dbm=tx_power_dbm, wall_loss_db=wall_loss_db)
         return self._commit_rssi(
             factors.rssi_scan_factor,
             len(np.atleast_1d(rssi_dbm)),
@@ -856,8 +856,10 @@ class FleetGraph:
             stamp_s,
             beacons_xy_m,
             rssi_dbm,
+            sigma_db=sigma_db,
+            tx_power_dbm=tx_power_dbm,
             path_loss_exponent=path_loss_exponent,
-            **model,
+            wall_loss_db=wall_loss_db,
         )
 
     def _commit_rssi(
