@@ -157,16 +157,18 @@ class GraphEstimator:
         # to start the world? Then (agent, stamp_s) names it once it started
         self._anchored: bool | None = None
         self._world_anchor: tuple[str, float] | None = None
-        self._map_xy = (
-            _map_points(np.asarray(meta.map_walls_xy_m), self._fusion.map_point_spacing_m)
+        # the known map M: its wall points for scan-to-map ICP, its walls for the wall loss of
+        # the RSSI factors (`_apply_map`)
+        walls = (
+            np.asarray(meta.map_walls_xy_m, dtype=float)
             if self._fusion.use_map and meta.map_walls_xy_m
             else None
         )
-        # the known map's walls, for the wall loss of the RSSI factors (`_apply_map`)
+        self._map_xy = (
+            None if walls is None else _map_points(walls, self._fusion.map_point_spacing_m)
+        )
         self._map_world = (
-            World("map", np.asarray(meta.map_walls_xy_m, dtype=float), (0.0,) * 4, np.zeros((0, 4)))
-            if self._fusion.use_map and meta.map_walls_xy_m
-            else None
+            None if walls is None else World("map", walls, (0.0,) * 4, np.zeros((0, 4)))
         )
 
     @property
