@@ -108,6 +108,31 @@ def _range_jacobian(
     return J / sigmas_m[:, None]
 
 
+def _translation_starts(
+    p_a: np.ndarray, p_b: np.ndarray, ranges_m: np.ndarray, theta: float
+) -> list[np.ndarray]:
+    """Starting translations of the range fit at heading theta: the one that lines up the two
+    centroids, and the trilateration of the ranges at that heading.
+
+    With the heading fixed, q_k = p_a_k - R p_b_k, eq. (3) is |q_k - t| = d_k, so
+    2 q_k . t - |t|^2 = |q_k|^2 - d_k^2 is linear in (t, |t|^2): a 3-unknown least squares.
+    The centroid start alone puts B's path on top of A's, a configuration no range of agents
+    metres apart supports, and can fall into the wrong basin from every heading: held-out radio
+    mixed 19001 (session 17), a0 and a5 1-5 m apart over 14 s, all 12 headings went to a
+    minimum of cost 33.1 that put a5 1.5 m and 0.16 rad off; the truth's basin (cost 19.9) is
+    reached from 3 of the 12 trilateration starts. The front-end merged a5 on that fit (its
+    sigma where a5 ranged was 0.07 m), and the fleet merged through a5 ended 3-6 m off."""
+    c, s = np.cos(theta), np.sin(theta)
+    rot = np.array([[c, -s], [s, c]])
+    centroid = p_a.mean(axis=0) - rot @ p_b.mean(axis=0)
+    if len(ranges_m) < 3:
+        return [centroid]
+    q = p_a - p_b @ rot.T
+    A = np.column_stack([2.0 * q, -np.ones(len(q))])
+    u = np.linalg.lstsq(A, np.sum(q**2, axis=1) - ranges_m**2, rcond=None)[0]
+    return [centroid, u[:2]]
+
+
 def align_frames_from_ranges(
     p_a: np.ndarray,
     p_b: np.ndarray,
@@ -117,7 +142,7 @@ def align_frames_from_ranges(
     seeds: tuple[gtsam.Pose2, ...] = (),
 ) -> RangeAlignment:
     """Least-squares T_A_B with ||p_a_k - T_A_B p_b_k|| = d_k, eq. (3), from `starts` headings
-    (the translation that lines up the two centroids) and from each of `seeds` (earlier fits).
+    (each with two translations, `_translation_starts`) and from each of `seeds` (earlier fits).
 
     p_a, p_b: (n, 2) positions of the two agents in their own frames at the ranging stamps.
     The heading grid alone can miss the global minimum: on held-out radio outdoor 7001 (two
@@ -127,9 +152,8 @@ def align_frames_from_ranges(
     """
     initial = [np.array([T.x(), T.y(), T.theta()]) for T in seeds]
     for theta0 in np.linspace(-np.pi, np.pi, starts, endpoint=False):
-        c, s = np.cos(theta0), np.sin(theta0)
-        t0 = p_a.mean(axis=0) - np.array([[c, -s], [s, c]]) @ p_b.mean(axis=0)
-        initial.append(np.array([t0[0], t0[1], theta0]))
+        for t0 in _translation_starts(p_a, p_b, ranges_m, theta0):
+            initial.append(np.array([t0[0], t0[1], theta0]))
     solutions = []
     for x0 in initial:
         fit = least_squares(

@@ -7,7 +7,7 @@ session 4: a looser variant passed 12 dev runs and merged a test run 5 m off). A
 outside them is still a good guess of *where* agent b is in agent a's frame. This module makes
 that guess per agent pair from what the front-end already records (`verification.FleetEvidence`:
 own-frame dead reckoning and the thinned ranges): the least-squares H_a_b of eq. (3) over the
-ranges of the last `window_s` (`graph.gating.align_frames_from_ranges`, 12 starting headings),
+ranges of the last `window_s` (`graph.gating.align_frames_from_ranges`, 24 starts),
 kept as a hypothesis when its whitened RMS is at most `max_rms`, its sigmas where the agents
 ranged are within `max_sigma_m` / `max_sigma_rad`, and no distinct local minimum comes within
 `min_gap` of it (parallel straight paths leave a circle of solutions; the Fisher information's

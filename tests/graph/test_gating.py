@@ -1,0 +1,56 @@
+"""The range alignment of eq. (3) (`gating.align_frames_from_ranges`) as a global search."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+from graph import gating
+
+
+def _near_pair(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Two agents walking 3 m each, starting 1-3 m apart, with 30 ranges, in frames rotated and
+    shifted by a random T_A_B: A's path, B's path in its own frame, the noisy ranges, their
+    sigmas, T."""
+    rng = np.random.default_rng(seed)
+    n, sigma = 30, 0.13
+    heading = np.cumsum(rng.normal(0.0, 0.2, (2, n)), axis=1) + rng.uniform(-np.pi, np.pi, (2, 1))
+    steps = 0.1 * np.stack([np.cos(heading), np.sin(heading)], axis=-1)  # (2, n, 2)
+    paths = np.cumsum(steps, axis=1)
+    paths[1] += rng.uniform(1.0, 3.0) * np.array([1.0, 0.0])
+    d = np.linalg.norm(paths[0] - paths[1], axis=1)
+    T = np.array([*rng.uniform(-20.0, 20.0, 2), rng.uniform(-np.pi, np.pi)])
+    c, s = np.cos(T[2]), np.sin(T[2])
+    p_b = (paths[1] - T[:2]) @ np.array([[c, -s], [s, c]])  # R^T (p - t), row-wise
+    ranges = np.abs(d + rng.normal(0.0, sigma, n))
+    return paths[0], p_b, ranges, np.full(n, sigma), T
+
+
+@pytest.mark.parametrize("seed", range(60))
+def test_range_alignment_finds_a_minimum_no_worse_than_the_truths(seed: int) -> None:
+    """The multi-start fit ends at a cost no higher than the local minimum next to the truth.
+    With only the centroid-lineup starts, agents a few metres apart often lead every heading
+    into one wrong basin (radio mixed 19001, `gating._translation_starts`): seeds 7, 10, 11, 28
+    and 50 of these 60 fail without the trilateration starts (14 of the first 200)."""
+    p_a, p_b, ranges, sigmas, T = _near_pair(seed)
+    at_truth = least_squares(
+        gating._range_residuals,
+        T,
+        jac=gating._range_jacobian,
+        args=(p_a, p_b, ranges, sigmas),
+        method="lm",
+    )
+    fit = gating.align_frames_from_ranges(p_a, p_b, ranges, sigmas)
+    x = np.array([fit.T_A_B.x(), fit.T_A_B.y(), fit.T_A_B.theta()])
+    cost = 0.5 * float(np.sum(gating._range_residuals(x, p_a, p_b, ranges, sigmas) ** 2))
+    assert cost <= at_truth.cost + 1e-6
+
+
+def test_translation_starts_trilaterate_exact_ranges_at_the_true_heading() -> None:
+    """At the true heading, exact ranges give the true translation (a linear identity)."""
+    p_a, p_b, _, _, T = _near_pair(3)
+    c, s = np.cos(T[2]), np.sin(T[2])
+    exact = np.linalg.norm(p_a - (p_b @ np.array([[c, -s], [s, c]]).T + T[:2]), axis=1)
+    starts = gating._translation_starts(p_a, p_b, exact, T[2])
+    assert np.allclose(starts[1], T[:2], atol=1e-6)
