@@ -14,7 +14,7 @@ from functools import lru_cache
 
 import gtsam
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import leastsq
 from scipy.stats import chi2
 
 from graph.lie import between_jacobians, right_cov_from_xyt_cov, symmetric
@@ -133,6 +133,30 @@ def _translation_starts(
     return [centroid, u[:2]]
 
 
+def _lm_from(x0: np.ndarray, args: tuple[np.ndarray, ...]) -> tuple[float, np.ndarray]:
+    """MINPACK's Levenberg-Marquardt (lmder) on `_range_residuals` from x0: (cost, x).
+
+    The same call, bit for bit, that `least_squares(method="lm")` makes with its defaults
+    (tolerances 1e-8, 100 evaluations per unknown, step bound 100, scaling from the Jacobian:
+    `tests/graph/test_gating.py`), through `leastsq`, which skips the wrapping that cost
+    least_squares as much again as the residuals (a profile of radio indoor 17002, session 17).
+    """
+    x, _, info, _, _ = leastsq(
+        _range_residuals,
+        x0,
+        args=args,
+        Dfun=_range_jacobian,
+        full_output=True,
+        ftol=1e-8,
+        xtol=1e-8,
+        gtol=1e-8,
+        maxfev=100 * len(x0),
+        factor=100.0,
+    )
+    fvec = info["fvec"]
+    return 0.5 * float(fvec @ fvec), x
+
+
 def align_frames_from_ranges(
     p_a: np.ndarray,
     p_b: np.ndarray,
@@ -154,26 +178,19 @@ def align_frames_from_ranges(
     for theta0 in np.linspace(-np.pi, np.pi, starts, endpoint=False):
         for t0 in _translation_starts(p_a, p_b, ranges_m, theta0):
             initial.append(np.array([t0[0], t0[1], theta0]))
-    solutions = []
-    for x0 in initial:
-        fit = least_squares(
-            _range_residuals,
-            x0,
-            jac=_range_jacobian,
-            args=(p_a, p_b, ranges_m, sigmas_m),
-            method="lm",  # unbounded and small: MINPACK's LM, ~4x faster than "trf" numerically
-        )
-        solutions.append(fit)
-    solutions.sort(key=lambda fit: fit.cost)
-    best = solutions[0]
-    information = best.jac.T @ best.jac
-    T = gtsam.Pose2(best.x[0], best.x[1], best.x[2])
+    args = (p_a, p_b, ranges_m, sigmas_m)
+    solutions = [_lm_from(x0, args) for x0 in initial]
+    solutions.sort(key=lambda fit: fit[0])
+    best_cost, best_x = solutions[0]
+    jac = _range_jacobian(best_x, *args)
+    information = jac.T @ jac
+    T = gtsam.Pose2(best_x[0], best_x[1], best_x[2])
     cov = right_cov_from_xyt_cov(T, np.linalg.pinv(information))
     runner_up_gap = np.inf
-    for other in solutions[1:]:
-        delta = gtsam.Pose2.Logmap(T.between(gtsam.Pose2(*other.x)))
+    for other_cost, other_x in solutions[1:]:
+        delta = gtsam.Pose2.Logmap(T.between(gtsam.Pose2(*other_x)))
         if float(delta @ np.linalg.solve(cov + 1e-9 * np.eye(3), delta)) > 9.0:
-            runner_up_gap = 2.0 * (other.cost - best.cost)
+            runner_up_gap = 2.0 * (other_cost - best_cost)
             break
-    rms = float(np.sqrt(2.0 * best.cost / len(ranges_m)))
+    rms = float(np.sqrt(2.0 * best_cost / len(ranges_m)))
     return RangeAlignment(T_A_B=T, cov_xyt=cov, rms_whitened=rms, runner_up_gap=runner_up_gap)

@@ -54,3 +54,19 @@ def test_translation_starts_trilaterate_exact_ranges_at_the_true_heading() -> No
     exact = np.linalg.norm(p_a - (p_b @ np.array([[c, -s], [s, c]]).T + T[:2]), axis=1)
     starts = gating._translation_starts(p_a, p_b, exact, T[2])
     assert np.allclose(starts[1], T[:2], atol=1e-6)
+
+
+def test_lm_from_is_least_squares_lm_bit_for_bit() -> None:
+    """`gating._lm_from` (leastsq) makes the MINPACK call of least_squares(method="lm")."""
+    for seed in range(5):
+        p_a, p_b, ranges, sigmas, _ = _near_pair(seed)
+        args = (p_a, p_b, ranges, sigmas)
+        for theta in np.linspace(-np.pi, np.pi, 6, endpoint=False):
+            for t0 in gating._translation_starts(p_a, p_b, ranges, theta):
+                x0 = np.array([t0[0], t0[1], theta])
+                ref = least_squares(
+                    gating._range_residuals, x0, jac=gating._range_jacobian, args=args, method="lm"
+                )
+                cost, x = gating._lm_from(x0, args)
+                assert np.array_equal(x, ref.x)
+                assert cost == ref.cost
