@@ -205,5 +205,10 @@ def test_a_hypothesis_that_brings_the_views_together_is_left_to_the_scans():
     # b circles about (6, 4.4), a about (4, 8): their keyframes come within the learned search's
     # reach, where a verified scan match is the more exact evidence
     emitted, counts, _ = _run_front_end(HALL, ((6.0, 6.5, 0.0), 0.25, -0.12))
-    assert emitted == [] and counts.get("frame_near", 0) >= 3
-    assert counts.get("frame_passed", 0) == 0
+    assert emitted == [] and counts.get("frame_passed", 0) == 0
+    # every fit past the gates is left to the scans. Two circles leave a rival minimum: its
+    # gap stays under the gate's 11.34 until about 60 ranges, so the gate refuses most of the 16
+    # fits first (`gating._translation_starts` finds that rival since session 17; before, 3 or
+    # more fits went on to "near")
+    gated = sum(counts.get(f"frame_{v}", 0) for v in ("rms", "sigma", "gap"))
+    assert counts.get("frame_near", 0) == counts["frame_fits"] - gated >= 2
