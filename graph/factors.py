@@ -87,24 +87,26 @@ def absolute_pose_factor(
 
 def rssi_prediction(
     T_world_body: gtsam.Pose2,
-    beacon_xy_m: np.ndarray,
+    beacons_xy_m: np.ndarray,
     *,
     tx_power_dbm: float,
     path_loss_exponent: float,
-) -> tuple[float, np.ndarray]:
-    """Log-distance path loss h(x) = P0 - 10 n log10(d / 1 m) and its 1x3 Jacobian.
+) -> tuple[np.ndarray, np.ndarray]:
+    """Log-distance path loss h(x) = P0 - 10 n log10(d / 1 m) of K beacons (K, 2): (K,) and
+    its K x 3 Jacobian.
 
     The Jacobian is with respect to a right perturbation (dx, dy, dtheta) of the pose: the body
     translation moves by R(theta) (dx, dy) in the world, and the antenna sits at the body origin,
     so theta does not enter. d is clamped at 0.1 m to keep h finite on top of a beacon.
     """
-    offset = np.array([T_world_body.x(), T_world_body.y()]) - np.asarray(beacon_xy_m, dtype=float)
-    distance_m = max(float(np.hypot(*offset)), 0.1)
-    predicted_dbm = tx_power_dbm - path_loss_exponent * _TEN_OVER_LN10 * math.log(distance_m)
+    offset = np.array([T_world_body.x(), T_world_body.y()]) - beacons_xy_m
+    distance_m = np.maximum(np.hypot(offset[:, 0], offset[:, 1]), 0.1)
+    predicted_dbm = tx_power_dbm - path_loss_exponent * _TEN_OVER_LN10 * np.log(distance_m)
     d_h_d_distance = -path_loss_exponent * _TEN_OVER_LN10 / distance_m
-    d_distance_d_xy = offset / distance_m @ T_world_body.rotation().matrix()
-    jacobian = np.zeros((1, 3))
-    jacobian[0, :2] = d_h_d_distance * d_distance_d_xy
+    jacobian = np.zeros((len(beacons_xy_m), 3))
+    jacobian[:, :2] = (d_h_d_distance / distance_m)[:, None] * (
+        offset @ T_world_body.rotation().matrix()
+    )
     return predicted_dbm, jacobian
 
 
@@ -131,7 +133,7 @@ def rssi_factor(
     ended 1.11 m off with the map against 0.49 m without it; with the walls counted, 0.30 m
     (docs/frontend.md, session 16).
     """
-    beacon = np.asarray(beacon_xy_m, dtype=float).copy()
+    beacon = np.asarray(beacon_xy_m, dtype=float).reshape(1, 2).copy()
 
     def error(
         this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[np.ndarray] | None
@@ -142,7 +144,7 @@ def rssi_factor(
         )
         if jacobians is not None:
             jacobians[0] = jacobian
-        return np.array([predicted - wall_loss_db - rssi_dbm])
+        return predicted - wall_loss_db - rssi_dbm
 
     return gtsam.CustomFactor(noise.scalar_sigma(sigma=sigma_db), [key], error)
 
@@ -173,15 +175,10 @@ def rssi_scan_factor(
         this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[np.ndarray] | None
     ) -> np.ndarray:
         pose = values.atPose2(this.keys()[0])
-        offset = np.array([pose.x(), pose.y()]) - beacons
-        distance_m = np.maximum(np.hypot(offset[:, 0], offset[:, 1]), 0.1)
-        predicted_dbm = tx_power_dbm - path_loss_exponent * _TEN_OVER_LN10 * np.log(distance_m)
+        predicted_dbm, jacobian = rssi_prediction(
+            pose, beacons, tx_power_dbm=tx_power_dbm, path_loss_exponent=path_loss_exponent
+        )
         if jacobians is not None:
-            d_h_d_distance = -path_loss_exponent * _TEN_OVER_LN10 / distance_m
-            jacobian = np.zeros((len(beacons), 3))
-            jacobian[:, :2] = (d_h_d_distance / distance_m)[:, None] * (
-                offset @ pose.rotation().matrix()
-            )
             jacobians[0] = jacobian
         return predicted_dbm - measured_dbm
 

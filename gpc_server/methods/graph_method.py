@@ -740,11 +740,11 @@ class GraphEstimator:
         assert p.scan is not None
         sensor = self._agents[p.agent_id].spec.sensor
         if isinstance(sensor, RadioParams) and p.scan.rssi_dbm is not None:
-            beacons_xy = np.asarray(sensor.beacon_xy_m, dtype=float)
             rssi = np.asarray(p.scan.rssi_dbm, dtype=float)
             heard = rssi > sensor.floor_dbm
             if not heard.any():
                 return
+            beacons_xy, rssi = np.asarray(sensor.beacon_xy_m, dtype=float)[heard], rssi[heard]
             walls = np.zeros(len(beacons_xy), dtype=int)
             if self._map_world is not None:  # counted at the estimate (`factors.rssi_factor`)
                 at = np.broadcast_to(xyt[:2], beacons_xy.shape)
@@ -752,14 +752,14 @@ class GraphEstimator:
             self._graph.add_rssi_scan(
                 p.agent_id,
                 stamp_s,
-                beacons_xy[heard],
-                rssi[heard],
+                beacons_xy,
+                rssi,
                 sigma_db=sensor.shadowing_sigma_db + self._fusion.rssi_model_sigma_db,
                 tx_power_dbm=sensor.p0_dbm,
                 path_loss_exponent=sensor.path_loss_exponent,
-                wall_loss_db=sensor.wall_attenuation_db * walls[heard],
+                wall_loss_db=sensor.wall_attenuation_db * walls,
             )
-            self._counts["rssi_factors"] += int(heard.sum())  # readings, one factor per scan
+            self._counts["rssi_factors"] += len(rssi)  # readings, one factor per scan
             return
         if self._map_xy is None or not isinstance(sensor, Lidar2DParams):
             return
