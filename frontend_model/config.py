@@ -15,6 +15,30 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 Variant = Literal["gpc", "no_perceiver", "no_gumbel", "no_gestalt"]
 
 
+class AdaptSettings(BaseModel):
+    """`gpc train --adapt LOG`: the main weights fine-tuned on a real laser log, self-supervised
+    from its odometry (issue 4 allows the log's odometry, never its relations).
+
+    Pairs are scan i and scan j = i + 1..`max_gap_scans` of the first `until_frac` of the log,
+    labelled with the odometry between them where it moved at most `max_dist_m` (over a few
+    seconds odometry is good to centimetres); every other step is a simulated batch, so the
+    model keeps what it learned there. The temperature stays at the end of the main training's
+    (`gumbel_tau_end`) and the learning rate is a tenth of it: a fine-tune, not a restart.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    steps: int = Field(1500, gt=0, description="optimizer steps of the fine-tune")
+    lr: float = Field(1e-4, gt=0)
+    until_frac: float = Field(
+        0.6, gt=0, lt=1, description="the fine-tune uses scans before this fraction of the log"
+    )
+    pairs: int = Field(12000, gt=0, description="odometry pairs drawn (before the distance cut)")
+    max_gap_scans: int = Field(60, gt=0, description="j - i of a pair, at most")
+    max_dist_m: float = Field(1.5, gt=0, description="odometry distance of a pair, at most")
+    sim_runs: int = Field(2, ge=0, description="simulated lidar2d runs per world mixed in")
+
+
 class TrainSettings(BaseModel):
     """Settings of `frontend_model.train.train` (the loop; data come from the caller)."""
 
@@ -37,6 +61,7 @@ class TrainSettings(BaseModel):
     descriptor_loss_weight: float = Field(0.2, ge=0, description="weight of the InfoNCE loss")
     descriptor_temperature: float = Field(0.1, gt=0)
     log_every: int = Field(10, gt=0)
+    adapt: AdaptSettings = AdaptSettings()
 
 
 class ModelConfig(BaseModel):

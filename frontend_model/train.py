@@ -48,6 +48,9 @@ from frontend_model.model import GPCModel, gumbel_softmax
 log = logging.getLogger(__name__)
 CHECKPOINT_FORMAT = 1
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "gpc.pt"
+# the main weights fine-tuned on the first 60 % of the Intel lab log, self-supervised from its
+# odometry (`gpc train --adapt carmen:intel`): for real 180-degree lasers
+ADAPTED_WEIGHTS = DEFAULT_WEIGHTS.with_name("gpc_carmen.pt")
 
 
 @dataclass(frozen=True)
@@ -186,16 +189,21 @@ def train(
     checkpoint: str | Path | BinaryIO | None = None,
     snapshot: str | Path | None = None,
     snapshot_every: int = 250,
+    init: GPCModel | None = None,
 ) -> TrainResult:
     """Train from an iterable of PairBatch (one per step; a list is cycled), seeded by
     `config.train.seed`. Logs losses; writes a checkpoint with config and metrics if asked, and
-    a snapshot of the weights every `snapshot_every` steps to `snapshot` (to watch a long run)."""
+    a snapshot of the weights every `snapshot_every` steps to `snapshot` (to watch a long run).
+    `init`: start from these weights (a fine-tune, `gpc train --adapt`), not from random ones;
+    `init` itself is left as it is."""
     tr = config.train
     steps = tr.quick_steps if quick else tr.steps
     torch.manual_seed(tr.seed)
     rng = np.random.default_rng(tr.seed)
     gen = torch.Generator().manual_seed(tr.seed)
     model = GPCModel(config=config).train()
+    if init is not None:
+        model.load_state_dict(init.state_dict())
     opt = torch.optim.AdamW(model.parameters(), lr=tr.lr, weight_decay=tr.weight_decay)
     history: list[dict[str, float]] = []
     started = time.perf_counter()
@@ -261,14 +269,18 @@ def save_checkpoint(
     model: GPCModel,
     metrics: dict[str, float],
     losses: list[dict[str, float]] | None = None,
+    provenance: dict[str, str | int | float] | None = None,
 ) -> None:
-    """A checkpoint of plain types only, so `torch.load(weights_only=True)` reads it."""
+    """A checkpoint of plain types only, so `torch.load(weights_only=True)` reads it.
+    `provenance`: what else the weights were made from (`gpc train --adapt`: the real log and
+    the last scan it used), read back by the benchmark to keep its held-out set apart."""
     payload = {
         "format": CHECKPOINT_FORMAT,
         "config": model.config.model_dump(mode="json"),
         "state_dict": model.state_dict(),
         "metrics": dict(metrics),
         "losses": [float(h["loss"]) for h in losses or []],
+        "provenance": dict(provenance or {}),
     }
     torch.save(payload, target)
 
@@ -309,3 +321,15 @@ def load_default_model(variant: str = "gpc") -> GPCModel:
     if path != DEFAULT_WEIGHTS and model.config.variant != variant:
         raise ModelError(f"{path} holds variant {model.config.variant!r}, not {variant!r}")
     return model
+
+
+def load_adapted_model() -> tuple[GPCModel, dict]:
+    """The main weights fine-tuned on a real laser log (`ADAPTED_WEIGHTS`, made by `gpc train
+    --adapt carmen:intel`): (model, the checkpoint's provenance: log, last scan index used)."""
+    if not ADAPTED_WEIGHTS.is_file():
+        raise ModelError(
+            f"{ADAPTED_WEIGHTS} is missing: reinstall gpc, or make it with `gpc train --adapt "
+            f"carmen:intel --out {ADAPTED_WEIGHTS}`"
+        )
+    model, payload = load_checkpoint(ADAPTED_WEIGHTS)
+    return model, dict(payload.get("provenance", {}))

@@ -22,6 +22,13 @@ def frontend(
     weights: Annotated[
         Path | None, typer.Option(help="checkpoint (default: the shipped weights)")
     ] = None,
+    adapted_weights: Annotated[
+        str,
+        typer.Option(
+            help="weights fine-tuned on a real log, scored on it beside --weights "
+            "(default: the shipped gpc_carmen.pt; 'none' to skip)"
+        ),
+    ] = "shipped",
     pairs: Annotated[int, typer.Option(help="overlapping simulated pairs per world")] = 40,
     real_pairs: Annotated[int, typer.Option(help="relations sampled from the log (0 = all)")] = 300,
     lidar3d_pairs: Annotated[int, typer.Option(help="lidar3d pairs (0 = skip)")] = 12,
@@ -37,10 +44,11 @@ def frontend(
       gpc bench frontend --json
       gpc bench frontend --real carmen:intel --real-pairs 0 --json
       gpc bench frontend --weights my.pt --real none --pairs 10
+      gpc bench frontend --adapted-weights none --json
     """
     import torch
 
-    from frontend_model.train import load_checkpoint, load_default_model
+    from frontend_model.train import load_adapted_model, load_checkpoint, load_default_model
     from gpc_server.frontend.bench import BenchSettings, bench_frontend
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -48,6 +56,13 @@ def frontend(
     try:
         cfg = load(config)
         model = load_default_model() if weights is None else load_checkpoint(weights)[0]
+        adapted = None
+        if real.lower() != "none" and adapted_weights.lower() != "none":
+            if adapted_weights == "shipped":
+                adapted = load_adapted_model()
+            else:
+                adapted_model, payload = load_checkpoint(adapted_weights)
+                adapted = (adapted_model, dict(payload.get("provenance", {})))
         settings = BenchSettings(
             pairs_per_world=pairs,
             real=None if real.lower() == "none" else real,
@@ -56,7 +71,7 @@ def frontend(
             speed_threads=threads,
             seed=seed,
         )
-        result = bench_frontend(model, cfg, settings).to_json()
+        result = bench_frontend(model, cfg, settings, adapted).to_json()
     except (GPCError, ValueError) as exc:
         fail(exc)
     typer.echo(json.dumps(result) if as_json else json.dumps(result, indent=2))

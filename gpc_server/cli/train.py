@@ -5,12 +5,16 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from api.errors import GPCError
 from gpc_server.cli import ConfigOpt, app, fail, load
+
+if TYPE_CHECKING:
+    from gpc_server.config import GPCConfig
+    from gpc_server.frontend.trainer import FitResult
 
 
 @app.command()
@@ -25,6 +29,16 @@ def train(
         typer.Option(
             help="gpc, or an ablation: no_perceiver, no_gumbel, no_gestalt (model.variant)"
         ),
+    ] = None,
+    adapt: Annotated[
+        str | None,
+        typer.Option(
+            help="fine-tune on a real laser log instead (carmen:NAME), self-supervised from its "
+            "odometry (model.train.adapt)"
+        ),
+    ] = None,
+    init: Annotated[
+        Path | None, typer.Option(help="--adapt: the weights to start from (default: shipped)")
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print the metrics as JSON")] = False,
     config: ConfigOpt = None,
@@ -41,12 +55,21 @@ def train(
       gpc train --quick --out /tmp/quick.pt --json
       gpc train --variant no_perceiver --out frontend_model/weights/gpc_no_perceiver.pt
       GPC_MODEL__TRAIN__STEPS=500 gpc train --out small.pt
+      gpc train --adapt carmen:intel --out frontend_model/weights/gpc_carmen.pt
+
+    With --adapt the shipped weights (or --init) are fine-tuned on the first 60 % of a real
+    laser log, labelled by its odometry (never by its relations); --steps sets
+    model.train.adapt.steps. The checkpoint names the log and the last scan it used.
     """
     from gpc_server.frontend.trainer import fit
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     try:
         cfg = load(config)
+        if adapt is not None:
+            result = _adapt(cfg, adapt, init, seed, steps, quick=quick, out=out, threads=threads)
+            _report(result.metrics, out, as_json)
+            return
         train_cfg = cfg.model.train.model_copy(
             update={k: v for k, v in {"seed": seed, "steps": steps}.items() if v is not None}
         )
@@ -58,7 +81,38 @@ def train(
         result = fit(model_cfg, quick=quick, checkpoint=out, threads=threads)
     except (GPCError, ValueError) as exc:
         fail(exc)
+    _report(result.metrics, out, as_json)
+
+
+def _adapt(
+    cfg: GPCConfig,
+    log_name: str,
+    init: Path | None,
+    seed: int | None,
+    steps: int | None,
+    *,
+    quick: bool,
+    out: Path,
+    threads: int,
+) -> FitResult:
+    """`gpc train --adapt`: the shipped weights (or `init`) fine-tuned on `log_name`."""
+    from frontend_model.train import load_checkpoint, load_default_model
+    from gpc_server.frontend.trainer import adapt
+
+    if not log_name.startswith("carmen:"):
+        raise ValueError(f"--adapt {log_name!r}: give a real laser log as carmen:NAME")
+    model = load_default_model() if init is None else load_checkpoint(init)[0]
+    tr = cfg.model.train
+    adapt_cfg = tr.adapt.model_copy(update={} if steps is None else {"steps": steps})
+    train_cfg = tr.model_copy(
+        update={"adapt": adapt_cfg} | ({} if seed is None else {"seed": seed})
+    )
+    cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update={"train": train_cfg})})
+    return adapt(model, log_name, cfg, quick=quick, checkpoint=out, threads=threads)
+
+
+def _report(metrics: dict[str, float], out: Path, as_json: bool) -> None:
     if as_json:
-        typer.echo(json.dumps(result.metrics, indent=2))
+        typer.echo(json.dumps(metrics, indent=2))
     else:
-        typer.echo(f"wrote {out}: " + " ".join(f"{k}={v:.4g}" for k, v in result.metrics.items()))
+        typer.echo(f"wrote {out}: " + " ".join(f"{k}={v:.4g}" for k, v in metrics.items()))

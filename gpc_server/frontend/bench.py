@@ -10,7 +10,9 @@ real relations of a CARMEN log, and the front-end's speed. Returns a `FrontendBe
   Scan Context gives yaw only: its pose is (0, 0, yaw).
 - Radio (under `radio`): GPC's receiver displacement in the beacon frame against the truth.
 - Real (under `real`): a seeded sample of the log's relations (scan at t1, scan at t2, true
-  T_1_2); GPC + ICP; success = within `ICP_OK_M` and `ICP_OK_DEG` of the relation.
+  T_1_2); GPC + ICP; success = within `ICP_OK_M` and `ICP_OK_DEG` of the relation. Under
+  `real_adapted` the same for the weights fine-tuned on the log's odometry (`gpc train
+  --adapt`); `held_out` in both: only relations whose scans the fine-tune never saw.
 - Speed (under `speed`, `speed_threads` torch threads): batched encoding, one pair search, all 15
   pairs of 6 agents; the same for radio.
 
@@ -89,6 +91,7 @@ class FrontendBench:
     radio: dict[str, Any] = field(default_factory=dict)
     lidar3d: dict[str, Any] = field(default_factory=dict)
     real: dict[str, Any] = field(default_factory=dict)
+    real_adapted: dict[str, Any] = field(default_factory=dict)
     speed: dict[str, Any] = field(default_factory=dict)
     settings: dict[str, Any] = field(default_factory=dict)
 
@@ -213,16 +216,37 @@ def bench_lidar3d(cal: Calibrator, settings: BenchSettings) -> dict[str, Any]:
     return {**_gpc_poses(planar, pairs), "input": "planar", "rows": _gpc_poses(cal, pairs)}
 
 
-def bench_real(cal: Calibrator, name: str, cfg: GPCConfig, settings: BenchSettings) -> dict:
-    """GPC + ICP on the relations of a CARMEN log (`carmen:NAME`)."""
+def bench_real(
+    cal: Calibrator, name: str, cfg: GPCConfig, settings: BenchSettings, after_index: int = 0
+) -> dict:
+    """GPC + ICP on the relations of a CARMEN log (`carmen:NAME`): a seeded sample of all of
+    them, and under `held_out` one of those whose two scans both come at or after scan
+    `after_index` (the scans a fine-tune on the log never saw, `gpc train --adapt`)."""
     from gpc_server.datasets.carmen import load_carmen_log, load_carmen_relations
 
     log_name = name.partition(":")[2] or name
     data = load_carmen_log(log_name, cfg)
     rel = load_carmen_relations(log_name, cfg, data)
-    order = np.random.default_rng(settings.seed).permutation(len(rel.index_a))
-    if settings.real_pairs:
-        order = order[: settings.real_pairs]
+
+    def sample(candidates: np.ndarray) -> np.ndarray:
+        order = candidates[np.random.default_rng(settings.seed).permutation(len(candidates))]
+        return order[: settings.real_pairs] if settings.real_pairs else order
+
+    everything = sample(np.arange(len(rel.index_a)))
+    held = np.flatnonzero(np.minimum(rel.index_a, rel.index_b) >= after_index)
+    return {
+        "log": name,
+        "relations": len(rel.index_a),
+        **_real_scores(cal, data, rel, everything),
+        "held_out": {
+            "after_index": after_index,
+            "relations": len(held),
+            **_real_scores(cal, data, rel, sample(held)),
+        },
+    }
+
+
+def _real_scores(cal: Calibrator, data: Any, rel: Any, order: np.ndarray) -> dict[str, Any]:
     T_hat, T_icp, T_true = [], [], []
     for k in order:
         a, b = data.ranges_m[rel.index_a[k]], data.ranges_m[rel.index_b[k]]
@@ -230,20 +254,18 @@ def bench_real(cal: Calibrator, name: str, cfg: GPCConfig, settings: BenchSettin
         T_hat.append(est)
         T_icp.append(_icp(a, b, data.sensor, est))
         T_true.append(rel.T_a_b[k])
-    before = score_poses(np.array(T_hat), np.array(T_true))
+    before = score_poses(np.array(T_hat).reshape(-1, 3), np.array(T_true).reshape(-1, 3))
     icp_ok = [t if t is not None else np.full(3, np.nan) for t in T_icp]
-    after = score_poses(np.array(icp_ok), np.array(T_true), T_icp)
+    after = score_poses(np.array(icp_ok).reshape(-1, 3), np.array(T_true).reshape(-1, 3), T_icp)
     dist = np.linalg.norm(rel.T_a_b[order, :2], axis=1)
     return {
-        "log": name,
         "pairs": len(order),
-        "relations": len(rel.index_a),
         "success_frac": after.icp_success_frac,
         "trans_err_median_m": _nanmedian_err(icp_ok, T_true, "trans"),
         "yaw_err_median_deg": _nanmedian_err(icp_ok, T_true, "yaw"),
         "before_icp_trans_err_median_m": before.trans_err_median_m,
         "before_icp_yaw_err_median_deg": before.yaw_err_median_deg,
-        "relation_dist_median_m": float(np.median(dist)),
+        "relation_dist_median_m": float(np.median(dist)) if len(dist) else None,
     }
 
 
@@ -293,9 +315,15 @@ def bench_speed(cal: Calibrator, settings: BenchSettings) -> dict[str, Any]:
 
 
 def bench_frontend(
-    model: GPCModel, cfg: GPCConfig, settings: BenchSettings = BenchSettings()
+    model: GPCModel,
+    cfg: GPCConfig,
+    settings: BenchSettings = BenchSettings(),
+    adapted: tuple[GPCModel, dict[str, Any]] | None = None,
 ) -> FrontendBench:
-    """The whole benchmark (see the module docstring)."""
+    """The whole benchmark (see the module docstring). `adapted`: weights fine-tuned on a real
+    log and their checkpoint's provenance (`load_adapted_model`), scored on the real relations
+    beside `model` (under `real_adapted`); both `held_out` parts hold the relations after the
+    last scan the fine-tune used, when it used this log (else all of them)."""
     cal = Calibrator(model=model, seed=settings.seed)
     result = FrontendBench(settings=dict(settings.__dict__))
     started = time.perf_counter()
@@ -305,7 +333,16 @@ def bench_frontend(
     if settings.lidar3d_pairs:
         result.lidar3d = bench_lidar3d(cal, settings)
     if settings.real:
-        result.real = bench_real(cal, settings.real, cfg, settings)
+        after = 0
+        if adapted is not None and adapted[1].get("adapted_on") == settings.real:
+            after = int(adapted[1]["until_index"])
+        result.real = bench_real(cal, settings.real, cfg, settings, after_index=after)
+        if adapted is not None:
+            cal_adapted = Calibrator(model=adapted[0], seed=settings.seed)
+            result.real_adapted = {
+                "adapted_on": adapted[1].get("adapted_on"),
+                **bench_real(cal_adapted, settings.real, cfg, settings, after_index=after),
+            }
         log.info("real pairs done in %.0f s", time.perf_counter() - started)
     result.speed = bench_speed(cal, settings)
     return result

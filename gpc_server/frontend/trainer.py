@@ -3,6 +3,10 @@
 After training, the place-recognition threshold is calibrated (best F1) on labelled pairs of
 validation runs (`VALIDATION_SEEDS`, disjoint from the training runs and from the benchmark's),
 and pose errors are measured there; both go into the checkpoint's config and metrics.
+
+`adapt` fine-tunes trained weights on a real laser log (`gpc train --adapt carmen:NAME`),
+self-supervised from the log's odometry (`training_data.odometry_pairs`), and validates on the
+same simulated validation runs: the log's relations are never read here.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from frontend_model.calibrator import Calibrator, observe
 from frontend_model.config import ModelConfig
 from frontend_model.model import GPCModel
 from frontend_model.train import TrainResult, save_checkpoint, train
+from gpc_server.config import GPCConfig
 from gpc_server.frontend.evaluation import best_f1_threshold, precision_recall, score_poses
 from gpc_server.frontend.training_data import (
     QUICK_PLAN,
@@ -26,8 +31,10 @@ from gpc_server.frontend.training_data import (
     WORLDS,
     DataPlan,
     LabelledPairs,
+    odometry_pairs,
     sample_pairs,
     simulate_keyframes,
+    to_batches,
     training_batches,
 )
 
@@ -110,4 +117,84 @@ def fit(
     log.info("validation %s", " ".join(f"{k}={v:.3f}" for k, v in val.items()))
     if checkpoint is not None:
         save_checkpoint(checkpoint, model=model, metrics=metrics, losses=result.losses)
+    return FitResult(model=model, metrics=metrics, losses=result.losses)
+
+
+def adapt(
+    init: GPCModel,
+    log_name: str,
+    cfg: GPCConfig,
+    *,
+    quick: bool = False,
+    checkpoint: str | Path | None = None,
+    threads: int = 2,
+) -> FitResult:
+    """Fine-tune `init` on the laser log `carmen:NAME` (`model.train.adapt`), validate on the
+    simulated validation runs, recalibrate the place threshold, write the checkpoint.
+
+    The checkpoint's provenance names the log and the last scan the fine-tune used
+    (`until_index`), so `gpc bench frontend` can score it on the relations after that scan.
+    """
+    from gpc_server.datasets.carmen import load_carmen_log
+
+    torch.set_num_threads(threads)
+    started = time.perf_counter()
+    name = log_name.partition(":")[2] or log_name
+    settings = cfg.model.train.adapt
+    tr = cfg.model.train.model_copy(update={"steps": settings.steps, "lr": settings.lr})
+    # a fine-tune: the temperature stays where the main training ended (`AdaptSettings`)
+    config = init.config.model_copy(
+        update={"train": tr, "gumbel_tau_start": init.config.gumbel_tau_end}
+    )
+    log_ = load_carmen_log(name, cfg)
+    until = int(settings.until_frac * len(log_.scan_stamps_s))
+    rng = np.random.default_rng(tr.seed)
+    real = to_batches(
+        odometry_pairs(
+            log_,
+            rng,
+            count=64 if quick else settings.pairs,
+            until_index=until,
+            max_gap_scans=settings.max_gap_scans,
+            max_dist_m=settings.max_dist_m,
+        ),
+        tr.batch_size,
+    )
+    plan = QUICK_PLAN
+    if not quick:
+        plan = DataPlan(
+            lidar2d_runs=settings.sim_runs, radio_runs=1, lidar3d_runs=0, batches_per_run=20
+        )
+    sim = training_batches(seed=tr.seed + 1, batch_size=tr.batch_size, plan=plan)
+    if not real or not sim:
+        raise ValueError(f"carmen:{name} gave {len(real)} odometry batches: too few scans")
+    steps = tr.quick_steps if quick else tr.steps
+    # real and simulated batches in turn
+    batches = [
+        real[k // 2 % len(real)] if k % 2 == 0 else sim[k // 2 % len(sim)] for k in range(steps)
+    ]
+    log.info(
+        "%d real and %d simulated batches in %.1f s",
+        len(real),
+        len(sim),
+        time.perf_counter() - started,
+    )
+    result = train(batches, config=config, quick=quick, init=init)
+    threshold, val = validate(result.model, validation_pairs(quick=quick, seed=tr.seed))
+    model = result.model
+    model.config = model.config.model_copy(
+        update={"place_threshold": float(np.clip(threshold, -1, 1))}
+    )
+    metrics = result.metrics | val | {"total_seconds": time.perf_counter() - started}
+    provenance: dict[str, str | int | float] = {
+        "adapted_on": f"carmen:{name}",
+        "until_index": until,
+        "until_stamp_s": float(log_.scan_stamps_s[until - 1]),
+        "real_pairs": int(sum(len(b.T_a_b) for b in real)),
+    }
+    log.info("validation %s", " ".join(f"{k}={v:.3f}" for k, v in val.items()))
+    if checkpoint is not None:
+        save_checkpoint(
+            checkpoint, model=model, metrics=metrics, losses=result.losses, provenance=provenance
+        )
     return FitResult(model=model, metrics=metrics, losses=result.losses)

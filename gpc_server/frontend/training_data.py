@@ -10,6 +10,9 @@ taste, not of the method. The true pose is T_a_b = T_world_a^-1 T_world_b (the s
 agent's origin in the simulator). Radio pairs also carry the receivers' positions in the beacon
 frame (the world frame of the simulator), which trains the radio form of eq. (14).
 
+A real laser log gives pairs too, for `gpc train --adapt` (`odometry_pairs`): nearby scans of
+its first part, labelled with the log's own odometry, never with its relations.
+
 Seeds: training uses `TRAIN_SEEDS`, its validation `VALIDATION_SEEDS`; the benchmark uses
 `BENCH_SEEDS`, which training never sees.
 Everything is seeded: the same arguments give the same pairs.
@@ -25,6 +28,7 @@ import numpy as np
 from api.schemas import Lidar2DParams, Lidar3DParams, RadioParams
 from frontend_model.train import PairBatch
 from gpc_server.config import SimConfig
+from gpc_server.datasets.carmen import CarmenLog
 from gpc_server.runlog import RunLog
 from gpc_server.sim import simulate
 from gpc_server.sim.sensors import walls_crossed
@@ -245,3 +249,41 @@ def training_batches(
                 batches += made
     order = rng.permutation(len(batches))
     return [batches[k] for k in order]
+
+
+def odometry_pairs(
+    log_: CarmenLog,
+    rng: np.random.Generator,
+    *,
+    count: int,
+    until_index: int,
+    max_gap_scans: int,
+    max_dist_m: float,
+) -> LabelledPairs:
+    """Self-supervised pairs of a real laser log: `count` draws of scan i and scan j = i + 1..
+    `max_gap_scans`, both before `until_index`, kept where the odometry moved at most
+    `max_dist_m` between them; T_a_b is the odometry's relative pose (the laser is at the
+    odometry frame's origin in CARMEN logs such as the Intel lab's), a or b first at random.
+    Only the odometry labels them: over a few seconds it is good to centimetres, and the log's
+    relations stay for the benchmark."""
+    if until_index <= max_gap_scans + 1:
+        raise ValueError(
+            f"until_index {until_index} leaves no pair of scans {max_gap_scans} apart: use more "
+            "of the log"
+        )
+    i = rng.integers(0, until_index - max_gap_scans, count)
+    j = i + rng.integers(1, max_gap_scans + 1, count)
+    swap = rng.random(count) < 0.5
+    i[swap], j[swap] = j[swap], i[swap].copy()
+    T = relative_poses(log_.odom_xyt[i], log_.odom_xyt[j])
+    keep = np.linalg.norm(T[:, :2], axis=1) <= max_dist_m
+    i, j, T = i[keep], j[keep], T[keep]
+    return LabelledPairs(
+        sensor=log_.sensor,
+        scans_a=log_.ranges_m[i],
+        scans_b=log_.ranges_m[j],
+        T_a_b=T,
+        overlap=np.ones(len(i), bool),
+        xy_a_m=log_.odom_xyt[i, :2],
+        xy_b_m=log_.odom_xyt[j, :2],
+    )

@@ -66,3 +66,21 @@ def test_a_tiny_training_run_lowers_the_loss(tiny_model_config, lidar2d_params):
     batches = [PairBatch(lidar2d_params, *scan_pairs(10 + i, 4, lidar2d_params)) for i in range(2)]
     losses = [h["ce"] for h in train(batches, config=cfg).losses]
     assert np.mean(losses[-5:]) < 0.95 * np.mean(losses[:5])
+
+
+def test_a_fine_tune_starts_from_the_given_weights_and_leaves_them(
+    tiny_model_config, lidar_batches
+):
+    base = train(lidar_batches, config=tiny_model_config, quick=True).model
+    before = {k: v.clone() for k, v in base.state_dict().items()}
+    slow = tiny_model_config.model_copy(
+        update={"train": tiny_model_config.train.model_copy(update={"lr": 1e-9})}
+    )
+    tuned = train(lidar_batches, config=slow, quick=True, init=base).model
+    fresh = train(lidar_batches, config=slow, quick=True).model
+    for k, v in base.state_dict().items():
+        assert torch.equal(v, before[k])  # init is not trained in place
+    tuned_sd, fresh_sd = tuned.state_dict(), fresh.state_dict()
+    gap_tuned = max(float((tuned_sd[k] - v).abs().max()) for k, v in before.items())
+    gap_fresh = max(float((fresh_sd[k] - v).abs().max()) for k, v in before.items())
+    assert gap_tuned < 1e-6 < gap_fresh

@@ -61,3 +61,59 @@ def test_fov_crop_keeps_only_front_beams_and_the_pose():
     )
     assert (cut.scans_a[0] > 0).sum() == 181 and cut.scans_a[0, 0] == 0.0  # beam 0 looks back
     np.testing.assert_array_equal(cut.T_a_b, batch.T_a_b)
+
+
+def _odometry_log(n: int = 400):
+    from api.schemas import Lidar2DParams
+    from gpc_server.datasets.carmen import CarmenLog
+
+    rng = np.random.default_rng(3)
+    steps = np.column_stack(
+        [rng.uniform(0, 0.05, n), rng.normal(0, 0.01, n), rng.normal(0, 0.05, n)]
+    )
+    xyt = np.zeros((n, 3))
+    for k in range(1, n):  # a drive: forward steps in the body frame, small turns
+        c, s = np.cos(xyt[k - 1, 2]), np.sin(xyt[k - 1, 2])
+        dx, dy, dth = steps[k]
+        xyt[k] = xyt[k - 1] + [c * dx - s * dy, s * dx + c * dy, dth]
+    ranges = np.arange(n, dtype=np.float64)[:, None] + np.zeros((n, 180))  # scan k: all k
+    sensor = Lidar2DParams(num_beams=180, angle_min_rad=-np.pi / 2, angle_increment_rad=np.pi / 179)
+    return CarmenLog("toy", sensor, np.arange(n) * 0.2, ranges, xyt)
+
+
+def test_odometry_pairs_are_labelled_by_the_odometry_before_the_cut():
+    from gpc_server.frontend.training_data import odometry_pairs
+
+    log_ = _odometry_log()
+    p = odometry_pairs(
+        log_, np.random.default_rng(0), count=500, until_index=300, max_gap_scans=20, max_dist_m=0.6
+    )
+    i, j = p.scans_a[:, 0].astype(int), p.scans_b[:, 0].astype(int)  # the toy scans name themselves
+    assert len(i) > 100 and p.overlap.all()
+    assert max(i.max(), j.max()) < 300 and np.all((np.abs(j - i) >= 1) & (np.abs(j - i) <= 20))
+    assert (i > j).any() and (i < j).any()  # a or b first
+    assert np.linalg.norm(p.T_a_b[:, :2], axis=1).max() <= 0.6
+    # scan a's odometry pose composed with the label is scan b's odometry pose
+    a, b, t = log_.odom_xyt[i], log_.odom_xyt[j], p.T_a_b
+    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+    xy = a[:, :2] + np.stack([c * t[:, 0] - s * t[:, 1], s * t[:, 0] + c * t[:, 1]], 1)
+    np.testing.assert_allclose(xy, b[:, :2], atol=1e-12)
+    np.testing.assert_allclose(np.sin(a[:, 2] + t[:, 2] - b[:, 2]), 0.0, atol=1e-12)
+    q = odometry_pairs(
+        log_, np.random.default_rng(0), count=500, until_index=300, max_gap_scans=20, max_dist_m=0.6
+    )
+    np.testing.assert_array_equal(p.T_a_b, q.T_a_b)
+
+
+def test_odometry_pairs_refuse_a_cut_that_leaves_no_pair():
+    from gpc_server.frontend.training_data import odometry_pairs
+
+    with pytest.raises(ValueError, match="use more of the log"):
+        odometry_pairs(
+            _odometry_log(),
+            np.random.default_rng(0),
+            count=10,
+            until_index=15,
+            max_gap_scans=20,
+            max_dist_m=1.0,
+        )
