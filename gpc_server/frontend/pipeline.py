@@ -171,9 +171,17 @@ class GPCFrontEnd:
 
     def __post_init__(self) -> None:
         from frontend_model.calibrator import Calibrator
-        from frontend_model.train import load_default_model
+        from frontend_model.train import load_adapted_model, load_checkpoint, load_default_model
 
-        model = self.model or load_default_model()
+        model = self.model
+        if model is None:
+            weights = self.settings.weights
+            if weights == "main":
+                model = load_default_model()
+            elif weights == "adapted":
+                model = load_adapted_model()[0]
+            else:
+                model = load_checkpoint(weights)[0]
         if self.variant is not None:
             model.config = model.config.model_copy(update={"variant": self.variant})
         # lidar3d: the horizontal slice through the lidar2d encoder (`observe_planar`; measured

@@ -111,6 +111,10 @@ class FrameHypothesisSettings(_Settings):
 
 
 class FrontEndSettings(_Settings):
+    # the checkpoint the front-end runs: "main" (the shipped `gpc.pt`), "adapted" (the shipped
+    # `gpc_carmen.pt`, fine-tuned on the Intel lab laser's odometry, `gpc train --adapt`), or a
+    # path to one `gpc train` wrote
+    weights: str = "main"
     keyframe_every_s: float = 2.0
     window: int = 40  # keyframes kept per agent
     top_k: int = 2  # pairs queued per new keyframe, best cosine first

@@ -219,3 +219,25 @@ def test_ranged_pairs_count_thinned_ranges_of_unordered_pairs():
     packets += [packet("c", 0.0, "a"), packet("c", 0.6, "a")]
     assert ranged_pairs(packets, 0.5, 4) == {frozenset(("a", "b"))}
     assert ranged_pairs(packets, 0.5, 2) == {frozenset(("a", "b")), frozenset(("a", "c"))}
+
+
+def test_frontend_weights_pick_the_checkpoint_the_front_end_runs(tmp_path):
+    import torch
+
+    from api.errors import ModelError
+    from frontend_model.train import ADAPTED_WEIGHTS, DEFAULT_WEIGHTS
+    from gpc_server.frontend.settings import FrontEndSettings
+
+    def weights_of(setting: str) -> dict:
+        fe = GPCFrontEnd(GPCConfig(frontend=FrontEndSettings(weights=setting)))
+        return fe.calibrator.model.state_dict()
+
+    main = torch.load(DEFAULT_WEIGHTS, weights_only=True)["state_dict"]
+    adapted = torch.load(ADAPTED_WEIGHTS, weights_only=True)["state_dict"]
+    key = "bytes.proj.lidar2d.weight"
+    assert key in main and not torch.equal(main[key], adapted[key])
+    assert torch.equal(weights_of("main")[key], main[key])
+    assert torch.equal(weights_of("adapted")[key], adapted[key])
+    assert torch.equal(weights_of(str(ADAPTED_WEIGHTS))[key], adapted[key])
+    with pytest.raises(ModelError, match="cannot read checkpoint"):
+        weights_of(str(tmp_path / "missing.pt"))
