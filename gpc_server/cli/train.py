@@ -67,6 +67,8 @@ def train(
     try:
         cfg = load(config)
         if adapt is not None:
+            if variant is not None:
+                raise ValueError("--adapt fine-tunes --init's weights as they are: drop --variant")
             result = _adapt(cfg, adapt, init, seed, steps, quick=quick, out=out, threads=threads)
             _report(result.metrics, out, as_json)
             return

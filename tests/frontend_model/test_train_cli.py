@@ -62,3 +62,10 @@ def test_gpc_train_adapt_wants_a_carmen_log(tmp_path):
     result = CliRunner().invoke(app, args)
     assert result.exit_code != 0
     assert "carmen:NAME" in result.output and not (tmp_path / "x.pt").exists()
+
+
+def test_gpc_train_adapt_refuses_a_variant(tmp_path):
+    args = ["train", "--adapt", "carmen:intel", "--variant", "no_gumbel", "--quick"]
+    result = CliRunner().invoke(app, args + ["--out", str(tmp_path / "x.pt")])
+    assert result.exit_code != 0
+    assert "drop --variant" in result.output and not (tmp_path / "x.pt").exists()
