@@ -58,6 +58,7 @@ from graph.odometry_chain import (
 )
 from graph.types import (
     WORLD_FRAME,
+    LatestPose,
     MergeInfo,
     MergeState,
     PoseEstimate,
@@ -1456,6 +1457,28 @@ class FleetGraph:
         return estimates
 
     @_journaled
+    def latest_poses(self) -> dict[str, LatestPose]:
+        """Latest pose of every agent, as `latest_estimates` gives it, without the covariances.
+
+        What a new scan needs (where its agent is, in which frame). The joint marginal of the
+        agents' latest keys is most of what `latest_estimates` costs: on a 120 s radio run with
+        the map, 5.3 of the 22.4 s the fleet's stamps took (a profile, session 18).
+        """
+        self.update()
+        zero = np.zeros((3, 3))
+        out = {}
+        for agent in self._agents.values():
+            at_keyframe = from_arrays(as_xyt(self._estimate(agent.latest_key)), zero)
+            T = compose_increments(at_keyframe, self._state.pending_of(agent.index))
+            out[agent.agent_id] = LatestPose(
+                agent_id=agent.agent_id,
+                stamp_s=self._state.last_us(agent.index) * 1e-6,
+                xyt=np.array(T[:3]),
+                frame=agent.frame,
+            )
+        return out
+
+    @_journaled
     def trajectory(self, agent_id: str) -> Trajectory:
         """Smoothed keyframe poses of one agent (per-key reads, never the whole estimate)."""
         agent = self._agent(agent_id)
@@ -1712,6 +1735,7 @@ JOURNALED_METHODS = frozenset(
         "add_range_bearing",
         "update",
         "latest_estimates",
+        "latest_poses",
         "trajectory",
         "keyframe_covariances",
         "batch_problem",

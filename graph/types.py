@@ -125,6 +125,16 @@ class PoseEstimate:
 
 
 @dataclass(frozen=True)
+class LatestPose:
+    """Latest pose of one agent in `frame`, without its covariance (`FleetGraph.latest_poses`)."""
+
+    agent_id: str
+    stamp_s: float
+    xyt: np.ndarray
+    frame: str
+
+
+@dataclass(frozen=True)
 class Trajectory:
     """Keyframe poses of one agent: stamps_s (N,), xyt (N, 3), in `frame`."""
 

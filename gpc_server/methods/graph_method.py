@@ -329,7 +329,7 @@ class GraphEstimator:
                 self._apply_inter_agent(p, stamp_s, here)
         self._graph.update()
         if self._use_icp or self._frontend is not None or self._fusion.use_map:
-            estimates = self._graph.latest_estimates()
+            estimates = self._graph.latest_poses()  # a scan needs where, not how sure
             for p in ordered:
                 if p.scan is not None:
                     self._apply_scan(p, stamp_s, estimates)

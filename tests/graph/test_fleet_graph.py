@@ -460,3 +460,20 @@ def test_latest_estimate_between_keyframes_is_keyframe_composed_with_odometry() 
     assert graph.counts()["keyframes"] == 1
     assert_poses_close(estimate.xyt, np.array([T.x(), T.y(), T.theta()]), atol=1e-12)
     np.testing.assert_allclose(estimate.cov_xyt, P, rtol=1e-9, atol=1e-15)
+
+
+def test_latest_poses_are_the_latest_estimates_without_covariances(
+    two_agent_square: Scenario, noisy_odometry: np.ndarray
+) -> None:
+    graph = FleetGraph()
+    graph.add_agent("a", two_agent_square.truth["a"][0])
+    graph.add_agent("b", two_agent_square.truth["b"][0])
+    rng = np.random.default_rng(4)
+    feed(graph, two_agent_square, odom_sigmas=noisy_odometry, range_sigma_m=0.1, rng=rng)
+    poses, estimates = graph.latest_poses(), graph.latest_estimates()
+    assert set(poses) == set(estimates) == {"a", "b"}
+    for agent_id, pose in poses.items():
+        est = estimates[agent_id]
+        assert np.array_equal(pose.xyt, est.xyt)  # bit for bit, pending odometry included
+        assert (pose.stamp_s, pose.frame) == (est.stamp_s, est.frame)
+    assert graph.counts()["keyframes"] < len(two_agent_square.stamps_s)  # some odometry pending

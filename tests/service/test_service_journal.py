@@ -208,10 +208,10 @@ def test_the_graph_of_an_icp_fleet_rebuilt_from_its_journal_is_the_live_graph_bi
     three_agent_fleet: RunLog,
 ) -> None:
     """No ICP runs in the rebuild (its outcomes are in the journal), so here equality is exact;
-    readouts replay in full, marginals included."""
+    readouts replay in full (the poses each stamp's scans read)."""
     est = fed("odom-range-icp", three_agent_fleet, len(three_agent_fleet.packets))
     journal = est._graph.journal()
-    assert {"latest_estimates", "add_step", "update"} <= {e[0] for e in journal}
+    assert {"latest_poses", "add_step", "update"} <= {e[0] for e in journal}
     rebuilt = FleetGraph.from_journal(journal, est._graph.config)
     assert [e[0] for e in rebuilt.journal()] == [e[0] for e in journal]
     assert_same_graph(rebuilt, est._graph, list(three_agent_fleet.agents))
