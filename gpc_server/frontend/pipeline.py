@@ -133,7 +133,7 @@ class GPCFrontEnd:
     variant: str | None = None  # an ablation at inference: "no_gumbel" or "no_gestalt"
     # graph frame of an agent; same frame = nothing left to associate (GPCEstimator sets it)
     frame_of: Callable[[str], str] = own_frame
-    # agent -> current estimate (`graph.types.PoseEstimate`), for radio factors (GPCEstimator)
+    # agent -> latest pose and frame (`graph.types.LatestPose`; GPCEstimator sets it)
     estimates: Callable[[], dict[str, Any]] = dict
     evidence: FleetEvidence = field(default_factory=FleetEvidence)
     counts: dict[str, int] = field(default_factory=dict)
@@ -822,7 +822,7 @@ class GPCEstimator(GraphEstimator):
         return self.graph.merge_info(agent_id).frame
 
     def _graph_estimates(self) -> dict[str, Any]:
-        return dict(self.graph.latest_estimates())
+        return dict(self.graph.latest_poses())  # the front-end reads poses and frames only
 
     def add_agent(self, spec: AgentSpec) -> None:
         super().add_agent(spec)
