@@ -22,6 +22,7 @@ from __future__ import annotations
 import io
 import logging
 import math
+import pickle  # for its error type only: checkpoints load with weights_only=True
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -289,7 +290,13 @@ def load_checkpoint(source: str | Path | BinaryIO) -> tuple[GPCModel, dict]:
     """Rebuild the model with the config it was trained with; returns (model, payload)."""
     try:
         payload = torch.load(source, weights_only=True, map_location="cpu")
-    except (OSError, RuntimeError, io.UnsupportedOperation) as exc:
+    except (
+        OSError,
+        RuntimeError,
+        io.UnsupportedOperation,
+        pickle.UnpicklingError,
+        EOFError,
+    ) as exc:
         raise ModelError(f"cannot read checkpoint {source!r}: {exc}") from exc
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise ModelError(f"{source!r} is not a GPC checkpoint of format {CHECKPOINT_FORMAT}")

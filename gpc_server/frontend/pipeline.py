@@ -71,10 +71,12 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from api.errors import ModelError
 from api.schemas import (
     AgentSpec,
     Lidar2DParams,
@@ -180,8 +182,13 @@ class GPCFrontEnd:
                 model = load_default_model()
             elif weights == "adapted":
                 model = load_adapted_model()[0]
-            else:
+            elif Path(weights).is_file():
                 model = load_checkpoint(weights)[0]
+            else:
+                raise ModelError(
+                    f"frontend.weights={weights!r} is neither 'main', 'adapted' nor a checkpoint "
+                    "file: set GPC_FRONTEND__WEIGHTS to one of those"
+                )
         if self.variant is not None:
             model.config = model.config.model_copy(update={"variant": self.variant})
         # lidar3d: the horizontal slice through the lidar2d encoder (`observe_planar`; measured

@@ -239,5 +239,8 @@ def test_frontend_weights_pick_the_checkpoint_the_front_end_runs(tmp_path):
     assert torch.equal(weights_of("main")[key], main[key])
     assert torch.equal(weights_of("adapted")[key], adapted[key])
     assert torch.equal(weights_of(str(ADAPTED_WEIGHTS))[key], adapted[key])
-    with pytest.raises(ModelError, match="cannot read checkpoint"):
+    with pytest.raises(ModelError, match="neither 'main', 'adapted' nor a checkpoint file"):
         weights_of(str(tmp_path / "missing.pt"))
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ModelError, match="cannot read checkpoint"):
+        weights_of(str(tmp_path / "junk.pt"))
