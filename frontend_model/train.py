@@ -340,3 +340,16 @@ def load_adapted_model() -> tuple[GPCModel, dict]:
         )
     model, payload = load_checkpoint(ADAPTED_WEIGHTS)
     return model, dict(payload.get("provenance", {}))
+
+
+def load_weights(name: str) -> tuple[GPCModel, dict]:
+    """Weights by name: "main" (`load_default_model`), "adapted" (`load_adapted_model`) or the
+    path of a checkpoint `gpc train` wrote -> (model, the checkpoint's provenance)."""
+    if name == "main":
+        return load_default_model(), {}
+    if name == "adapted":
+        return load_adapted_model()
+    if not Path(name).is_file():
+        raise ModelError(f"{name!r} is neither 'main', 'adapted' nor a checkpoint file")
+    model, payload = load_checkpoint(name)
+    return model, dict(payload.get("provenance", {}))

@@ -48,7 +48,7 @@ def frontend(
     """
     import torch
 
-    from frontend_model.train import load_adapted_model, load_checkpoint, load_default_model
+    from frontend_model.train import load_checkpoint, load_default_model, load_weights
     from gpc_server.frontend.bench import BenchSettings, bench_frontend
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -58,11 +58,7 @@ def frontend(
         model = load_default_model() if weights is None else load_checkpoint(weights)[0]
         adapted = None
         if real.lower() != "none" and adapted_weights.lower() != "none":
-            if adapted_weights == "shipped":
-                adapted = load_adapted_model()
-            else:
-                adapted_model, payload = load_checkpoint(adapted_weights)
-                adapted = (adapted_model, dict(payload.get("provenance", {})))
+            adapted = load_weights("adapted" if adapted_weights == "shipped" else adapted_weights)
         settings = BenchSettings(
             pairs_per_world=pairs,
             real=None if real.lower() == "none" else real,

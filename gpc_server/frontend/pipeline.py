@@ -71,7 +71,6 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -173,22 +172,14 @@ class GPCFrontEnd:
 
     def __post_init__(self) -> None:
         from frontend_model.calibrator import Calibrator
-        from frontend_model.train import load_adapted_model, load_checkpoint, load_default_model
+        from frontend_model.train import load_weights
 
         model = self.model
         if model is None:
-            weights = self.settings.weights
-            if weights == "main":
-                model = load_default_model()
-            elif weights == "adapted":
-                model = load_adapted_model()[0]
-            elif Path(weights).is_file():
-                model = load_checkpoint(weights)[0]
-            else:
-                raise ModelError(
-                    f"frontend.weights={weights!r} is neither 'main', 'adapted' nor a checkpoint "
-                    "file: set GPC_FRONTEND__WEIGHTS to one of those"
-                )
+            try:
+                model = load_weights(self.settings.weights)[0]
+            except ModelError as exc:
+                raise ModelError(f"frontend.weights (GPC_FRONTEND__WEIGHTS): {exc}") from exc
         if self.variant is not None:
             model.config = model.config.model_copy(update={"variant": self.variant})
         # lidar3d: the horizontal slice through the lidar2d encoder (`observe_planar`; measured
