@@ -51,6 +51,39 @@ def test_relations_across_unmerged_frames_are_counted_not_scored() -> None:
     res = relation_errors(est, keys, np.array([0, 0]), np.array([1, 2]), np.zeros((2, 3)))
     assert res.to_json()["relations_used"] == 1
     assert res.unscored == 1
+    by_pair = res.to_json()["by_pair"]
+    assert by_pair["r0"]["scored"] == 1 and by_pair["r0"]["trans_err_mean_m"] == 0.0
+    assert by_pair["r0-r1"] == {
+        "relations": 1,
+        "scored": 0,
+        "trans_err_mean_m": None,
+        "trans_err_max_m": None,
+        "rot_err_mean_deg": None,
+    }
+
+
+def test_by_pair_finds_the_one_bent_agent() -> None:
+    """Three agents in one frame; every relation that touches r2 is 0.5 m off: by_pair puts the
+    error on r2 and its pairs, and the pairs' relations add up to the whole."""
+    rng = np.random.default_rng(5)
+    stamps = np.arange(20) * 0.1
+    est = {
+        a: Trajectory(stamps_s=stamps, xyt=np.cumsum(rng.normal(0, 0.2, (20, 3)), axis=0))
+        for a in ("r0", "r1", "r2")
+    }
+    keys = [(a, float(s)) for a in ("r0", "r1", "r2") for s in stamps]
+    xyt = np.array([est[a].xyt[i] for a in ("r0", "r1", "r2") for i in range(20)])
+    a, b = rng.integers(0, 60, 200), rng.integers(0, 60, 200)
+    truth = se2.between(xyt[a], xyt[b])
+    bent = np.array(
+        [(keys[i][0] == "r2") != (keys[j][0] == "r2") for i, j in zip(a, b, strict=True)]
+    )
+    truth[bent, 0] += 0.5
+    by_pair = relation_errors(est, keys, a, b, truth).to_json()["by_pair"]
+    assert sum(p["relations"] for p in by_pair.values()) == 200
+    for name, p in by_pair.items():
+        off = "r2" in name and name != "r2"
+        assert p["trans_err_mean_m"] == pytest.approx(0.5 if off else 0.0, abs=1e-9), name
 
 
 def test_gpc_eval_relations_on_the_intel_log() -> None:
