@@ -1443,9 +1443,7 @@ class FleetGraph:
         joint = self._isam.jointMarginalCovariance(gtsam.KeyVector([a.latest_key for a in agents]))
         estimates = {}
         for agent in agents:
-            key = agent.latest_key
-            at_keyframe = from_arrays(as_xyt(self._estimate(key)), joint.at(key, key))
-            T = compose_increments(at_keyframe, self._state.pending_of(agent.index))
+            T = self._latest(agent, joint.at(agent.latest_key, agent.latest_key))
             estimates[agent.agent_id] = PoseEstimate(
                 agent_id=agent.agent_id,
                 stamp_s=self._state.last_us(agent.index) * 1e-6,
@@ -1468,8 +1466,7 @@ class FleetGraph:
         zero = np.zeros((3, 3))
         out = {}
         for agent in self._agents.values():
-            at_keyframe = from_arrays(as_xyt(self._estimate(agent.latest_key)), zero)
-            T = compose_increments(at_keyframe, self._state.pending_of(agent.index))
+            T = self._latest(agent, zero)
             out[agent.agent_id] = LatestPose(
                 agent_id=agent.agent_id,
                 stamp_s=self._state.last_us(agent.index) * 1e-6,
@@ -1477,6 +1474,12 @@ class FleetGraph:
                 frame=agent.frame,
             )
         return out
+
+    def _latest(self, agent: _Agent, cov_at_keyframe: np.ndarray) -> Increment:
+        """The agent's latest keyframe estimate (with `cov_at_keyframe`) carried through the
+        odometry since it (`compose_increments`)."""
+        at_keyframe = from_arrays(as_xyt(self._estimate(agent.latest_key)), cov_at_keyframe)
+        return compose_increments(at_keyframe, self._state.pending_of(agent.index))
 
     @_journaled
     def trajectory(self, agent_id: str) -> Trajectory:
