@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import io
 import os
+import warnings
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from api.errors import InputError
 from gpc_server import se2
@@ -121,9 +123,23 @@ def yaw_to_quat_xyzw(theta_rad: np.ndarray) -> np.ndarray:
 
 
 def quat_xyzw_to_yaw(quat_xyzw: np.ndarray) -> np.ndarray:
-    """Return the yaw (rad) of quaternions (qx, qy, qz, qw), ZYX convention, any norm."""
-    qx, qy, qz, qw = np.moveaxis(np.asarray(quat_xyzw, dtype=float), -1, 0)
-    return se2.wrap_angle(np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)))
+    """Return the yaw (rad) of quaternions (qx, qy, qz, qw), ZYX convention. A quaternion of any
+    non-zero norm names the rotation of its normalised form (scipy normalises it); a zero or
+    non-finite one is an `InputError`."""
+    q = np.asarray(quat_xyzw, dtype=float)
+    norm = np.linalg.norm(q, axis=-1)
+    bad = ~np.isfinite(norm) | (norm == 0.0)
+    if np.any(bad):
+        i = int(np.argmax(bad.reshape(-1)))
+        raise InputError(
+            f"quaternion {i} (qx, qy, qz, qw) = {q.reshape(-1, 4)[i].tolist()} is not a rotation: "
+            "it must be finite and non-zero"
+        )
+    with warnings.catch_warnings():
+        # a pitch of +-90 deg (gimbal lock) still has a yaw in the ZYX convention
+        warnings.simplefilter("ignore", UserWarning)
+        yaw = Rotation.from_quat(q.reshape(-1, 4)).as_euler("ZYX")[:, 0]
+    return se2.wrap_angle(yaw.reshape(q.shape[:-1]))
 
 
 def write_tum(path_or_file: PathOrFile, traj: Trajectory) -> None:
@@ -173,7 +189,11 @@ def read_tum(path_or_file: PathOrFile, *, frame: str = "world") -> Trajectory:
     if not rows:
         raise InputError(f"{source}: no poses found; a TUM file needs one pose per line")
     data = np.array(rows)  # (T, 8) = stamp x y z qx qy qz qw
-    xyt = np.column_stack([data[:, 1], data[:, 2], quat_xyzw_to_yaw(data[:, 4:8])])
+    try:
+        yaw = quat_xyzw_to_yaw(data[:, 4:8])
+    except InputError as exc:
+        raise InputError(f"{source}: {exc} (counting poses from 0)") from exc
+    xyt = np.column_stack([data[:, 1], data[:, 2], yaw])
     return Trajectory(stamps_s=data[:, 0], xyt=xyt, frame=frame)
 
 

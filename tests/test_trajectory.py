@@ -60,6 +60,20 @@ def test_read_tum_skips_comments_and_takes_yaw_from_any_quaternion() -> None:
     np.testing.assert_allclose(traj.xyt, [[1.0, 2.0, np.pi / 2]], atol=1e-12)
 
 
+def test_read_tum_normalises_a_quaternion_that_is_not_unit() -> None:
+    # 60 deg about z, scaled by 2 and by 1e-3: the rotation, and so the yaw, is the same (the
+    # unit-norm formula 1 - 2 (qy^2 + qz^2) read the first as 106.1 deg, the second as 0)
+    s, c = float(np.sin(np.pi / 6)), float(np.cos(np.pi / 6))
+    text = f"0 0 0 0 0 0 {2 * s!r} {2 * c!r}\n1 0 0 0 0 0 {1e-3 * s!r} {1e-3 * c!r}\n"
+    np.testing.assert_allclose(read_tum(io.StringIO(text)).xyt[:, 2], np.pi / 3, atol=1e-12)
+
+
+def test_read_tum_refuses_a_zero_quaternion_naming_the_pose() -> None:
+    text = "0 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 0\n"
+    with pytest.raises(InputError, match=r"quaternion 1 .* must be finite and non-zero"):
+        read_tum(io.StringIO(text))
+
+
 def test_to_evo_carries_positions_stamps_and_yaw(noisy_circle: Trajectory) -> None:
     evo_traj = to_evo(noisy_circle)
     assert evo_traj.num_poses == len(noisy_circle)
