@@ -55,6 +55,7 @@ from api.schemas import Lidar2DParams, Lidar3DParams
 from frontend_model import scan_context as sc
 from frontend_model.calibrator import Calibrator, observe
 from frontend_model.model import GPCModel
+from gpc_server import se2
 from gpc_server.config import GPCConfig
 from gpc_server.frontend.evaluation import (
     best_f1_threshold,
@@ -596,7 +597,7 @@ def merge_errors(trajectories: dict[str, Any], truth: dict[str, Any]) -> dict[st
     truth (eq. 20); in a shared unknown frame (two or more agents merged with each other, not
     yet with the world) its RMS residual after the rigid alignment of the whole frame's
     positions to the truth. Agents alone in their own frame are left out (nothing merged)."""
-    from gpc_server.metrics import match_poses
+    from gpc_server.metrics import align_xy, match_poses
 
     matched = match_poses(trajectories, truth)
     frames: dict[str, list[Any]] = {}
@@ -614,15 +615,13 @@ def merge_errors(trajectories: dict[str, Any], truth: dict[str, Any]) -> dict[st
             continue
         P = np.concatenate([m.est_xyt[:, :2] for m in members])
         Q = np.concatenate([m.gt_xyt[:, :2] for m in members])
-        mp, mq = P.mean(axis=0), Q.mean(axis=0)
-        U, _, Vt = np.linalg.svd((P - mp).T @ (Q - mq))
-        if np.linalg.det(U @ Vt) < 0:
-            U[:, -1] *= -1
-        R = (U @ Vt).T  # Q - mq ~ R (P - mp)
+        T = align_xy(P, Q)  # the frame's rigid alignment to the truth (evo's Umeyama)
+        if T is None:  # every position the same: no rotation to fit, only the offset
+            T = np.array([*(Q.mean(axis=0) - P.mean(axis=0)), 0.0])
         start = 0
         for m in members:
             n = len(m.est_xyt)
-            res = (P[start : start + n] - mp) @ R.T + mq - Q[start : start + n]
+            res = se2.compose(T, m.est_xyt)[:, :2] - Q[start : start + n]
             out[m.agent_id] = float(np.sqrt(np.mean(np.sum(res**2, axis=1))))
             start += n
     return out

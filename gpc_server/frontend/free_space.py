@@ -35,9 +35,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import binary_dilation
 
 from gpc_server import se2
 from gpc_server.frontend.settings import FreeSpaceSettings
+
+_NEIGHBOURS = np.ones((3, 3), bool)  # a cell and its 8 neighbours
 
 
 @dataclass(frozen=True)
@@ -114,10 +117,7 @@ def free_space_consistency(
     for _, ends, free in sides:
         hit = np.zeros(shape, bool)
         hit[cells(ends)] = True
-        dilated = hit.copy()
-        for dx in (-1, 0, 1):
-            for dy in (-1, 0, 1):
-                dilated |= np.roll(np.roll(hit, dx, axis=0), dy, axis=1)
+        dilated = binary_dilation(hit, structure=_NEIGHBOURS)
         seen_free = np.zeros(shape, bool)
         seen_free[cells(free)] = True
         grids.append((hit, dilated, seen_free & ~dilated))

@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import binary_dilation
 
 from gpc_server import se2
 from gpc_server.frontend.settings import RingSearchSettings
@@ -45,9 +46,8 @@ def _occupancy(points: np.ndarray, cell_m: float, margin_m: float) -> tuple[np.n
     lo = points.min(axis=0) - margin_m - cell_m
     idx = np.floor((points - lo) / cell_m).astype(int)
     grid = np.zeros(idx.max(axis=0) + 1 + int(math.ceil(margin_m / cell_m)) + 2, bool)
-    for dx in (-1, 0, 1):
-        for dy in (-1, 0, 1):
-            grid[idx[:, 0] + dx, idx[:, 1] + dy] = True
+    grid[idx[:, 0], idx[:, 1]] = True
+    grid = binary_dilation(grid, structure=np.ones((3, 3), bool))
     grid[0, :] = grid[-1, :] = grid[:, 0] = grid[:, -1] = False
     return grid, lo
 
