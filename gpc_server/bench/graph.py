@@ -23,7 +23,7 @@ from api.schemas import OdometryNoise
 from gpc_server import se2
 from gpc_server.config import GPCConfig, SimConfig
 from gpc_server.methods import make_estimator, run_method
-from gpc_server.metrics import rmse_m
+from gpc_server.metrics import NEES_DOF, nees_stats, nees_xyt, rmse_m
 from gpc_server.odometry import odometry_increment
 from gpc_server.runlog import RunLog
 from gpc_server.sim import simulate
@@ -60,26 +60,25 @@ def consistency(
         est = run_method("odom-range", run, cfg).estimates
         run_nees = []
         for agent, gt in run.truth_trajectories().items():
-            e = se2.log(se2.between(est[agent].xyt[-1], gt.xyt[-1]))
             cov = est[agent].cov_xyt
             assert cov is not None
-            run_nees.append(float(e @ np.linalg.solve(cov[-1], e)))
+            run_nees.append(float(nees_xyt(est[agent].xyt[-1:], gt.xyt[-1:], cov[-1:])[0]))
         nees += run_nees
         per_run.append(float(np.mean(run_nees)))
-    n = len(nees)
-    lo, hi = chi2.ppf([0.025, 0.975], 3 * n) / n
-    run_lo, run_hi = chi2.ppf([0.025, 0.975], 3 * runs) / runs
-    anees = float(np.mean(nees))
+    stats = nees_stats(np.array(nees))
+    assert stats.nees_mean is not None and stats.anees_bounds_95 is not None
+    anees, (lo, hi) = stats.nees_mean, stats.anees_bounds_95
+    run_lo, run_hi = chi2.ppf([0.025, 0.975], NEES_DOF * runs) / runs
     return {
         "runs": runs,
         "agents": agents,
         "steps": steps,
-        "n_poses": n,
+        "n_poses": stats.n_poses,
         "anees": anees,
-        "bounds": [float(lo), float(hi)],
+        "bounds": [lo, hi],
         "inside_bounds": bool(lo <= anees <= hi),
         "bounds_one_pose_per_run": [float(run_lo), float(run_hi)],
-        "inside_7815_frac": float(np.mean(np.array(nees) < 7.815)),
+        "inside_7815_frac": stats.inside_7815_frac,
         "note": "NEES is eq. (21), not divided by the dimension: consistent scores 3",
     }
 
