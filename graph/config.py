@@ -127,6 +127,13 @@ class GraphConfig(BaseModel):
     range_merge_max_sigma_rad: float = Field(
         default=0.1, gt=0, description="largest heading sigma of an accepted alignment"
     )
+    range_merge_scale_by_residuals: bool = Field(
+        default=True,
+        description="gate a range alignment on its covariance times its a-posteriori variance"
+        " factor (chi-square / (n - 3), where above 1): the fit takes the agents' estimated"
+        " positions as exact, and their errors show in the residuals"
+        " (`gating.RangeAlignment.variance_factor`)",
+    )
 
     scan_matching: ScanMatchConfig = Field(default_factory=ScanMatchConfig)
 

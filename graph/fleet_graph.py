@@ -1240,7 +1240,11 @@ class FleetGraph:
             p_a[:held], p_b[:held], ranges_m[:held], sigmas_m[:held], seeds=seeds
         )
         fit = gating.align_frames_from_ranges(p_a, p_b, ranges_m, sigmas_m, seeds=(earlier.T_A_B,))
-        sigma_theta_rad = np.sqrt(fit.cov_xyt[2, 2])
+        # the gates read each fit's covariance scaled by its residuals (`variance_factor`)
+        scaled = cfg.range_merge_scale_by_residuals
+        cov = fit.scaled_cov_xyt() if scaled else fit.cov_xyt
+        cov_earlier = earlier.scaled_cov_xyt() if scaled else earlier.cov_xyt
+        sigma_theta_rad = np.sqrt(cov[2, 2])
         chi2_3 = gating.chi2_threshold(cfg.gate_probability, 3)
         # The fit without the newest 4 ranges must agree with it: ranges along near-straight
         # paths can jump to another minimum that the gates pass (held-out radio 5002 outdoor,
@@ -1259,13 +1263,11 @@ class FleetGraph:
         # rad times the 19 m), and stayed unmerged.
         ok = (
             fit.rms_whitened <= cfg.range_merge_max_rms
-            and _moved_frame_sigma_m(frame_b, fit.T_A_B, fit.cov_xyt, p_a, p_b)
+            and _moved_frame_sigma_m(frame_b, fit.T_A_B, cov, p_a, p_b)
             <= cfg.range_merge_max_sigma_m
             and sigma_theta_rad <= cfg.range_merge_max_sigma_rad
             and fit.runner_up_gap >= chi2_3
-            and gating.frame_transforms_distance_sq(
-                earlier.T_A_B, earlier.cov_xyt, fit.T_A_B, fit.cov_xyt
-            )
+            and gating.frame_transforms_distance_sq(earlier.T_A_B, cov_earlier, fit.T_A_B, cov)
             <= chi2_3
         )
         _log.debug("range alignment %s-%s: %s accepted=%s", frame_a, frame_b, fit, ok)

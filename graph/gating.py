@@ -83,6 +83,28 @@ class RangeAlignment:
     cov_xyt: np.ndarray
     rms_whitened: float
     runner_up_gap: float  # chi-square gap from the best to the best distinct other minimum
+    n_ranges: int = 0
+
+    @property
+    def variance_factor(self) -> float:
+        """The a-posteriori variance factor, chi-square over the degrees of freedom (n - 3),
+        where it is above 1; else 1.
+
+        `cov_xyt` holds the ranges' noise only: the fit takes the positions it is given as exact.
+        In the graph they are dead reckoning and the estimates of merged agents, and their
+        errors land in the residuals, so a fit whose residuals run larger than the range sigmas
+        is less certain than `cov_xyt` says. Fresh lidar outdoor 22004 (session 20): a fit of 28
+        ranges between one pair of agents, whitened RMS 1.22, passed the heading gate at 0.094
+        rad and merged a frame 2.5 m off where it ranged (its translation sigma there under 0.5
+        m). Scaled, 0.121 rad: refused."""
+        dof = self.n_ranges - 3
+        if dof <= 0:
+            return 1.0
+        return max(1.0, self.rms_whitened**2 * self.n_ranges / dof)
+
+    def scaled_cov_xyt(self) -> np.ndarray:
+        """`cov_xyt` times `variance_factor`."""
+        return self.cov_xyt * self.variance_factor
 
 
 def _range_residuals(
@@ -193,4 +215,6 @@ def align_frames_from_ranges(
             runner_up_gap = 2.0 * (other_cost - best_cost)
             break
     rms = float(np.sqrt(2.0 * best_cost / len(ranges_m)))
-    return RangeAlignment(T_A_B=T, cov_xyt=cov, rms_whitened=rms, runner_up_gap=runner_up_gap)
+    return RangeAlignment(
+        T_A_B=T, cov_xyt=cov, rms_whitened=rms, runner_up_gap=runner_up_gap, n_ranges=len(ranges_m)
+    )

@@ -245,6 +245,37 @@ def test_range_merge_gates_the_sigma_where_b_ranged_not_at_b_s_origin() -> None:
     assert_poses_close(graph.latest_estimates()["b"].xyt, scenario.truth["b"][-1], atol=1e-3)
 
 
+def test_a_range_fit_with_residuals_past_its_sigmas_is_gated_scaled() -> None:
+    """Ranges with 1.8x the noise they declare: the fit's covariance, which holds the declared
+    noise only, is scaled by its chi-square per degree of freedom (`variance_factor`) before
+    the gates (`graph.range_merge_scale_by_residuals`), so b merges on more ranges, never on
+    fewer. In the graph the excess comes from the positions the fit takes as exact: fresh lidar
+    outdoor 22004 (session 20) merged a frame 2.5 m off where it ranged on an unscaled fit of
+    whitened RMS 1.22. With the declared noise the merges are the same either way."""
+    scenario = _b_drives_18_m_towards_a()
+
+    def merged_on(noise_m: float, seed: int, scaled: bool) -> int:
+        rng = np.random.default_rng(seed)
+        cfg = GraphConfig(**_one_range_every(0.3), range_merge_scale_by_residuals=scaled)
+        graph = FleetGraph(cfg)
+        graph.add_agent("a", scenario.truth["a"][0])
+        graph.add_agent("b")
+        for t in range(1, len(scenario.stamps_s)):
+            stamp_s = float(scenario.stamps_s[t])
+            for agent in "ab":
+                graph.add_odometry(agent, stamp_s, scenario.deltas[agent][t - 1], TINY_COV)
+            true_m = float(np.hypot(*(scenario.truth["a"][t, :2] - scenario.truth["b"][t, :2])))
+            if true_m < 8.0:
+                graph.add_range("a", "b", stamp_s, true_m + rng.normal(0.0, noise_m), 0.1)
+        (reason,) = graph.merge_info("b").merged_by
+        return int(reason.split()[0])
+
+    loud = [(merged_on(0.18, k, False), merged_on(0.18, k, True)) for k in range(6)]
+    assert all(scaled >= plain for plain, scaled in loud)
+    assert sum(scaled > plain for plain, scaled in loud) >= 3
+    assert all(merged_on(0.1, k, False) == merged_on(0.1, k, True) for k in range(2))
+
+
 def test_ranges_between_those_a_merge_fits_wait_and_are_committed_with_it() -> None:
     """b ranges a every 0.1 s. Across frames the graph keeps all of them
     (`range_min_interval_across_frames_s` 0.1), but the alignment fits only those

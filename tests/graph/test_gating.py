@@ -70,3 +70,38 @@ def test_lm_from_is_least_squares_lm_bit_for_bit() -> None:
                 cost, x = gating._lm_from(x0, args)
                 assert np.array_equal(x, ref.x)
                 assert cost == ref.cost
+
+
+def test_variance_factor_is_the_fits_chi_square_per_degree_of_freedom() -> None:
+    """`RangeAlignment.variance_factor` is chi-square / (n - 3) at the fit, floored at 1, and
+    `scaled_cov_xyt` the covariance times it (an identity on seeded pairs, on the ranges as
+    drawn and with twice as much noise again)."""
+    above = 0
+    for seed in range(6):
+        p_a, p_b, ranges, sigmas, _ = _near_pair(seed)
+        extra = np.random.default_rng(seed).normal(0.0, 2.0 * sigmas) if seed % 2 else 0.0
+        ranges = np.abs(ranges + extra)
+        fit = gating.align_frames_from_ranges(p_a, p_b, ranges, sigmas)
+        x = np.array([fit.T_A_B.x(), fit.T_A_B.y(), fit.T_A_B.theta()])
+        chi2 = float(np.sum(gating._range_residuals(x, p_a, p_b, ranges, sigmas) ** 2))
+        assert fit.n_ranges == len(ranges)
+        assert fit.variance_factor == pytest.approx(max(1.0, chi2 / (len(ranges) - 3)), rel=1e-9)
+        np.testing.assert_array_equal(fit.scaled_cov_xyt(), fit.cov_xyt * fit.variance_factor)
+        above += fit.variance_factor > 1.0
+    assert 0 < above < 6  # both branches taken
+
+
+def test_variance_factor_reads_the_noise_the_sigmas_leave_out() -> None:
+    """Ranges whose noise is the declared sigma give a factor near 1; ranges whose noise is 3x
+    the declared sigma give a factor near 9 (chi-square / dof estimates the variance ratio)."""
+    honest, hidden = [], []
+    for seed in range(40):
+        p_a, p_b, ranges, sigmas, T = _near_pair(seed)
+        c, s = np.cos(T[2]), np.sin(T[2])
+        exact = np.linalg.norm(p_a - (p_b @ np.array([[c, -s], [s, c]]).T + T[:2]), axis=1)
+        rng = np.random.default_rng(1000 + seed)
+        for factor, out in ((1.0, honest), (3.0, hidden)):
+            noisy = exact + rng.normal(0.0, factor * sigmas)
+            out.append(gating.align_frames_from_ranges(p_a, p_b, noisy, sigmas).variance_factor)
+    assert np.median(honest) < 1.3
+    assert 6.0 < np.median(hidden) < 12.0
