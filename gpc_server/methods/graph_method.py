@@ -44,6 +44,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+import networkx as nx
 import numpy as np
 
 from api.errors import InputError
@@ -1247,28 +1248,12 @@ def verified_clique(ok: np.ndarray, need: int) -> list[int] | None:
 
 
 def _max_clique(ok: np.ndarray) -> list[int]:
-    """Indices of a largest clique of the symmetric boolean matrix `ok` (Bron-Kerbosch with
-    pivoting; the first one found among equally large ones, so the result is deterministic)."""
-    n = len(ok)
-    adj = np.asarray(ok, dtype=bool) & ~np.eye(n, dtype=bool)
-    best: list[int] = []
-
-    def expand(r: list[int], p: list[int], x: list[int]) -> None:
-        nonlocal best
-        if not p and not x:
-            if len(r) > len(best):
-                best = r
-            return
-        if len(r) + len(p) <= len(best):
-            return
-        pivot = max(p + x, key=lambda u: sum(adj[u, v] for v in p))
-        for v in [v for v in p if not adj[pivot, v]]:
-            expand(r + [v], [u for u in p if adj[v, u]], [u for u in x if adj[v, u]])
-            p = [u for u in p if u != v]
-            x = x + [v]
-
-    expand([], list(range(n)), [])
-    return sorted(best)
+    """Indices of a largest clique of the symmetric boolean matrix `ok`, sorted (networkx's
+    exact branch and bound, `max_weight_clique` with unit weights; deterministic for a given
+    matrix)."""
+    adj = np.asarray(ok, dtype=bool) & ~np.eye(len(ok), dtype=bool)
+    clique, _ = nx.max_weight_clique(nx.from_numpy_array(adj.astype(np.int8)), weight=None)
+    return sorted(int(i) for i in clique)
 
 
 def _defaults(section: Any, values: dict[str, Any]) -> Any:
