@@ -257,7 +257,7 @@ def landmark_range_bearing_factor(
     return gtsam.CustomFactor(model, [key], error)
 
 
-@plain_factor  # a CustomFactor: its spec makes it plain data (graph/factor_specs.py)
+@plain_factor  # gtsam's own type since session 20: the spec only rebuilds older snapshots
 def range_bearing_factor(
     key_a: int,
     key_b: int,
@@ -268,28 +268,18 @@ def range_bearing_factor(
     sigma_bearing_rad: float,
     kernel: noise.RobustKernel = "none",
     width: float = 1.0,
-) -> gtsam.CustomFactor:
+) -> gtsam.BearingRangeFactorPose2:
     """Inter-agent range and bearing of agent b's position seen from agent a's body frame.
 
     Stronger than eq. (3)'s range: it fixes b's position relative to a (not b's heading).
+    gtsam's `BearingRangeFactorPose2`: its error is (bearing, range), the bearing wrapped, and
+    its Jacobians are `range_bearing.predict_between`'s rows swapped (a test holds them equal).
     """
-
-    def error(
-        this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[np.ndarray] | None
-    ) -> np.ndarray:
-        keys = this.keys()
-        z, jac_a, jac_b = range_bearing.predict_between(
-            values.atPose2(keys[0]), values.atPose2(keys[1])
-        )
-        if jacobians is not None:
-            jacobians[0], jacobians[1] = jac_a, jac_b
-        return range_bearing.residual(z, range_m, bearing_rad)
-
     model = noise.robust(
-        noise.range_bearing_sigmas(
-            sigma_range_m=sigma_range_m, sigma_bearing_rad=sigma_bearing_rad
+        noise.bearing_range_sigmas(
+            sigma_bearing_rad=sigma_bearing_rad, sigma_range_m=sigma_range_m
         ),
         kernel=kernel,
         width=width,
     )
-    return gtsam.CustomFactor(model, [key_a, key_b], error)
+    return gtsam.BearingRangeFactorPose2(key_a, key_b, gtsam.Rot2(bearing_rad), range_m, model)

@@ -15,14 +15,14 @@ live graph at any moment, and a restore replays only that tail.
 
 Plain data here: tuples, lists, str, int, float, None, numpy float arrays, and the frozen
 dataclasses of `graph.types` (rejections, relative-pose measurements). Factors supported: the
-Pose2 prior, between and range factors with unit, isotropic, diagonal, full Gaussian and robust
-(Huber, Cauchy) noise models, which is every factor of the lidar/UWB graph methods; and the
-`CustomFactor`s (RSSI, landmark ranges, range-bearings: Python closures) through the spec their
-builder recorded (`graph/factor_specs.py`: the builder's name and plain arguments; rebuilt by
-calling the same builder). A factor with neither form (a CustomFactor built outside a
-`@plain_factor` builder) cannot be exported (`GraphStateError`): that graph stops rebasing, says
-why (`FleetGraph.rebase_blocked`), and keeps the whole journal since its last base (a restore
-then replays that, as before the rebase existed).
+Pose2 prior, between, range and bearing-range factors with unit, isotropic, diagonal, full
+Gaussian and robust (Huber, Cauchy) noise models, which is every factor of the lidar/UWB graph
+methods; and the `CustomFactor`s (RSSI, landmark ranges, landmark range-bearings: Python
+closures) through the spec their builder recorded (`graph/factor_specs.py`: the builder's name
+and plain arguments; rebuilt by calling the same builder). A factor with neither form (a
+CustomFactor built outside a `@plain_factor` builder) cannot be exported (`GraphStateError`):
+that graph stops rebasing, says why (`FleetGraph.rebase_blocked`), and keeps the whole journal
+since its last base (a restore then replays that, as before the rebase existed).
 """
 
 from __future__ import annotations
@@ -41,7 +41,9 @@ from graph.odometry_chain import Increment
 if TYPE_CHECKING:  # pragma: no cover
     from graph.fleet_graph import FleetGraph
 
-STATE_VERSION = 2  # 2: custom factors as specs (1 is read too: it has none)
+# 2: custom factors as specs; 3: inter-agent range-bearings as gtsam rows (`_BEARING_RANGE`).
+# 1 and 2 are read too (their range-bearings are specs, rebuilt as gtsam's factor).
+STATE_VERSION = 3
 # every attribute of a FleetGraph, and how the state treats it: an attribute not listed here
 # (added to FleetGraph later) makes the export refuse, rather than silently drop it
 _DERIVED = frozenset(  # rebuilt from the config or by the rebase itself
@@ -101,6 +103,7 @@ class GraphStateError(GraphError):
 
 INT_COLS, FLOAT_COLS = 6, 13
 _NONE, _PRIOR, _BETWEEN, _RANGE, _CUSTOM = 0, 1, 2, 3, 4  # _CUSTOM: its spec is in `custom`
+_BEARING_RANGE = 5  # an inter-agent range-bearing (a CustomFactor until session 20)
 _UNIT, _ISO, _DIAG, _GAUSS = 1, 2, 3, 4
 _KERNELS = {0: None, 1: "huber", 2: "cauchy"}
 
@@ -189,6 +192,10 @@ def factor_row(
         tag, measurement = _BETWEEN, list(_xyt(factor.measured()))
     elif isinstance(factor, gtsam.RangeFactorPose2):
         tag, measurement = _RANGE, [float(factor.measured()), 0.0, 0.0]
+    elif isinstance(factor, gtsam.BearingRangeFactorPose2):
+        z = factor.measured()  # the bearing as its (cos, sin): through theta it is not bit-exact
+        c, s = float(z.bearing().c()), float(z.bearing().s())
+        tag, measurement = _BEARING_RANGE, [c, s, float(z.range())]
     else:
         raise GraphStateError(
             f"a {type(factor).__name__} has no plain form: this graph keeps its journal instead"
@@ -222,6 +229,9 @@ def factor_from_row(ints: Any, floats: Any, spec: Any = None) -> gtsam.Nonlinear
         return gtsam.BetweenFactorPose2(k1, k2, gtsam.Pose2(*map(float, floats[:3])), noise)
     if tag == _RANGE:
         return gtsam.RangeFactorPose2(k1, k2, float(floats[0]), noise)
+    if tag == _BEARING_RANGE:
+        bearing = gtsam.Rot2.fromCosSin(float(floats[0]), float(floats[1]))
+        return gtsam.BearingRangeFactorPose2(k1, k2, bearing, float(floats[2]), noise)
     raise GraphStateError(f"a factor of type {tag}")
 
 
@@ -377,8 +387,10 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
         _Record,
     )
 
-    if state.get("version") not in (1, STATE_VERSION):
-        raise GraphStateError(f"graph state version {state.get('version')} (this code reads 1, 2)")
+    if state.get("version") not in (1, 2, STATE_VERSION):
+        raise GraphStateError(
+            f"graph state version {state.get('version')} (this code reads 1, 2 and 3)"
+        )
     f_ints, f_floats = state["factor_ints"], state["factor_floats"]
     g_ints, g_floats = state["gaussian_ints"], state["gaussian_floats"]
     kinds, gauges, removed = state["kinds"], state["gauge_of"], state["removed"]

@@ -41,6 +41,13 @@ def range_bearing_sigmas(
     return gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_range_m, sigma_bearing_rad]))
 
 
+def bearing_range_sigmas(
+    *, sigma_bearing_rad: float, sigma_range_m: float
+) -> gtsam.noiseModel.Base:
+    """Diagonal noise of a (bearing, range) measurement, in that order (gtsam's BearingRange)."""
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_bearing_rad, sigma_range_m]))
+
+
 def robust(
     base: gtsam.noiseModel.Base, *, kernel: RobustKernel, width: float
 ) -> gtsam.noiseModel.Base:

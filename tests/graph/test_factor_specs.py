@@ -51,8 +51,9 @@ KINDS: dict[str, Callable[[], gtsam.NonlinearFactor]] = {
         kernel="huber",
         width=1.3,
     ),
+    # gtsam's own BearingRangeFactorPose2: its row keeps the graph's kernel width, 1.0 here
     "range_bearing": lambda: factors.range_bearing_factor(
-        1, 2, 2.1, -0.7, sigma_range_m=0.1, sigma_bearing_rad=0.05, kernel="cauchy", width=2.0
+        1, 2, 2.1, -0.7, sigma_range_m=0.1, sigma_bearing_rad=0.05, kernel="cauchy", width=1.0
     ),
     "range_bearing_gaussian": lambda: factors.range_bearing_factor(
         1, 2, 2.1, -0.7, sigma_range_m=0.1, sigma_bearing_rad=0.05
@@ -206,8 +207,7 @@ def test_a_graph_with_every_factor_kind_rebases_and_rebuilds_bit_for_bit() -> No
         "graph.factors.rssi_factor",
         "graph.factors.landmark_range_factor",
         "graph.factors.landmark_range_bearing_factor",
-        "graph.factors.range_bearing_factor",
-    }
+    }  # range_bearing_factor is gtsam's BearingRangeFactorPose2: a plain row, no spec
     assert len(g.journal()) < 40  # the tail since the last rebase, not every call
     rebuilt = FleetGraph.from_state(base, g.journal(), g.config)
     got, want = rebuilt.latest_estimates(), g.latest_estimates()
@@ -243,3 +243,17 @@ def test_a_factor_without_a_plain_form_stops_the_rebases_and_says_why(
     rebuilt = FleetGraph.from_state(base, g.journal(), g.config)
     np.testing.assert_array_equal(rebuilt.trajectory("a").xyt, g.trajectory("a").xyt)
     assert rebuilt.rebase_status() == status
+
+
+def test_an_older_states_range_bearing_spec_rebuilds_as_gtsams_factor() -> None:
+    """Until session 20 an inter-agent range-bearing was a CustomFactor, stored as its spec
+    (state version 2). Such a spec still rebuilds, through the same builder, as the
+    `BearingRangeFactorPose2` that replaced it, with the same error."""
+    args, kwargs = (1, 2, 2.1, -0.7), {"sigma_range_m": 0.1, "sigma_bearing_rad": 0.05}
+    spec = ("graph.factors.range_bearing_factor", args, kwargs)
+    ints = np.array([graph_state._CUSTOM, 1, 2, 0, 0, 0])
+    rebuilt = graph_state.factor_from_row(ints, np.zeros(graph_state.FLOAT_COLS), spec)
+    assert isinstance(rebuilt, gtsam.BearingRangeFactorPose2)
+    want = factors.range_bearing_factor(*args, **kwargs)
+    for seed in range(3):
+        assert rebuilt.error(_values(seed)) == want.error(_values(seed))

@@ -55,7 +55,7 @@ def test_between_jacobians_match_finite_differences(seed: int) -> None:
     np.testing.assert_allclose(jac_b, num_b, atol=1e-6)
 
 
-def test_factors_use_the_analytic_jacobians_and_wrap_the_bearing() -> None:
+def test_factors_match_the_analytic_jacobians_and_wrap_the_bearing() -> None:
     a, b = gtsam.Pose2(1.0, 2.0, 0.3), gtsam.Pose2(-2.0, 2.1, -1.0)  # b almost behind a
     values = gtsam.Values()
     values.insert(1, a)
@@ -69,11 +69,12 @@ def test_factors_use_the_analytic_jacobians_and_wrap_the_bearing() -> None:
         sigma_range_m=SIGMA_RANGE_M,
         sigma_bearing_rad=SIGMA_BEARING_RAD,
     )
-    np.testing.assert_allclose(between.unwhitenedError(values), [-0.1, 0.02], atol=1e-9)
+    # gtsam's BearingRangeFactorPose2: error (bearing, range), the rows of ours swapped
+    np.testing.assert_allclose(between.unwhitenedError(values), [0.02, -0.1], atol=1e-9)
     linear = between.linearize(values)
-    white = np.diag([1 / SIGMA_RANGE_M, 1 / SIGMA_BEARING_RAD])
+    white = np.diag([1 / SIGMA_BEARING_RAD, 1 / SIGMA_RANGE_M])
     stacked, _ = linear.jacobian()  # (2, 6): whitened [d/d a, d/d b], keys in factor order
-    np.testing.assert_allclose(stacked, white @ np.hstack([jac_a, jac_b]), atol=1e-9)
+    np.testing.assert_allclose(stacked, white @ np.hstack([jac_a, jac_b])[::-1], atol=1e-9)
     landmark = np.array([3.0, -1.0])
     z, jac, _ = range_bearing.predict(a, landmark)
     unary = factors.landmark_range_bearing_factor(

@@ -205,7 +205,7 @@ CUSTOM_RUNS = {
     "radio": ("sim:sensor=radio,agents=3,steps=80,known_start=all,seed=1", {"use_map": True}),
 }
 CUSTOM_BUILDERS = {
-    "mrclam": {"landmark_range_bearing_factor", "range_bearing_factor"},
+    "mrclam": {"landmark_range_bearing_factor"},  # robot range-bearings are gtsam's own type
     "tiers": {"landmark_range_factor"},
     "radio": {"rssi_scan_factor"},
 }
