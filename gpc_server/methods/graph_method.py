@@ -44,7 +44,6 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-import networkx as nx
 import numpy as np
 
 from api.errors import InputError
@@ -1250,7 +1249,10 @@ def verified_clique(ok: np.ndarray, need: int) -> list[int] | None:
 def _max_clique(ok: np.ndarray) -> list[int]:
     """Indices of a largest clique of the symmetric boolean matrix `ok`, sorted (networkx's
     exact branch and bound, `max_weight_clique` with unit weights; deterministic for a given
-    matrix)."""
+    matrix). networkx is imported here: only split logs' place and loop verification call it,
+    and it adds about 0.18 s to every start-up."""
+    import networkx as nx
+
     adj = np.asarray(ok, dtype=bool) & ~np.eye(len(ok), dtype=bool)
     clique, _ = nx.max_weight_clique(nx.from_numpy_array(adj.astype(np.int8)), weight=None)
     return sorted(int(i) for i in clique)
