@@ -83,7 +83,7 @@ class RangeAlignment:
     cov_xyt: np.ndarray
     rms_whitened: float
     runner_up_gap: float  # chi-square gap from the best to the best distinct other minimum
-    n_ranges: int = 0
+    n_ranges: int  # the ranges fitted (variance_factor's degrees of freedom: n - 3)
 
     @property
     def variance_factor(self) -> float:
