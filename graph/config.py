@@ -104,7 +104,14 @@ class GraphConfig(BaseModel):
     merge_buffer_size: int = Field(
         default=64,
         ge=4,
-        description="cross-frame ranges and relative poses kept while waiting for a merge",
+        description="cross-frame ranges (per frame pair: `range_buffer_per_frame_pair`),"
+        " relative poses and range-bearings kept while waiting for a merge",
+    )
+    range_buffer_per_frame_pair: bool = Field(
+        default=True,
+        description="bound the ranges a range alignment fits per pair of frames, each pair"
+        " keeping its newest `merge_buffer_size`; off: one buffer of that size for all pairs,"
+        " where three ranging pairs each keep about a third",
     )
     merge_overflow_size: int = Field(
         default=4096,

@@ -658,17 +658,40 @@ class FleetGraph:
         self._fitted_range_us[pair] = stamp_us
         self._pending_ranges.append(pending)
         self._counts["ranges_buffered"] += 1
-        if len(self._pending_ranges) > self.config.merge_buffer_size:
+        oldest = self._oldest_past_bound(a.frame, b.frame)
+        if oldest is not None:
             # oldest first out of the alignment's buffer (bounded cost of the fit), but kept for
             # the graph: until 2026-12-14 it was dropped, so a frame merged after more than
             # `merge_buffer_size` cross-frame ranges lost the older ones. On radio (ranges are
             # all there is) the merged agents then sat 2-4 m off: held-out radio outdoor 9003's
             # a5 2.07 m, dev indoor 4002's a1, a3, a4 2.6-3.8 m (docs/frontend.md, session 9)
             self._counts["ranges_overflowed"] += 1
-            overflow = self._pending_ranges.pop(0)
+            overflow = self._pending_ranges.pop(oldest)
             self._keep_unmerged(self._overflow_ranges, overflow, self.config.merge_overflow_size)
         self._try_range_merge(a.frame, b.frame)
         return "committed" if a.frame == b.frame else "buffered"
+
+    def _range_frames(self, r: _PendingRange) -> frozenset[str]:
+        return frozenset((self._agents[r.agent_a].frame, self._agents[r.agent_b].frame))
+
+    def _oldest_past_bound(self, frame_a: str, frame_b: str) -> int | None:
+        """Index in `_pending_ranges` of the range to push out after one of frames A and B was
+        appended, or None while within `merge_buffer_size`: the oldest of the pair's ranges
+        (`range_buffer_per_frame_pair`), else the oldest of all.
+
+        Per frame pair since session 21: with one buffer for all pairs, pairs that range at
+        once shared it, and a new range fits only at `range_merge_min_count` + 4 k of its
+        pair's, so a pair whose share stalls at another count is never fitted again. Fresh
+        radio outdoor 22004's a1 ranged a0 for 21 s (43 ranges 0.5 s apart) while two other
+        pairs ranged: its count stalled at 21 after 10.5 s, and its last fit was of the first
+        20 ranges (9.5 s, sigma 1.25 m where a1 ranged, gate 0.5 m); a1 stayed unmerged.
+        `reachable` (gpc_server/frontend/bench.py) fits each pair's own window."""
+        size = self.config.merge_buffer_size
+        if not self.config.range_buffer_per_frame_pair:
+            return 0 if len(self._pending_ranges) > size else None
+        frames = frozenset((frame_a, frame_b))
+        same = [k for k, r in enumerate(self._pending_ranges) if self._range_frames(r) == frames]
+        return same[0] if len(same) > size else None
 
     def _keep_unmerged(self, kept: list[_PendingRange], r: _PendingRange, size: int) -> None:
         """Append a cross-frame range to a list that holds it until a merge, at most `size`:
@@ -1214,7 +1237,8 @@ class FleetGraph:
             if {self._agents[r.agent_a].frame, self._agents[r.agent_b].frame} == {frame_a, frame_b}
         ]
         excess = len(ranges) - cfg.range_merge_min_count
-        if excess < 0 or (excess % 4 and not pooled):
+        # a full buffer fits on every new range, whatever `merge_buffer_size` is
+        if excess < 0 or (excess % 4 and not pooled and len(ranges) < cfg.merge_buffer_size):
             return
         self.update()
         p_a, p_b = np.zeros((len(ranges), 2)), np.zeros((len(ranges), 2))
@@ -1291,20 +1315,56 @@ class FleetGraph:
         self._pending_ranges = self._commit_settled(self._pending_ranges)
         self._overflow_ranges = self._commit_settled(self._overflow_ranges)
         self._unfitted_ranges = self._commit_settled(self._unfitted_ranges)
-        # the buffer holds the newest `merge_buffer_size` cross-frame ranges: those the merge
-        # committed make room for the newest of the overflow, older than every buffered one
-        room = min(
-            self.config.merge_buffer_size - len(self._pending_ranges), len(self._overflow_ranges)
-        )
-        if room > 0:
-            cut = len(self._overflow_ranges) - room
-            self._pending_ranges = self._overflow_ranges[cut:] + self._pending_ranges
-            self._overflow_ranges = self._overflow_ranges[:cut]
-            self._counts["ranges_returned_from_overflow"] += room
+        self._rebound_range_buffer()
         for c in [c for c in self._candidates if self._same_frame(c.agent_a, c.agent_b)]:
             self._candidates.remove(c)
             self._gate_and_commit(c)
         self._retry_pooled_ranges(WORLD_FRAME if WORLD_FRAME in (frame_a, frame_b) else frame_a)
+
+    def _rebound_range_buffer(self) -> None:
+        """After a merge: the buffer holds the newest `merge_buffer_size` cross-frame ranges
+        (per frame pair: `range_buffer_per_frame_pair`). Pairs the merge joined past that
+        bound push their oldest out to the overflow; where the merge committed ranges, the
+        newest of the overflow come back in front (older than every buffered one of their pair,
+        in the order they were pushed out)."""
+        size, pending, overflow = (
+            self.config.merge_buffer_size,
+            self._pending_ranges,
+            self._overflow_ranges,
+        )
+        if not self.config.range_buffer_per_frame_pair:
+            room = min(size - len(pending), len(overflow))
+            if room > 0:
+                cut = len(overflow) - room
+                self._pending_ranges = overflow[cut:] + pending
+                self._overflow_ranges = overflow[:cut]
+                self._counts["ranges_returned_from_overflow"] += room
+            return
+        frames = [self._range_frames(r) for r in pending]
+        left: dict[frozenset[str], int] = defaultdict(int)
+        for f in frames:
+            left[f] += 1
+        kept = []
+        for r, f in zip(pending, frames, strict=True):
+            if left[f] > size:  # the oldest of a pair past the bound
+                left[f] -= 1
+                self._counts["ranges_overflowed"] += 1
+                self._keep_unmerged(overflow, r, self.config.merge_overflow_size)
+            else:
+                kept.append(r)
+        room_of = {f: size - n for f, n in left.items()}
+        returned, rest = [], []
+        for r in reversed(overflow):
+            f = self._range_frames(r)
+            if room_of.setdefault(f, size) > 0:
+                room_of[f] -= 1
+                returned.append(r)
+            else:
+                rest.append(r)
+        self._pending_ranges = returned[::-1] + kept
+        self._overflow_ranges = rest[::-1]
+        if returned:
+            self._counts["ranges_returned_from_overflow"] += len(returned)
 
     def _retry_pooled_ranges(self, joined: str) -> None:
         """Fit the joined frame against the world (or, if it is the world, the world against

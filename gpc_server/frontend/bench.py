@@ -33,9 +33,10 @@ upper bound of "merged". It is not one: on held-out seeds 4004 (mixed and outdoo
 more agents merged than it counts (3 and 1, 4 and 3), all within 0.38 m of the truth. The
 range test on the truth's thinned ranges refuses some frames that the live graph aligns
 correctly (docs/frontend.md). The range ring search can also join ranged agents whose scans
-overlap beyond `OVERLAP_M`. It also overcounts: the truth's positions and a range window per
-frame pair are more than the live graph has (dead reckoning, one `merge_buffer_size` buffer for
-all frame pairs). Held-out radio mixed 10001's a4 and lidar mixed 10003's a1 (session 9) pass
+overlap beyond `OVERLAP_M`. It also overcounts: the truth's positions are more than the live
+graph has (dead reckoning). Until session 21 so did its range window per frame pair, against the
+graph's one `merge_buffer_size` buffer for all frame pairs (`graph.range_buffer_per_frame_pair`,
+now per pair too). Held-out radio mixed 10001's a4 and lidar mixed 10003's a1 (session 9) pass
 the bench's test, and the live fits are refused, rightly (docs/frontend.md).
 """
 
@@ -511,15 +512,15 @@ def range_alignment_observable(
     d = np.array([r.range_m for r in between])
     sig = np.array([r.sigma_m for r in between])
     threshold = gating.chi2_threshold(graph_cfg.gate_probability, 3)
-    # The graph fits at n_min ranges, then at every 4 more, and on every new range once its
-    # buffer is full (`FleetGraph._try_range_merge`, excess % 4). Below a full buffer the newest
+    # The graph fits at n_min ranges, then at every 4 more, and on every new range once the
+    # pair's buffer is full (`FleetGraph._try_range_merge`). Below a full buffer the newest
     # 1-3 ranges wait for the next fit, so the last window ends at a multiple of 4 past n_min.
     # Until 2026-12-14 it ended at the run's last range, a window the graph never fits
     # (held-out radio indoor 8001: a1, a3 and a4 counted reachable on 15 ranges; the graph
     # fits 12). With the truth's positions (no drift) a window holds the information of every
     # window inside it: the last prefix, or the full buffers half a buffer apart, are enough.
     n = len(between)
-    if n >= n_max and (n_max - n_min) % 4 == 0:
+    if n >= n_max:
         ends = list(range(n_max, n + 1, max(1, n_max // 2)))
         if ends[-1] != n:
             ends.append(n)

@@ -331,20 +331,67 @@ def test_a_range_merge_gates_the_moved_frame_whichever_agent_a_range_names_first
     assert_poses_close(graph.latest_estimates()["b"].xyt, scenario.truth["b"][-1], atol=1e-3)
 
 
-def test_a_merge_fits_the_ranges_it_pooled_without_waiting_for_a_new_one() -> None:
+@pytest.mark.parametrize("per_pair", [False, True])
+def test_each_frame_pair_keeps_its_own_window_of_ranges(per_pair: bool) -> None:
+    """While the world agent a and b range (b merges on 28 ranges alone, as in the test
+    above), two unknown agents c and d, standing still, range each other at the same rate:
+    their alignment is never determined. In one 32-range buffer for all pairs each pair keeps
+    16, and b's fits never see more: it stays unmerged. Per frame pair (the default since
+    session 21) b merges on 28, exact (fresh radio outdoor 22004's a1 stalled so at 21)."""
+    a = square_controls(4.0, laps=1)
+    starts = {
+        "a": np.array([30.0, 0.0, 0.0]),
+        "b": np.array([45.0, 0.0, 2.0]),
+        "c": np.array([100.0, 0.0, 0.0]),
+        "d": np.array([103.0, 0.0, 1.0]),
+    }
+    still = [(0.0, 0.0)] * len(a)
+    scenario = make_scenario(starts, {"a": a, "b": [(0.4, 0.6)] * len(a), "c": still, "d": still})
+    config = GraphConfig(
+        **_one_range_every(0.3), merge_buffer_size=32, range_buffer_per_frame_pair=per_pair
+    )
+    graph = FleetGraph(config)
+    graph.add_agent("a", scenario.truth["a"][0])
+    for agent in "bcd":
+        graph.add_agent(agent)
+    for t in range(1, 120):
+        stamp_s = float(scenario.stamps_s[t])
+        for agent in "abcd":
+            graph.add_odometry(agent, stamp_s, scenario.deltas[agent][t - 1], TINY_COV)
+        for pair in (("a", "b"), ("c", "d")):
+            true_m = np.hypot(*(scenario.truth[pair[0]][t, :2] - scenario.truth[pair[1]][t, :2]))
+            graph.add_range(*pair, stamp_s, float(true_m), 0.1)
+        graph.update()
+    assert graph.counts()["ranges_overflowed"] > 0  # the bound holds either way
+    assert graph.merge_info("c").state == graph.merge_info("d").state == "unmerged"
+    if not per_pair:
+        assert graph.merge_info("b").state == "unmerged"
+        return
+    assert graph.merge_info("b").merged_by == ["28 ranges"]
+    assert_poses_close(graph.latest_estimates()["b"].xyt, scenario.truth["b"][119], atol=1e-3)
+
+
+@pytest.mark.parametrize("per_pair", [False, True])
+def test_a_merge_fits_the_ranges_it_pooled_without_waiting_for_a_new_one(per_pair: bool) -> None:
     """b and c range with the world agent a one after the other (11 ranges each, under the 12
-    a fit needs), then with each other (8), then none: in a 16-range buffer the oldest 14 go to
-    the overflow. Two relative poses merge b and c; their frame now holds 22 ranges with the
-    world. The 8 b-c ranges the merge committed make room for the 8 newest overflowed ones, and
-    the pooled 16 are fitted at once: b and c join the world, exact, with no range after the
-    merge. Before session 11 neither happened and both stayed in their own frame (held-out
-    indoor 12001: a2-a4 unmerged, lidar and radio)."""
+    a fit needs), then with each other (8), then none. Two relative poses merge b and c; their
+    frame now holds 22 ranges with the world, and the newest 16 of them are fitted at once: b
+    and c join the world, exact, with no range after the merge. Before session 11 neither
+    happened and both stayed in their own frame (held-out indoor 12001: a2-a4 unmerged, lidar
+    and radio).
+    With one 16-range buffer for all pairs (`range_buffer_per_frame_pair` off) the oldest 14
+    go to the overflow, and the 8 b-c ranges the merge committed make room for the 8 newest
+    of them. Per frame pair, no pair passes 16 before the merge; the joined pair's oldest 6 go
+    to the overflow at the merge."""
     controls = square_controls(2.0, laps=4)
     n = len(controls)
     starts = {"a": np.zeros(3), "b": np.array([0.5, 3.0, 0.3]), "c": np.array([-3.0, 1.0, 1.0])}
     arcs = {"b": [(0.8, 0.35)] * n, "c": [(0.6, -0.3)] * n}
     scenario = make_scenario(starts, {"a": controls, **arcs})
-    graph = FleetGraph(GraphConfig(**_one_range_every(1.0), merge_buffer_size=16))
+    config = GraphConfig(
+        **_one_range_every(1.0), merge_buffer_size=16, range_buffer_per_frame_pair=per_pair
+    )
+    graph = FleetGraph(config)
     graph.add_agent("a", scenario.truth["a"][0])
     graph.add_agent("b")
     graph.add_agent("c")
@@ -361,12 +408,16 @@ def test_a_merge_fits_the_ranges_it_pooled_without_waiting_for_a_new_one() -> No
             graph.add_range(*pair, stamp_s, true_m, 0.05)
     graph.update()
     counts = graph.counts()
-    assert counts["ranges_overflowed"] == 14 and "merges" not in counts
+    assert counts.get("ranges_overflowed", 0) == (0 if per_pair else 14)
+    assert "merges" not in counts
     graph.add_relative_pose(_relative(scenario, "b", "c", n - 20))
     assert graph.add_relative_pose(_relative(scenario, "b", "c", n - 1)) == "merged"
     assert graph.merge_info("b").merged_by == ["16 ranges"]
     assert graph.merge_info("c").merged_by == ["2 consistent relative poses", "16 ranges"]
-    assert graph.counts()["ranges_returned_from_overflow"] == 8
+    counts = graph.counts()
+    assert counts["ranges_overflowed"] == (6 if per_pair else 14)
+    assert counts.get("ranges_returned_from_overflow", 0) == (0 if per_pair else 8)
+    assert counts["ranges"] == 30  # every range: the overflowed ones too, after the merge
     for agent in "bc":
         assert_poses_close(
             graph.latest_estimates()[agent].xyt, scenario.truth[agent][-1], atol=1e-3

@@ -54,9 +54,11 @@ def _fed(method: str, run: RunLog, n: int, cfg: GPCConfig = REBASING) -> Any:
 
 @pytest.fixture(scope="module")
 def unknown_frames() -> RunLog:
-    """3 agents (603 packets), 2 in their own frames: ranges are buffered (the 64-range buffer
-    is full from packet 500), then both frames merge by range alignment at packet 527 (the
-    second fits the ranges the first pooled; until session 11 it waited until packet 557)."""
+    """3 agents (603 packets), 2 in their own frames: ranges are buffered, then both frames
+    merge by range alignment at packet 467 (the second fits the ranges the first pooled; until
+    session 11 it waited until packet 557). Until session 21, with one 64-range buffer for the
+    three frame pairs, that buffer was full from packet 500 and the merges came at 527; the
+    overflow's round trip through a state is tested in tests/graph/test_fleet_graph.py."""
     return load_dataset("sim:agents=3,steps=200,known_start=first,seed=2", GPCConfig())
 
 
@@ -78,7 +80,7 @@ def test_estimators_restored_from_a_rebased_snapshot_equal_the_never_stopped(
     unknown_frames: RunLog, method: str
 ) -> None:
     run = unknown_frames
-    for cut in (400, 520):  # ranges buffered; the buffer full, both merges after the cut
+    for cut in (400, 460):  # ranges buffered, both merges after the cut
         never_stopped = _fed(method, run, cut)
         assert never_stopped._graph.base_state() is not None
         assert never_stopped._graph._pending_ranges
