@@ -55,19 +55,23 @@ def test_gpc_merges_an_outdoor_agent_seen_from_7_to_10_m_by_the_range_ring_searc
     assert all(v is not None and v < 0.1 for v in per_agent.values()), per_agent
 
 
-@pytest.mark.slow  # about 10 s: an 1800-packet radio replay with the learned front-end
-def test_gpc_merges_a_radio_fleet_on_agreeing_range_fits() -> None:
-    """Radio agents share no view and the graph's range buffer never lets one frame pair
-    collect enough ranges: the frame hypotheses merge them on the gates and
+@pytest.mark.slow  # about 10 s each: an 1800-packet radio replay with the learned front-end
+@pytest.mark.parametrize("per_pair", [False, True])
+def test_gpc_merges_a_radio_fleet_on_agreeing_range_fits(per_pair: bool) -> None:
+    """Radio agents share no view. With one range buffer for all frame pairs
+    (`graph.range_buffer_per_frame_pair` off, the graph until session 21) no frame pair
+    collects enough ranges, and the front-end's frame hypotheses merge them on the gates and
     `min_agreeing_without_scans` agreeing range fits (dev seed 2002, session 7: all six merged,
-    worst agent 0.29 m; before, only the known-start agent)."""
-    cfg = GPCConfig()
+    worst agent 0.29 m; before, only the known-start agent). Per frame pair the graph's own
+    range alignment merges them first."""
+    cfg = GPCConfig.model_validate({"graph": {"range_buffer_per_frame_pair": per_pair}})
     run = load_dataset("sim:sensor=radio,agents=6,steps=300,known_start=first,seed=2002", cfg)
     truth = run.truth_trajectories()
     res = run_method("gpc", run, cfg)
     assert set(res.stats["merge_state"].values()) == {"merged"}
     fe = res.stats["frontend"]
-    assert fe["frame_emitted"] >= 2 and "frame_free" not in fe and "frame_support" not in fe
+    if not per_pair:
+        assert fe["frame_emitted"] >= 2 and "frame_free" not in fe and "frame_support" not in fe
     per_agent = rmse_m(res.estimates, truth).per_agent_m
     assert all(v is not None and v < 0.5 for v in per_agent.values()), per_agent
 
