@@ -675,9 +675,9 @@ class FleetGraph:
         return frozenset((self._agents[r.agent_a].frame, self._agents[r.agent_b].frame))
 
     def _oldest_past_bound(self, frame_a: str, frame_b: str) -> int | None:
-        """Index in `_pending_ranges` of the range to push out after one of frames A and B was
-        appended, or None while within `merge_buffer_size`: the oldest of the pair's ranges
-        (`range_buffer_per_frame_pair`), else the oldest of all.
+        """Index in `_pending_ranges` of the range to push out after a range between frames A
+        and B was appended, or None while within `merge_buffer_size`: the oldest of that frame
+        pair's ranges (`range_buffer_per_frame_pair`), else the oldest of all.
 
         Per frame pair since session 21: with one buffer for all pairs, pairs that range at
         once shared it, and a new range fits only at `range_merge_min_count` + 4 k of its
