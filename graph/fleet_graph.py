@@ -1231,11 +1231,8 @@ class FleetGraph:
         A new range tries at `range_merge_min_count` ranges of the pair, then at every 4 more;
         `pooled` (after a merge, `_retry_pooled_ranges`) tries at any count past the minimum."""
         cfg = self.config
-        ranges = [
-            r
-            for r in self._pending_ranges
-            if {self._agents[r.agent_a].frame, self._agents[r.agent_b].frame} == {frame_a, frame_b}
-        ]
+        frames = frozenset((frame_a, frame_b))
+        ranges = [r for r in self._pending_ranges if self._range_frames(r) == frames]
         excess = len(ranges) - cfg.range_merge_min_count
         # a full buffer fits on every new range, whatever `merge_buffer_size` is
         if excess < 0 or (excess % 4 and not pooled and len(ranges) < cfg.merge_buffer_size):
@@ -1382,9 +1379,9 @@ class FleetGraph:
         places nobody in the world."""
         counts: dict[str, int] = defaultdict(int)
         for r in self._pending_ranges:
-            frames = {self._agents[r.agent_a].frame, self._agents[r.agent_b].frame}
+            frames = self._range_frames(r)
             if joined in frames and len(frames) == 2 and WORLD_FRAME in frames:
-                counts[(frames - {joined}).pop()] += 1
+                counts[next(iter(frames - {joined}))] += 1
         merges = self._counts["merges"]
         for other, n in sorted(counts.items()):
             if n >= self.config.range_merge_min_count:
