@@ -658,7 +658,7 @@ class FleetGraph:
         self._fitted_range_us[pair] = stamp_us
         self._pending_ranges.append(pending)
         self._counts["ranges_buffered"] += 1
-        oldest = self._oldest_past_bound(a.frame, b.frame)
+        oldest = self._oldest_past_bound(pending)
         if oldest is not None:
             # oldest first out of the alignment's buffer (bounded cost of the fit), but kept for
             # the graph: until 2026-12-14 it was dropped, so a frame merged after more than
@@ -674,10 +674,15 @@ class FleetGraph:
     def _range_frames(self, r: _PendingRange) -> frozenset[str]:
         return frozenset((self._agents[r.agent_a].frame, self._agents[r.agent_b].frame))
 
-    def _oldest_past_bound(self, frame_a: str, frame_b: str) -> int | None:
-        """Index in `_pending_ranges` of the range to push out after a range between frames A
-        and B was appended, or None while within `merge_buffer_size`: the oldest of that frame
-        pair's ranges (`range_buffer_per_frame_pair`), else the oldest of all.
+    def _buffer_key(self, r: _PendingRange) -> frozenset[str] | None:
+        """The bound a buffered range counts against: its frame pair's
+        (`range_buffer_per_frame_pair`), else the one buffer all pairs share (None)."""
+        return self._range_frames(r) if self.config.range_buffer_per_frame_pair else None
+
+    def _oldest_past_bound(self, new: _PendingRange) -> int | None:
+        """Index in `_pending_ranges` of the range to push out after `new` was appended, or
+        None while within `merge_buffer_size`: the oldest that counts against the same bound
+        (`_buffer_key`).
 
         Per frame pair since session 21: with one buffer for all pairs, pairs that range at
         once shared it, and a new range fits only at `range_merge_min_count` + 4 k of its
@@ -686,12 +691,9 @@ class FleetGraph:
         pairs ranged: its count stalled at 21 after 10.5 s, and its last fit was of the first
         20 ranges (9.5 s, sigma 1.25 m where a1 ranged, gate 0.5 m); a1 stayed unmerged.
         `reachable` (gpc_server/frontend/bench.py) fits each pair's own window."""
-        size = self.config.merge_buffer_size
-        if not self.config.range_buffer_per_frame_pair:
-            return 0 if len(self._pending_ranges) > size else None
-        frames = frozenset((frame_a, frame_b))
-        same = [k for k, r in enumerate(self._pending_ranges) if self._range_frames(r) == frames]
-        return same[0] if len(same) > size else None
+        key = self._buffer_key(new)
+        same = [k for k, r in enumerate(self._pending_ranges) if self._buffer_key(r) == key]
+        return same[0] if len(same) > self.config.merge_buffer_size else None
 
     def _keep_unmerged(self, kept: list[_PendingRange], r: _PendingRange, size: int) -> None:
         """Append a cross-frame range to a list that holds it until a merge, at most `size`:
@@ -1320,29 +1322,22 @@ class FleetGraph:
 
     def _rebound_range_buffer(self) -> None:
         """After a merge: the buffer holds the newest `merge_buffer_size` cross-frame ranges
-        (per frame pair: `range_buffer_per_frame_pair`). Pairs the merge joined past that
-        bound push their oldest out to the overflow; where the merge committed ranges, the
-        newest of the overflow come back in front (older than every buffered one of their pair,
-        in the order they were pushed out)."""
+        per bound (`_buffer_key`: per frame pair, or one for all). Pairs the merge joined past
+        that bound push their oldest out to the overflow; where the merge committed ranges, the
+        newest of the overflow come back in front (older than every buffered one of their
+        bound, in the order they were pushed out). With one bound for all pairs nothing passes
+        it, since a merge only commits ranges."""
         size, pending, overflow = (
             self.config.merge_buffer_size,
             self._pending_ranges,
             self._overflow_ranges,
         )
-        if not self.config.range_buffer_per_frame_pair:
-            room = min(size - len(pending), len(overflow))
-            if room > 0:
-                cut = len(overflow) - room
-                self._pending_ranges = overflow[cut:] + pending
-                self._overflow_ranges = overflow[:cut]
-                self._counts["ranges_returned_from_overflow"] += room
-            return
-        frames = [self._range_frames(r) for r in pending]
-        left: dict[frozenset[str], int] = defaultdict(int)
-        for f in frames:
+        keys = [self._buffer_key(r) for r in pending]
+        left: dict[frozenset[str] | None, int] = defaultdict(int)
+        for f in keys:
             left[f] += 1
         kept = []
-        for r, f in zip(pending, frames, strict=True):
+        for r, f in zip(pending, keys, strict=True):
             if left[f] > size:  # the oldest of a pair past the bound
                 left[f] -= 1
                 self._counts["ranges_overflowed"] += 1
@@ -1352,7 +1347,7 @@ class FleetGraph:
         room_of = {f: size - n for f, n in left.items()}
         returned, rest = [], []
         for r in reversed(overflow):
-            f = self._range_frames(r)
+            f = self._buffer_key(r)
             if room_of.setdefault(f, size) > 0:
                 room_of[f] -= 1
                 returned.append(r)
