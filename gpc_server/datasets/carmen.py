@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.stats import median_abs_deviation
 
 from api.errors import DatasetError, MissingDependencyError
 from api.schemas import (
@@ -202,10 +203,11 @@ def measure_odometry_noise(
     """Fit the delta-form OdometryNoise to the odometry error on the short relations.
 
     e = T_rel^-1 T_odo(a, b) over relations at most `max_gap_scans` apart; per packet sigma =
-    robust std (1.4826 MAD) / sqrt(median packets per relation), in two regimes: driving straight
-    (< 0.02 rad and > 3 cm a packet) and turning in place (< 1.5 mm and > 0.03 rad a packet).
-    The straight regime gives the floors, turning in place omega_frac; v_frac is what is left of
-    the translation error's growth with the step (at least 1 %).
+    robust std (the MAD scaled to a normal's std, `scipy.stats.median_abs_deviation`) /
+    sqrt(median packets per relation), in two regimes: driving straight (< 0.02 rad and > 3 cm
+    a packet) and turning in place (< 1.5 mm and > 0.03 rad a packet). The straight regime
+    gives the floors, turning in place omega_frac; v_frac is what is left of the translation
+    error's growth with the step (at least 1 %).
     """
     odo = log_.odom_xyt
     steps = se2.between(odo[:-1], odo[1:])
@@ -218,12 +220,15 @@ def measure_odometry_noise(
     turn_rad = (turn[ib] - turn[ia]) / np.maximum(n, 1)
     e = se2.between(relations.T_a_b, se2.between(odo[ia], odo[ib]))
 
+    def _mad(x: np.ndarray) -> float:
+        return float(median_abs_deviation(x, scale="normal"))
+
     def regime(m: np.ndarray) -> tuple[float, float]:
         if m.sum() < 10:
             raise DatasetError(f"{log_.name}: too few short relations to measure odometry noise")
         root_n = float(np.sqrt(np.median(n[m])))
-        sxy = np.sqrt((_robust_std(e[m, 0]) ** 2 + _robust_std(e[m, 1]) ** 2) / 2.0)
-        return float(sxy) / root_n, _robust_std(e[m, 2]) / root_n
+        sxy = np.sqrt((_mad(e[m, 0]) ** 2 + _mad(e[m, 1]) ** 2) / 2.0)
+        return float(sxy) / root_n, _mad(e[m, 2]) / root_n
 
     straight = short & (turn_rad < 0.02) & (step_m > 0.03)
     turning = short & (step_m < 0.0015) & (turn_rad > 0.03)
@@ -243,10 +248,6 @@ def measure_odometry_noise(
         omega_floor_radps=round(10.0 * floor_th, 3),
     )
     return OdometryNoiseFit(s_xy, s_th, d_s, th_s, t_xy, t_th, th_t, int(short.sum()), noise)
-
-
-def _robust_std(x: np.ndarray) -> float:
-    return float(1.4826 * np.median(np.abs(x - np.median(x))))
 
 
 def log_dir(name: str, cfg: GPCConfig) -> Path:

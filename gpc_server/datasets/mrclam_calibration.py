@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.stats import median_abs_deviation
 
 from gpc_server import se2
 from gpc_server.datasets.common import TwistTrack, interpolate_poses, load_table
@@ -160,8 +161,9 @@ def fit_range_scale(s: Sightings) -> tuple[tuple[float, ...], float]:
 
 
 def robust_std(x: np.ndarray) -> float:
-    """1.4826 median absolute deviation: the std of the Gaussian core, blind to the tails."""
-    return float(1.4826 * np.median(np.abs(x - np.median(x))))
+    """The median absolute deviation scaled to a normal's std (x 1.4826): the std of the
+    Gaussian core, blind to the tails (`scipy.stats.median_abs_deviation`)."""
+    return float(median_abs_deviation(x, scale="normal"))
 
 
 def fit_sigmas(s: Sightings) -> tuple[float, float, float]:
