@@ -10,8 +10,9 @@ city10000, and the 3D ones; see its `SOURCE.md`).
 - `g2o_problem`: the whole graph, loop closures included, for batch solving
   (`graph.batch.solve_lm` / `solve_gnc`), through `graph.g2o.load_g2o`. 3D graphs load here.
 
-Odometry noise of the run log: the median sigma of the chain's information matrices, in the
-delta form of `odometry_increment` (sigma = 0.1 * floor).
+Odometry noise of the run log: the median sigma of the chain's noise models (as
+`gtsam.readG2o` reads the information matrices), in the delta form of `odometry_increment`
+(sigma = 0.1 * floor). Edges of other kinds (landmarks) are batch-only, like the loops.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import numpy as np
 from api.errors import DatasetError
 from api.schemas import AgentSpec, Lidar2DParams, MeasurementPacket, Odometry, OdometryNoise
 from gpc_server.config import GPCConfig
-from gpc_server.datasets.common import data_path, open_text
+from gpc_server.datasets.common import data_path
 from gpc_server.runlog import RunHeader, RunLog, RunMeta
 
 if TYPE_CHECKING:
@@ -50,25 +51,27 @@ def g2o_problem(name: str, cfg: GPCConfig) -> BatchProblem:
 
 def load_g2o_run(arg: str, cfg: GPCConfig) -> RunLog:
     """The odometry chain of a 2D g2o graph as a one-agent run log (module docstring)."""
+    import gtsam
+
+    from graph.g2o import is_3d_g2o, load_g2o
+
     path = g2o_path(arg, cfg)
+    if is_3d_g2o(path):
+        raise DatasetError(
+            f"g2o:{arg} is a 3D graph: it has no planar run log; solve it in batch with "
+            "gpc_server.datasets.g2o.g2o_problem"
+        )
+    graph = load_g2o(path, prior_sigma=None).graph  # gtsam.readG2o's BetweenFactorPose2s
     chain: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     loops = 0
-    with open_text(path) as f:
-        for line in f:
-            p = line.split()
-            if not p or not p[0].startswith("EDGE"):
-                continue
-            if p[0] != "EDGE_SE2":
-                raise DatasetError(
-                    f"g2o:{arg} is a 3D graph: it has no planar run log; solve it in batch with "
-                    "gpc_server.datasets.g2o.g2o_problem"
-                )
-            i, j = int(p[1]), int(p[2])
-            if j == i + 1:
-                info = np.array(p[6:12], dtype=float)  # upper triangle I11 I12 I13 I22 I23 I33
-                chain[j] = (np.array(p[3:6], dtype=float), 1.0 / np.sqrt(info[[0, 3, 5]]))
-            else:
-                loops += 1
+    for k in range(graph.size()):
+        factor = graph.at(k)
+        i, j = factor.keys()
+        if isinstance(factor, gtsam.BetweenFactorPose2) and j == i + 1:
+            z = factor.measured()
+            chain[j] = (np.array([z.x(), z.y(), z.theta()]), factor.noiseModel().sigmas())
+        else:
+            loops += 1
     if not chain:
         raise DatasetError(f"g2o:{arg} has no odometry chain (edges i -> i+1)")
     first, last = min(chain) - 1, max(chain)

@@ -19,6 +19,8 @@ def test_intel_chain_as_a_run_log(data_cfg: GPCConfig) -> None:
     assert len(run.packets) == 1728
     assert run.header.meta.config["loop_closures"] == 2512 - 1727
     assert run.packets[0].odometry is None and run.packets[1].odometry is not None
+    odo = run.packets[1].odometry  # the file's first EDGE_SE2, 0 -> 1
+    assert (odo.dx_m, odo.dy_m, odo.dtheta_rad) == pytest.approx((0.144012, -0.004462, -0.017453))
     assert np.all(np.diff([p.stamp_s for p in run.packets]) > 0)
     res = replay(run, "dead-reckoning", data_cfg)
     assert res.metrics is None and len(res.result.estimates["robot"]) == 1728
