@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import logging
-from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -20,8 +19,9 @@ def frontend(
         "carmen:intel"
     ),
     weights: Annotated[
-        Path | None, typer.Option(help="checkpoint (default: the shipped weights)")
-    ] = None,
+        str,
+        typer.Option(help="weights: 'main' (shipped), 'adapted' (shipped gpc_carmen.pt) or a path"),
+    ] = "main",
     adapted_weights: Annotated[
         str,
         typer.Option(
@@ -48,14 +48,14 @@ def frontend(
     """
     import torch
 
-    from frontend_model.train import load_checkpoint, load_default_model, load_weights
+    from frontend_model.train import load_weights
     from gpc_server.frontend.bench import BenchSettings, bench_frontend
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     torch.set_num_threads(1)
     try:
         cfg = load(config)
-        model = load_default_model() if weights is None else load_checkpoint(weights)[0]
+        model = load_weights(weights)[0]
         adapted = None
         if real.lower() != "none" and adapted_weights.lower() != "none":
             adapted = load_weights("adapted" if adapted_weights == "shipped" else adapted_weights)

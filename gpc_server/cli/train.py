@@ -38,8 +38,11 @@ def train(
         ),
     ] = None,
     init: Annotated[
-        Path | None, typer.Option(help="--adapt: the weights to start from (default: shipped)")
-    ] = None,
+        str,
+        typer.Option(
+            help="--adapt: the weights to start from: 'main' (shipped), 'adapted' or a path"
+        ),
+    ] = "main",
     as_json: Annotated[bool, typer.Option("--json", help="print the metrics as JSON")] = False,
     config: ConfigOpt = None,
 ) -> None:
@@ -89,7 +92,7 @@ def train(
 def _adapt(
     cfg: GPCConfig,
     log_name: str,
-    init: Path | None,
+    init: str,
     seed: int | None,
     steps: int | None,
     *,
@@ -97,13 +100,13 @@ def _adapt(
     out: Path,
     threads: int,
 ) -> FitResult:
-    """`gpc train --adapt`: the shipped weights (or `init`) fine-tuned on `log_name`."""
-    from frontend_model.train import load_checkpoint, load_default_model
+    """`gpc train --adapt`: the weights `init` names (`load_weights`) fine-tuned on `log_name`."""
+    from frontend_model.train import load_weights
     from gpc_server.frontend.trainer import adapt
 
     if not log_name.startswith("carmen:"):
         raise ValueError(f"--adapt {log_name!r}: give a real laser log as carmen:NAME")
-    model = load_default_model() if init is None else load_checkpoint(init)[0]
+    model = load_weights(init)[0]
     tr = cfg.model.train
     adapt_cfg = tr.adapt.model_copy(update={} if steps is None else {"steps": steps})
     train_cfg = tr.model_copy(

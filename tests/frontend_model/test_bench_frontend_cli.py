@@ -40,3 +40,9 @@ def test_bench_frontend_skips_the_adapted_weights_when_asked():
     assert out["real_adapted"] == {}
     assert out["real"]["held_out"]["after_index"] == 0  # no fine-tune: every relation held out
     assert out["real"]["held_out"]["relations"] == out["real"]["relations"]
+
+
+def test_bench_frontend_names_the_weights_it_takes_when_given_another():
+    result = CliRunner().invoke(app, ["bench", "frontend", "--weights", "nowhere.pt", "--json"])
+    assert result.exit_code != 0
+    assert "neither 'main', 'adapted' nor a checkpoint file" in result.output
