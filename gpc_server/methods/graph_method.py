@@ -613,20 +613,15 @@ class GraphEstimator:
         from frontend_model import scan_context as sc
 
         fz = self._fusion
-        cfg = sc.ScanContextConfig()
         pool = [o for o in pool if o.descriptor is not None]
+        descriptors = [o.descriptor for o in pool if o.descriptor is not None]
         if not pool or new.descriptor is None:
             return None
-        keys = np.stack([sc.ring_key(o.descriptor) for o in pool if o.descriptor is not None])
-        near = np.argsort(np.linalg.norm(keys - sc.ring_key(new.descriptor), axis=1))
-        best: tuple[float, _ScanKeyframe | None, np.ndarray] = (np.inf, None, np.zeros(3))
-        for i in near[: cfg.ring_key_candidates]:
-            guess, d = sc.relative_pose(pool[i].descriptor, new.descriptor)
-            if d < best[0]:
-                best = (d, pool[i], guess)
-        d, old, guess = best
+        i = sc.ScanContextIndex(descriptors, sc.ScanContextConfig()).query(new.descriptor)[0]
+        old = pool[i]
+        guess, d = sc.relative_pose(descriptors[i], new.descriptor)  # T_old_new = (0, 0, yaw)
         self._counts[f"{what}_queries"] += 1
-        if old is None or d > fz.icp_cross_max_distance:
+        if d > fz.icp_cross_max_distance:
             return None
         res = repeatable_match(
             new.points_xy, self._submap(old), initial_xyt=guess, config=_CROSS_FRAME_ICP
