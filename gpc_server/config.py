@@ -89,7 +89,12 @@ class FusionConfig(_Section):
     icp_keyframe_distance_m: float = Field(1.0, gt=0)
     icp_radius_m: float = Field(4.0, gt=0, description="match scans stored this close")
     icp_loop_min_age_s: float = Field(20.0, ge=0, description="intra-agent loops: older scans")
-    icp_max_matches_per_scan: int = Field(2, ge=0)
+    # 4 since session 22 (2 before): on the 62 lidar development runs of `gpc` (three worlds,
+    # `known_start=first`) mean RMSE 0.1403 -> 0.1090 m indoor, 0.1224 -> 0.0951 mixed, 0.1565
+    # -> 0.1124 outdoor, the same merges, 7-10 % more ms per packet (docs/frontend.md)
+    icp_max_matches_per_scan: int = Field(
+        4, ge=0, description="ICP matches of a new scan keyframe against stored ones, at most"
+    )
     icp_cov_inflation: float = Field(10.0, ge=1, description="ICP's covariance is optimistic")
     icp_min_sigma_xy_m: float = Field(0.02, gt=0)
     icp_min_sigma_rad: float = Field(0.005, gt=0)
