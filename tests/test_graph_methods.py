@@ -229,3 +229,39 @@ def test_a_range_alignment_starts_from_the_fit_before_it() -> None:
     assert res.stats["merge_state"]["a2"] == "merged"
     errors = merge_errors(res.estimates, run.truth_trajectories())
     assert max(errors.values()) < FALSE_MERGE_M, errors
+
+
+def test_icp_candidates_are_the_newest_stored_scans_within_reach_of_the_same_frame() -> None:
+    """`GraphEstimator._icp_candidates`: at most `icp_max_matches_per_scan` stored scans of the
+    new scan's frame within `icp_radius_m` of it, newest first; the agent's own only when at
+    least `icp_loop_min_age_s` old."""
+    from types import SimpleNamespace
+
+    from gpc_server.methods.graph_method import _ScanKeyframe
+
+    run = simulate(SimConfig(agents=3, steps=5, seed=1, threads=1))
+    est = make_estimator("odom-range-icp", run.header.meta, GPCConfig())
+    fz = est._fusion
+    assert (fz.icp_max_matches_per_scan, fz.icp_radius_m, fz.icp_loop_min_age_s) == (4, 4.0, 20.0)
+    no_points = np.zeros((0, 2))
+
+    def scan(agent: str, stamp_s: float, x_m: float) -> _ScanKeyframe:
+        return _ScanKeyframe(agent, stamp_s, no_points, np.array([x_m, 0.0, 0.0]))
+
+    stored = [
+        scan("a0", 1.0, 0.5),  # own, old enough: a loop
+        scan("a1", 2.0, 1.0),
+        scan("a2", 3.0, 1.5),  # another frame
+        scan("a1", 4.0, 9.0),  # beyond 4 m
+        scan("a1", 5.0, 2.0),
+        scan("a1", 6.0, 2.5),
+        scan("a1", 7.0, 3.0),
+        scan("a0", 25.0, 0.0),  # own, 5 s old
+    ]
+    est._scans = stored
+    frames = {"a0": "world", "a1": "world", "a2": "start:a2"}
+    estimates = {a: SimpleNamespace(frame=f) for a, f in frames.items()}
+    new = scan("a0", 30.0, 0.0)
+    assert est._icp_candidates(new, estimates) == [stored[6], stored[5], stored[4], stored[1]]
+    est._fusion = fz.model_copy(update={"icp_max_matches_per_scan": 6})
+    assert est._icp_candidates(new, estimates) == [stored[k] for k in (6, 5, 4, 1, 0)]
