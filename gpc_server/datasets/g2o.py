@@ -65,11 +65,10 @@ def load_g2o_run(arg: str, cfg: GPCConfig) -> RunLog:
     chain: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     loops = 0
     for k in range(graph.size()):
-        factor = graph.at(k)
-        i, j = factor.keys()
-        if isinstance(factor, gtsam.BetweenFactorPose2) and j == i + 1:
+        factor, keys = graph.at(k), graph.at(k).keys()
+        if isinstance(factor, gtsam.BetweenFactorPose2) and keys[1] == keys[0] + 1:
             z = factor.measured()
-            chain[j] = (np.array([z.x(), z.y(), z.theta()]), factor.noiseModel().sigmas())
+            chain[keys[1]] = (np.array([z.x(), z.y(), z.theta()]), factor.noiseModel().sigmas())
         else:
             loops += 1
     if not chain:
