@@ -35,12 +35,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import binary_dilation
+from scipy.ndimage import binary_dilation, generate_binary_structure
 
 from gpc_server import se2
 from gpc_server.frontend.settings import FreeSpaceSettings
 
-_NEIGHBOURS = np.ones((3, 3), bool)  # a cell and its 8 neighbours
+_NEIGHBOURS = generate_binary_structure(2, 2)  # a cell and its 8 neighbours
 
 
 @dataclass(frozen=True)

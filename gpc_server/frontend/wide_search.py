@@ -23,7 +23,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import binary_dilation
+from scipy.ndimage import binary_dilation, generate_binary_structure
 
 from gpc_server import se2
 from gpc_server.frontend.settings import RingSearchSettings
@@ -47,7 +47,7 @@ def _occupancy(points: np.ndarray, cell_m: float, margin_m: float) -> tuple[np.n
     idx = np.floor((points - lo) / cell_m).astype(int)
     grid = np.zeros(idx.max(axis=0) + 1 + int(math.ceil(margin_m / cell_m)) + 2, bool)
     grid[idx[:, 0], idx[:, 1]] = True
-    grid = binary_dilation(grid, structure=np.ones((3, 3), bool))
+    grid = binary_dilation(grid, structure=generate_binary_structure(2, 2))  # 8 neighbours
     grid[0, :] = grid[-1, :] = grid[:, 0] = grid[:, -1] = False
     return grid, lo
 
