@@ -65,7 +65,8 @@ def load_g2o_run(arg: str, cfg: GPCConfig) -> RunLog:
     chain: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     loops = 0
     for k in range(graph.size()):
-        factor, keys = graph.at(k), graph.at(k).keys()
+        factor = graph.at(k)
+        keys = factor.keys()
         if isinstance(factor, gtsam.BetweenFactorPose2) and keys[1] == keys[0] + 1:
             z = factor.measured()
             chain[keys[1]] = (np.array([z.x(), z.y(), z.theta()]), factor.noiseModel().sigmas())
