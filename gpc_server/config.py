@@ -128,6 +128,11 @@ class FusionConfig(_Section):
         description="kiss-icp: lidar3d agents take odometry from their scans; scan-icp: lidar2d "
         "agents from scan-to-local-map ICP seeded by the wheels",
     )
+    # scan-icp's per-packet sigmas; the defaults are the Intel log's laser
+    # (`python -m gpc_server.lidar_odometry intel` measures a log against its relations, `... sim2d
+    # WORLD` the simulator's lidar2d against its truth)
+    scan_odometry_sigma_xy_m: float = Field(0.01, gt=0, description="scan-icp, per packet")
+    scan_odometry_sigma_theta_rad: float = Field(0.004, gt=0, description="scan-icp, per packet")
     window_s: float | None = Field(
         None, gt=0, description="re-anchor the graph every window (bounded memory); None: never"
     )

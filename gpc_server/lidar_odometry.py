@@ -120,7 +120,8 @@ def _measure(steps: int = 300, seed: int = 3) -> dict[str, float]:
 # --- 2D laser odometry: scan-to-local-map ICP ---------------------------------------------------
 
 # Per-packet sigmas of the scan-to-local-map increment, measured on the Intel log against its
-# short relations (`python -m gpc_server.lidar_odometry intel` repeats it; docs/real-data.md).
+# short relations (docs/real-data.md; `python -m gpc_server.lidar_odometry intel` measures a
+# log, `measure_scan_odometry_carmen`); `fusion.scan_odometry_sigma_*` overrides them.
 SCAN_SIGMA_XY_M = 0.01
 SCAN_SIGMA_THETA_RAD = 0.004
 
@@ -135,8 +136,9 @@ class ScanOdometry:
     scan. A refused match, or one more than `max_jump_m` / `max_jump_rad` away from the wheel's
     prediction (on Intel ICP sometimes locks 12-19 deg off, with fitness > 0.9, onto its local
     map), falls back to the wheel increment (counted in `fallbacks`). The
-    increment's covariance is the constant per-packet model SCAN_SIGMA_* (the fit's own
-    covariance ignores the map's errors, which dominate).
+    increment's covariance is a constant per-packet model, `sigma_xy_m` and `sigma_theta_rad`
+    (SCAN_SIGMA_* by default; the fit's own covariance ignores the map's errors, which
+    dominate).
     """
 
     def __init__(
@@ -149,8 +151,11 @@ class ScanOdometry:
         config: ScanMatchConfig | None = None,
         max_jump_m: float = 0.3,
         max_jump_rad: float = 0.1,
+        sigma_xy_m: float = SCAN_SIGMA_XY_M,
+        sigma_theta_rad: float = SCAN_SIGMA_THETA_RAD,
     ) -> None:
         self._params = params
+        self._cov = np.diag([sigma_xy_m**2, sigma_xy_m**2, sigma_theta_rad**2])
         self._max_jump_m, self._max_jump_rad = max_jump_m, max_jump_rad
         self._angles = params.beam_angles_rad()
         self._map: deque[np.ndarray] = deque(maxlen=map_scans)
@@ -200,8 +205,7 @@ class ScanOdometry:
         moved = se2.between(self._map_xyt, new)
         if np.hypot(moved[0], moved[1]) > self._keyframe_m or abs(moved[2]) > self._keyframe_rad:
             self._add_to_map(points, new)
-        cov = np.diag([SCAN_SIGMA_XY_M**2, SCAN_SIGMA_XY_M**2, SCAN_SIGMA_THETA_RAD**2])
-        return step, cov
+        return step, self._cov.copy()
 
     def _add_to_map(self, points: np.ndarray, xyt: np.ndarray) -> None:
         c, s = np.cos(xyt[2]), np.sin(xyt[2])
@@ -209,7 +213,85 @@ class ScanOdometry:
         self._map_xyt = np.asarray(xyt, float).copy()
 
 
+def measure_scan_odometry_sim(
+    world: str = "indoor", steps: int = 600, seed: int = 3
+) -> dict[str, float]:
+    """Per-packet increment error of `ScanOdometry`, seeded by the wheels, against the
+    simulator's truth on a one-agent lidar2d run: the std of each component."""
+    from gpc_server.config import SimConfig
+    from gpc_server.odometry import odometry_increment
+    from gpc_server.sim import simulate
+
+    sim = SimConfig(agents=1, steps=steps, sensor="lidar2d", world=world, seed=seed, threads=1)
+    run = simulate(sim)
+    spec = run.header.agents[0]
+    assert isinstance(spec.sensor, Lidar2DParams)
+    odo = ScanOdometry(spec.sensor)
+    truth = run.truth_trajectories()["a0"].xyt
+    errors = []
+    for k, p in enumerate(run.packets):
+        assert p.scan is not None
+        wheel = None
+        if p.odometry is not None and k > 0:
+            wheel = odometry_increment(p.odometry, spec.odometry_noise)[0]
+        step = odo.register(p.scan.values(), wheel)
+        if step is not None:
+            errors.append(se2.log(se2.between(step[0], se2.between(truth[k - 1], truth[k]))))
+    e = np.array(errors)
+    return {
+        "std_x_m": float(e[:, 0].std()),
+        "std_y_m": float(e[:, 1].std()),
+        "std_theta_rad": float(e[:, 2].std()),
+        "packets": len(e),
+        "fallbacks": odo.fallbacks,
+    }
+
+
+def measure_scan_odometry_carmen(name: str) -> dict[str, float]:
+    """`ScanOdometry` over a CARMEN log, seeded by its wheel odometry, against the log's short
+    relations (at most `SHORT_RELATION_SCANS` apart): the per-packet sigmas of the error
+    e = T_rel^-1 T_scan(a, b) (`datasets.carmen.per_packet_sigmas`, as
+    `measure_odometry_noise` takes them per regime, here over all the short relations: a constant
+    sigma per packet has no regimes); the wheels' figures beside it."""
+    from gpc_server.config import load_config
+    from gpc_server.datasets.carmen import (
+        SHORT_RELATION_SCANS,
+        load_carmen_log,
+        load_carmen_relations,
+        per_packet_sigmas,
+    )
+
+    cfg = load_config()
+    log = load_carmen_log(name, cfg)
+    rel = load_carmen_relations(name, cfg, log)
+    odo = ScanOdometry(log.sensor)
+    odo.register(log.ranges_m[0], None)  # starts the local map
+    poses = [np.zeros(3)]
+    for k in range(1, len(log.ranges_m)):
+        step = odo.register(log.ranges_m[k], se2.between(log.odom_xyt[k - 1], log.odom_xyt[k]))
+        assert step is not None
+        poses.append(se2.compose(poses[-1], step[0]))
+    n = rel.index_b - rel.index_a
+    short = (n > 0) & (n <= SHORT_RELATION_SCANS)
+    ia, ib = rel.index_a[short], rel.index_b[short]
+    out: dict[str, float] = {"relations": int(short.sum()), "fallbacks": odo.fallbacks}
+    for what, xyt in (("scan", np.array(poses)), ("wheels", log.odom_xyt)):
+        e = se2.between(rel.T_a_b[short], se2.between(xyt[ia], xyt[ib]))
+        sigma_xy_m, sigma_theta_rad = per_packet_sigmas(e, n[short])
+        out[f"{what}_sigma_xy_m"], out[f"{what}_sigma_theta_rad"] = sigma_xy_m, sigma_theta_rad
+    return out
+
+
 if __name__ == "__main__":
     import json
+    import sys
 
-    print(json.dumps(_measure()))
+    # no argument: KISS-ICP on a simulated lidar3d run; `sim2d [WORLD]`: ScanOdometry on a
+    # simulated lidar2d run; `NAME` (e.g. intel): ScanOdometry on a CARMEN log's relations
+    arg = sys.argv[1] if len(sys.argv) > 1 else None
+    if arg is None:
+        print(json.dumps(_measure()))
+    elif arg == "sim2d":
+        print(json.dumps(measure_scan_odometry_sim(sys.argv[2] if len(sys.argv) > 2 else "indoor")))
+    else:
+        print(json.dumps(measure_scan_odometry_carmen(arg)))

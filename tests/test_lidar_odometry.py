@@ -53,3 +53,27 @@ def test_scan_odometry_beats_noisy_wheels_on_a_simulated_lidar2d_run() -> None:
     scan_err = np.hypot(*(scan_pose[:2] - truth[-1, :2]))
     assert scan_err < 0.5 * wheel_err
     assert odo.fallbacks < 0.1 * odo.matches
+
+
+def test_scan_odometry_sigmas_come_from_the_config() -> None:
+    """`fusion.scan_odometry_sigma_*` set the covariance of every scan-icp increment; by default
+    the Intel log's (SCAN_SIGMA_*)."""
+    from gpc_server.config import GPCConfig
+    from gpc_server.lidar_odometry import SCAN_SIGMA_THETA_RAD, SCAN_SIGMA_XY_M
+    from gpc_server.methods import make_estimator
+
+    run = simulate(SimConfig(agents=1, steps=3, seed=3, sensor="lidar2d", threads=1))
+    spec = run.header.agents[0]
+    for fusion, sigmas in (
+        ({}, (SCAN_SIGMA_XY_M, SCAN_SIGMA_THETA_RAD)),
+        ({"scan_odometry_sigma_xy_m": 0.02, "scan_odometry_sigma_theta_rad": 0.001}, (0.02, 0.001)),
+    ):
+        cfg = GPCConfig(fusion={"odometry_source": "scan-icp", **fusion})
+        est = make_estimator("odom-range-icp", run.header.meta, cfg)
+        est.add_agent(spec)
+        odo = est._agents[spec.agent_id].scan_odometry
+        assert odo is not None
+        assert odo.register(run.packets[0].scan.values(), None) is None
+        _, cov = odo.register(run.packets[1].scan.values(), np.zeros(3))
+        xy, theta = sigmas
+        assert np.array_equal(cov, np.diag([xy**2, xy**2, theta**2]))

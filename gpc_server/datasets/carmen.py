@@ -197,14 +197,22 @@ class OdometryNoiseFit:
     noise: OdometryNoise
 
 
+def per_packet_sigmas(errors_xyt: np.ndarray, packets: np.ndarray) -> tuple[float, float]:
+    """(sigma_xy_m, sigma_theta_rad) per packet of relation errors (R, 3), each over `packets`
+    packets: the robust std (the MAD scaled to a normal's std,
+    `scipy.stats.median_abs_deviation`) over sqrt(median packets per relation)."""
+    mad = median_abs_deviation(errors_xyt, axis=0, scale="normal")
+    root_n = float(np.sqrt(np.median(packets)))
+    return float(np.sqrt((mad[0] ** 2 + mad[1] ** 2) / 2.0)) / root_n, float(mad[2]) / root_n
+
+
 def measure_odometry_noise(
     log_: CarmenLog, relations: Relations, max_gap_scans: int = SHORT_RELATION_SCANS
 ) -> OdometryNoiseFit:
     """Fit the delta-form OdometryNoise to the odometry error on the short relations.
 
-    e = T_rel^-1 T_odo(a, b) over relations at most `max_gap_scans` apart; per packet sigma =
-    robust std (the MAD scaled to a normal's std, `scipy.stats.median_abs_deviation`) /
-    sqrt(median packets per relation), in two regimes: driving straight (< 0.02 rad and > 3 cm
+    e = T_rel^-1 T_odo(a, b) over relations at most `max_gap_scans` apart; per packet sigmas
+    (`per_packet_sigmas`) in two regimes: driving straight (< 0.02 rad and > 3 cm
     a packet) and turning in place (< 1.5 mm and > 0.03 rad a packet). The straight regime
     gives the floors, turning in place omega_frac; v_frac is what is left of the translation
     error's growth with the step (at least 1 %).
@@ -220,15 +228,10 @@ def measure_odometry_noise(
     turn_rad = (turn[ib] - turn[ia]) / np.maximum(n, 1)
     e = se2.between(relations.T_a_b, se2.between(odo[ia], odo[ib]))
 
-    def _mad(x: np.ndarray) -> float:
-        return float(median_abs_deviation(x, scale="normal"))
-
     def regime(m: np.ndarray) -> tuple[float, float]:
         if m.sum() < 10:
             raise DatasetError(f"{log_.name}: too few short relations to measure odometry noise")
-        root_n = float(np.sqrt(np.median(n[m])))
-        sxy = np.sqrt((_mad(e[m, 0]) ** 2 + _mad(e[m, 1]) ** 2) / 2.0)
-        return float(sxy) / root_n, _mad(e[m, 2]) / root_n
+        return per_packet_sigmas(e[m], n[m])
 
     straight = short & (turn_rad < 0.02) & (step_m > 0.03)
     turning = short & (step_m < 0.0015) & (turn_rad > 0.03)

@@ -189,7 +189,11 @@ class GraphEstimator:
         if self._fusion.odometry_source == "kiss-icp" and isinstance(spec.sensor, Lidar3DParams):
             log.kiss = KissOdometry(spec.sensor)
         if self._fusion.odometry_source == "scan-icp" and isinstance(spec.sensor, Lidar2DParams):
-            log.scan_odometry = ScanOdometry(spec.sensor)
+            log.scan_odometry = ScanOdometry(
+                spec.sensor,
+                sigma_xy_m=self._fusion.scan_odometry_sigma_xy_m,
+                sigma_theta_rad=self._fusion.scan_odometry_sigma_theta_rad,
+            )
         self._agents[spec.agent_id] = log
 
     def ingest(self, packet: MeasurementPacket) -> None:
