@@ -101,19 +101,31 @@ def _measure(steps: int = 300, seed: int = 3) -> dict[str, float]:
     sensor = run.header.agents[0].sensor
     assert isinstance(sensor, Lidar3DParams)
     odo = KissOdometry(sensor)
-    truth = run.truth_trajectories()["a0"].xyt
-    errors = []
+    steps_by_packet = {}
     for k, p in enumerate(run.packets):
         assert p.scan is not None
         step = odo.register(p.scan.values())
         if step is not None:
-            errors.append(se2.log(se2.between(step[0], se2.between(truth[k - 1], truth[k]))))
-    e = np.array(errors)
+            steps_by_packet[k] = step[0]
+    stds = _increment_error_stds(steps_by_packet, run.truth_trajectories()["a0"].xyt)
+    return stds | {"frames": len(steps_by_packet)}
+
+
+def _increment_error_stds(
+    steps_by_packet: dict[int, np.ndarray], truth_xyt: np.ndarray
+) -> dict[str, float]:
+    """Std of each component of the error of the increments (packet k - 1 -> k) against the
+    truth's."""
+    e = np.array(
+        [
+            se2.log(se2.between(step, se2.between(truth_xyt[k - 1], truth_xyt[k])))
+            for k, step in steps_by_packet.items()
+        ]
+    )
     return {
         "std_x_m": float(e[:, 0].std()),
         "std_y_m": float(e[:, 1].std()),
         "std_theta_rad": float(e[:, 2].std()),
-        "frames": len(e),
     }
 
 
@@ -227,8 +239,7 @@ def measure_scan_odometry_sim(
     spec = run.header.agents[0]
     assert isinstance(spec.sensor, Lidar2DParams)
     odo = ScanOdometry(spec.sensor)
-    truth = run.truth_trajectories()["a0"].xyt
-    errors = []
+    steps_by_packet = {}
     for k, p in enumerate(run.packets):
         assert p.scan is not None
         wheel = None
@@ -236,15 +247,9 @@ def measure_scan_odometry_sim(
             wheel = odometry_increment(p.odometry, spec.odometry_noise)[0]
         step = odo.register(p.scan.values(), wheel)
         if step is not None:
-            errors.append(se2.log(se2.between(step[0], se2.between(truth[k - 1], truth[k]))))
-    e = np.array(errors)
-    return {
-        "std_x_m": float(e[:, 0].std()),
-        "std_y_m": float(e[:, 1].std()),
-        "std_theta_rad": float(e[:, 2].std()),
-        "packets": len(e),
-        "fallbacks": odo.fallbacks,
-    }
+            steps_by_packet[k] = step[0]
+    stds = _increment_error_stds(steps_by_packet, run.truth_trajectories()["a0"].xyt)
+    return stds | {"packets": len(steps_by_packet), "fallbacks": odo.fallbacks}
 
 
 def measure_scan_odometry_carmen(name: str) -> dict[str, float]:
