@@ -260,10 +260,10 @@ def measure_scan_odometry_carmen(name: str) -> dict[str, float]:
     sigma per packet has no regimes); the wheels' figures beside it."""
     from gpc_server.config import load_config
     from gpc_server.datasets.carmen import (
-        SHORT_RELATION_SCANS,
         load_carmen_log,
         load_carmen_relations,
         per_packet_sigmas,
+        short_relation_errors,
     )
 
     cfg = load_config()
@@ -276,14 +276,12 @@ def measure_scan_odometry_carmen(name: str) -> dict[str, float]:
         step = odo.register(log.ranges_m[k], se2.between(log.odom_xyt[k - 1], log.odom_xyt[k]))
         assert step is not None
         poses.append(se2.compose(poses[-1], step[0]))
-    n = rel.index_b - rel.index_a
-    short = (n > 0) & (n <= SHORT_RELATION_SCANS)
-    ia, ib = rel.index_a[short], rel.index_b[short]
-    out: dict[str, float] = {"relations": int(short.sum()), "fallbacks": odo.fallbacks}
+    out: dict[str, float] = {"fallbacks": odo.fallbacks}
     for what, xyt in (("scan", np.array(poses)), ("wheels", log.odom_xyt)):
-        e = se2.between(rel.T_a_b[short], se2.between(xyt[ia], xyt[ib]))
-        sigma_xy_m, sigma_theta_rad = per_packet_sigmas(e, n[short])
+        e, n, short = short_relation_errors(xyt, rel)
+        sigma_xy_m, sigma_theta_rad = per_packet_sigmas(e[short], n[short])
         out[f"{what}_sigma_xy_m"], out[f"{what}_sigma_theta_rad"] = sigma_xy_m, sigma_theta_rad
+    out["relations"] = int(short.sum())
     return out
 
 

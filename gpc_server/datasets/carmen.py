@@ -197,6 +197,18 @@ class OdometryNoiseFit:
     noise: OdometryNoise
 
 
+def short_relation_errors(
+    odom_xyt: np.ndarray, relations: Relations, max_gap_scans: int = SHORT_RELATION_SCANS
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(e (R, 3), packets (R,), short (R,)): e = T_rel^-1 T_odo(a, b) of every relation against
+    the poses `odom_xyt` at its scans, the packets b - a between them, and which relations are
+    short (1 to `max_gap_scans` packets)."""
+    ia, ib = relations.index_a, relations.index_b
+    n = ib - ia
+    e = se2.between(relations.T_a_b, se2.between(odom_xyt[ia], odom_xyt[ib]))
+    return e, n, (n > 0) & (n <= max_gap_scans)
+
+
 def per_packet_sigmas(errors_xyt: np.ndarray, packets: np.ndarray) -> tuple[float, float]:
     """(sigma_xy_m, sigma_theta_rad) per packet of relation errors (R, 3), each over `packets`
     packets: the robust std (the MAD scaled to a normal's std,
@@ -222,11 +234,9 @@ def measure_odometry_noise(
     path = np.r_[0.0, np.cumsum(np.hypot(steps[:, 0], steps[:, 1]))]
     turn = np.r_[0.0, np.cumsum(np.abs(steps[:, 2]))]
     ia, ib = relations.index_a, relations.index_b
-    n = ib - ia
-    short = (n > 0) & (n <= max_gap_scans)
+    e, n, short = short_relation_errors(odo, relations, max_gap_scans)
     step_m = (path[ib] - path[ia]) / np.maximum(n, 1)
     turn_rad = (turn[ib] - turn[ia]) / np.maximum(n, 1)
-    e = se2.between(relations.T_a_b, se2.between(odo[ia], odo[ib]))
 
     def regime(m: np.ndarray) -> tuple[float, float]:
         if m.sum() < 10:
