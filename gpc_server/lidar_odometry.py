@@ -20,7 +20,13 @@ from api.errors import MissingDependencyError
 from api.schemas import Lidar2DParams, Lidar3DParams
 from gpc_server import se2
 from graph.config import ScanMatchConfig
-from graph.scan_matching import ScanMatch, match_scans, ranges_to_points
+from graph.scan_matching import (
+    MatchTarget,
+    ScanMatch,
+    match_scans,
+    prepare_target,
+    ranges_to_points,
+)
 
 # A fit is rounded far below its accuracy: the pose to 1e-9 m / rad, the covariance and RMSE to
 # 30 significant bits. This dates from when open3d's ICP ran multi-threaded and one match run
@@ -43,7 +49,7 @@ def _round_bits(values: np.ndarray | float) -> np.ndarray:
 
 def repeatable_match(
     source_xy: np.ndarray,
-    target_xy: np.ndarray,
+    target_xy: np.ndarray | MatchTarget,
     *,
     initial_xyt: np.ndarray | None = None,
     config: ScanMatchConfig | None = None,
@@ -171,6 +177,7 @@ class ScanOdometry:
         self._max_jump_m, self._max_jump_rad = max_jump_m, max_jump_rad
         self._angles = params.beam_angles_rad()
         self._map: deque[np.ndarray] = deque(maxlen=map_scans)
+        self._target: MatchTarget | None = None  # the map, prepared once per keyframe
         self._keyframe_m, self._keyframe_rad = keyframe_m, keyframe_rad
         self._config = config or ScanMatchConfig(voxel_sizes_m=(0.1, 0.05))
         self._xyt: np.ndarray | None = None
@@ -197,9 +204,9 @@ class ScanOdometry:
         guess = se2.compose(self._xyt, wheel)
         new = guess
         if len(points) >= 20:
-            res = repeatable_match(
-                points, np.concatenate(self._map), initial_xyt=guess, config=self._config
-            )
+            if self._target is None:
+                self._target = prepare_target(np.concatenate(self._map), self._config)
+            res = repeatable_match(points, self._target, initial_xyt=guess)
             self.matches += 1
             jump = se2.between(guess, res.T_target_source_xyt)
             if (
@@ -222,6 +229,7 @@ class ScanOdometry:
     def _add_to_map(self, points: np.ndarray, xyt: np.ndarray) -> None:
         c, s = np.cos(xyt[2]), np.sin(xyt[2])
         self._map.append(points @ np.array([[c, s], [-s, c]]) + xyt[:2])
+        self._target = None
         self._map_xyt = np.asarray(xyt, float).copy()
 
 

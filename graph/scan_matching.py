@@ -124,22 +124,47 @@ def match_covariance(
     return sigma_sq * np.linalg.inv(information)
 
 
+@dataclass(frozen=True)
+class MatchTarget:
+    """A target scan made ready for `match_scans` once: at each voxel level of `config`, its
+    downsampled cloud with its 2D normals. A caller that matches many scans to one target (a
+    local map between keyframes) prepares it once; the fits are the same, bit for bit."""
+
+    levels: tuple[o3d.geometry.PointCloud, ...]
+    config: ScanMatchConfig
+
+
+def prepare_target(target_xy: np.ndarray, config: ScanMatchConfig | None = None) -> MatchTarget:
+    """`target_xy` (N, 2) downsampled and given normals at each of `config`'s voxel levels."""
+    cfg = config or ScanMatchConfig()
+    levels = []
+    for voxel_m in cfg.voxel_sizes_m:
+        points = np.asarray(_cloud(target_xy).voxel_down_sample(voxel_m).points)[:, :2]
+        levels.append(_cloud(points, normals_2d(points, cfg.normal_neighbours)))
+    return MatchTarget(tuple(levels), cfg)
+
+
 def match_scans(
     source_xy: np.ndarray,
-    target_xy: np.ndarray,
+    target_xy: np.ndarray | MatchTarget,
     *,
     initial_xyt: np.ndarray | None = None,
     config: ScanMatchConfig | None = None,
 ) -> ScanMatch:
-    """Align source onto target; both (N, 2) in their own body frames."""
-    cfg = config or ScanMatchConfig()
+    """Align source onto target; both (N, 2) in their own body frames. A `MatchTarget`
+    (`prepare_target`) brings its own config; `config` must then be None or the same."""
+    if isinstance(target_xy, MatchTarget):
+        if config is not None and config != target_xy.config:
+            raise ValueError("match_scans: config differs from the MatchTarget's; prepare it anew")
+        prepared = target_xy
+    else:
+        prepared = prepare_target(target_xy, config)
+    cfg = prepared.config
     T = _se2_matrix(np.zeros(3) if initial_xyt is None else np.asarray(initial_xyt, dtype=float))
     estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
     result = None
-    for voxel_m in cfg.voxel_sizes_m:
+    for voxel_m, target in zip(cfg.voxel_sizes_m, prepared.levels, strict=True):
         source = _cloud(source_xy).voxel_down_sample(voxel_m)
-        target_points = np.asarray(_cloud(target_xy).voxel_down_sample(voxel_m).points)[:, :2]
-        target = _cloud(target_points, normals_2d(target_points, cfg.normal_neighbours))
         criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
             max_iteration=cfg.max_iterations_per_level
         )

@@ -2,7 +2,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from graph.scan_matching import match_scans, normals_2d, ranges_to_points
+from graph.config import ScanMatchConfig
+from graph.scan_matching import match_scans, normals_2d, prepare_target, ranges_to_points
 
 ROOM_CORNERS_M = np.array([[0, 0], [6, 0], [6, 4], [3.5, 4], [3.5, 6], [0, 6]], dtype=float)
 
@@ -86,3 +87,23 @@ def test_the_same_pair_matched_again_gives_the_same_fit_bit_for_bit() -> None:
         for m in (match_scans(source, target) for _ in range(60))
     }
     assert len(fits) == 1
+
+
+def test_a_prepared_target_gives_the_same_fits_as_the_raw_points_bit_for_bit() -> None:
+    """`prepare_target` does a target's downsampling and normals once (the scan odometry's
+    local map, between keyframes); every fit against it is the raw target's, bit for bit."""
+    rng = np.random.default_rng(5)
+    target = wall_points(ROOM_CORNERS_M, 0.02, rng)
+    config = ScanMatchConfig(voxel_sizes_m=(0.1, 0.05))
+    prepared = prepare_target(target, config)
+    for k in range(4):
+        T = gtsam.Pose2(*rng.uniform(-0.2, 0.2, 2), rng.uniform(-0.1, 0.1))
+        source = in_frame(wall_points(ROOM_CORNERS_M, 0.02, rng), T)
+        raw = match_scans(source, target, config=config)
+        once = match_scans(source, prepared)
+        assert raw.accepted, k
+        assert raw.T_target_source_xyt.tobytes() == once.T_target_source_xyt.tobytes()
+        assert raw.cov_xyt.tobytes() == once.cov_xyt.tobytes()
+        assert (raw.fitness, raw.num_correspondences) == (once.fitness, once.num_correspondences)
+    with pytest.raises(ValueError, match="prepare it anew"):
+        match_scans(target, prepared, config=ScanMatchConfig())
