@@ -156,12 +156,32 @@ class OdometryNoise(_Model):
     omega_floor_radps: float = Field(0.02, ge=0)
 
 
+class ScanOdometryNoise(_Model):
+    """1-sigma error per packet of a lidar2d agent's scan-to-local-map odometry
+    (`fusion.odometry_source` `scan-icp`), a random walk in x, y (each) and heading.
+
+    Registration to a local map errs mostly by a bounded amount that does not add up from packet
+    to packet, which a per-packet random walk cannot say: give the sigmas at the horizon the
+    estimate spans between loops (a few seconds), not of one packet, or the covariances come out
+    loose. `python -m gpc_server.lidar_odometry` measures them (a CARMEN log against its
+    relations, or the simulator against its truth).
+    """
+
+    sigma_xy_m: float = Field(gt=0)
+    sigma_theta_rad: float = Field(gt=0)
+
+
 class AgentSpec(_Model):
     """An agent as registered: its id, its sensor, and its start pose if known."""
 
     agent_id: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")
     sensor: SensorParams
     odometry_noise: OdometryNoise = OdometryNoise()
+    scan_odometry_noise: ScanOdometryNoise | None = Field(
+        None,
+        description="lidar2d agents: the scan odometry's per-packet sigmas (omit: the server's "
+        "fusion.scan_odometry_sigma_*)",
+    )
     range_sigma_m: float = Field(0.133, gt=0)
     # the UWB radio's reach: two agents with it that this close never range are evidence
     range_reach_m: float | None = Field(

@@ -22,7 +22,7 @@ from pydantic_settings import (
 )
 
 from api.errors import InputError
-from api.schemas import Lidar2DParams, Lidar3DParams, OdometryNoise
+from api.schemas import Lidar2DParams, Lidar3DParams, OdometryNoise, ScanOdometryNoise
 from frontend_model.config import ModelConfig
 from gpc_server.frontend.settings import FrontEndSettings
 from graph.config import GraphConfig
@@ -64,6 +64,15 @@ class SimConfig(_Section):
     speed_mps: float = Field(0.5, gt=0)
     max_turn_rate_radps: float = Field(0.8, gt=0)
     odometry_noise: OdometryNoise = OdometryNoise()
+    # what the lidar2d agents declare for their scan odometry (`fusion.odometry_source`
+    # scan-icp): per packet, the random walk that matches its error over 3 s (30 packets).
+    # `python -m gpc_server.lidar_odometry sim2d WORLD` (seeds 3, 4) reads 0.80 / 1.16 / 0.79 mm
+    # and 0.175 / 0.065 / 0.126 mrad there (indoor / outdoor / mixed), against 4.2-6.2 mm and
+    # 0.37-0.96 mrad for one packet: the error hardly grows. 1.5 mm is above all three, 0.1 mrad
+    # between them; the Intel laser's (`fusion.scan_odometry_sigma_*`) would be 7x / 40x loose.
+    scan_odometry_noise: ScanOdometryNoise = ScanOdometryNoise(
+        sigma_xy_m=0.0015, sigma_theta_rad=0.0001
+    )
     lidar2d: Lidar2DParams = Lidar2DParams()
     lidar3d: Lidar3DParams = Lidar3DParams()
     lidar_dropout_prob: float = Field(0.01, ge=0, le=1)
@@ -128,7 +137,8 @@ class FusionConfig(_Section):
         description="kiss-icp: lidar3d agents take odometry from their scans; scan-icp: lidar2d "
         "agents from scan-to-local-map ICP seeded by the wheels",
     )
-    # scan-icp's per-packet sigmas; the defaults are the Intel log's laser
+    # scan-icp's per-packet sigmas for an agent that declares none (`AgentSpec.
+    # scan_odometry_noise`); the defaults are the Intel log's laser
     # (`python -m gpc_server.lidar_odometry intel` measures a log against its relations, `... sim2d
     # WORLD` the simulator's lidar2d against its truth)
     scan_odometry_sigma_xy_m: float = Field(0.01, gt=0, description="scan-icp, per packet")

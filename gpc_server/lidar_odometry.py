@@ -12,7 +12,6 @@ KISS-ICP registers to a local map and its errors do not add up as a random walk.
 from __future__ import annotations
 
 import dataclasses
-from collections import deque
 
 import numpy as np
 
@@ -144,6 +143,7 @@ SCAN_SIGMA_XY_M = 0.01
 SCAN_SIGMA_THETA_RAD = 0.004
 
 
+@dataclasses.dataclass
 class ScanOdometry:
     """Planar increments of a 2D laser: each scan registered to a local map of recent scans.
 
@@ -153,48 +153,55 @@ class ScanOdometry:
     with the wheel increment, so wheel odometry only has to be right to a few centimetres over one
     scan. A refused match, or one more than `max_jump_m` / `max_jump_rad` away from the wheel's
     prediction (on Intel ICP sometimes locks 12-19 deg off, with fitness > 0.9, onto its local
-    map), falls back to the wheel increment (counted in `fallbacks`). The
-    increment's covariance is a constant per-packet model, `sigma_xy_m` and `sigma_theta_rad`
-    (SCAN_SIGMA_* by default; the fit's own covariance ignores the map's errors, which
-    dominate).
+    map), falls back to the wheel increment (counted in `fallbacks`). A packet without a scan
+    moves the pose by its wheel increment (`coast`), so the next scan is seeded from where the
+    agent is. The increment's covariance is a constant per-packet model, `sigma_xy_m` and
+    `sigma_theta_rad` (SCAN_SIGMA_* by default; the fit's own covariance ignores the map's
+    errors, which dominate).
+
+    Plain data (a dataclass of arrays, lists and a pydantic config), so an estimator that runs one
+    per agent can be snapshotted.
     """
 
-    def __init__(
-        self,
-        params: Lidar2DParams,
-        *,
-        map_scans: int = 12,
-        keyframe_m: float = 0.25,
-        keyframe_rad: float = 0.2,
-        config: ScanMatchConfig | None = None,
-        max_jump_m: float = 0.3,
-        max_jump_rad: float = 0.1,
-        sigma_xy_m: float = SCAN_SIGMA_XY_M,
-        sigma_theta_rad: float = SCAN_SIGMA_THETA_RAD,
-    ) -> None:
-        self._params = params
-        self._cov = np.diag([sigma_xy_m**2, sigma_xy_m**2, sigma_theta_rad**2])
-        self._max_jump_m, self._max_jump_rad = max_jump_m, max_jump_rad
-        self._angles = params.beam_angles_rad()
-        self._map: deque[np.ndarray] = deque(maxlen=map_scans)
-        self._target: MatchTarget | None = None  # the map, prepared once per keyframe
-        self._keyframe_m, self._keyframe_rad = keyframe_m, keyframe_rad
-        self._config = config or ScanMatchConfig(voxel_sizes_m=(0.1, 0.05))
-        self._xyt: np.ndarray | None = None
-        self._map_xyt = np.zeros(3)
-        self.fallbacks = 0
-        self.matches = 0
+    params: Lidar2DParams
+    map_scans: int = 12
+    keyframe_m: float = 0.25
+    keyframe_rad: float = 0.2
+    config: ScanMatchConfig = dataclasses.field(
+        default_factory=lambda: ScanMatchConfig(voxel_sizes_m=(0.1, 0.05))
+    )
+    max_jump_m: float = 0.3
+    max_jump_rad: float = 0.1
+    sigma_xy_m: float = SCAN_SIGMA_XY_M
+    sigma_theta_rad: float = SCAN_SIGMA_THETA_RAD
+    fallbacks: int = dataclasses.field(default=0, init=False)
+    matches: int = dataclasses.field(default=0, init=False)
+    # the map keyframes' points in the odometry frame, oldest first (at most map_scans)
+    _map: list[np.ndarray] = dataclasses.field(default_factory=list, init=False)
+    _target: MatchTarget | None = dataclasses.field(default=None, init=False)  # once a keyframe
+    _xyt: np.ndarray | None = dataclasses.field(default=None, init=False)
+    _map_xyt: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3), init=False)
+
+    def covariance(self) -> np.ndarray:
+        """The per-packet increment covariance (diagonal, from the two sigmas)."""
+        return np.diag([self.sigma_xy_m**2, self.sigma_xy_m**2, self.sigma_theta_rad**2])
+
+    def coast(self, wheel_delta_xyt: np.ndarray | None) -> None:
+        """A packet without a scan: the pose moves by the wheel increment (nothing if None)."""
+        if self._xyt is not None and wheel_delta_xyt is not None:
+            self._xyt = se2.compose(self._xyt, np.asarray(wheel_delta_xyt, float))
 
     def register(
         self, ranges_m: np.ndarray, wheel_delta_xyt: np.ndarray | None
     ) -> tuple[np.ndarray, np.ndarray] | None:
         """Register one scan; the increment since the previous one and its covariance (None for
         the first scan, which starts the map)."""
+        angles = self.params.beam_angles_rad()
         points = ranges_to_points(
             ranges_m,
-            self._angles,
-            range_min_m=self._params.range_min_m,
-            range_max_m=min(self._params.range_max_m, 40.0),
+            angles,
+            range_min_m=self.params.range_min_m,
+            range_max_m=min(self.params.range_max_m, 40.0),
         )
         if self._xyt is None:
             self._xyt = np.zeros(3)
@@ -205,14 +212,14 @@ class ScanOdometry:
         new = guess
         if len(points) >= 20:
             if self._target is None:
-                self._target = prepare_target(np.concatenate(self._map), self._config)
+                self._target = prepare_target(np.concatenate(self._map), self.config)
             res = repeatable_match(points, self._target, initial_xyt=guess)
             self.matches += 1
             jump = se2.between(guess, res.T_target_source_xyt)
             if (
                 res.accepted
-                and np.hypot(jump[0], jump[1]) < self._max_jump_m
-                and abs(jump[2]) < self._max_jump_rad
+                and np.hypot(jump[0], jump[1]) < self.max_jump_m
+                and abs(jump[2]) < self.max_jump_rad
             ):
                 new = res.T_target_source_xyt
             else:
@@ -222,42 +229,79 @@ class ScanOdometry:
         step = se2.between(self._xyt, new)
         self._xyt = new
         moved = se2.between(self._map_xyt, new)
-        if np.hypot(moved[0], moved[1]) > self._keyframe_m or abs(moved[2]) > self._keyframe_rad:
+        if np.hypot(moved[0], moved[1]) > self.keyframe_m or abs(moved[2]) > self.keyframe_rad:
             self._add_to_map(points, new)
-        return step, self._cov.copy()
+        return step, self.covariance()
 
     def _add_to_map(self, points: np.ndarray, xyt: np.ndarray) -> None:
         c, s = np.cos(xyt[2]), np.sin(xyt[2])
         self._map.append(points @ np.array([[c, s], [-s, c]]) + xyt[:2])
+        del self._map[: -self.map_scans]
         self._target = None
         self._map_xyt = np.asarray(xyt, float).copy()
 
 
+HORIZONS_PACKETS = (1, 30, 300)
+
+
+def horizon_sigmas(
+    poses_xyt: np.ndarray, truth_xyt: np.ndarray, horizon_packets: int
+) -> tuple[float, float]:
+    """(sigma_xy_m, sigma_theta_rad): the per-packet random-walk sigmas that match the error of
+    the odometry's increments over `horizon_packets` packets, sqrt(mean e^2 / horizon), e =
+    Log(T_truth(i, i+h)^-1 T_odo(i, i+h)) over every window (x and y pooled). A random walk
+    reads the same at every horizon; registration to a local map reads less the longer it is."""
+    h = horizon_packets
+    e = se2.log(
+        se2.between(
+            se2.between(truth_xyt[:-h], truth_xyt[h:]), se2.between(poses_xyt[:-h], poses_xyt[h:])
+        )
+    )
+    ms = (e**2).mean(axis=0) / h
+    return float(np.sqrt((ms[0] + ms[1]) / 2.0)), float(np.sqrt(ms[2]))
+
+
 def measure_scan_odometry_sim(
-    world: str = "indoor", steps: int = 600, seed: int = 3
+    world: str = "indoor", steps: int = 600, seeds: tuple[int, ...] = (3, 4)
 ) -> dict[str, float]:
-    """Per-packet increment error of `ScanOdometry`, seeded by the wheels, against the
-    simulator's truth on a one-agent lidar2d run: the std of each component."""
+    """`ScanOdometry`, seeded by the wheels, against the simulator's truth on one-agent lidar2d
+    runs: the std of each component of the per-packet error (seed 3), and the random-walk
+    sigmas at the horizons HORIZONS_PACKETS (`horizon_sigmas`, the mean over `seeds`)."""
     from gpc_server.config import SimConfig
     from gpc_server.odometry import odometry_increment
     from gpc_server.sim import simulate
 
-    sim = SimConfig(agents=1, steps=steps, sensor="lidar2d", world=world, seed=seed, threads=1)
-    run = simulate(sim)
-    spec = run.header.agents[0]
-    assert isinstance(spec.sensor, Lidar2DParams)
-    odo = ScanOdometry(spec.sensor)
-    steps_by_packet = {}
-    for k, p in enumerate(run.packets):
-        assert p.scan is not None
-        wheel = None
-        if p.odometry is not None and k > 0:
-            wheel = odometry_increment(p.odometry, spec.odometry_noise)[0]
-        step = odo.register(p.scan.values(), wheel)
-        if step is not None:
-            steps_by_packet[k] = step[0]
-    stds = _increment_error_stds(steps_by_packet, run.truth_trajectories()["a0"].xyt)
-    return stds | {"packets": len(steps_by_packet), "fallbacks": odo.fallbacks}
+    out: dict[str, float] = {}
+    at: dict[int, list[tuple[float, float]]] = {h: [] for h in HORIZONS_PACKETS}
+    for seed in seeds:
+        sim = SimConfig(agents=1, steps=steps, sensor="lidar2d", world=world, seed=seed, threads=1)
+        run = simulate(sim)
+        spec = run.header.agents[0]
+        assert isinstance(spec.sensor, Lidar2DParams)
+        odo = ScanOdometry(spec.sensor)
+        steps_by_packet = {}
+        for k, p in enumerate(run.packets):
+            assert p.scan is not None
+            wheel = None
+            if p.odometry is not None and k > 0:
+                wheel = odometry_increment(p.odometry, spec.odometry_noise)[0]
+            step = odo.register(p.scan.values(), wheel)
+            if step is not None:
+                steps_by_packet[k] = step[0]
+        truth = run.truth_trajectories()["a0"].xyt
+        poses = np.zeros((len(run.packets), 3))  # pose 0: the origin
+        for k in range(1, len(run.packets)):
+            poses[k] = se2.compose(poses[k - 1], steps_by_packet[k])
+        poses = se2.compose(truth[0], poses)  # in the truth's frame (the windows do not care)
+        for h in HORIZONS_PACKETS:
+            at[h].append(horizon_sigmas(poses, truth, h))
+        if seed == seeds[0]:
+            out |= _increment_error_stds(steps_by_packet, truth)
+            out |= {"packets": len(steps_by_packet), "fallbacks": odo.fallbacks}
+    for h in HORIZONS_PACKETS:
+        xy, theta = np.mean(at[h], axis=0)
+        out[f"rw_sigma_xy_m_at_{h}"], out[f"rw_sigma_theta_rad_at_{h}"] = float(xy), float(theta)
+    return out
 
 
 def measure_scan_odometry_carmen(name: str) -> dict[str, float]:

@@ -127,10 +127,11 @@ def match_covariance(
 @dataclass(frozen=True)
 class MatchTarget:
     """A target scan made ready for `match_scans` once: at each voxel level of `config`, its
-    downsampled cloud with its 2D normals. A caller that matches many scans to one target (a
-    local map between keyframes) prepares it once; the fits are the same, bit for bit."""
+    downsampled points (N, 2) and their 2D normals (N, 2). A caller that matches many scans to
+    one target (a local map between keyframes) prepares it once; the fits are the same, bit for
+    bit. Plain arrays, so an estimator that holds one can be snapshotted."""
 
-    levels: tuple[o3d.geometry.PointCloud, ...]
+    levels: tuple[tuple[np.ndarray, np.ndarray], ...]
     config: ScanMatchConfig
 
 
@@ -140,7 +141,7 @@ def prepare_target(target_xy: np.ndarray, config: ScanMatchConfig | None = None)
     levels = []
     for voxel_m in cfg.voxel_sizes_m:
         points = np.asarray(_cloud(target_xy).voxel_down_sample(voxel_m).points)[:, :2]
-        levels.append(_cloud(points, normals_2d(points, cfg.normal_neighbours)))
+        levels.append((points, normals_2d(points, cfg.normal_neighbours)))
     return MatchTarget(tuple(levels), cfg)
 
 
@@ -163,8 +164,11 @@ def match_scans(
     T = _se2_matrix(np.zeros(3) if initial_xyt is None else np.asarray(initial_xyt, dtype=float))
     estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
     result = None
-    for voxel_m, target in zip(cfg.voxel_sizes_m, prepared.levels, strict=True):
+    for voxel_m, (target_points, target_normals) in zip(
+        cfg.voxel_sizes_m, prepared.levels, strict=True
+    ):
         source = _cloud(source_xy).voxel_down_sample(voxel_m)
+        target = _cloud(target_points, target_normals)
         criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
             max_iteration=cfg.max_iterations_per_level
         )

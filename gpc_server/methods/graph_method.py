@@ -8,7 +8,9 @@
   whose relative poses are eq. (18)'s x_ij^*;
 - with a known map M (`fusion.use_map`), the measurement model h_i of eq. (2)/(17): scan-to-map
   ICP as absolute pose factors (lidar2d) and RSSI against known beacons (radio);
-- for lidar3d agents, KISS-ICP odometry instead of wheel odometry (`fusion.odometry_source`);
+- odometry (`fusion.odometry_source`): for lidar2d agents by default scan-to-local-map ICP seeded
+  by the wheels (`lidar_odometry.ScanOdometry`), for lidar3d agents optionally KISS-ICP, for the
+  others (and packets without a scan) the wheels;
 - optional injection of false inter-agent relative poses, to measure robustness.
 
 Bounded cost on long runs: keyframing and range thinning always (the default); with
@@ -189,10 +191,15 @@ class GraphEstimator:
         if self._fusion.odometry_source == "kiss-icp" and isinstance(spec.sensor, Lidar3DParams):
             log.kiss = KissOdometry(spec.sensor)
         if self._fusion.odometry_source == "scan-icp" and isinstance(spec.sensor, Lidar2DParams):
+            noise = spec.scan_odometry_noise
             log.scan_odometry = ScanOdometry(
                 spec.sensor,
-                sigma_xy_m=self._fusion.scan_odometry_sigma_xy_m,
-                sigma_theta_rad=self._fusion.scan_odometry_sigma_theta_rad,
+                sigma_xy_m=self._fusion.scan_odometry_sigma_xy_m
+                if noise is None
+                else noise.sigma_xy_m,
+                sigma_theta_rad=self._fusion.scan_odometry_sigma_theta_rad
+                if noise is None
+                else noise.sigma_theta_rad,
             )
         self._agents[spec.agent_id] = log
 
@@ -440,11 +447,14 @@ class GraphEstimator:
         self, log: _AgentLog, p: MeasurementPacket
     ) -> tuple[np.ndarray, np.ndarray] | None:
         """Scan-to-local-map ICP increment of a lidar2d scan, seeded by the wheel increment."""
-        if log.scan_odometry is None or p.scan is None or p.scan.ranges_m is None:
+        if log.scan_odometry is None:
             return None
         wheel = None
         if p.odometry is not None:
             wheel, _ = odometry_increment(p.odometry, log.spec.odometry_noise)
+        if p.scan is None or p.scan.ranges_m is None:
+            log.scan_odometry.coast(wheel)  # this packet's motion is the wheels' (the caller's)
+            return None
         return log.scan_odometry.register(p.scan.values(), wheel)
 
     def _apply_inter_agent(self, p: MeasurementPacket, stamp_s: float, here: set[str]) -> None:

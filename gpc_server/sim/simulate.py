@@ -71,6 +71,7 @@ def simulate(cfg: SimConfig) -> RunLog:
             agent_id=a,
             sensor=params,
             odometry_noise=cfg.odometry_noise,
+            scan_odometry_noise=cfg.scan_odometry_noise if cfg.sensor == "lidar2d" else None,
             range_sigma_m=cfg.range_sigma_m,
             range_reach_m=cfg.comm_range_m,
             start_pose=Pose2D(x=xyt[i, 0], y=xyt[i, 1], theta=xyt[i, 2]) if i < known else None,

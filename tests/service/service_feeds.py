@@ -16,9 +16,9 @@ from gpc_server.runlog import RunLog
 from graph.fleet_graph import FleetGraph
 
 
-def fed(method: str, run: RunLog, n: int) -> Any:
+def fed(method: str, run: RunLog, n: int, cfg: GPCConfig | None = None) -> Any:
     """A fresh estimator of `method` with the run's agents, fed its first `n` packets."""
-    est = make_estimator(method, run.header.meta, GPCConfig())
+    est = make_estimator(method, run.header.meta, cfg or GPCConfig())
     for spec in run.header.agents:
         est.add_agent(spec)
     for p in run.packets[:n]:

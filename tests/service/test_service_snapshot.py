@@ -41,13 +41,15 @@ SNAPSHOTABLE = [
 REPLAY_ONLY = ["ccm-slam", "vio-uwb-clsr"]
 
 
-def _restored_equals_never_stopped(method: str, run: RunLog) -> dict[str, Any]:
+def _restored_equals_never_stopped(
+    method: str, run: RunLog, cfg: GPCConfig | None = None
+) -> dict[str, Any]:
     """State after half the packets, restored into a fresh estimator and fed the rest, is the
     estimator fed everything, bit for bit, stats included; returns those stats."""
     half = len(run.packets) // 2
-    never_stopped = fed(method, run, half)
+    never_stopped = fed(method, run, half, cfg)
     blob = capture(never_stopped)
-    restarted = restore(make_estimator(method, run.header.meta, GPCConfig()), blob)
+    restarted = restore(make_estimator(method, run.header.meta, cfg or GPCConfig()), blob)
     for p in run.packets[half:]:
         never_stopped.ingest(p)
         restarted.ingest(p)
@@ -66,6 +68,21 @@ def test_restored_then_fed_the_rest_equals_fed_everything_bit_for_bit(
     method: str, three_agent_fleet: RunLog
 ) -> None:
     _restored_equals_never_stopped(method, three_agent_fleet)
+
+
+@pytest.mark.parametrize("method", ["odom-range", "odom-range-icp"])
+def test_scan_odometry_restores_with_its_local_map_bit_for_bit(
+    method: str, three_agent_fleet: RunLog
+) -> None:
+    """`fusion.odometry_source=scan-icp`: each agent's `ScanOdometry` (its local map and the
+    map's prepared target) is plain data, so the snapshot holds it and the restarted fleet
+    registers the later scans against the same map."""
+    cfg = GPCConfig(fusion={"odometry_source": "scan-icp"})
+    half = fed(method, three_agent_fleet, len(three_agent_fleet.packets) // 2, cfg)
+    odometry = [log.scan_odometry for log in half._agents.values()]
+    assert all(o is not None and o.matches > 0 and o._target is not None for o in odometry)
+    stats = _restored_equals_never_stopped(method, three_agent_fleet, cfg)
+    assert stats["counts"]["odometry_scan_icp"] > 0
 
 
 def test_a_fleet_anchored_at_its_first_agent_restores_with_its_anchor(
