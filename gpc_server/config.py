@@ -132,10 +132,14 @@ class FusionConfig(_Section):
     )
     false_factor_fraction: float = Field(0.0, ge=0, lt=1, description="robustness tests only")
     false_factor_seed: int = 0
+    # scan-icp is the default since session 23: on the 62 lidar development runs and the fresh
+    # 24001-24004 it reads lower RMSE in every world and removes 24002's false merges, for about
+    # 2-3x the ms per packet (README, docs/frontend.md session 23); `wheel` is the cheap choice
     odometry_source: Literal["wheel", "kiss-icp", "scan-icp"] = Field(
-        "wheel",
-        description="kiss-icp: lidar3d agents take odometry from their scans; scan-icp: lidar2d "
-        "agents from scan-to-local-map ICP seeded by the wheels",
+        "scan-icp",
+        description="wheel: every agent's wheels; kiss-icp: lidar3d agents take odometry from "
+        "their scans; scan-icp: lidar2d agents from scan-to-local-map ICP seeded by the wheels "
+        "(the other agents keep their wheels)",
     )
     # scan-icp's per-packet sigmas for an agent that declares none (`AgentSpec.
     # scan_odometry_noise`); the defaults are the Intel log's laser

@@ -106,8 +106,9 @@ def test_intel_odometry_noise_is_the_one_measured_on_its_short_relations():
 def test_intel_odometry_chain_stays_solvable_in_isam2():
     """Regression (issue 3's open bug): the plain odometry chain of the Intel log stopped iSAM2
     with IndeterminateLinearSystem at keyframe ~1665 under the default OdometryNoise (3-5x
-    tighter than measured; Hessian condition 2.9e11); with the measured noise it completes."""
-    cfg = GPCConfig(data_dir=REAL)
+    tighter than measured; Hessian condition 2.9e11); with the measured noise it completes.
+    The wheels' chain, so `fusion.odometry_source=wheel` (the default scan-icp would replace it)."""
+    cfg = GPCConfig(data_dir=REAL, fusion={"odometry_source": "wheel"})
     log = load_carmen_log("intel", cfg)
     with pytest.raises(RuntimeError, match="Indeterminate"):
         run_method("odom-range", to_run_log(log, odometry_noise=OdometryNoise()), cfg)

@@ -92,9 +92,11 @@ def test_every_packet_stamp_has_a_pose_and_a_covariance(six_agent_run: RunLog) -
 
 
 def test_known_map_scan_to_map_factors_pin_the_fleet() -> None:
+    """The map's scan-to-map factors hold wheel odometry's drift (with the default scan-icp
+    odometry this run's plain odom-range is 7 mm, and the map takes it to 4 mm)."""
     run = simulate(SimConfig(agents=2, steps=150, seed=8, threads=1))
-    plain = _rmse(run, "odom-range")
-    res = run_method("odom-range", run, _with_fusion(use_map=True))
+    plain = _rmse(run, "odom-range", _with_fusion(odometry_source="wheel"))
+    res = run_method("odom-range", run, _with_fusion(use_map=True, odometry_source="wheel"))
     assert res.stats["counts"]["map_pose_committed"] > 10
     assert rmse_m(res.estimates, run.truth_trajectories()).rmse_m < 0.5 * plain
 

@@ -44,7 +44,7 @@ Beyond plain data, three things are handled explicitly:
 What is still not snapshot-able (full replay, said in the fleet's status): other GTSAM objects
 (the `vio-uwb-clsr` baseline's fixed-lag smoother), `ccm-slam`'s place recognition server,
 the KISS-ICP pipeline (`fusion.odometry_source` `kiss-icp`), open3d scenes. The scan odometry of
-`scan-icp` is plain data: its local map and the map's prepared target are arrays.
+`scan-icp` (the default) is plain data: its local map and the map's prepared target are arrays.
 """
 
 from __future__ import annotations
