@@ -333,8 +333,19 @@ def measure_scan_odometry_carmen(name: str) -> dict[str, float]:
         e, n, short = short_relation_errors(xyt, rel)
         sigma_xy_m, sigma_theta_rad = per_packet_sigmas(e[short], n[short])
         out[f"{what}_sigma_xy_m"], out[f"{what}_sigma_theta_rad"] = sigma_xy_m, sigma_theta_rad
+        # the same per-packet sigmas from relations of longer spans: a random walk reads the
+        # same in every bin (heading; x and y also take the heading's error, growing faster)
+        for lo, hi in RELATION_SPAN_BINS:
+            in_bin = (n >= lo) & (n <= hi)
+            _, theta = per_packet_sigmas(e[in_bin], n[in_bin])
+            out[f"{what}_sigma_theta_rad_over_{lo}_{hi}"] = theta
+            out[f"relations_over_{lo}_{hi}"] = int(in_bin.sum())
     out["relations"] = int(short.sum())
     return out
+
+
+# relation spans (packets) of `measure_scan_odometry_carmen`'s per-bin heading sigmas
+RELATION_SPAN_BINS = ((1, 10), (11, 40), (41, 150), (151, 600))
 
 
 if __name__ == "__main__":
