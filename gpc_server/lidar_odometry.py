@@ -138,12 +138,13 @@ def _increment_error_stds(
 
 # Per-packet sigmas of the scan-to-local-map increment, measured on the Intel log against its
 # short relations (docs/real-data.md; `python -m gpc_server.lidar_odometry intel` measures a
-# log, `measure_scan_odometry_carmen`); `fusion.scan_odometry_sigma_*` overrides them.
+# log, `measure_scan_odometry_carmen`). An agent's `AgentSpec.scan_odometry_noise` comes first, then
+# `fusion.scan_odometry_sigma_*`, whose defaults these are.
 SCAN_SIGMA_XY_M = 0.01
 SCAN_SIGMA_THETA_RAD = 0.004
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(eq=False, repr=False)  # arrays: no field-wise == or a printed map
 class ScanOdometry:
     """Planar increments of a 2D laser: each scan registered to a local map of recent scans.
 
@@ -181,6 +182,10 @@ class ScanOdometry:
     _target: MatchTarget | None = dataclasses.field(default=None, init=False)  # once a keyframe
     _xyt: np.ndarray | None = dataclasses.field(default=None, init=False)
     _map_xyt: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3), init=False)
+
+    def __post_init__(self) -> None:
+        if self.map_scans < 1:
+            raise ValueError(f"map_scans must be at least 1, got {self.map_scans}")
 
     def covariance(self) -> np.ndarray:
         """The per-packet increment covariance (diagonal, from the two sigmas)."""
@@ -337,6 +342,8 @@ def measure_scan_odometry_carmen(name: str) -> dict[str, float]:
         # same in every bin (heading; x and y also take the heading's error, growing faster)
         for lo, hi in RELATION_SPAN_BINS:
             in_bin = (n >= lo) & (n <= hi)
+            if not in_bin.any():
+                continue
             _, theta = per_packet_sigmas(e[in_bin], n[in_bin])
             out[f"{what}_sigma_theta_rad_over_{lo}_{hi}"] = theta
             out[f"relations_over_{lo}_{hi}"] = int(in_bin.sum())

@@ -124,7 +124,7 @@ def match_covariance(
     return sigma_sq * np.linalg.inv(information)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: no field-wise ==
 class MatchTarget:
     """A target scan made ready for `match_scans` once: at each voxel level of `config`, its
     downsampled points (N, 2) and their 2D normals (N, 2). A caller that matches many scans to

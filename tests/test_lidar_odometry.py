@@ -4,6 +4,7 @@ truth."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from api.schemas import Lidar3DParams
 from gpc_server import se2
@@ -142,3 +143,21 @@ def test_horizon_sigmas_read_a_random_walk_flat_and_white_noise_falling() -> Non
         xy, theta = horizon_sigmas(white, truth, h)
         root = np.sqrt(2.0 / h)
         assert abs(xy / (0.003 * root) - 1) < 0.1 and abs(theta / (0.0004 * root) - 1) < 0.1
+
+
+def test_coasting_before_the_first_scan_does_nothing_and_after_it_moves_by_the_wheels() -> None:
+    """A fleet whose first packets carry no scan: `coast` has no pose to move until a scan
+    starts the map; from then on it composes the wheel increment (None: stays)."""
+    from gpc_server.lidar_odometry import ScanOdometry
+
+    run = simulate(SimConfig(agents=1, steps=3, seed=3, sensor="lidar2d", threads=1))
+    odo = ScanOdometry(run.header.agents[0].sensor)
+    odo.coast(np.array([1.0, 0.0, 0.1]))
+    assert odo._xyt is None and odo._map == []
+    assert odo.register(run.packets[0].scan.values(), np.array([1.0, 0.0, 0.1])) is None
+    np.testing.assert_array_equal(odo._xyt, np.zeros(3))
+    odo.coast(np.array([0.2, 0.1, 0.3]))
+    odo.coast(None)
+    np.testing.assert_allclose(odo._xyt, [0.2, 0.1, 0.3])
+    with pytest.raises(ValueError, match="map_scans must be at least 1"):
+        ScanOdometry(run.header.agents[0].sensor, map_scans=0)

@@ -53,8 +53,11 @@ from gpc_server.trajectory import Trajectory
 _log = logging.getLogger(__name__)
 
 NOT_REGISTERED = "not available (method not registered)"
-# methods that read no scan: their agents send odometry and ranges only
+# methods that read no scan: their agents send odometry and ranges only (but `odom-range` reads
+# the scans of the agents whose odometry comes from them, `fusion.odometry_source`)
 SCAN_FREE = {"dead-reckoning", "odom-range", "uwb-cl", "cdc-cl", "vio-uwb-clsr"}
+# the scan-free method whose odometry may still come from the scans
+_SCAN_ODOMETRY_METHODS = {"odom-range"}
 METRICS = (
     "rmse_m",
     "nees_paper",
@@ -141,11 +144,23 @@ def simulate_episode(ep: Episode, cfg: GPCConfig, *, agents: int, steps: int) ->
     return simulate(SimConfig.model_validate(sim.model_dump()))
 
 
-def uplink_bytes_per_agent(run: RunLog, method: str) -> float:
-    """Mean over agents of the bytes of the packets the method is sent."""
+def uplink_bytes_per_agent(run: RunLog, method: str, cfg: GPCConfig | None = None) -> float:
+    """Mean over agents of the bytes of the packets the method is sent: without the scans for
+    a scan-free method, unless the agent's odometry comes from them (`fusion.odometry_source`
+    scan-icp on a lidar2d agent, kiss-icp on a lidar3d one; `cfg` None: the defaults)."""
+    source = (cfg or GPCConfig()).fusion.odometry_source
+    reads_scans = {
+        a.agent_id: method not in SCAN_FREE
+        or (
+            method in _SCAN_ODOMETRY_METHODS
+            and (source, a.sensor.kind) in {("scan-icp", "lidar2d"), ("kiss-icp", "lidar3d")}
+        )
+        for a in run.header.agents
+    }
     total = 0
     for p in run.packets:
-        sent: MeasurementPacket = p.model_copy(update={"scan": None}) if method in SCAN_FREE else p
+        keep = reads_scans.get(p.agent_id, method not in SCAN_FREE)
+        sent: MeasurementPacket = p if keep else p.model_copy(update={"scan": None})
         total += len(encode_packet(sent))
     return total / max(len(run.agents), 1)
 
@@ -230,7 +245,7 @@ def score_episode(
         "anees": anees,
         "inside_7815_frac": m.nees.inside_7815_frac,
         "time_s": wall_s,
-        "comm_mb_per_agent": (uplink_bytes_per_agent(run, method) + peer_per_agent) / 1e6,
+        "comm_mb_per_agent": (uplink_bytes_per_agent(run, method, cfg) + peer_per_agent) / 1e6,
         "merged_frac": merged / n_agents,
         "merged_unknown_frac": len(unknown_merged) / len(unknown) if unknown else None,
         "merge_time_s": float(np.mean(times)) if times else None,

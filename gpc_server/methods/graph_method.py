@@ -1,7 +1,8 @@
 """Graph methods: packets -> factors of the iSAM2 fleet graph (eq. (16)-(19)).
 
 `GraphEstimator` is the online estimator behind `odom-range`, `odom-range-icp` and `gpc`:
-- eq. (1)/(16) odometry between factors with Q from `odometry_increment`;
+- eq. (1)/(16) odometry between factors, with Q from `odometry_increment` for the wheels or the
+  scan odometry's model (`fusion.odometry_source`, below);
 - eq. (3)/(17) inter-agent ranges;
 - range-bearing to agents and to known landmarks (the measurement model h_i against a known map);
 - optional 2D ICP relative poses (intra-agent loops and inter-agent), and an optional front-end

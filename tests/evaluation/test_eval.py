@@ -67,6 +67,10 @@ def test_communication_counts_the_serialised_packets() -> None:
     full = sum(len(encode_packet(p)) for p in run.packets) / 2
     assert uplink_bytes_per_agent(run, "ccm-slam") == full
     assert uplink_bytes_per_agent(run, "uwb-cl") < full / 10  # no scans sent
+    # odom-range reads the lidar2d scans when its odometry comes from them (the default)
+    wheels = GPCConfig(fusion={"odometry_source": "wheel"})
+    assert uplink_bytes_per_agent(run, "odom-range") == full
+    assert uplink_bytes_per_agent(run, "odom-range", wheels) < full / 10
 
 
 def test_quick_all_runs_every_experiment_and_every_row(tmp_path: Path) -> None:

@@ -21,11 +21,12 @@ from service_feeds import fed
 from api.app import create_app
 from api.client import GPCClient
 from api.server import ServerProcess
-from gpc_server.config import GPCConfig
+from gpc_server.config import GPCConfig, SimConfig
 from gpc_server.methods import make_estimator
 from gpc_server.replay import replay
 from gpc_server.runlog import RunLog
 from gpc_server.service.snapshot import NotSnapshotable, capture, restore
+from gpc_server.sim import simulate
 
 SNAPSHOTABLE = [
     "dead-reckoning",
@@ -37,6 +38,7 @@ SNAPSHOTABLE = [
     "uwb-cl",
     "odom-range",  # the iSAM2 graph methods: as the graph's journal (test_service_journal.py)
     "odom-range-icp",
+    "laser-slam",  # its scan odometry is plain data too
 ]
 REPLAY_ONLY = ["ccm-slam", "vio-uwb-clsr"]
 
@@ -70,19 +72,32 @@ def test_restored_then_fed_the_rest_equals_fed_everything_bit_for_bit(
     _restored_equals_never_stopped(method, three_agent_fleet)
 
 
+@pytest.mark.parametrize("source", ["wheel", "scan-icp"])
 @pytest.mark.parametrize("method", ["odom-range", "odom-range-icp"])
-def test_scan_odometry_restores_with_its_local_map_bit_for_bit(
-    method: str, three_agent_fleet: RunLog
+def test_either_odometry_source_restores_bit_for_bit(
+    method: str, source: str, three_agent_fleet: RunLog
 ) -> None:
-    """`fusion.odometry_source=scan-icp`: each agent's `ScanOdometry` (its local map and the
-    map's prepared target) is plain data, so the snapshot holds it and the restarted fleet
-    registers the later scans against the same map."""
-    cfg = GPCConfig(fusion={"odometry_source": "scan-icp"})
+    """`fusion.odometry_source`: with `scan-icp` (the default) each agent's `ScanOdometry` (its
+    local map and the map's prepared target) is plain data, so the snapshot holds it and the
+    restarted fleet registers the later scans against the same map; `wheel` has none."""
+    cfg = GPCConfig(fusion={"odometry_source": source})
     half = fed(method, three_agent_fleet, len(three_agent_fleet.packets) // 2, cfg)
     odometry = [log.scan_odometry for log in half._agents.values()]
-    assert all(o is not None and o.matches > 0 and o._target is not None for o in odometry)
+    if source == "wheel":
+        assert odometry == [None] * len(odometry)
+    else:
+        assert all(o is not None and o.matches > 0 for o in odometry)
+        assert any(o is not None and o._target is not None for o in odometry)
     stats = _restored_equals_never_stopped(method, three_agent_fleet, cfg)
-    assert stats["counts"]["odometry_scan_icp"] > 0
+    assert (stats["counts"].get("odometry_scan_icp", 0) > 0) == (source == "scan-icp")
+
+
+def test_kiss_icp_odometry_is_refused_and_says_why() -> None:
+    """KISS-ICP's pipeline (`fusion.odometry_source=kiss-icp`, lidar3d) is not plain data."""
+    run = simulate(SimConfig(agents=2, steps=6, seed=3, sensor="lidar3d", threads=1))
+    est = fed("odom-range", run, 6, GPCConfig(fusion={"odometry_source": "kiss-icp"}))
+    with pytest.raises(NotSnapshotable, match="not plain data"):
+        capture(est)
 
 
 def test_a_fleet_anchored_at_its_first_agent_restores_with_its_anchor(
