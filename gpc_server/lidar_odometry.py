@@ -154,7 +154,8 @@ class ScanOdometry:
     with the wheel increment, so wheel odometry only has to be right to a few centimetres over one
     scan. A refused match, or one more than `max_jump_m` / `max_jump_rad` away from the wheel's
     prediction (on Intel ICP sometimes locks 12-19 deg off, with fitness > 0.9, onto its local
-    map), falls back to the wheel increment (counted in `fallbacks`). A packet without a scan
+    map), falls back to the wheel increment (counted in `fallbacks`), with the wheels' covariance
+    when the caller passes it. A packet without a scan
     moves the pose by its wheel increment (`coast`), so the next scan is seeded from where the
     agent is. The increment's covariance is a constant per-packet model, `sigma_xy_m` and
     `sigma_theta_rad` (SCAN_SIGMA_* by default; the fit's own covariance ignores the map's
@@ -197,10 +198,16 @@ class ScanOdometry:
             self._xyt = se2.compose(self._xyt, np.asarray(wheel_delta_xyt, float))
 
     def register(
-        self, ranges_m: np.ndarray, wheel_delta_xyt: np.ndarray | None
+        self,
+        ranges_m: np.ndarray,
+        wheel_delta_xyt: np.ndarray | None,
+        wheel_cov_xyt: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray] | None:
         """Register one scan; the increment since the previous one and its covariance (None for
-        the first scan, which starts the map)."""
+        the first scan, which starts the map). A fallback's increment is the wheels', and so is
+        its covariance when `wheel_cov_xyt` is given (the scan model's would claim the scan's
+        accuracy for a step no scan measured: 22004's a2, 200 fallbacks in 603 packets on an
+        open field, was placed 2.4-4.4 degrees off under 0.1 mrad per packet)."""
         angles = self.params.beam_angles_rad()
         points = ranges_to_points(
             ranges_m,
@@ -215,6 +222,7 @@ class ScanOdometry:
         wheel = np.zeros(3) if wheel_delta_xyt is None else np.asarray(wheel_delta_xyt, float)
         guess = se2.compose(self._xyt, wheel)
         new = guess
+        fell_back = True
         if len(points) >= 20:
             if self._target is None:
                 self._target = prepare_target(np.concatenate(self._map), self.config)
@@ -227,6 +235,7 @@ class ScanOdometry:
                 and abs(jump[2]) < self.max_jump_rad
             ):
                 new = res.T_target_source_xyt
+                fell_back = False
             else:
                 self.fallbacks += 1
         else:
@@ -236,6 +245,8 @@ class ScanOdometry:
         moved = se2.between(self._map_xyt, new)
         if np.hypot(moved[0], moved[1]) > self.keyframe_m or abs(moved[2]) > self.keyframe_rad:
             self._add_to_map(points, new)
+        if fell_back and wheel_cov_xyt is not None:
+            return step, np.asarray(wheel_cov_xyt, float).copy()
         return step, self.covariance()
 
     def _add_to_map(self, points: np.ndarray, xyt: np.ndarray) -> None:

@@ -161,3 +161,24 @@ def test_coasting_before_the_first_scan_does_nothing_and_after_it_moves_by_the_w
     np.testing.assert_allclose(odo._xyt, [0.2, 0.1, 0.3])
     with pytest.raises(ValueError, match="map_scans must be at least 1"):
         ScanOdometry(run.header.agents[0].sensor, map_scans=0)
+
+
+def test_a_fallback_step_carries_the_wheels_covariance() -> None:
+    """A scan with too few returns to match falls back to the wheel increment, and so to the
+    wheels' covariance when it is given (not the scan model's, which no scan measured)."""
+    from gpc_server.lidar_odometry import ScanOdometry
+
+    run = simulate(SimConfig(agents=1, steps=3, seed=3, sensor="lidar2d", threads=1))
+    odo = ScanOdometry(run.header.agents[0].sensor)
+    odo.register(run.packets[0].scan.values(), None)
+    wheel, wheel_cov = np.array([0.05, 0.0, 0.01]), np.diag([4e-4, 4e-4, 1e-4])
+    empty = np.zeros_like(run.packets[1].scan.values())  # no returns: nothing to match
+    step, cov = odo.register(empty, wheel, wheel_cov)
+    assert odo.fallbacks == 1
+    np.testing.assert_allclose(step, wheel, atol=1e-12)
+    np.testing.assert_array_equal(cov, wheel_cov)
+    step, cov = odo.register(run.packets[2].scan.values(), wheel, wheel_cov)  # a match
+    assert odo.fallbacks == 1
+    np.testing.assert_array_equal(cov, odo.covariance())
+    _, cov = odo.register(empty, wheel)  # no wheel covariance given: the scan model's
+    np.testing.assert_array_equal(cov, odo.covariance())

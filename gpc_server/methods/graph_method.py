@@ -450,13 +450,13 @@ class GraphEstimator:
         """Scan-to-local-map ICP increment of a lidar2d scan, seeded by the wheel increment."""
         if log.scan_odometry is None:
             return None
-        wheel = None
+        wheel = wheel_cov = None
         if p.odometry is not None:
-            wheel, _ = odometry_increment(p.odometry, log.spec.odometry_noise)
+            wheel, wheel_cov = odometry_increment(p.odometry, log.spec.odometry_noise)
         if p.scan is None or p.scan.ranges_m is None:
             log.scan_odometry.coast(wheel)  # this packet's motion is the wheels' (the caller's)
             return None
-        return log.scan_odometry.register(p.scan.values(), wheel)
+        return log.scan_odometry.register(p.scan.values(), wheel, wheel_cov)
 
     def _apply_inter_agent(self, p: MeasurementPacket, stamp_s: float, here: set[str]) -> None:
         if self._use_ranges:
