@@ -136,6 +136,16 @@ def _increment_error_stds(
 
 # --- 2D laser odometry: scan-to-local-map ICP ---------------------------------------------------
 
+# the sensor kind whose agents take their odometry from their scans, by `fusion.odometry_source`
+_SCAN_ODOMETRY_SENSOR = {"kiss-icp": "lidar3d", "scan-icp": "lidar2d"}
+
+
+def odometry_from_scans(odometry_source: str, sensor_kind: str) -> bool:
+    """Does an agent with this sensor take its odometry from its scans (KISS-ICP for lidar3d
+    under `kiss-icp`, `ScanOdometry` for lidar2d under `scan-icp`; the wheels otherwise)?"""
+    return _SCAN_ODOMETRY_SENSOR.get(odometry_source) == sensor_kind
+
+
 # Per-packet sigmas of the scan-to-local-map increment, measured on the Intel log against its
 # short relations (docs/real-data.md; `python -m gpc_server.lidar_odometry intel` measures a
 # log, `measure_scan_odometry_carmen`). An agent's `AgentSpec.scan_odometry_noise` comes first, then

@@ -36,6 +36,7 @@ from scipy.stats import f_oneway
 
 from api.schemas import MeasurementPacket
 from gpc_server.config import GPCConfig, SimConfig
+from gpc_server.lidar_odometry import odometry_from_scans
 from gpc_server.methods import METHODS, make_estimator
 from gpc_server.methods.base import Estimator, EstimatorFactory, MethodResult
 from gpc_server.metrics import (
@@ -54,7 +55,7 @@ _log = logging.getLogger(__name__)
 
 NOT_REGISTERED = "not available (method not registered)"
 # methods that read no scan: their agents send odometry and ranges only (but `odom-range` reads
-# the scans of the agents whose odometry comes from them, `fusion.odometry_source`)
+# the scans of the agents whose odometry comes from them, `lidar_odometry.odometry_from_scans`)
 SCAN_FREE = {"dead-reckoning", "odom-range", "uwb-cl", "cdc-cl", "vio-uwb-clsr"}
 # the scan-free method whose odometry may still come from the scans
 _SCAN_ODOMETRY_METHODS = {"odom-range"}
@@ -151,10 +152,7 @@ def uplink_bytes_per_agent(run: RunLog, method: str, cfg: GPCConfig | None = Non
     source = (cfg or GPCConfig()).fusion.odometry_source
     reads_scans = {
         a.agent_id: method not in SCAN_FREE
-        or (
-            method in _SCAN_ODOMETRY_METHODS
-            and (source, a.sensor.kind) in {("scan-icp", "lidar2d"), ("kiss-icp", "lidar3d")}
-        )
+        or (method in _SCAN_ODOMETRY_METHODS and odometry_from_scans(source, a.sensor.kind))
         for a in run.header.agents
     }
     total = 0

@@ -58,10 +58,16 @@ from api.schemas import (
     RadioParams,
     RangeBearing,
     Scan,
+    ScanOdometryNoise,
 )
 from gpc_server import se2
 from gpc_server.config import GPCConfig
-from gpc_server.lidar_odometry import KissOdometry, ScanOdometry, repeatable_match
+from gpc_server.lidar_odometry import (
+    KissOdometry,
+    ScanOdometry,
+    odometry_from_scans,
+    repeatable_match,
+)
 from gpc_server.methods.base import AgentEstimate
 from gpc_server.odometry import odometry_increment
 from gpc_server.runlog import RunMeta
@@ -189,19 +195,17 @@ class GraphEstimator:
         if refusal is not None:
             raise InputError(refusal)
         log = _AgentLog(spec)
-        if self._fusion.odometry_source == "kiss-icp" and isinstance(spec.sensor, Lidar3DParams):
-            log.kiss = KissOdometry(spec.sensor)
-        if self._fusion.odometry_source == "scan-icp" and isinstance(spec.sensor, Lidar2DParams):
-            noise = spec.scan_odometry_noise
-            log.scan_odometry = ScanOdometry(
-                spec.sensor,
-                sigma_xy_m=self._fusion.scan_odometry_sigma_xy_m
-                if noise is None
-                else noise.sigma_xy_m,
-                sigma_theta_rad=self._fusion.scan_odometry_sigma_theta_rad
-                if noise is None
-                else noise.sigma_theta_rad,
-            )
+        if odometry_from_scans(self._fusion.odometry_source, spec.sensor.kind):
+            if isinstance(spec.sensor, Lidar3DParams):
+                log.kiss = KissOdometry(spec.sensor)
+            elif isinstance(spec.sensor, Lidar2DParams):
+                noise = spec.scan_odometry_noise or ScanOdometryNoise(
+                    sigma_xy_m=self._fusion.scan_odometry_sigma_xy_m,
+                    sigma_theta_rad=self._fusion.scan_odometry_sigma_theta_rad,
+                )
+                log.scan_odometry = ScanOdometry(
+                    spec.sensor, sigma_xy_m=noise.sigma_xy_m, sigma_theta_rad=noise.sigma_theta_rad
+                )
         self._agents[spec.agent_id] = log
 
     def ingest(self, packet: MeasurementPacket) -> None:
