@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, SecretStr
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -150,7 +150,22 @@ class FusionConfig(_Section):
     window_s: float | None = Field(
         None, gt=0, description="re-anchor the graph every window (bounded memory); None: never"
     )
-    use_map: bool = Field(False, description="use the known map M: scan-to-map and RSSI factors")
+    # The known map M of eq. (17): the run's walls (`RunMeta.map_walls_xy_m`) and the radio
+    # agents' beacons (`RadioParams.beacon_xy_m`). "radio", the default since session 24: a radio
+    # agent's scans are RSSI factors against its beacons, the wall loss counted, once the fleet's
+    # world frame is the map's (a registered start pose or known landmarks: a fleet anchored at
+    # its first agent has its own frame, in which the beacons are nowhere) and the run carries a
+    # wall map (None: the walls are unknown, and an uncounted wall biases every reading through
+    # it, docs/frontend.md, session 16). It is what holds a long radio fleet's heading, which the
+    # anchor's wheels alone let drift (docs/frontend.md, session 24). "all" adds scan-to-map ICP
+    # on lidar2d and makes the map a world reference by itself; true and false read as "all"
+    # and "off", as they did when the setting was a bool.
+    use_map: Literal["off", "radio", "all"] = Field(
+        "radio",
+        description="the known map M: off; radio (RSSI factors against the known beacons, when "
+        "the run has a wall map and a world frame from start poses or landmarks); all (also "
+        "scan-to-map ICP on lidar2d, and the map alone gives a world frame). true/false: all/off",
+    )
     map_every_s: float = Field(1.0, gt=0, description="per agent, one map factor this often")
     map_point_spacing_m: float = Field(0.05, gt=0)
     rssi_model_sigma_db: float = Field(
@@ -171,9 +186,20 @@ class FusionConfig(_Section):
         "first_agent: the first agent to start, if it registered no start pose, starts at the "
         "world origin, and every world-frame input is read in that frame; auto: first_agent when "
         "the fleet has no world reference at its first packet (no registered start pose, no "
-        "known landmarks, use_map and frontend.radio_factors off), else start_poses; a start "
-        "pose registered after such a first packet is then refused",
+        "known landmarks, use_map not all, frontend.radio_factors off), else start_poses; a "
+        "start pose registered after such a first packet is then refused",
     )
+
+    @field_validator("use_map", mode="before")
+    @classmethod
+    def _use_map_from_bool(cls, value: Any) -> Any:
+        """`use_map` was a bool until session 24: true (or "true" from the environment) is
+        "all", false "off"."""
+        if isinstance(value, bool):
+            return "all" if value else "off"
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return "all" if value.lower() == "true" else "off"
+        return value
 
 
 class BaselineConfig(_Section):

@@ -107,6 +107,50 @@ def test_rssi_factors_against_known_beacons_are_added_for_radio_agents() -> None
     assert res.stats["counts"]["rssi_factors"] > 0
 
 
+def test_radio_map_by_default_only_where_the_world_frame_is_the_maps() -> None:
+    """`fusion.use_map="radio"` (the default): a radio fleet with a registered start pose and a
+    wall map reads its RSSI against the beacons; one anchored at its first agent (no start pose:
+    its world is that agent's start frame, where the beacons are nowhere) or with unknown walls
+    reads none, and runs bit for bit as with the map off."""
+    first = simulate(SimConfig(agents=3, steps=100, seed=8, sensor="radio", known_start="first"))
+    res = run_method("odom-range", first, GPCConfig())
+    assert res.stats["counts"]["rssi_factors"] > 0
+    assert (
+        res.stats["counts"]["rssi_factors"]
+        == (
+            run_method("odom-range", first, _with_fusion(use_map="all")).stats["counts"][
+                "rssi_factors"
+            ]
+        )
+    )
+    assert (
+        "rssi_factors"
+        not in run_method("odom-range", first, _with_fusion(use_map="off")).stats["counts"]
+    )
+    meta = first.header.meta.model_copy(update={"map_walls_xy_m": None})
+    unwalled = RunLog(first.header.model_copy(update={"meta": meta}), first.packets, first.truth)
+    assert "rssi_factors" not in run_method("odom-range", unwalled, GPCConfig()).stats["counts"]
+
+    none = simulate(SimConfig(agents=3, steps=100, seed=8, sensor="radio", known_start="none"))
+    default = run_method("gpc", none, GPCConfig())
+    off = run_method("gpc", none, _with_fusion(use_map="off"))
+    assert "rssi_factors" not in default.stats["counts"]
+    assert default.stats["world_anchor"] is not None
+    for agent, traj in off.estimates.items():
+        np.testing.assert_array_equal(default.estimates[agent].xyt, traj.xyt)
+
+
+def test_use_map_reads_the_old_bools() -> None:
+    from gpc_server.config import FusionConfig
+
+    assert FusionConfig(use_map=True).use_map == "all"
+    assert FusionConfig(use_map=False).use_map == "off"
+    assert FusionConfig(use_map="true").use_map == "all"  # an environment variable's string
+    assert FusionConfig().use_map == "radio"
+    with pytest.raises(ValueError, match="use_map"):
+        FusionConfig(use_map="walls")
+
+
 def test_rssi_factors_through_walls_are_unbiased_at_the_true_poses() -> None:
     # A walled world: every reading through a wall is 3.4 dB weaker. The factors count the walls
     # of the known map, so at the true poses their residuals are the shadowing alone (4 dB,

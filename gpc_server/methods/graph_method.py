@@ -7,8 +7,9 @@
 - range-bearing to agents and to known landmarks (the measurement model h_i against a known map);
 - optional 2D ICP relative poses (intra-agent loops and inter-agent), and an optional front-end
   whose relative poses are eq. (18)'s x_ij^*;
-- with a known map M (`fusion.use_map`), the measurement model h_i of eq. (2)/(17): scan-to-map
-  ICP as absolute pose factors (lidar2d) and RSSI against known beacons (radio);
+- with a known map M (`fusion.use_map`), the measurement model h_i of eq. (2)/(17): RSSI against
+  the known beacons (radio; by default, once the fleet's world frame is the map's and the run has
+  a wall map) and, under "all", scan-to-map ICP as absolute pose factors (lidar2d);
 - odometry (`fusion.odometry_source`): for lidar2d agents by default scan-to-local-map ICP seeded
   by the wheels (`lidar_odometry.ScanOdometry`), for lidar3d agents optionally KISS-ICP, for the
   others (and packets without a scan) the wheels;
@@ -168,13 +169,18 @@ class GraphEstimator:
         self._world_anchor: tuple[str, float] | None = None
         # the known map M: its wall points for scan-to-map ICP, its walls for the wall loss of
         # the RSSI factors (`_apply_map`)
+        mode = self._fusion.use_map
         walls = (
             np.asarray(meta.map_walls_xy_m, dtype=float)
-            if self._fusion.use_map and meta.map_walls_xy_m
+            if mode != "off" and meta.map_walls_xy_m
             else None
         )
+        # "radio" needs the walls known (an empty list: known, none); "all" takes none as none
+        self._radio_map = mode == "all" or (mode == "radio" and meta.map_walls_xy_m is not None)
         self._map_xy = (
-            None if walls is None else _map_points(walls, self._fusion.map_point_spacing_m)
+            None
+            if walls is None or mode != "all"
+            else _map_points(walls, self._fusion.map_point_spacing_m)
         )
         self._map_world = (
             None if walls is None else World("map", walls, (0.0,) * 4, np.zeros((0, 4)))
@@ -269,7 +275,7 @@ class GraphEstimator:
         world_reference = (
             any(spec.start_pose is not None for spec in registered)
             or bool(self._landmarks)
-            or self._fusion.use_map
+            or self._fusion.use_map == "all"
             or self._cfg.frontend.radio_factors
         )
         return not world_reference
@@ -344,7 +350,11 @@ class GraphEstimator:
             for p in ordered:
                 self._apply_inter_agent(p, stamp_s, here)
         self._graph.update()
-        if self._use_icp or self._frontend is not None or self._fusion.use_map:
+        if (
+            self._use_icp
+            or self._frontend is not None
+            or any(p.scan is not None and self._uses_map(p.agent_id) for p in ordered)
+        ):
             estimates = self._graph.latest_poses()  # a scan needs where, not how sure
             for p in ordered:
                 if p.scan is not None:
@@ -554,7 +564,7 @@ class GraphEstimator:
         if self._frontend is not None:
             for m in self._frontend.observe(p.agent_id, stamp_s, p.scan, log.spec):
                 self._add_relative_pose(m)
-        if self._fusion.use_map and stamp_s - log.last_map_s >= self._fusion.map_every_s:
+        if self._uses_map(p.agent_id) and stamp_s - log.last_map_s >= self._fusion.map_every_s:
             log.last_map_s = stamp_s
             self._apply_map(p, stamp_s, estimates[p.agent_id].xyt)
         if not self._use_icp or not isinstance(log.spec.sensor, Lidar2DParams):
@@ -748,6 +758,16 @@ class GraphEstimator:
             pose = kf.xyt[k] if k is not None else se2.compose(pose, d)
             out[us] = pose
         return out
+
+    def _uses_map(self, agent_id: str) -> bool:
+        """Do this agent's scans make map factors (`fusion.use_map`)? Under "radio" a radio
+        agent's, in a fleet whose world frame is the map's: not anchored at its first agent
+        (`world_anchored_by`), where the beacons' coordinates would be read in that agent's
+        start frame. Under "all" every radio and lidar2d agent's."""
+        sensor = self._agents[agent_id].spec.sensor
+        if self._fusion.use_map == "all":
+            return isinstance(sensor, (RadioParams, Lidar2DParams))
+        return isinstance(sensor, RadioParams) and self._radio_map and self._anchored is False
 
     def _apply_map(self, p: MeasurementPacket, stamp_s: float, xyt: np.ndarray) -> None:
         """h_i(x, M): scan-to-map ICP (lidar2d) or RSSI of known beacons (radio)."""
