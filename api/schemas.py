@@ -192,6 +192,41 @@ class AgentSpec(_Model):
         "refuted",
     )
     start_pose: Pose2D | None = None
+    # how well the start pose is known (1-sigma); omit for the server's graph.prior_sigma_*
+    start_sigma_xy_m: float | None = Field(
+        None, gt=0, description="1-sigma of start_pose in x and y (omit: the server's default)"
+    )
+    start_sigma_theta_rad: float | None = Field(
+        None, gt=0, description="1-sigma of start_pose's heading (omit: the server's default)"
+    )
+
+    @model_validator(mode="after")
+    def _start_sigmas_need_a_start(self) -> AgentSpec:
+        if self.start_pose is None and (
+            self.start_sigma_xy_m is not None or self.start_sigma_theta_rad is not None
+        ):
+            raise ValueError(
+                "start_sigma_xy_m / start_sigma_theta_rad say how well start_pose is known: "
+                "give start_pose too, or leave the sigmas out"
+            )
+        return self
+
+    def without_start(self) -> AgentSpec:
+        """This agent with its start unknown (no start pose, no start sigmas)."""
+        return self.model_copy(
+            update={"start_pose": None, "start_sigma_xy_m": None, "start_sigma_theta_rad": None}
+        )
+
+    def start_cov_xyt(self, default_xy_m: float, default_theta_rad: float) -> np.ndarray | None:
+        """The start pose's covariance (diagonal, x y theta), each sigma the declared one or
+        the default given; None without a start pose."""
+        if self.start_pose is None:
+            return None
+        sxy = default_xy_m if self.start_sigma_xy_m is None else self.start_sigma_xy_m
+        sth = (
+            default_theta_rad if self.start_sigma_theta_rad is None else self.start_sigma_theta_rad
+        )
+        return np.diag([sxy**2, sxy**2, sth**2])
 
     def check_scan(self, scan: Scan) -> None:
         """Raise ValueError when a scan does not fit this agent's sensor."""

@@ -61,6 +61,14 @@ class SimConfig(_Section):
     known_start: Literal["all", "first", "none"] = Field(
         "all", description="which agents register their start pose (eq. 4 assumes all)"
     )
+    # what the agents that register a start pose declare for it (`AgentSpec.start_sigma_*`):
+    # the simulator's starts are its truth, exact; 1 mm and 1 mrad say so and keep the prior
+    # well-conditioned. The graph's default (`graph.prior_sigma_*`, 1 cm and 10 mrad, for a
+    # start measured by hand) let a known-start fleet turn about its starts, which its UWB
+    # ranges then did: 3001 / 3002 (lidar2d, 6 agents, 600 steps, known_start=all) read gpc's
+    # RMSE 0.0124 / 0.0122 m with 10 mrad and 0.0057 / 0.0085 m with 1 mrad (session 25)
+    start_sigma_xy_m: float = Field(0.001, gt=0)
+    start_sigma_theta_rad: float = Field(0.001, gt=0)
     speed_mps: float = Field(0.5, gt=0)
     max_turn_rate_radps: float = Field(0.8, gt=0)
     odometry_noise: OdometryNoise = OdometryNoise()

@@ -41,14 +41,16 @@ class DeadReckoning:
     """Odometry only, one independent integrator per agent."""
 
     def __init__(self, meta: RunMeta, cfg: GPCConfig) -> None:
-        sxy, sth = cfg.graph.prior_sigma_xy_m, cfg.graph.prior_sigma_theta_rad
+        self._prior_sigmas = cfg.graph.prior_sigma_xy_m, cfg.graph.prior_sigma_theta_rad
+        sxy, sth = self._prior_sigmas
         self._p0 = np.diag([sxy**2, sxy**2, sth**2])
         self._tracks: dict[str, _Track] = {}
 
     def add_agent(self, spec: AgentSpec) -> None:
         sp = spec.start_pose
         start = np.zeros(3) if sp is None else np.array([sp.x, sp.y, sp.theta])
-        self._tracks[spec.agent_id] = _Track(spec, start, self._p0.copy())
+        p0 = spec.start_cov_xyt(*self._prior_sigmas)  # the declared start sigmas, if any
+        self._tracks[spec.agent_id] = _Track(spec, start, self._p0.copy() if p0 is None else p0)
 
     def ingest(self, packet: MeasurementPacket) -> None:
         track = self._tracks.get(packet.agent_id)

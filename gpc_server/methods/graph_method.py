@@ -417,13 +417,14 @@ class GraphEstimator:
         if not log.started:
             sp = log.spec.start_pose
             start = None if sp is None else np.array([sp.x, sp.y, sp.theta])
+            start_cov = self._declared_start_cov(log.spec)
             if self._anchors_world(log.spec):
-                start = np.zeros(3)
+                start, start_cov = np.zeros(3), None
                 self._world_anchor = (p.agent_id, stamp_s)
             if rows:  # the odometry before it first, in packet order (the graph's factor order)
                 self._graph.add_step(self._graph.step_packets(stamp_s, rows))
                 rows.clear()
-            self._graph.add_agent(p.agent_id, start, stamp_s=stamp_s)
+            self._graph.add_agent(p.agent_id, start, stamp_s=stamp_s, start_cov_xyt=start_cov)
             log.started = True
             log.stretch_start_s = stamp_s
             delta, cov = np.zeros(3), np.zeros((3, 3))
@@ -1029,6 +1030,15 @@ class GraphEstimator:
             confidence=float(res.fitness),
             provenance=provenance,
         )
+
+    def _declared_start_cov(self, spec: AgentSpec) -> np.ndarray | None:
+        """The start pose's covariance where the agent declares how well it knows it
+        (`AgentSpec.start_sigma_*`, a sigma left out the graph's `prior_sigma_*`); None: the
+        graph's own prior, as before the sigmas could be declared."""
+        if spec.start_sigma_xy_m is None and spec.start_sigma_theta_rad is None:
+            return None
+        g = self._graph.config
+        return spec.start_cov_xyt(g.prior_sigma_xy_m, g.prior_sigma_theta_rad)
 
     def _icp_cov(self, cov_xyt: np.ndarray) -> np.ndarray:
         """ICP's sigma^2 H^-1 treats every point as independent, which is optimistic for dense

@@ -75,6 +75,8 @@ def simulate(cfg: SimConfig) -> RunLog:
             range_sigma_m=cfg.range_sigma_m,
             range_reach_m=cfg.comm_range_m,
             start_pose=Pose2D(x=xyt[i, 0], y=xyt[i, 1], theta=xyt[i, 2]) if i < known else None,
+            start_sigma_xy_m=cfg.start_sigma_xy_m if i < known else None,
+            start_sigma_theta_rad=cfg.start_sigma_theta_rad if i < known else None,
         )
         for i, a in enumerate(ids)
     ]

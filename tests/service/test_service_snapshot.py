@@ -105,7 +105,7 @@ def test_a_fleet_anchored_at_its_first_agent_restores_with_its_anchor(
 ) -> None:
     """No agent registered a start pose, so the world is a0's start (`fusion.world_anchor`):
     the snapshot keeps the anchor, and the restored fleet goes on in that frame."""
-    agents = [a.model_copy(update={"start_pose": None}) for a in three_agent_fleet.header.agents]
+    agents = [a.without_start() for a in three_agent_fleet.header.agents]
     header = three_agent_fleet.header.model_copy(update={"agents": agents})
     stats = _restored_equals_never_stopped("odom-range", RunLog(header, three_agent_fleet.packets))
     assert stats["world_anchor"]["agent"] == "a0"

@@ -31,7 +31,7 @@ def _odom_range_fleet(c: TestClient, run: RunLog) -> tuple[str, dict[str, str]]:
 
 def _specs(run: RunLog) -> tuple[list[AgentSpec], AgentSpec]:
     """The run's agents without start poses, and a2 with one."""
-    unknown = [a.model_copy(update={"start_pose": None}) for a in run.header.agents]
+    unknown = [a.without_start() for a in run.header.agents]
     return unknown, unknown[2].model_copy(update={"start_pose": Pose2D(x=1.0, y=2.0, theta=0.0)})
 
 

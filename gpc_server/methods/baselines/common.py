@@ -88,9 +88,10 @@ class SyncedFleet(ABC):
             raise InputError(f"agent {spec.agent_id!r} is already registered")
         sp = spec.start_pose
         start = np.zeros(3) if sp is None else np.array([sp.x, sp.y, sp.theta])
-        self.tracks[spec.agent_id] = AgentTrack(
-            spec, start, self.p0_world.copy(), self.p0_world.copy()
-        )
+        g = self.cfg.graph
+        p0 = spec.start_cov_xyt(g.prior_sigma_xy_m, g.prior_sigma_theta_rad)  # declared, if any
+        p0 = self.p0_world if p0 is None else p0
+        self.tracks[spec.agent_id] = AgentTrack(spec, start, p0.copy(), p0.copy())
         self.peer_bytes[spec.agent_id] = 0
         if isinstance(spec.sensor, RadioParams) and self._radio is None:
             self._radio = RadioModel.of(spec.sensor, self.meta)

@@ -1,0 +1,72 @@
+"""An agent says how well it knows its start pose (`AgentSpec.start_sigma_*`), and every
+method's first pose carries that covariance; the simulator declares its exact starts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from api.schemas import AgentSpec, Pose2D
+from gpc_server.config import GPCConfig, SimConfig
+from gpc_server.methods import run_method
+from gpc_server.runlog import RunLog
+from gpc_server.sim import simulate
+
+# the graph's own prior, far from what the agents below declare
+CFG = GPCConfig(graph={"prior_sigma_xy_m": 0.2, "prior_sigma_theta_rad": 0.05})
+
+
+def test_start_sigmas_without_a_start_pose_are_refused() -> None:
+    base = simulate(SimConfig(agents=1, steps=1, seed=1, threads=1)).header.agents[0]
+    spec = base.model_dump()
+    spec.update(start_pose=None, start_sigma_xy_m=0.01, start_sigma_theta_rad=None)
+    with pytest.raises(ValidationError, match="give start_pose too"):
+        AgentSpec.model_validate(spec)
+    with pytest.raises(ValidationError, match="greater than 0"):
+        AgentSpec.model_validate(
+            {**spec, "start_pose": Pose2D(x=0, y=0, theta=0), "start_sigma_xy_m": 0}
+        )
+
+
+def test_the_simulator_declares_its_known_starts_only() -> None:
+    cfg = SimConfig(agents=3, steps=1, seed=1, known_start="first", threads=1)
+    a0, a1, a2 = simulate(cfg).header.agents
+    assert (a0.start_sigma_xy_m, a0.start_sigma_theta_rad) == (
+        cfg.start_sigma_xy_m,
+        cfg.start_sigma_theta_rad,
+    )
+    assert a1.start_sigma_xy_m is a2.start_sigma_theta_rad is None
+
+
+def _declaring(run: RunLog, sigma_xy_m: float | None, sigma_theta_rad: float | None) -> RunLog:
+    agents = [
+        a.model_copy(
+            update={"start_sigma_xy_m": sigma_xy_m, "start_sigma_theta_rad": sigma_theta_rad}
+        )
+        for a in run.header.agents
+    ]
+    return RunLog(
+        header=run.header.model_copy(update={"agents": agents}),
+        packets=run.packets,
+        truth=run.truth,
+    )
+
+
+@pytest.mark.parametrize("method", ["odom-range", "dead-reckoning", "ccm-slam"])
+def test_every_method_starts_from_the_declared_start_covariance(method: str) -> None:
+    run = simulate(SimConfig(agents=2, steps=5, seed=4, known_start="all", threads=1))
+    declared = run_method(method, _declaring(run, 0.003, 0.002), CFG).estimates
+    one_sigma = run_method(method, _declaring(run, 0.003, None), CFG).estimates
+    default = run_method(method, _declaring(run, None, None), CFG).estimates
+    for agent in ("a0", "a1"):
+        np.testing.assert_allclose(
+            np.diag(declared[agent].cov_xyt[0]), [0.003**2, 0.003**2, 0.002**2], rtol=1e-3
+        )
+        # a sigma left out is the server's
+        np.testing.assert_allclose(
+            np.diag(one_sigma[agent].cov_xyt[0]), [0.003**2, 0.003**2, 0.05**2], rtol=1e-3
+        )
+        np.testing.assert_allclose(
+            np.diag(default[agent].cov_xyt[0]), [0.2**2, 0.2**2, 0.05**2], rtol=1e-3
+        )
