@@ -10,6 +10,7 @@ from pydantic import ValidationError
 from api.schemas import AgentSpec, Pose2D
 from gpc_server.config import GPCConfig, SimConfig
 from gpc_server.methods import run_method
+from gpc_server.metrics import evaluate
 from gpc_server.runlog import RunLog
 from gpc_server.sim import simulate
 
@@ -70,3 +71,21 @@ def test_every_method_starts_from_the_declared_start_covariance(method: str) -> 
         np.testing.assert_allclose(
             np.diag(default[agent].cov_xyt[0]), [0.2**2, 0.2**2, 0.05**2], rtol=1e-3
         )
+
+
+def test_exact_starts_keep_the_ranges_from_turning_a_known_start_fleet() -> None:
+    """Session 25's finding: at the graph's 1 cm / 10 mrad each agent can turn about its exact
+    start, and the UWB ranges turn it, out of their noise. Declared exact, they cannot: seeds
+    0-2 (4 agents, 200 steps, known starts, scan odometry) read 0.0085 / 0.0107 / 0.0084 m
+    against 0.0198 / 0.0115 / 0.0144 m."""
+    exact, hand = [], []
+    for seed in (0, 1, 2):
+        run = simulate(
+            SimConfig(world="indoor", agents=4, steps=200, seed=seed, known_start="all", threads=1)
+        )
+        truth = run.truth_trajectories()
+        for out, r in ((exact, run), (hand, _declaring(run, None, None))):
+            m = evaluate(run_method("odom-range-icp", r, GPCConfig()).estimates, truth)
+            assert m.rmse.rmse_m is not None
+            out.append(m.rmse.rmse_m)
+    assert np.mean(exact) < 0.8 * np.mean(hand)
