@@ -179,6 +179,18 @@ class FusionConfig(_Section):
     rssi_model_sigma_db: float = Field(
         2.0, ge=0, description="added to shadowing: the wall count at a drifted estimate can be off"
     )
+    # A beacon a radio scan did not hear (its reading at or below the receiver's floor_dbm) is a
+    # censored reading, not a missing one. "censored" gives it its likelihood P(h + noise <=
+    # floor) in the scan's RSSI factor (`graph.factors.unheard_residuals`); "drop" leaves it
+    # out, and the heard readings near the floor then read as beacons nearer than they are.
+    # Measured on 19 radio fleet runs with the map it is a wash (8 better, 10 worse, the 30 s
+    # mixed dev runs' mean 0.1909 -> 0.1957 m), so "drop" stays the default (docs/frontend.md,
+    # session 26).
+    rssi_below_floor: Literal["drop", "censored"] = Field(
+        "drop",
+        description="RSSI factors: beacons a scan did not hear (at or below the floor) are left "
+        "out (drop) or enter as censored readings (censored)",
+    )
     landmark_attach_s: float = Field(
         0.0,
         ge=0,

@@ -18,6 +18,7 @@ import math
 
 import gtsam
 import numpy as np
+from scipy.special import log_ndtr
 
 from graph import noise, range_bearing
 from graph.factor_specs import plain_factor
@@ -149,6 +150,29 @@ def rssi_factor(
     return gtsam.CustomFactor(noise.scalar_sigma(sigma=sigma_db), [key], error)
 
 
+def unheard_residuals(
+    predicted_dbm: np.ndarray, *, floor_dbm: float, sigma_db: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Whitened residuals r = sqrt(-2 log Phi(z)), z = (floor - h) / sigma, of beacons a scan did
+    not hear (their reading at or below the receiver's floor), and dr/dh.
+
+    A receiver reports nothing (or the floor) for a beacon whose signal falls below its floor,
+    so the reading is censored: its likelihood is P(h + noise <= floor) = Phi(z), and
+    0.5 r^2 = -log Phi(z) is its exact negative log-likelihood (Tobit). Dropping such beacons
+    instead keeps only the readings whose noise happened to lift them above the floor, which
+    read as beacons nearer than they are: on the simulator's mixed world, readings predicted at
+    -110 to -100 dBm that were heard read 4.2 dB high on average, -100 to -90 dBm 0.6 dB
+    (docs/frontend.md, session 26). r is 0 for a beacon predicted far below the floor and grows
+    like |z| as the prediction rises above it; the floor on -2 log Phi keeps r and dr/dh finite.
+    """
+    z = (floor_dbm - np.asarray(predicted_dbm, dtype=float)) / sigma_db
+    log_cdf = log_ndtr(z)
+    r = np.sqrt(np.maximum(-2.0 * log_cdf, 1e-12))
+    # d(-log Phi(z))/dh = (phi(z) / Phi(z)) / sigma, and dr/dh = that / r
+    mills = np.exp(-0.5 * z**2 - 0.5 * math.log(2.0 * math.pi) - log_cdf)
+    return r, mills / (sigma_db * r)
+
+
 @plain_factor
 def rssi_scan_factor(
     key: int,
@@ -159,30 +183,59 @@ def rssi_scan_factor(
     tx_power_dbm: float,
     path_loss_exponent: float,
     wall_loss_db: np.ndarray,
+    floor_dbm: float | None = None,
+    unheard_xy_m: np.ndarray | None = None,
+    unheard_wall_loss_db: np.ndarray | None = None,
 ) -> gtsam.CustomFactor:
-    """One radio scan: `rssi_factor` for each of its K beacons (K, 2) in one factor of K rows.
+    """One radio scan: `rssi_factor` for each of its K beacons (K, 2) in one factor of K rows,
+    then, given `floor_dbm`, one row per beacon it did not hear (`unheard_xy_m` (U, 2), their
+    walls `unheard_wall_loss_db`): the censored reading of `unheard_residuals`.
 
     The same residuals and Jacobians as K `rssi_factor`s (a test checks it on seeded scans), at
     a fraction of the cost: what a map of beacons cost was iSAM2's work per Python factor, not
-    the arithmetic (docs/frontend.md, session 16, has the bench rows).
+    the arithmetic (docs/frontend.md, session 16, has the bench rows). The factor's noise model
+    is isotropic in sigma_db, so an unheard row returns sigma_db r: whitened, it is r.
     """
     beacons = np.asarray(beacons_xy_m, dtype=float).reshape(-1, 2).copy()
     measured_dbm = np.asarray(rssi_dbm, dtype=float).copy() + np.asarray(wall_loss_db, dtype=float)
     if measured_dbm.shape != (len(beacons),):
         raise ValueError(f"{len(beacons)} beacons but {measured_dbm.shape} readings or wall losses")
+    unheard = np.zeros((0, 2)) if unheard_xy_m is None else np.asarray(unheard_xy_m, dtype=float)
+    unheard = unheard.reshape(-1, 2).copy()
+    unheard_loss = (
+        np.zeros(len(unheard))
+        if unheard_wall_loss_db is None
+        else np.asarray(unheard_wall_loss_db, dtype=float).copy()
+    )
+    if len(unheard) and floor_dbm is None:
+        raise ValueError("unheard beacons need the receiver's floor_dbm")
+    if unheard_loss.shape != (len(unheard),):
+        raise ValueError(f"{len(unheard)} unheard beacons but {unheard_loss.shape} wall losses")
+    floor = float("nan") if floor_dbm is None else float(floor_dbm)  # used only when given
+    heard = len(beacons)
+    everything = np.vstack([beacons, unheard])
+    if len(everything) == 0:
+        raise ValueError("a scan factor needs at least one beacon, heard or not")
 
     def error(
         this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[np.ndarray] | None
     ) -> np.ndarray:
         pose = values.atPose2(this.keys()[0])
         predicted_dbm, jacobian = rssi_prediction(
-            pose, beacons, tx_power_dbm=tx_power_dbm, path_loss_exponent=path_loss_exponent
+            pose, everything, tx_power_dbm=tx_power_dbm, path_loss_exponent=path_loss_exponent
         )
+        out = predicted_dbm[:heard] - measured_dbm
+        if len(unheard):
+            r, dr_dh = unheard_residuals(
+                predicted_dbm[heard:] - unheard_loss, floor_dbm=floor, sigma_db=sigma_db
+            )
+            out = np.concatenate([out, sigma_db * r])
+            jacobian[heard:] *= (sigma_db * dr_dh)[:, None]
         if jacobians is not None:
             jacobians[0] = jacobian
-        return predicted_dbm - measured_dbm
+        return out
 
-    model = gtsam.noiseModel.Isotropic.Sigma(len(beacons), sigma_db)
+    model = gtsam.noiseModel.Isotropic.Sigma(len(everything), sigma_db)
     return gtsam.CustomFactor(model, [key], error)
 
 

@@ -873,9 +873,22 @@ class FleetGraph:
         tx_power_dbm: float,
         path_loss_exponent: float,
         wall_loss_db: np.ndarray,
+        floor_dbm: float | None = None,
+        unheard_xy_m: np.ndarray | None = None,
+        unheard_wall_loss_db: np.ndarray | None = None,
     ) -> str:
-        """`add_rssi` for every beacon of one scan, as one factor (`factors.rssi_scan_factor`)."""
-        return self._commit_rssi(
+        """`add_rssi` for every beacon of one scan, as one factor (`factors.rssi_scan_factor`);
+        with `floor_dbm` and `unheard_xy_m`, the beacons it did not hear too (censored
+        readings, `factors.unheard_residuals`), counted as `rssi_unheard`."""
+        censored: dict[str, Any] = {}
+        unheard = 0 if unheard_xy_m is None else len(np.asarray(unheard_xy_m).reshape(-1, 2))
+        if unheard:
+            censored = {
+                "floor_dbm": floor_dbm,
+                "unheard_xy_m": unheard_xy_m,
+                "unheard_wall_loss_db": unheard_wall_loss_db,
+            }
+        done = self._commit_rssi(
             factors.rssi_scan_factor,
             len(np.atleast_1d(rssi_dbm)),
             agent_id,
@@ -886,7 +899,11 @@ class FleetGraph:
             tx_power_dbm=tx_power_dbm,
             path_loss_exponent=path_loss_exponent,
             wall_loss_db=wall_loss_db,
+            **censored,
         )
+        if done == "committed" and unheard:
+            self._counts["rssi_unheard"] += unheard
+        return done
 
     def _commit_rssi(
         self, builder: Any, readings: int, agent_id: str, stamp_s: float, *args: Any, **kw: Any

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -183,6 +185,62 @@ def test_rssi_factors_through_walls_are_unbiased_at_the_true_poses() -> None:
     # the walls it is the mean wall loss: +6.8 dB on this run (565 readings, 329 through walls)
     assert abs(residuals_db.mean()) < 4 * 4.0 / np.sqrt(len(residuals_db))
     assert abs((residuals_db + walls_db).mean()) > 4 * 4.0 / np.sqrt(len(residuals_db))
+
+
+@pytest.mark.parametrize("mode", ["drop", "censored"])
+def test_unheard_beacons_enter_the_rssi_factors_only_when_censored(mode: str) -> None:
+    # `fusion.rssi_below_floor`: under "censored" every beacon a scan did not hear (its reading
+    # at the floor) is one row of that scan's factor, with its walls counted as for the heard
+    # ones; under "drop" (the default) none is. At the true poses an unheard beacon is one the
+    # model predicts near or below the floor: P(reading <= floor) is high on average.
+    import gtsam
+    from scipy.stats import norm
+
+    from graph.factor_specs import spec_of
+
+    run = simulate(
+        SimConfig(world="mixed", agents=3, steps=150, seed=3, sensor="radio", known_start="all")
+    )
+    est = make_estimator(
+        "odom-range", run.header.meta, _with_fusion(use_map=True, rssi_below_floor=mode)
+    )
+    for agent in run.header.agents:
+        est.add_agent(agent)
+    for packet in run.packets:
+        est.ingest(packet)
+    graph, truth = est.graph, run.truth_trajectories()
+    problem = graph.batch_problem().graph
+    scans = [problem.at(i) for i in range(problem.size())]
+    scans = [f for f in scans if isinstance(f, gtsam.CustomFactor)]
+    specs = [spec_of(f) for f in scans if spec_of(f)[0] == "graph.factors.rssi_scan_factor"]
+    unheard = [s for s in specs if "unheard_xy_m" in s[2]]
+    counted = est.stats()["counts"].get("rssi_unheard", 0)
+    if mode == "drop":
+        assert not unheard and counted == 0
+        return
+    rows = sum(len(s[2]["unheard_xy_m"]) for s in unheard)
+    assert rows == counted > 10
+    stamps = {k: t for a in truth for k, t in zip(*_keyframes(graph, a), strict=True)}
+    agent_of = {k: a for a in truth for k in graph.keyframe_keys(a)}
+
+    def below_floor(key: int, xy: np.ndarray, walls_db: np.ndarray, kw: dict) -> np.ndarray:
+        """P(reading <= floor) of beacons `xy` at the agent's true pose at keyframe `key`."""
+        t = truth[agent_of[key]]
+        at = t.xyt[np.argmin(np.abs(t.stamps_s - stamps[key]))][:2]
+        d = np.maximum(np.linalg.norm(np.asarray(xy) - at, axis=1), 0.1)
+        h = kw["tx_power_dbm"] - 10 * kw["path_loss_exponent"] * np.log10(d) - walls_db
+        return norm.cdf((kw["floor_dbm"] - h) / kw["sigma_db"])
+
+    p_unheard = [
+        below_floor(a[0], k["unheard_xy_m"], k["unheard_wall_loss_db"], k) for _, a, k in unheard
+    ]
+    p_heard = [below_floor(a[0], a[1], k["wall_loss_db"], k) for _, a, k in unheard]
+    # on this run 0.54 against 0.02
+    assert np.mean(np.concatenate(p_unheard)) > 10 * np.mean(np.concatenate(p_heard))
+
+
+def _keyframes(graph: Any, agent: str) -> tuple[list[int], np.ndarray]:
+    return graph.keyframe_keys(agent), graph.trajectory(agent).stamps_s
 
 
 def test_kiss_icp_odometry_replaces_wheel_odometry_for_lidar3d() -> None:

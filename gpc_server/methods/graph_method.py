@@ -777,13 +777,17 @@ class GraphEstimator:
         if isinstance(sensor, RadioParams) and p.scan.rssi_dbm is not None:
             rssi = np.asarray(p.scan.rssi_dbm, dtype=float)
             heard = rssi > sensor.floor_dbm
-            if not heard.any():
+            censored = self._fusion.rssi_below_floor == "censored"
+            if not heard.any() and not (censored and len(heard)):
                 return
-            beacons_xy, rssi = np.asarray(sensor.beacon_xy_m, dtype=float)[heard], rssi[heard]
-            walls = np.zeros(len(beacons_xy), dtype=int)
+            all_xy = np.asarray(sensor.beacon_xy_m, dtype=float)
+            beacons_xy, rssi = all_xy[heard], rssi[heard]
+            unheard_xy = all_xy[~heard] if censored else np.zeros((0, 2))
+            walls = np.zeros(len(all_xy), dtype=int)
             if self._map_world is not None:  # counted at the estimate (`factors.rssi_factor`)
-                at = np.broadcast_to(xyt[:2], beacons_xy.shape)
-                walls = walls_crossed(self._map_world, at, beacons_xy)
+                at = np.broadcast_to(xyt[:2], all_xy.shape)
+                walls = walls_crossed(self._map_world, at, all_xy)
+            loss_db = sensor.wall_attenuation_db * walls
             self._graph.add_rssi_scan(
                 p.agent_id,
                 stamp_s,
@@ -792,7 +796,10 @@ class GraphEstimator:
                 sigma_db=sensor.shadowing_sigma_db + self._fusion.rssi_model_sigma_db,
                 tx_power_dbm=sensor.p0_dbm,
                 path_loss_exponent=sensor.path_loss_exponent,
-                wall_loss_db=sensor.wall_attenuation_db * walls,
+                wall_loss_db=loss_db[heard],
+                floor_dbm=sensor.floor_dbm,
+                unheard_xy_m=unheard_xy,
+                unheard_wall_loss_db=loss_db[~heard] if censored else np.zeros(0),
             )
             self._counts["rssi_factors"] += len(rssi)  # readings, one factor per scan
             return

@@ -40,6 +40,18 @@ KINDS: dict[str, Callable[[], gtsam.NonlinearFactor]] = {
         path_loss_exponent=2.2,
         wall_loss_db=np.array([0.0, 3.4]),
     ),
+    "rssi_scan_unheard": lambda: factors.rssi_scan_factor(
+        1,
+        np.array([LM]),
+        np.array([-55.0]),
+        sigma_db=4.0,
+        tx_power_dbm=-40.0,
+        path_loss_exponent=2.2,
+        wall_loss_db=np.array([0.0]),
+        floor_dbm=-70.0,
+        unheard_xy_m=np.array([LM + 40.0]),
+        unheard_wall_loss_db=np.array([6.8]),
+    ),
     "landmark_range": lambda: factors.landmark_range_factor(1, LM, 3.2, sigma_m=0.2),
     "landmark_range_bearing": lambda: factors.landmark_range_bearing_factor(
         1,

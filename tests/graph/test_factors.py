@@ -145,3 +145,92 @@ def test_scalar_noise_is_shared_per_sigma_and_takes_numpy_scalars() -> None:
     assert a is b
     np.testing.assert_allclose(a.sigmas(), [0.25])
     assert noise.scalar_sigma(sigma=0.5) is not a
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_unheard_residual_is_the_censored_negative_log_likelihood(seed: int) -> None:
+    """0.5 r^2 = -log P(h + noise <= floor) and dr/dh its derivative, on seeded predictions
+    from far below the floor to far above it."""
+    from scipy.stats import norm
+
+    rng = np.random.default_rng(seed)
+    h = rng.uniform(-130.0, -70.0, 50)
+    floor, sigma = -100.0, rng.uniform(2.0, 8.0)
+    r, dr_dh = factors.unheard_residuals(h, floor_dbm=floor, sigma_db=sigma)
+    np.testing.assert_allclose(0.5 * r**2, -norm.logcdf((floor - h) / sigma), rtol=1e-9, atol=1e-11)
+    eps = 1e-5
+    up, _ = factors.unheard_residuals(h + eps, floor_dbm=floor, sigma_db=sigma)
+    down, _ = factors.unheard_residuals(h - eps, floor_dbm=floor, sigma_db=sigma)
+    np.testing.assert_allclose(dr_dh, (up - down) / (2 * eps), rtol=1e-5, atol=1e-8)
+    assert np.all(np.diff(r[np.argsort(h)]) >= 0)  # the louder the prediction, the worse
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_rssi_scan_factor_unheard_rows(seed: int) -> None:
+    """Heard rows as without unheard beacons; each unheard row whitens to its censored
+    residual; the Jacobian is the numerical derivative along the pose's tangent."""
+    rng = np.random.default_rng(seed)
+    pose = gtsam.Pose2(*rng.uniform(-5, 5, 2), rng.uniform(-np.pi, np.pi))
+    beacons, far = rng.uniform(-8, 8, (4, 2)), rng.uniform(-60, 60, (3, 2))
+    rssi, walls, far_walls = rng.uniform(-90, -45, 4), 3.4 * rng.integers(0, 4, 4), 3.4 * np.ones(3)
+    model = dict(sigma_db=5.0, tx_power_dbm=-40.0, path_loss_exponent=2.2, wall_loss_db=walls)
+    unheard = dict(floor_dbm=-80.0, unheard_xy_m=far, unheard_wall_loss_db=far_walls)
+    both = factors.rssi_scan_factor(3, beacons, rssi, **model, **unheard)
+    heard_only = factors.rssi_scan_factor(3, beacons, rssi, **model)
+    values = gtsam.Values()
+    values.insert(3, pose)
+    e = both.unwhitenedError(values)
+    np.testing.assert_array_equal(e[:4], heard_only.unwhitenedError(values))
+    h = factors.rssi_prediction(pose, far, tx_power_dbm=-40.0, path_loss_exponent=2.2)[0]
+    r, _ = factors.unheard_residuals(h - far_walls, floor_dbm=-80.0, sigma_db=5.0)
+    np.testing.assert_allclose(e[4:] / 5.0, r, rtol=1e-12)
+    jac = both.linearize(values).jacobian()[0] * 5.0  # linearize whitens by 1 / sigma
+    numeric = np.empty((7, 3))
+    for k in range(3):
+        step = np.zeros(3)
+        step[k] = 1e-6
+        plus, minus = gtsam.Values(), gtsam.Values()
+        plus.insert(3, pose.retract(step))
+        minus.insert(3, pose.retract(-step))
+        numeric[:, k] = (both.unwhitenedError(plus) - both.unwhitenedError(minus)) / 2e-6
+    np.testing.assert_allclose(jac, numeric, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="floor_dbm"):
+        factors.rssi_scan_factor(3, beacons, rssi, **model, unheard_xy_m=far)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_unheard_beacons_remove_the_floor_bias(seed: int) -> None:
+    """A receiver 2 dB above its floor from one beacon: about 0.3 of the readings fall below
+    the floor. Fitted on the heard ones alone, the beacon reads nearer than it is (the heard
+    readings are the ones noise lifted); with the unheard ones censored the fit finds it."""
+    rng = np.random.default_rng(seed)
+    sigma, floor, n_exp = 4.0, -100.0, 3.0
+    distance_m = 10 ** ((-40.0 - (floor + 2.0)) / (10 * n_exp))  # h = floor + 2 dB
+    readings = np.maximum(floor + 2.0 + rng.normal(0.0, sigma, 4000), floor)
+    heard = readings > floor
+    beacon = np.zeros((1, 2))
+    model = dict(sigma_db=sigma, tx_power_dbm=-40.0, path_loss_exponent=n_exp)
+
+    def fitted_distance(unheard: dict) -> float:
+        g = gtsam.NonlinearFactorGraph()
+        beacons = np.repeat(beacon, heard.sum(), axis=0)
+        g.add(
+            factors.rssi_scan_factor(
+                0, beacons, readings[heard], wall_loss_db=np.zeros(heard.sum()), **model, **unheard
+            )
+        )
+        pin = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e3, 1e-6, 1e-6]))
+        g.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(distance_m, 0.0, 0.0), pin))
+        v = gtsam.Values()
+        v.insert(0, gtsam.Pose2(0.8 * distance_m, 0.0, 0.0))
+        return gtsam.LevenbergMarquardtOptimizer(g, v).optimize().atPose2(0).x()
+
+    n_unheard = int((~heard).sum())
+    censored = dict(
+        floor_dbm=floor,
+        unheard_xy_m=np.repeat(beacon, n_unheard, axis=0),
+        unheard_wall_loss_db=np.zeros(n_unheard),
+    )
+    dropped, kept = fitted_distance({}), fitted_distance(censored)
+    assert dropped < 0.93 * distance_m  # heard readings alone: the beacon reads nearer
+    assert abs(kept - distance_m) < 0.02 * distance_m
