@@ -183,9 +183,9 @@ class FusionConfig(_Section):
     # censored reading, not a missing one. "censored" gives it its likelihood P(h + noise <=
     # floor) in the scan's RSSI factor (`graph.factors.unheard_residuals`); "drop" leaves it
     # out, and the heard readings near the floor then read as beacons nearer than they are.
-    # Measured on 19 radio fleet runs with the map it is a wash (8 better, 9 worse, the 30 s
-    # mixed dev runs' mean 0.1909 -> 0.1957 m), so "drop" stays the default (docs/frontend.md,
-    # session 26).
+    # Measured on 34 radio fleet runs with the map it is a wash (8 better and 9 worse by more
+    # than 0.5 mm; the 30 s mixed dev runs' mean 0.1909 -> 0.1957 m), so "drop" stays the
+    # default (docs/frontend.md, session 26).
     rssi_below_floor: Literal["drop", "censored"] = Field(
         "drop",
         description="RSSI factors: beacons a scan did not hear (at or below the floor) are left "
