@@ -67,8 +67,10 @@ class SimConfig(_Section):
     # start measured by hand) let a known-start fleet turn about its starts, which its UWB
     # ranges then did: 3001 / 3002 (lidar2d, 6 agents, 600 steps, known_start=all) read gpc's
     # RMSE 0.0124 / 0.0122 m with 10 mrad and 0.0057 / 0.0085 m with 1 mrad (session 25)
-    start_sigma_xy_m: float = Field(0.001, gt=0)
-    start_sigma_theta_rad: float = Field(0.001, gt=0)
+    # None (`sim:...,start_sigma_xy_m=none`): the agents declare nothing, as for a start measured
+    # by hand, and the server's `graph.prior_sigma_*` applies; the packets are the same
+    start_sigma_xy_m: float | None = Field(0.001, gt=0)
+    start_sigma_theta_rad: float | None = Field(0.001, gt=0)
     speed_mps: float = Field(0.5, gt=0)
     max_turn_rate_radps: float = Field(0.8, gt=0)
     odometry_noise: OdometryNoise = OdometryNoise()
@@ -92,6 +94,14 @@ class SimConfig(_Section):
     range_sigma_m: float = Field(0.133, gt=0)
     comm_range_m: float = Field(20.0, gt=0)
     threads: int = Field(0, ge=0, description="ray-casting threads, 0 = all cores")
+
+    @field_validator("start_sigma_xy_m", "start_sigma_theta_rad", mode="before")
+    @classmethod
+    def _none_from_text(cls, value: Any) -> Any:
+        """"none" (a `sim:` option or an environment variable is text) declares nothing."""
+        if isinstance(value, str) and value.strip().lower() in ("none", "null", ""):
+            return None
+        return value
 
 
 class FusionConfig(_Section):

@@ -40,26 +40,37 @@ def test_the_simulator_declares_its_known_starts_only() -> None:
     assert a1.start_sigma_xy_m is a2.start_sigma_theta_rad is None
 
 
-def _declaring(run: RunLog, sigma_xy_m: float | None, sigma_theta_rad: float | None) -> RunLog:
-    agents = [
-        a.model_copy(
+def test_a_sim_option_of_none_declares_nothing() -> None:
+    """`sim:...,start_sigma_xy_m=none`: a start measured by hand, the same packets."""
+    from gpc_server.datasets import load_dataset
+
+    spec = "sim:agents=2,steps=3,known_start=all,threads=1"
+    plain = load_dataset(spec, GPCConfig())
+    hand = load_dataset(f"{spec},start_sigma_xy_m=none,start_sigma_theta_rad=None", GPCConfig())
+    assert all(a.start_pose is not None for a in hand.header.agents)
+    assert {(a.start_sigma_xy_m, a.start_sigma_theta_rad) for a in hand.header.agents} == {
+        (None, None)
+    }
+    assert [p.model_dump_json() for p in hand.packets] == [
+        p.model_dump_json() for p in plain.packets
+    ]
+
+
+def _declaring(cfg: SimConfig, sigma_xy_m: float | None, sigma_theta_rad: float | None) -> RunLog:
+    """The same run with its known starts declared at these sigmas (None: declared nothing)."""
+    return simulate(
+        cfg.model_copy(
             update={"start_sigma_xy_m": sigma_xy_m, "start_sigma_theta_rad": sigma_theta_rad}
         )
-        for a in run.header.agents
-    ]
-    return RunLog(
-        header=run.header.model_copy(update={"agents": agents}),
-        packets=run.packets,
-        truth=run.truth,
     )
 
 
 @pytest.mark.parametrize("method", ["odom-range", "dead-reckoning", "ccm-slam"])
 def test_every_method_starts_from_the_declared_start_covariance(method: str) -> None:
-    run = simulate(SimConfig(agents=2, steps=5, seed=4, known_start="all", threads=1))
-    declared = run_method(method, _declaring(run, 0.003, 0.002), CFG).estimates
-    one_sigma = run_method(method, _declaring(run, 0.003, None), CFG).estimates
-    default = run_method(method, _declaring(run, None, None), CFG).estimates
+    sim = SimConfig(agents=2, steps=5, seed=4, known_start="all", threads=1)
+    declared = run_method(method, _declaring(sim, 0.003, 0.002), CFG).estimates
+    one_sigma = run_method(method, _declaring(sim, 0.003, None), CFG).estimates
+    default = run_method(method, _declaring(sim, None, None), CFG).estimates
     for agent in ("a0", "a1"):
         np.testing.assert_allclose(
             np.diag(declared[agent].cov_xyt[0]), [0.003**2, 0.003**2, 0.002**2], rtol=1e-3
@@ -80,11 +91,12 @@ def test_exact_starts_keep_the_ranges_from_turning_a_known_start_fleet() -> None
     against 0.0198 / 0.0115 / 0.0144 m."""
     exact, hand = [], []
     for seed in (0, 1, 2):
-        run = simulate(
-            SimConfig(world="indoor", agents=4, steps=200, seed=seed, known_start="all", threads=1)
+        sim = SimConfig(
+            world="indoor", agents=4, steps=200, seed=seed, known_start="all", threads=1
         )
+        run = simulate(sim)
         truth = run.truth_trajectories()
-        for out, r in ((exact, run), (hand, _declaring(run, None, None))):
+        for out, r in ((exact, run), (hand, _declaring(sim, None, None))):
             m = evaluate(run_method("odom-range-icp", r, GPCConfig()).estimates, truth)
             assert m.rmse.rmse_m is not None
             out.append(m.rmse.rmse_m)

@@ -19,12 +19,17 @@ from gpc_server.sim import simulate
 def _sim(known_start: str) -> RunLog:
     """The simulator's run, a0's start (where known) at the graph's prior (`graph.prior_sigma_*`,
     which the anchor of a fleet without start poses takes), not the simulator's 1 mm / 1 mrad."""
-    run = simulate(SimConfig(agents=3, steps=300, seed=1001, known_start=known_start, threads=1))
-    agents = [
-        a.model_copy(update={"start_sigma_xy_m": None, "start_sigma_theta_rad": None})
-        for a in run.header.agents
-    ]
-    return RunLog(run.header.model_copy(update={"agents": agents}), run.packets, run.truth)
+    return simulate(
+        SimConfig(
+            agents=3,
+            steps=300,
+            seed=1001,
+            known_start=known_start,
+            threads=1,
+            start_sigma_xy_m=None,
+            start_sigma_theta_rad=None,
+        )
+    )
 
 
 @pytest.fixture(scope="module")

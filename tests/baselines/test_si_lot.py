@@ -11,7 +11,6 @@ import pytest
 from gpc_server.config import GPCConfig, SimConfig
 from gpc_server.methods import run_method
 from gpc_server.metrics import evaluate, nees_xyt
-from gpc_server.runlog import RunLog
 from gpc_server.sim import simulate
 
 
@@ -20,12 +19,12 @@ def test_si_lot_is_not_overconfident_and_does_not_drift_into_it(world: str, sens
     """The starts at the graph's prior, 1 cm / 10 mrad, as when this was written: with the
     simulator's exact starts declared (1 mm / 1 mrad, session 25) the last third reads 3.52
     (mixed/lidar2d) and 3.16 (indoor/radio), a filter overconfident by 5-17 %, not fixed here."""
-    run = simulate(SimConfig(world=world, sensor=sensor, agents=6, steps=300, seed=0, threads=1))
-    hand_measured = [
-        a.model_copy(update={"start_sigma_xy_m": None, "start_sigma_theta_rad": None})
-        for a in run.header.agents
-    ]
-    run = RunLog(run.header.model_copy(update={"agents": hand_measured}), run.packets, run.truth)
+    hand_measured = {"start_sigma_xy_m": None, "start_sigma_theta_rad": None}
+    run = simulate(
+        SimConfig(
+            world=world, sensor=sensor, agents=6, steps=300, seed=0, threads=1, **hand_measured
+        )
+    )
     est = run_method("si-lot", run, GPCConfig()).estimates
     m = evaluate(est, run.truth_trajectories())
     assert m.nees.nees_mean is not None and m.rmse.rmse_m is not None
