@@ -98,7 +98,7 @@ class SimConfig(_Section):
     @field_validator("start_sigma_xy_m", "start_sigma_theta_rad", mode="before")
     @classmethod
     def _none_from_text(cls, value: Any) -> Any:
-        """"none" (a `sim:` option or an environment variable is text) declares nothing."""
+        """The text "none" (a `sim:` option or an environment variable) declares nothing."""
         if isinstance(value, str) and value.strip().lower() in ("none", "null", ""):
             return None
         return value

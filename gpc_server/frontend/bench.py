@@ -18,9 +18,13 @@ real relations of a CARMEN log, and the front-end's speed. Returns a `FrontendBe
 
 `bench_fleet` (`gpc bench fleet`) is the online side: whole simulated runs replayed through
 methods (default `gpc` beside `odom-range` and `odom-range-icp`, same runs, same process), per
-seed: RMSE (eq. 20, over the agents in the world frame), agents merged into the world frame, the
-worst agent's RMSE, ms per packet of the ingest loop (graph update included, estimator setup and
-model loading excluded) and, for `gpc`, the front-end's share. `reachable` is what the data can
+seed: RMSE (eq. 20, over the agents in the world frame); `rmse_aligned_m`, the same after one
+SE(2) Umeyama fit of those agents to the truth (evo's `--align`; a fleet whose world is its first
+agent's start is scored in that agent's true start frame, so the anchor's early heading drift,
+which no data of such a fleet can see, turns the whole fleet: this says how right the fleet's
+shape is); agents merged into the world frame, the worst agent's RMSE, ms per packet of the
+ingest loop (graph update included, estimator setup and model loading excluded) and, for `gpc`,
+the front-end's share. `reachable` is what the data can
 merge by this test (`range_linked`): the agents whose frames join the known-start agents' through
 agent pairs that saw the same place from near enough (`scan_linked_pairs`: keyframes, one per 2 s,
 within `OVERLAP_M` of each other in truth, in line of sight) or through UWB ranges that fix the
@@ -676,7 +680,7 @@ def bench_fleet(
     """One row per (seed, method) on `sim:<spec>,seed=<seed>` (module docstring)."""
     from gpc_server.datasets import load_dataset
     from gpc_server.methods import make_estimator
-    from gpc_server.metrics import rmse_m, truth_in_world_of, world_anchor_of
+    from gpc_server.metrics import ape, rmse_m, truth_in_world_of, world_anchor_of
 
     rows = []
     for seed in seeds:
@@ -704,6 +708,7 @@ def bench_fleet(
                 reachable_from[tuple(known)] = _reachable(run, run_truth, known, cfg)
             reachable, reachable_scan, reachable_ranged = reachable_from[tuple(known)]
             rmse = rmse_m(trajectories, truth)
+            aligned = ape(trajectories, truth, alignment="fleet").fleet
             per_agent = [v for v in rmse.per_agent_m.values() if v is not None]
             frontend = stats.get("frontend", {})
             errors = merge_errors(trajectories, truth)
@@ -717,6 +722,7 @@ def bench_fleet(
                     "seed": seed,
                     "method": method,
                     "rmse_m": rmse.rmse_m,
+                    "rmse_aligned_m": None if aligned is None else aligned.rmse_m,
                     "merged": sum(v == "merged" for v in merge_state.values()),
                     "agents": len(merge_state),
                     "reachable": reachable,

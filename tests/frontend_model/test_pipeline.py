@@ -96,6 +96,8 @@ def test_bench_fleet_reports_merges_and_ms_per_packet():
     assert row["ms_per_packet"] > 0 and 0 <= row["frontend_ms_per_packet"] <= row["ms_per_packet"]
     assert row["frontend"]["keyframes"] >= 2
     assert 1 <= row["reachable"] <= 2
+    # the identity is one of the fits: aligned to the truth the fleet is never farther off
+    assert 0 <= row["rmse_aligned_m"] <= row["rmse_m"] + 1e-9
 
 
 @pytest.mark.parametrize("method", ["dead-reckoning", "uwb-cl"])
