@@ -99,7 +99,7 @@ class SimConfig(_Section):
     @classmethod
     def _none_from_text(cls, value: Any) -> Any:
         """The text "none" (a `sim:` option or an environment variable) declares nothing."""
-        if isinstance(value, str) and value.strip().lower() in ("none", "null", ""):
+        if isinstance(value, str) and value.strip().lower() in ("none", "null"):
             return None
         return value
 

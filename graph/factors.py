@@ -167,10 +167,11 @@ def unheard_residuals(
     """
     z = (floor_dbm - np.asarray(predicted_dbm, dtype=float)) / sigma_db
     log_cdf = log_ndtr(z)
-    r = np.sqrt(np.maximum(-2.0 * log_cdf, 1e-12))
-    # d(-log Phi(z))/dh = (phi(z) / Phi(z)) / sigma, and dr/dh = that / r
+    nll2 = -2.0 * log_cdf
+    r = np.sqrt(np.maximum(nll2, 1e-12))
+    # d(-log Phi(z))/dh = (phi(z) / Phi(z)) / sigma, and dr/dh = that / r; 0 where r is floored
     mills = np.exp(-0.5 * z**2 - 0.5 * math.log(2.0 * math.pi) - log_cdf)
-    return r, mills / (sigma_db * r)
+    return r, np.where(nll2 > 1e-12, mills / (sigma_db * r), 0.0)
 
 
 @plain_factor

@@ -215,6 +215,7 @@ def test_unheard_beacons_enter_the_rssi_factors_only_when_censored(mode: str) ->
     specs = [spec_of(f) for f in scans if spec_of(f)[0] == "graph.factors.rssi_scan_factor"]
     unheard = [s for s in specs if "unheard_xy_m" in s[2]]
     counted = est.stats()["counts"].get("rssi_unheard", 0)
+    assert len(specs) > 40  # the map's RSSI factors: one per agent per second, 3 agents, 15 s
     if mode == "drop":
         assert not unheard and counted == 0
         return

@@ -48,6 +48,9 @@ def test_a_sim_option_of_none_declares_nothing() -> None:
     plain = load_dataset(spec, GPCConfig())
     hand = load_dataset(f"{spec},start_sigma_xy_m=none,start_sigma_theta_rad=None", GPCConfig())
     assert all(a.start_pose is not None for a in hand.header.agents)
+    assert {(a.start_sigma_xy_m, a.start_sigma_theta_rad) for a in plain.header.agents} == {
+        (0.001, 0.001)
+    }
     assert {(a.start_sigma_xy_m, a.start_sigma_theta_rad) for a in hand.header.agents} == {
         (None, None)
     }

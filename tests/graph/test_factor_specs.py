@@ -146,7 +146,8 @@ def test_a_closure_without_a_spec_or_with_a_non_plain_argument_is_refused() -> N
 
 def _every_kind_graph(every: int | None = 5) -> FleetGraph:
     """Two anchored agents (one with a start covariance: an absolute-pose prior) and one in its
-    own frame that merges by landmark range-bearings; every map and inter-agent factor kind."""
+    own frame that merges by landmark range-bearings; every map and inter-agent factor kind,
+    RSSI scans with an unheard beacon among them."""
     g = FleetGraph(GraphConfig(rebase_every_factors=every))
     g.add_agent("a", np.zeros(3))
     g.add_agent("b", np.array([0.0, 2.0, 0.0]), start_cov_xyt=COV)
@@ -173,6 +174,22 @@ def _every_kind_graph(every: int | None = 5) -> FleetGraph:
             )
             g.add_landmark_range(
                 "b", t, lm, float(np.hypot(*(truth["b"].translation() - lm))), sigma_m=0.1
+            )
+        if k % 4 == 2:  # one scan: two beacons heard, one far one not (a censored reading)
+            heard = np.array(landmarks[:2])
+            d = np.hypot(*(heard - truth["a"].translation()).T)
+            g.add_rssi_scan(
+                "a",
+                t,
+                heard,
+                -40.0 - 22.0 * np.log10(d),
+                sigma_db=4.0,
+                tx_power_dbm=-40.0,
+                path_loss_exponent=2.2,
+                wall_loss_db=np.zeros(2),
+                floor_dbm=-75.0,
+                unheard_xy_m=np.array([[60.0, 40.0]]),
+                unheard_wall_loss_db=np.array([3.4]),
             )
         if k % 3 == 0:
             for a in ("a", "c"):
@@ -207,7 +224,13 @@ def _every_kind_graph(every: int | None = 5) -> FleetGraph:
 def test_a_graph_with_every_factor_kind_rebases_and_rebuilds_bit_for_bit() -> None:
     g = _every_kind_graph()
     counts = g.counts()
-    for kind in ("rssi", "landmark_ranges", "landmark_range_bearing", "range_bearing"):
+    for kind in (
+        "rssi",
+        "rssi_unheard",
+        "landmark_ranges",
+        "landmark_range_bearing",
+        "range_bearing",
+    ):
         assert counts.get(kind, 0) > 0, (kind, counts)
     assert g.merge_info("c").state == "merged"
     status = g.rebase_status()
@@ -217,6 +240,7 @@ def test_a_graph_with_every_factor_kind_rebases_and_rebuilds_bit_for_bit() -> No
     names = {c[2] for c in base["custom"]}
     assert names == {
         "graph.factors.rssi_factor",
+        "graph.factors.rssi_scan_factor",
         "graph.factors.landmark_range_factor",
         "graph.factors.landmark_range_bearing_factor",
     }  # range_bearing_factor is gtsam's BearingRangeFactorPose2: a plain row, no spec
