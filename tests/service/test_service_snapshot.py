@@ -220,7 +220,14 @@ def test_a_clean_stop_snapshots_and_another_config_ignores_the_snapshot(
             assert app.post(url, json=doc, headers=auth).json()["applied"]
     # a clean stop snapshots the 48 events applied (3 agents + 45 packets): nothing to replay
     with TestClient(create_app(cfg, data_dir=tmp_path)) as app:
-        assert app.get(f"/v1/fleets/{fid}", headers=auth).json()["restored_from"] == 48
+        # the fleet's worker thread restores it: wait for the rebuild to end (a read before it
+        # ends finds restored_from None on a loaded machine, as a fresh-clone make test did)
+        deadline = time.monotonic() + 30
+        f = app.get(f"/v1/fleets/{fid}", headers=auth).json()
+        while f["rebuilding"] and time.monotonic() < deadline:
+            time.sleep(0.05)
+            f = app.get(f"/v1/fleets/{fid}", headers=auth).json()
+        assert not f["rebuilding"] and f["restored_from"] == 48
     other = GPCConfig.model_validate(
         {"server": {"snapshot_every": 10}, "graph": {"prior_sigma_xy_m": 0.5}}
     )
