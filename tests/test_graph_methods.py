@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 import pytest
 
@@ -197,6 +195,7 @@ def test_unheard_beacons_enter_the_rssi_factors_only_when_censored(mode: str) ->
     from scipy.stats import norm
 
     from graph.factor_specs import spec_of
+    from graph.factors import rssi_prediction
 
     run = simulate(
         SimConfig(world="mixed", agents=3, steps=150, seed=3, sensor="radio", known_start="all")
@@ -221,16 +220,20 @@ def test_unheard_beacons_enter_the_rssi_factors_only_when_censored(mode: str) ->
         return
     rows = sum(len(s[2]["unheard_xy_m"]) for s in unheard)
     assert rows == counted > 10
-    stamps = {k: t for a in truth for k, t in zip(*_keyframes(graph, a), strict=True)}
-    agent_of = {k: a for a in truth for k in graph.keyframe_keys(a)}
+    true_pose = {}  # keyframe key -> the agent's true pose there
+    for a, t in truth.items():
+        for key, stamp_s in zip(graph.keyframe_keys(a), graph.trajectory(a).stamps_s, strict=True):
+            true_pose[key] = gtsam.Pose2(*t.xyt[np.argmin(np.abs(t.stamps_s - stamp_s))])
 
     def below_floor(key: int, xy: np.ndarray, walls_db: np.ndarray, kw: dict) -> np.ndarray:
         """P(reading <= floor) of beacons `xy` at the agent's true pose at keyframe `key`."""
-        t = truth[agent_of[key]]
-        at = t.xyt[np.argmin(np.abs(t.stamps_s - stamps[key]))][:2]
-        d = np.maximum(np.linalg.norm(np.asarray(xy) - at, axis=1), 0.1)
-        h = kw["tx_power_dbm"] - 10 * kw["path_loss_exponent"] * np.log10(d) - walls_db
-        return norm.cdf((kw["floor_dbm"] - h) / kw["sigma_db"])
+        h, _ = rssi_prediction(
+            true_pose[key],
+            np.asarray(xy),
+            tx_power_dbm=kw["tx_power_dbm"],
+            path_loss_exponent=kw["path_loss_exponent"],
+        )
+        return norm.cdf((kw["floor_dbm"] - (h - walls_db)) / kw["sigma_db"])
 
     p_unheard = [
         below_floor(a[0], k["unheard_xy_m"], k["unheard_wall_loss_db"], k) for _, a, k in unheard
@@ -238,10 +241,6 @@ def test_unheard_beacons_enter_the_rssi_factors_only_when_censored(mode: str) ->
     p_heard = [below_floor(a[0], a[1], k["wall_loss_db"], k) for _, a, k in unheard]
     # on this run 0.54 against 0.02
     assert np.mean(np.concatenate(p_unheard)) > 10 * np.mean(np.concatenate(p_heard))
-
-
-def _keyframes(graph: Any, agent: str) -> tuple[list[int], np.ndarray]:
-    return graph.keyframe_keys(agent), graph.trajectory(agent).stamps_s
 
 
 def test_kiss_icp_odometry_replaces_wheel_odometry_for_lidar3d() -> None:

@@ -777,12 +777,13 @@ class GraphEstimator:
         if isinstance(sensor, RadioParams) and p.scan.rssi_dbm is not None:
             rssi = np.asarray(p.scan.rssi_dbm, dtype=float)
             heard = rssi > sensor.floor_dbm
+            # the beacons it did not hear, as censored readings (`fusion.rssi_below_floor`)
             censored = self._fusion.rssi_below_floor == "censored"
-            if not heard.any() and not (censored and len(heard)):
+            unheard = ~heard if censored else np.zeros_like(heard)
+            if not heard.any() and not unheard.any():
                 return
             all_xy = np.asarray(sensor.beacon_xy_m, dtype=float)
             beacons_xy, rssi = all_xy[heard], rssi[heard]
-            unheard_xy = all_xy[~heard] if censored else np.zeros((0, 2))
             walls = np.zeros(len(all_xy), dtype=int)
             if self._map_world is not None:  # counted at the estimate (`factors.rssi_factor`)
                 at = np.broadcast_to(xyt[:2], all_xy.shape)
@@ -798,8 +799,8 @@ class GraphEstimator:
                 path_loss_exponent=sensor.path_loss_exponent,
                 wall_loss_db=loss_db[heard],
                 floor_dbm=sensor.floor_dbm,
-                unheard_xy_m=unheard_xy,
-                unheard_wall_loss_db=loss_db[~heard] if censored else np.zeros(0),
+                unheard_xy_m=all_xy[unheard],
+                unheard_wall_loss_db=loss_db[unheard],
             )
             self._counts["rssi_factors"] += len(rssi)  # readings, one factor per scan
             return
