@@ -112,3 +112,51 @@ def fleet(
         fail(exc)
     out = {"spec": spec, "runs": rows}
     typer.echo(json.dumps(out) if as_json else json.dumps(out, indent=2))
+
+
+@bench_app.command("placement")
+def placement(
+    agent: Annotated[str, typer.Option(help="the agent to place, e.g. a4")],
+    spec: Annotated[str, typer.Option(help="sim options")] = "agents=6,steps=300,known_start=first",
+    seed: Annotated[int, typer.Option(help="sim seed")] = 3001,
+    to: Annotated[
+        str, typer.Option(help="comma-separated agents it ranges to (default: the known starts)")
+    ] = "",
+    range_interval_s: Annotated[
+        float | None,
+        typer.Option(help="keep one range per pair per this many s (default: the graph's)"),
+    ] = None,
+    until_s: Annotated[float | None, typer.Option(help="only packets up to this stamp")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    config: ConfigOpt = None,
+) -> None:
+    """The best an agent's ranges and odometry can place it (the others at their truth).
+
+    Position error and sigma over the agent's poses, against the graph's range-merge gate
+    (`gpc_server/bench/placement.py`).
+
+    \b
+    Examples:
+      gpc bench placement --agent a4 --seed 10001 \\
+        --spec world=mixed,sensor=radio,agents=6,steps=300,known_start=first --json
+      gpc bench placement --agent a1 --to a0,a2 --range-interval-s 0.5 --json
+    """
+    from gpc_server.bench.placement import placement_bound
+    from gpc_server.datasets import load_dataset
+
+    try:
+        cfg = load(config)
+        run = load_dataset(f"sim:{spec},seed={seed}" if spec else f"sim:seed={seed}", cfg)
+        ranged_to = tuple(a.strip() for a in to.split(",") if a.strip()) or None
+        result = placement_bound(
+            run,
+            agent,
+            cfg,
+            ranged_to=ranged_to,
+            range_interval_s=range_interval_s,
+            until_s=until_s,
+        ).to_json()
+    except (GPCError, ValueError) as exc:
+        fail(exc)
+    out = {"spec": spec, "seed": seed, **result}
+    typer.echo(json.dumps(out) if as_json else json.dumps(out, indent=2))

@@ -1,0 +1,175 @@
+"""How well can one agent's ranges place it at all? `gpc bench placement`.
+
+The best case of placing an agent whose start is unknown, from its UWB ranges to other agents
+(eq. (3)) and its own odometry (eq. (1)): the other agents sit at their true positions (known
+exactly), the agent's poses at every odometry packet are unknowns in the world frame with no
+prior (its frame is what the ranges must fix), its odometry enters as between factors with the
+covariance its `AgentSpec` declares (`odometry_increment`, the wheels), and its ranges to them
+as range factors, thinned as the graph keeps ranges across frames (one per pair per
+`range_interval_s`, default `graph.range_min_interval_across_frames_s`). Solved by
+Levenberg-Marquardt from the truth; the marginals are the Gaussian bound of that problem (the
+inverse Fisher information at the solution).
+
+The graph's range merges gate on a translation sigma where the moved frame's agents ranged
+(`graph.range_merge_max_sigma_m`, 0.5 m). Its fits see less than this problem: estimated
+positions of the other agents, not true ones. So where this bound's sigmas are above that gate,
+no range merge that models the odometry could pass it on the run's data. Radio mixed 10001's a4
+(the README's "Not met") reads a median of 0.544 m over its 301 poses (0.481 m with every range).
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from api.errors import InputError
+from gpc_server.config import GPCConfig
+from gpc_server.odometry import odometry_increment
+from gpc_server.runlog import RunLog
+from graph import factors
+
+_PCTS = (10, 50, 90)
+
+
+@dataclass(frozen=True)
+class PlacementBound:
+    """Per pose of `agent` (stamps `stamps_s`): position error against the truth, position sigma
+    (largest axis of the world-frame marginal) and heading sigma, after the solve."""
+
+    agent: str
+    ranged_to: tuple[str, ...]
+    ranges: int
+    stamps_s: np.ndarray
+    error_xy_m: np.ndarray
+    sigma_xy_m: np.ndarray
+    sigma_theta_rad: np.ndarray
+    gate_sigma_m: float
+
+    def to_json(self) -> dict[str, Any]:
+        def summary(values: np.ndarray) -> dict[str, float]:
+            p10, p50, p90 = np.percentile(values, _PCTS)
+            return {
+                "start": round(float(values[0]), 4),
+                "p10": round(float(p10), 4),
+                "median": round(float(p50), 4),
+                "p90": round(float(p90), 4),
+                "end": round(float(values[-1]), 4),
+            }
+
+        return {
+            "agent": self.agent,
+            "ranged_to": list(self.ranged_to),
+            "ranges": self.ranges,
+            "poses": len(self.stamps_s),
+            "span_s": [round(float(self.stamps_s[0]), 3), round(float(self.stamps_s[-1]), 3)],
+            "error_xy_m": summary(self.error_xy_m),
+            "sigma_xy_m": summary(self.sigma_xy_m),
+            "sigma_theta_rad": summary(self.sigma_theta_rad),
+            "gate_sigma_m": self.gate_sigma_m,
+            "median_sigma_within_gate": bool(np.median(self.sigma_xy_m) <= self.gate_sigma_m),
+        }
+
+
+def placement_bound(
+    run: RunLog,
+    agent: str,
+    cfg: GPCConfig,
+    *,
+    ranged_to: tuple[str, ...] | None = None,
+    range_interval_s: float | None = None,
+    until_s: float | None = None,
+) -> PlacementBound:
+    """The bound described in the module docstring, for `agent` against `ranged_to` (default:
+    the agents whose start pose the run registers)."""
+    truth = run.truth_trajectories()
+    specs = {a.agent_id: a for a in run.header.agents}
+    if agent not in specs or agent not in truth:
+        raise InputError(
+            f"agent {agent!r}: the run has {', '.join(sorted(specs))}; name one with ground truth"
+        )
+    if ranged_to is None:
+        ranged_to = tuple(a.agent_id for a in run.header.agents if a.start_pose is not None)
+        if not ranged_to:
+            raise InputError("the run registers no start pose: name the agents with --to")
+    missing = [a for a in ranged_to if a not in truth or a == agent]
+    if missing:
+        raise InputError(f"--to {','.join(missing)}: other agents of the run with ground truth")
+    if range_interval_s is None:
+        range_interval_s = cfg.graph.range_min_interval_across_frames_s
+    interval_us = round(range_interval_s * 1e6)
+    spec = specs[agent]
+
+    def truth_at(a: str, stamp_s: float) -> np.ndarray:
+        t = truth[a]
+        return np.asarray(t.xyt)[int(np.argmin(np.abs(np.asarray(t.stamps_s) - stamp_s)))]
+
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    stamps: list[float] = []
+    ranges: list[tuple[str, float, float, float]] = []  # (other, stamp_s, range_m, sigma_m)
+    for p in run.packets:
+        if until_s is not None and p.stamp_s > until_s + 1e-9:
+            break
+        if p.agent_id == agent:
+            if stamps and p.odometry is not None:
+                delta, cov = odometry_increment(p.odometry, spec.odometry_noise)
+                graph.add(factors.odometry_factor(len(stamps) - 1, len(stamps), delta, cov))
+            if not stamps or p.odometry is not None:
+                values.insert(len(stamps), gtsam.Pose2(*truth_at(agent, p.stamp_s)))
+                stamps.append(p.stamp_s)
+            ranges += [
+                (r.to_agent, p.stamp_s, r.range_m, r.sigma_m or spec.range_sigma_m)
+                for r in p.ranges
+                if r.to_agent in ranged_to
+            ]
+        elif p.agent_id in ranged_to:
+            sigma_m = specs[p.agent_id].range_sigma_m
+            ranges += [
+                (p.agent_id, p.stamp_s, r.range_m, r.sigma_m or sigma_m)
+                for r in p.ranges
+                if r.to_agent == agent
+            ]
+    last_us: dict[str, int] = {}
+    n_ranges = 0
+    for other, stamp_s, range_m, sigma_m in sorted(ranges, key=lambda r: r[1]):
+        key = bisect.bisect_right(stamps, stamp_s + 1e-9) - 1  # the agent's pose at the stamp
+        stamp_us = round(stamp_s * 1e6)
+        if key < 0 or (other in last_us and stamp_us - last_us[other] < interval_us):
+            continue  # before the agent's first pose, or thinned as `FleetGraph.add_range` does
+        last_us[other] = stamp_us
+        other_xy = truth_at(other, stamp_s)[:2]
+        graph.add(factors.landmark_range_factor(key, other_xy, range_m, sigma_m=sigma_m))
+        n_ranges += 1
+    if n_ranges < 3:
+        raise InputError(
+            f"{agent} has {n_ranges} ranges to {','.join(ranged_to)} in the span: at least 3"
+            " are needed to fix a frame (another --to, or a later --until-s)"
+        )
+    solution = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+    try:
+        marginals = gtsam.Marginals(graph, solution)
+    except RuntimeError as exc:  # an indeterminate system: the ranges leave the frame free
+        raise InputError(
+            f"{agent}'s {n_ranges} ranges to {','.join(ranged_to)} do not fix its frame ({exc})"
+        ) from exc
+    error, sigma_xy, sigma_theta = [], [], []
+    for k, stamp_s in enumerate(stamps):
+        pose, cov = solution.atPose2(k), marginals.marginalCovariance(k)
+        c, s = np.cos(pose.theta()), np.sin(pose.theta())
+        rotation = np.array([[c, -s], [s, c]])  # body-frame marginal -> world frame
+        sigma_xy.append(np.sqrt(max(np.linalg.eigvalsh(rotation @ cov[:2, :2] @ rotation.T))))
+        sigma_theta.append(np.sqrt(cov[2, 2]))
+        error.append(np.hypot(*(np.array([pose.x(), pose.y()]) - truth_at(agent, stamp_s)[:2])))
+    return PlacementBound(
+        agent=agent,
+        ranged_to=tuple(ranged_to),
+        ranges=n_ranges,
+        stamps_s=np.array(stamps),
+        error_xy_m=np.array(error),
+        sigma_xy_m=np.array(sigma_xy),
+        sigma_theta_rad=np.array(sigma_theta),
+        gate_sigma_m=cfg.graph.range_merge_max_sigma_m,
+    )

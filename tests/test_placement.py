@@ -1,0 +1,90 @@
+"""`gpc bench placement`: the best an agent's ranges and odometry can place it."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from api.errors import InputError
+from gpc_server.bench.placement import placement_bound
+from gpc_server.config import GPCConfig
+from gpc_server.datasets import load_dataset
+
+SPEC = "sim:world=indoor,sensor=radio,agents=3,steps=200,known_start=first"
+
+
+@pytest.fixture(scope="module")
+def run():
+    return load_dataset(f"{SPEC},seed=1", GPCConfig())
+
+
+def test_more_ranges_place_an_agent_more_tightly(run) -> None:
+    cfg = GPCConfig()
+    every, graph_rate, merge_rate = (
+        placement_bound(run, "a1", cfg, range_interval_s=s) for s in (0.0, None, 0.5)
+    )
+    # every range of the pair, either direction, within the span
+    raw = sum(1 for p in run.packets for r in p.ranges if {p.agent_id, r.to_agent} == {"a0", "a1"})
+    assert every.ranges == raw > graph_rate.ranges > merge_rate.ranges >= 3
+    assert graph_rate.ranged_to == ("a0",)  # the known start, by default
+    medians = [float(np.median(b.sigma_xy_m)) for b in (every, graph_rate, merge_rate)]
+    assert medians[0] < medians[1] < medians[2]
+    assert len(every.stamps_s) == len(every.sigma_xy_m) == len(every.error_xy_m)
+    out = graph_rate.to_json()
+    assert out["poses"] == len(graph_rate.stamps_s)
+    assert out["gate_sigma_m"] == cfg.graph.range_merge_max_sigma_m
+    assert out["sigma_xy_m"]["median"] == pytest.approx(medians[1], abs=1e-4)
+    assert out["median_sigma_within_gate"] == (medians[1] <= out["gate_sigma_m"])
+
+
+def test_bad_requests_say_what_to_name(run) -> None:
+    cfg = GPCConfig()
+    with pytest.raises(InputError, match="the run has a0, a1, a2"):
+        placement_bound(run, "a9", cfg)
+    with pytest.raises(InputError, match="--to a1"):
+        placement_bound(run, "a1", cfg, ranged_to=("a1",))
+    with pytest.raises(InputError, match="at least 3"):
+        placement_bound(run, "a1", cfg, until_s=0.05)
+    unknown = load_dataset(f"{SPEC.replace('first', 'none')},seed=1", cfg)
+    with pytest.raises(InputError, match="--to"):
+        placement_bound(unknown, "a1", cfg)
+
+
+def test_the_cli_prints_the_bound(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "gpc_server.cli",
+            "bench",
+            "placement",
+            "--agent",
+            "a1",
+            "--seed",
+            "1",
+            "--spec",
+            SPEC.removeprefix("sim:"),
+            "--json",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["agent"] == "a1" and out["ranged_to"] == ["a0"] and out["seed"] == 1
+    assert set(out["sigma_xy_m"]) == {"start", "p10", "median", "p90", "end"}
+    bad = subprocess.run(
+        [sys.executable, "-m", "gpc_server.cli", "bench", "placement", "--agent", "zz", "--json"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert bad.returncode != 0 and "agent 'zz'" in bad.stderr
