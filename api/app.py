@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 
@@ -90,6 +91,29 @@ async def gpc_error_handler(request: Request, exc: Exception) -> JSONResponse:
     )
 
 
+async def validation_error_handler(request: Request, exc: Exception) -> JSONResponse:
+    """FastAPI's own checks of a request (path, query, a JSON body it parses itself) in the same
+    error body as every other refusal: 400 for a body that is not JSON (as the measurement
+    routes answer it), else 422; `detail` names each bad field and says what was wrong."""
+    assert isinstance(exc, RequestValidationError)
+    problems = exc.errors()
+    code = 400 if any(p.get("type") == "json_invalid" for p in problems) else 422
+    detail = "; ".join(
+        f"{'.'.join(str(part) for part in p.get('loc', ()))}: {p.get('msg', 'invalid')}"
+        for p in problems
+    )
+    service = getattr(request.app.state, "service", None)
+    if service is not None:
+        service.metrics.requests_refused.labels("RequestValidationError").inc()
+    return JSONResponse(
+        {
+            "detail": f"{detail} (the request schema: /openapi.json)",
+            "error": "RequestValidationError",
+        },
+        status_code=code,
+    )
+
+
 def create_app(config: GPCConfig | None = None, *, data_dir: str | Path | None = None) -> FastAPI:
     """The app; its lifespan opens the store and rebuilds every fleet before serving."""
     cfg = config if config is not None else GPCConfig()
@@ -111,6 +135,7 @@ def create_app(config: GPCConfig | None = None, *, data_dir: str | Path | None =
         lifespan=lifespan,
     )
     app.add_exception_handler(GPCError, gpc_error_handler)
+    app.add_exception_handler(RequestValidationError, validation_error_handler)
     for router in (
         fleets_router,
         agents_router,
@@ -132,5 +157,14 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
         components = schema.setdefault("components", {}).setdefault("schemas", {})
         components.update(body.pop("$defs", {}))
         components["MeasurementsCreate"] = body
+        # a 422 of FastAPI's own checks answers ErrorPublic too (`validation_error_handler`)
+        error_ref = {"$ref": "#/components/schemas/ErrorPublic"}
+        for operations in schema.get("paths", {}).values():
+            for operation in operations.values():
+                refused = operation.get("responses", {}).get("422")
+                if refused is not None:
+                    refused["content"] = {"application/json": {"schema": error_ref}}
+        for name in ("HTTPValidationError", "ValidationError"):
+            components.pop(name, None)
         app.openapi_schema = schema
     return app.openapi_schema

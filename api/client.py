@@ -65,6 +65,12 @@ class GPCClient:
         seed: int | None = None,
     ) -> None:
         self.token, self.admin_token = token, admin_token
+        url = httpx.URL(base_url)
+        if url.scheme not in ("http", "https") or not url.host:
+            raise ClientError(
+                f"server URL {base_url!r}: give it with its scheme and host, e.g. "
+                "http://127.0.0.1:8000"
+            )
         self._http = httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout_s)
         self._max_attempts, self._deadline_s = max_attempts, retry_deadline_s
         self._backoff_s, self._max_backoff_s = backoff_s, max_backoff_s

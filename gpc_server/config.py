@@ -201,6 +201,21 @@ class FusionConfig(_Section):
         description="RSSI factors: beacons a scan did not hear (at or below the floor) are left "
         "out (drop) or enter as censored readings (censored)",
     )
+    # Two-way ranging: each agent of a pair ranges the other, and the simulator's d_ij and d_ji
+    # (and two-way UWB) carry independent noise. The graph keeps the first of a stamp's pair and
+    # thins the second (one range per pair per interval), so half of every pair's range
+    # information is not used (`gpc bench placement`: radio mixed 10001's a4, a median sigma of
+    # 0.544 m with one, 0.481 m with both). "combine" makes them one range of the
+    # inverse-variance mean when they agree within `TWO_WAY_AGREE_SIGMAS` of their difference's
+    # sigma, and keeps the first alone when they do not (an outlier is not averaged in).
+    # Measured on 112 fleet runs (docs/frontend.md, session 27): the aligned RMSE better on 49,
+    # worse on 21, the RMSE better on 40, worse on 30, one agent more merged and one false merge
+    # more (radio indoor 17002's a4, 1.84 -> 2.23 m off). So "first" stays the default.
+    two_way_ranges: Literal["first", "combine"] = Field(
+        "first",
+        description="a stamp's ranges of one pair in both directions: the first only (first) or "
+        "one range of their inverse-variance mean when they agree (combine)",
+    )
     landmark_attach_s: float = Field(
         0.0,
         ge=0,

@@ -369,3 +369,54 @@ def test_icp_candidates_are_the_newest_stored_scans_within_reach_of_the_same_fra
     assert est._icp_candidates(new, estimates) == [stored[6], stored[5], stored[4], stored[1]]
     est._fusion = fz.model_copy(update={"icp_max_matches_per_scan": 6})
     assert est._icp_candidates(new, estimates) == [stored[k] for k in (6, 5, 4, 1, 0)]
+
+
+def test_two_way_ranges_become_their_inverse_variance_mean() -> None:
+    from gpc_server.methods.graph_method import TWO_WAY_AGREE_SIGMAS, combine_two_way_ranges
+
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        d, s1, s2 = rng.uniform(1, 30), rng.uniform(0.02, 0.3), rng.uniform(0.02, 0.3)
+        d1, d2 = d + rng.normal(0, s1), d + rng.normal(0, s2)
+        other = ("a0", "a2", rng.uniform(1, 30), 0.1)
+        out = combine_two_way_ranges([("a0", "a1", d1, s1), other, ("a1", "a0", d2, s2)])
+        assert out[1] == other  # another pair's range is left alone
+        if abs(d1 - d2) > TWO_WAY_AGREE_SIGMAS * np.hypot(s1, s2):
+            assert out == [("a0", "a1", d1, s1), other, ("a1", "a0", d2, s2)]
+            continue
+        assert out[2] is None
+        a, b, mean_m, sigma_m = out[0]
+        assert (a, b) == ("a0", "a1")  # the first range's direction
+        # the maximum-likelihood distance: the whitened residuals' gradient vanishes there
+        assert (mean_m - d1) / s1**2 + (mean_m - d2) / s2**2 == pytest.approx(0, abs=1e-9)
+        assert sigma_m**-2 == pytest.approx(s1**-2 + s2**-2, rel=1e-12)
+        assert min(d1, d2) <= mean_m <= max(d1, d2)
+    # three of one pair at one stamp: all that agree go into one
+    out = combine_two_way_ranges([("a", "b", 5.0, 0.1), ("b", "a", 5.1, 0.1), ("a", "b", 4.9, 0.1)])
+    assert out[1:] == [None, None]
+    assert out[0] == pytest.approx(("a", "b", 5.0, 0.1 / np.sqrt(3)))
+
+
+def test_the_per_packet_path_combines_two_way_ranges_as_the_stamp_path_does() -> None:
+    """`_apply_stamp` hands a stamp's ranges to the graph in one `add_step` unless something
+    must come between them (a landmark range, here one to a landmark the run does not have, which
+    adds nothing); then one call per range. Both give the same graph, bit for bit."""
+    from api.schemas import LandmarkRange
+
+    run = simulate(SimConfig(agents=3, steps=120, seed=5, sensor="radio", threads=1))
+    nowhere = [LandmarkRange(landmark_id="nowhere", range_m=1.0)]
+    forced = RunLog(
+        run.header,
+        [p.model_copy(update={"landmark_ranges": nowhere}) for p in run.packets],
+        run.truth,
+    )
+    combine = _with_fusion(two_way_ranges="combine")
+    stamp_path = run_method("odom-range", run, combine)
+    packet_path = run_method("odom-range", forced, combine)
+    counts, forced_counts = stamp_path.stats["counts"], packet_path.stats["counts"]
+    assert forced_counts["landmark_ranges_unknown_landmark"] == len(run.packets)
+    assert counts["ranges_two_way_combined"] == forced_counts["ranges_two_way_combined"] > 100
+    for agent, est in stamp_path.estimates.items():
+        np.testing.assert_array_equal(packet_path.estimates[agent].xyt, est.xyt)
+    first = run_method("odom-range", run, GPCConfig()).stats["counts"]  # the default, "first"
+    assert "ranges_two_way_combined" not in first or first["ranges_two_way_combined"] == 0

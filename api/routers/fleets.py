@@ -15,7 +15,10 @@ router = APIRouter(prefix="/v1/fleets", tags=["fleets"])
     "",
     status_code=status.HTTP_201_CREATED,
     response_model=FleetCreated,
-    responses={**errors(401, 403, 422), 200: {"model": FleetCreated, "description": "replayed"}},
+    responses={
+        **errors(400, 401, 403, 422),
+        200: {"model": FleetCreated, "description": "replayed"},
+    },
 )
 def create_fleet(
     body: FleetCreate,

@@ -81,7 +81,10 @@ def read_trajectory(
 def read_pose_at(
     agent_id: AgentId,
     fleet: FleetDep,
-    stamp_s: Annotated[float, Query(description="a time, seconds; latest estimate at or before")],
+    stamp_s: Annotated[
+        float,
+        Query(description="a time, seconds; latest estimate at or before", allow_inf_nan=False),
+    ],
 ) -> PosePublic:
     """The smoothed estimate at the last packet stamp at or before `stamp_s`."""
     traj = fleet.trajectory(agent_id)

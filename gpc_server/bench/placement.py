@@ -20,6 +20,7 @@ no range merge that models the odometry could pass it on the run's data. Radio m
 from __future__ import annotations
 
 import bisect
+import itertools
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,6 +29,7 @@ import numpy as np
 
 from api.errors import InputError
 from gpc_server.config import GPCConfig
+from gpc_server.methods.graph_method import combine_two_way_ranges
 from gpc_server.odometry import odometry_increment
 from gpc_server.runlog import RunLog
 from graph import factors
@@ -132,6 +134,12 @@ def placement_bound(
                 for r in p.ranges
                 if r.to_agent == agent
             ]
+    if cfg.fusion.two_way_ranges == "combine":  # a stamp's pair made one, as the graph does
+        by_stamp = itertools.groupby(ranges, key=lambda r: r[1])
+        ranges = []
+        for stamp_s, group in by_stamp:
+            rows = [(other, agent, range_m, sigma_m) for other, _, range_m, sigma_m in group]
+            ranges += [(r[0], stamp_s, r[2], r[3]) for r in combine_two_way_ranges(rows) if r]
     last_us: dict[str, int] = {}
     n_ranges = 0
     for other, stamp_s, range_m, sigma_m in sorted(ranges, key=lambda r: r[1]):

@@ -56,7 +56,22 @@ def fail(exc: Exception) -> NoReturn:
 
 
 def main() -> None:
-    app()
+    """`gpc`: a refused input (a project error, an invalid value pydantic names, a file that
+    cannot be read or written) ends in one `error:` line and exit code 2, not a traceback; a
+    bug still shows its traceback. GPC_TRACEBACK=1 shows one for those too."""
+    import os
+
+    from pydantic import ValidationError
+
+    from api.errors import GPCError
+
+    try:
+        app()
+    except (GPCError, ValidationError, OSError) as exc:
+        if os.environ.get("GPC_TRACEBACK") == "1":
+            raise
+        typer.secho(f"error: {exc}", err=True, fg="red")
+        raise SystemExit(2) from None
 
 
 # command modules register themselves on import (kept last: they import `app` from here)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import enum
 import importlib
 import json
 import time
@@ -21,6 +22,17 @@ ServerOpt = Annotated[str, typer.Option("--server", help="base URL of a `gpc ser
 ADMIN_ENV = "GPC_SERVER__ADMIN_TOKEN"
 
 
+class LogLevel(enum.StrEnum):
+    """uvicorn's log levels."""
+
+    critical = "critical"
+    error = "error"
+    warning = "warning"
+    info = "info"
+    debug = "debug"
+    trace = "trace"
+
+
 def http(module: str) -> ModuleType:
     """A module of the HTTP layer (`api.app`, `api.client`, `api.server`), imported lazily:
     the CLI is a shell over both layers, `gpc_server` itself never imports `api/`."""
@@ -30,9 +42,11 @@ def http(module: str) -> ModuleType:
 @app.command()
 def serve(
     host: Annotated[str, typer.Option(help="interface; 0.0.0.0 only behind a proxy")] = "127.0.0.1",
-    port: Annotated[int, typer.Option(help="TCP port")] = 8000,
+    port: Annotated[int, typer.Option(help="TCP port", min=0, max=65535)] = 8000,
     data_dir: Annotated[Path | None, typer.Option(help="store folder (server.store_dir)")] = None,
-    log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
+    log_level: Annotated[
+        LogLevel, typer.Option(help="uvicorn log level", case_sensitive=False)
+    ] = LogLevel.info,
     admin_token: Annotated[
         str | None,
         typer.Option(
@@ -65,7 +79,7 @@ def serve(
     cfg, token = server.with_admin_token(cfg)
     if generated:
         typer.echo(f"admin token (creates fleets; set {ADMIN_ENV} to keep one): {token}")
-    server.serve(cfg, host=host, port=port, data_dir=store, log_level=log_level)
+    server.serve(cfg, host=host, port=port, data_dir=store, log_level=log_level.value)
 
 
 @fleet_app.command("create")

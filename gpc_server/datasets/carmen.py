@@ -265,12 +265,22 @@ def measure_odometry_noise(
 
 def log_dir(name: str, cfg: GPCConfig) -> Path:
     folder = Path(cfg.data_dir) / name
-    if not folder.is_dir():
-        raise DatasetError(
-            f"{folder} not found: set GPC_DATA_DIR (now {cfg.data_dir}) to the folder that holds "
-            f"{name}/ (e.g. carmen:intel)"
+    if folder.is_dir():
+        return folder
+    if Path(cfg.data_dir).is_dir():
+        logs = sorted(
+            f"carmen:{d.name}"
+            for d in Path(cfg.data_dir).iterdir()
+            if (d / f"{d.name}.scans_odom.txt.gz").exists() or (d / f"{d.name}.sort.bag").exists()
         )
-    return folder
+        raise DatasetError(
+            f"no CARMEN log {name!r} in {cfg.data_dir} (a folder {name}/ holding "
+            f"{name}.scans_odom.txt.gz or {name}.sort.bag); there: {', '.join(logs) or 'none'}"
+        )
+    raise DatasetError(
+        f"{folder} not found: set GPC_DATA_DIR (now {cfg.data_dir}) to the folder that holds "
+        f"{name}/ (e.g. carmen:intel)"
+    )
 
 
 def load_carmen_log(name: str, cfg: GPCConfig, source: str = "auto") -> CarmenLog:

@@ -58,12 +58,21 @@ def _typed(value: str, default: Any, *, key: str, dataset: str) -> Any:
 def data_path(cfg: GPCConfig, *parts: str) -> Path:
     """A file or folder under the data directory; a clear error when it is missing."""
     path = Path(cfg.data_dir).joinpath(*parts)
-    if not path.exists():
+    if path.exists():
+        return path
+    if not Path(cfg.data_dir).is_dir():
         raise DatasetError(
             f"{path} not found: set GPC_DATA_DIR (now {cfg.data_dir}) to the data directory that "
             "holds it"
         )
-    return path
+    parent = path.parent
+    while not parent.is_dir():  # the deepest folder that exists, inside the data directory
+        parent = parent.parent
+    there = sorted(p.name for p in parent.iterdir() if not p.name.startswith("."))
+    raise DatasetError(
+        f"{path} not found; {parent} holds: {', '.join(there) or 'nothing'} (is the name or"
+        " number right?)"
+    )
 
 
 def open_text(path: Path) -> IO[str]:

@@ -31,12 +31,20 @@ def _stamp_s(msg: Any) -> float:
 
 def _read(path: Path, scan_topic: str, odom_topic: str) -> tuple[list[Any], np.ndarray]:
     try:
-        from rosbags.highlevel import AnyReader
+        from rosbags.highlevel import AnyReader, AnyReaderError
     except ImportError as exc:  # pragma: no cover - a dependency of gpc
         raise MissingDependencyError("reading bags needs rosbags: pip install rosbags") from exc
     scans: list[Any] = []
     odom: list[tuple[float, float, float, float]] = []
-    with AnyReader([path]) as reader:
+    try:
+        reader = AnyReader([path])
+        reader.open()
+    except AnyReaderError as exc:
+        raise DatasetError(
+            f"{path} is not a bag rosbags can read ({exc}): give a ROS1 .bag file or a ROS2 bag "
+            "folder (metadata.yaml with .db3 or .mcap)"
+        ) from exc
+    try:
         topics = {c.topic: c.msgtype for c in reader.connections}
         for topic in (scan_topic, odom_topic):
             if topic not in topics:
@@ -53,6 +61,8 @@ def _read(path: Path, scan_topic: str, odom_topic: str) -> tuple[list[Any], np.n
                 p, q = msg.pose.pose.position, msg.pose.pose.orientation
                 yaw = float(quat_xyzw_to_yaw(np.array([q.x, q.y, q.z, q.w])))
                 odom.append((_stamp_s(msg), p.x, p.y, yaw))
+    finally:
+        reader.close()
     return scans, np.array(sorted(odom)).reshape(-1, 4)
 
 

@@ -46,6 +46,7 @@ the bench's test, and the live fits are refused, rightly (docs/frontend.md).
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import time
@@ -178,7 +179,7 @@ def bench_sim(cal: Calibrator, settings: BenchSettings) -> tuple[dict, dict]:
     gpc["place_threshold"] = cal.config.place_threshold
     gpc |= _gpc_poses(cal, pairs)
 
-    val = _sim_pairs(VALIDATION_SEEDS, "lidar2d", settings.pairs_per_world // 2, rng)
+    val = _sim_pairs(VALIDATION_SEEDS, "lidar2d", max(1, settings.pairs_per_world // 2), rng)
     threshold = best_f1_threshold(*_sc_scores(val)[:2])
     s_scores, s_labels, s_hat, s_true = _sc_scores(pairs)
     precision, recall = precision_recall(s_scores, s_labels, threshold)
@@ -192,7 +193,7 @@ def bench_sim(cal: Calibrator, settings: BenchSettings) -> tuple[dict, dict]:
 def bench_radio(cal: Calibrator, settings: BenchSettings) -> dict[str, Any]:
     """GPC's radio displacement (beacon frame) on overlapping radio pairs of unseen seeds."""
     rng = np.random.default_rng(settings.seed + 1)
-    pairs = _sim_pairs(BENCH_SEEDS, "radio", settings.pairs_per_world // 2, rng)
+    pairs = _sim_pairs(BENCH_SEEDS, "radio", max(1, settings.pairs_per_world // 2), rng)
     errors, sigmas = [], []
     for p in pairs:
         for i in np.flatnonzero(p.overlap):
@@ -454,15 +455,34 @@ class ThinnedRange:
 
 
 def thinned_ranges(
-    packets: Any, min_interval_s: float, sigma_of: dict[str, float] | None = None
+    packets: Any,
+    min_interval_s: float,
+    sigma_of: dict[str, float] | None = None,
+    *,
+    two_way: bool = False,
 ) -> list[ThinnedRange]:
     """The ranges of a run as a merge fits them: per unordered pair, `min_interval_s` apart;
-    sigma: the packet's, else the sending agent's `sigma_of` (as `GraphEstimator` does), else 1."""
+    sigma: the packet's, else the sending agent's `sigma_of` (as `GraphEstimator` does), else 1.
+    `two_way` (`fusion.two_way_ranges = "combine"`): first a stamp's two ranges of a pair are
+    made one, as the graph methods make them (`combine_two_way_ranges`)."""
+    from gpc_server.methods.graph_method import combine_two_way_ranges
+
     sigma_of = sigma_of or {}
-    out = []
-    for p, r in _kept_ranges(packets, min_interval_s):
-        sigma = getattr(r, "sigma_m", None) or sigma_of.get(p.agent_id, 1.0)
-        out.append(ThinnedRange(p.stamp_s, p.agent_id, r.to_agent, r.range_m, sigma))
+    out: list[ThinnedRange] = []
+    last: dict[frozenset[str], float] = {}
+    for stamp_s, group in itertools.groupby(packets, key=lambda p: p.stamp_s):
+        stamp = [
+            (p.agent_id, r.to_agent, r.range_m, r.sigma_m or sigma_of.get(p.agent_id, 1.0))
+            for p in group
+            for r in p.ranges
+        ]
+        for one in combine_two_way_ranges(stamp) if two_way else stamp:
+            if one is None:
+                continue
+            key = frozenset(one[:2])
+            if stamp_s - last.get(key, -math.inf) >= min_interval_s:
+                last[key] = stamp_s
+                out.append(ThinnedRange(stamp_s, *one))
     return out
 
 
@@ -666,6 +686,7 @@ def _reachable(
         run.packets,
         cfg.graph.range_merge_interval_s,
         {a.agent_id: a.range_sigma_m for a in run.header.agents},
+        two_way=cfg.fusion.two_way_ranges == "combine",
     )
     reachable = len(range_linked(truth, known, ranges, cfg.graph, scan_links))
     return reachable, reachable_scan, reachable_ranged

@@ -43,8 +43,9 @@ from __future__ import annotations
 import bisect
 import itertools
 import logging
+import math
 from collections import defaultdict
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -89,6 +90,38 @@ _CROSS_FRAME_ICP = ScanMatchConfig(voxel_sizes_m=(0.4, 0.2, 0.1, 0.05))
 # uncertain loops kept per agent while they wait for a consistent partner (`_verify_loops`:
 # a clique search over all of them at each arrival); the oldest go to the final batch only
 _PENDING_LOOPS = 16
+
+# `fusion.two_way_ranges = "combine"`: two ranges of one pair at one stamp agree when they are
+# within this many sigmas of their difference (sqrt(sigma_1^2 + sigma_2^2)), a 3-sigma test
+TWO_WAY_AGREE_SIGMAS = 3.0
+
+
+def combine_two_way_ranges(
+    ranges: list[tuple[str, str, float, float]],
+) -> list[tuple[str, str, float, float] | None]:
+    """A stamp's ranges (agent, to_agent, range_m, sigma_m) in order, each pair's made one.
+
+    The first range of an unordered pair takes every later range of that pair that agrees with it
+    (within `TWO_WAY_AGREE_SIGMAS`): their inverse-variance mean sum(d_k / s_k^2) / sum(1 / s_k^2)
+    with sigma (sum(1 / s_k^2))^-1/2, the maximum-likelihood distance of independent Gaussian
+    ranges of one distance. Those later ranges read None. One that disagrees stays as it was
+    (the graph's thinning then drops it, as it dropped every second range before).
+    Eq. (3) is one range per pair and stamp; two-way ranging measures it twice."""
+    out: list[tuple[str, str, float, float] | None] = list(ranges)
+    first: dict[frozenset[str], int] = {}
+    for k, (a, b, range_m, sigma_m) in enumerate(ranges):
+        pair = frozenset((a, b))
+        if pair not in first:
+            first[pair] = k
+            continue
+        j = first[pair]
+        a0, b0, mean_m, mean_sigma_m = out[j]  # type: ignore[misc]
+        if abs(range_m - mean_m) > TWO_WAY_AGREE_SIGMAS * math.hypot(mean_sigma_m, sigma_m):
+            continue
+        w0, w1 = mean_sigma_m**-2, sigma_m**-2
+        out[j] = (a0, b0, (w0 * mean_m + w1 * range_m) / (w0 + w1), (w0 + w1) ** -0.5)
+        out[k] = None
+    return out
 
 
 class FrontEnd(Protocol):
@@ -337,7 +370,13 @@ class GraphEstimator:
             self._apply_motion(p, stamp_s, rows)
         here = {p.agent_id for p in ordered}
         moved = {a for a, log in self._agents.items() if log.last_applied_us == stamp_us}
-        ranges, unsynchronised = self._stamp_ranges(ordered, here)
+        stamp_ranges, unsynchronised = self._stamp_ranges(ordered, here)
+        if self._fusion.two_way_ranges == "combine":
+            combined = combine_two_way_ranges(stamp_ranges)
+            self._counts["ranges_two_way_combined"] += sum(r is None for r in combined)
+        else:
+            combined = list(stamp_ranges)
+        ranges = [r for r in combined if r is not None]
         together = (
             self._fusion.false_factor_fraction <= 0
             and not any(p.range_bearings or p.landmark_ranges for p in ordered)
@@ -347,8 +386,9 @@ class GraphEstimator:
         if together and unsynchronised:
             self._counts["ranges_unsynchronised"] += unsynchronised
         if not together:
+            kept = iter(combined)  # `_stamp_ranges`' order: packets, then each packet's ranges
             for p in ordered:
-                self._apply_inter_agent(p, stamp_s, here)
+                self._apply_inter_agent(p, stamp_s, here, kept)
         self._graph.update()
         if (
             self._use_icp
@@ -473,14 +513,26 @@ class GraphEstimator:
             return None
         return log.scan_odometry.register(p.scan.values(), wheel, wheel_cov)
 
-    def _apply_inter_agent(self, p: MeasurementPacket, stamp_s: float, here: set[str]) -> None:
+    def _apply_inter_agent(
+        self,
+        p: MeasurementPacket,
+        stamp_s: float,
+        here: set[str],
+        kept: Iterator[tuple[str, str, float, float] | None],
+    ) -> None:
+        """One packet's inter-agent measurements, one call each; its ranges as `kept` (the
+        stamp's `_stamp_ranges`, two-way pairs combined) has them: None for a range combined into
+        an earlier one."""
         if self._use_ranges:
             for r in p.ranges:
                 if r.to_agent not in here or r.to_agent not in self._agents:
                     self._counts["ranges_unsynchronised"] += 1
                     continue
-                sigma = r.sigma_m or self._agents[p.agent_id].spec.range_sigma_m
-                outcome = self._graph.add_range(p.agent_id, r.to_agent, stamp_s, r.range_m, sigma)
+                one = next(kept)
+                if one is None:
+                    continue
+                _, _, range_m, sigma = one
+                outcome = self._graph.add_range(p.agent_id, r.to_agent, stamp_s, range_m, sigma)
                 if outcome != "thinned":
                     self._inject_false_factors(stamp_s, here)
         for rb in p.range_bearings:

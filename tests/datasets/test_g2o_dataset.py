@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -39,3 +41,17 @@ def test_3d_graphs_are_batch_only(data_cfg: GPCConfig) -> None:
     assert g2o_problem("smallGrid3D", data_cfg).initial.size() == 125
     with pytest.raises(DatasetError, match="not found"):
         load_dataset("g2o:nowhere", data_cfg)
+
+
+def test_a_missing_name_lists_what_the_data_directory_holds(
+    data_cfg: GPCConfig, tmp_path: Path
+) -> None:
+    with pytest.raises(DatasetError, match="MRCLAM_Dataset1, MRCLAM_Dataset2"):
+        load_dataset("mrclam:99", data_cfg)
+    with pytest.raises(DatasetError, match=r"there: carmen:intel"):
+        load_dataset("carmen:nosuch", data_cfg)
+    nowhere = GPCConfig(data_dir=tmp_path / "absent")  # no data directory at all: where to point
+    with pytest.raises(DatasetError, match="set GPC_DATA_DIR"):
+        load_dataset("mrclam:1", nowhere)
+    with pytest.raises(DatasetError, match="set GPC_DATA_DIR"):
+        load_dataset("carmen:intel", nowhere)

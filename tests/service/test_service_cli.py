@@ -51,3 +51,21 @@ def test_fleet_create_needs_the_admin_token_and_push_resumes_without_duplicates(
     assert resumed["accepted"] == 0 and resumed["sent"] == 0
     with GPCClient(url, token=retried["token"]) as client:
         assert client.wait_idle(retried["fleet_id"]).applied == len(three_agent_fleet.packets) + 3
+
+
+def test_a_server_url_without_scheme_is_refused_at_once(tmp_path: Path) -> None:
+    """`localhost:8000` parses as scheme "localhost": the client says so at once instead of
+    retrying an unsupported protocol for its whole deadline."""
+    from api.client import ClientError
+
+    for bad in ("localhost:8000", "127.0.0.1", "ftp://127.0.0.1:8000"):
+        with pytest.raises(ClientError, match="http://127.0.0.1:8000"):
+            GPCClient(bad)
+    GPCClient("http://127.0.0.1:8000").close()
+    log = tmp_path / "run.gpclog"
+    assert _gpc("sim", "--agents", "2", "--steps", "5", "--out", str(log)).returncode == 0
+    proc = _gpc("push", str(log), "--server", "localhost:8000", "--fleet", "f", "--token", "t")
+    assert proc.returncode == 2 and "scheme" in proc.stderr, proc.stderr
+    proc = _gpc("sim", "--out", str(tmp_path / "missing" / "dir" / "run.gpclog"))
+    assert proc.returncode == 2 and proc.stderr.startswith("error:"), proc.stderr
+    assert "Traceback" not in proc.stderr

@@ -187,3 +187,33 @@ def test_health_readiness_and_metrics(app_client: TestClient, fleet: Fleet, acce
     text = app_client.get("/metrics").text
     assert f'gpc_packets_accepted_total{{fleet="{fleet[0]}"}} 6.0' in text
     assert "gpc_queue_depth" in text and "gpc_update_latency_seconds_bucket" in text
+
+
+def test_fastapis_own_checks_answer_the_one_error_body(
+    app_client: TestClient, fleet: Fleet, admin_headers: dict[str, str], accepted: int
+) -> None:
+    """Bodies, queries and fields FastAPI validates itself come back as {"detail", "error"} too,
+    with the field named; a body that is not JSON is 400, as on the measurement routes."""
+    headers = {**admin_headers, "Content-Type": "application/json"}
+    r = app_client.post("/v1/fleets", content=b"{x", headers=headers)
+    assert r.status_code == 400
+    assert r.json()["error"] == "RequestValidationError" and "JSON" in r.json()["detail"]
+    r = app_client.post("/v1/fleets", json={"method": 7}, headers=admin_headers)
+    assert r.status_code == 422 and r.json()["error"] == "RequestValidationError"
+    assert "body.method" in r.json()["detail"]
+    fid, token = fleet
+    agent = app_client.get(f"/v1/fleets/{fid}/agents", headers=token).json()["agents"][0]
+    agent_id = agent["agent_id"] if isinstance(agent, dict) else agent
+    for bad in ("nan", "inf", "x"):
+        r = app_client.get(
+            f"/v1/fleets/{fid}/agents/{agent_id}/pose", params={"stamp_s": bad}, headers=token
+        )
+        assert r.status_code == 422, (bad, r.text)
+        assert r.json()["error"] == "RequestValidationError" and "stamp_s" in r.json()["detail"]
+    _unchanged(app_client, fleet, accepted)
+    schema = app_client.get("/openapi.json").json()
+    assert "HTTPValidationError" not in schema["components"]["schemas"]
+    pose = schema["paths"]["/v1/fleets/{fleet_id}/agents/{agent_id}/pose"]["get"]
+    assert pose["responses"]["422"]["content"]["application/json"]["schema"] == {
+        "$ref": "#/components/schemas/ErrorPublic"
+    }
