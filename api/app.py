@@ -91,6 +91,14 @@ async def gpc_error_handler(request: Request, exc: Exception) -> JSONResponse:
     )
 
 
+def _where(problem: dict[str, Any]) -> str:
+    """A problem's place: `body.agents.0.sensor`, or `body (char 12)` in a body that is not JSON."""
+    loc = [str(part) for part in problem.get("loc", ())]
+    if problem.get("type") == "json_invalid" and len(loc) == 2:
+        return f"{loc[0]} (char {loc[1]})"
+    return ".".join(loc)
+
+
 async def validation_error_handler(request: Request, exc: Exception) -> JSONResponse:
     """FastAPI's own checks of a request (path, query, a JSON body it parses itself) in the same
     error body as every other refusal: 400 for a body that is not JSON (as the measurement
@@ -98,10 +106,7 @@ async def validation_error_handler(request: Request, exc: Exception) -> JSONResp
     assert isinstance(exc, RequestValidationError)
     problems = exc.errors()
     code = 400 if any(p.get("type") == "json_invalid" for p in problems) else 422
-    detail = "; ".join(
-        f"{'.'.join(str(part) for part in p.get('loc', ()))}: {p.get('msg', 'invalid')}"
-        for p in problems
-    )
+    detail = "; ".join(f"{_where(p)}: {p.get('msg', 'invalid')}" for p in problems)
     service = getattr(request.app.state, "service", None)
     if service is not None:
         service.metrics.requests_refused.labels("RequestValidationError").inc()

@@ -65,7 +65,12 @@ class GPCClient:
         seed: int | None = None,
     ) -> None:
         self.token, self.admin_token = token, admin_token
-        url = httpx.URL(base_url)
+        try:
+            url = httpx.URL(base_url)
+        except httpx.InvalidURL as exc:
+            raise ClientError(
+                f"server URL {base_url!r}: {exc} (e.g. http://127.0.0.1:8000)"
+            ) from exc
         if url.scheme not in ("http", "https") or not url.host:
             raise ClientError(
                 f"server URL {base_url!r}: give it with its scheme and host, e.g. "

@@ -391,6 +391,9 @@ def test_two_way_ranges_become_their_inverse_variance_mean() -> None:
         assert (mean_m - d1) / s1**2 + (mean_m - d2) / s2**2 == pytest.approx(0, abs=1e-9)
         assert sigma_m**-2 == pytest.approx(s1**-2 + s2**-2, rel=1e-12)
         assert min(d1, d2) <= mean_m <= max(d1, d2)
+    # no overflow where the sigmas are tiny (the schema allows any positive sigma)
+    tiny = combine_two_way_ranges([("a", "b", 5.0, 1e-200), ("b", "a", 5.0, 1e-200)])[0]
+    assert tiny is not None and tiny[2] == 5.0 and tiny[3] == pytest.approx(1e-200 / np.sqrt(2))
     # three of one pair at one stamp: all that agree go into one
     out = combine_two_way_ranges([("a", "b", 5.0, 0.1), ("b", "a", 5.1, 0.1), ("a", "b", 4.9, 0.1)])
     assert out[1:] == [None, None]

@@ -94,9 +94,15 @@ def placement_bound(
             f"agent {agent!r}: the run has {', '.join(sorted(specs))}; name one with ground truth"
         )
     if ranged_to is None:
-        ranged_to = tuple(a.agent_id for a in run.header.agents if a.start_pose is not None)
+        ranged_to = tuple(
+            a.agent_id
+            for a in run.header.agents
+            if a.start_pose is not None and a.agent_id != agent
+        )
         if not ranged_to:
-            raise InputError("the run registers no start pose: name the agents with --to")
+            raise InputError(
+                f"the run registers no start pose but {agent}'s: name the agents with --to"
+            )
     missing = [a for a in ranged_to if a not in truth or a == agent]
     if missing:
         raise InputError(f"--to {','.join(missing)}: other agents of the run with ground truth")
@@ -167,7 +173,7 @@ def placement_bound(
     for k, stamp_s in enumerate(stamps):
         pose, cov = solution.atPose2(k), marginals.marginalCovariance(k)
         c, s = np.cos(pose.theta()), np.sin(pose.theta())
-        rotation = np.array([[c, -s], [s, c]])  # body-frame marginal -> world frame
+        rotation = np.array([[c, -s], [s, c]])  # body-frame marginal -> world (same eigenvalues)
         sigma_xy.append(np.sqrt(max(np.linalg.eigvalsh(rotation @ cov[:2, :2] @ rotation.T))))
         sigma_theta.append(np.sqrt(cov[2, 2]))
         error.append(np.hypot(*(np.array([pose.x(), pose.y()]) - truth_at(agent, stamp_s)[:2])))

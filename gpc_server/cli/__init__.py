@@ -29,6 +29,9 @@ app = typer.Typer(
       gpc replay --dataset sim:world=outdoor,seed=3 --method dead-reckoning --out results/
       gpc demo
       gpc config dump
+
+    A refused input ends in one error message and exit code 2; GPC_TRACEBACK=1 shows the
+    traceback too.
     """,
 )
 
@@ -57,16 +60,19 @@ def fail(exc: Exception) -> NoReturn:
 
 def main() -> None:
     """`gpc`: a refused input (a project error, an invalid value pydantic names, a file that
-    cannot be read or written) ends in one `error:` line and exit code 2, not a traceback; a
-    bug still shows its traceback. GPC_TRACEBACK=1 shows one for those too."""
+    cannot be read or written) ends in an `error:` message and exit code 2, not a traceback; a
+    bug (any other exception, or a GraphError: the graph used out of order) still shows its
+    traceback. GPC_TRACEBACK=1 shows one for those too."""
     import os
 
     from pydantic import ValidationError
 
-    from api.errors import GPCError
+    from api.errors import GPCError, GraphError
 
     try:
         app()
+    except GraphError:
+        raise
     except (GPCError, ValidationError, OSError) as exc:
         if os.environ.get("GPC_TRACEBACK") == "1":
             raise

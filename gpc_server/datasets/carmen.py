@@ -275,7 +275,8 @@ def log_dir(name: str, cfg: GPCConfig) -> Path:
         )
         raise DatasetError(
             f"no CARMEN log {name!r} in {cfg.data_dir} (a folder {name}/ holding "
-            f"{name}.scans_odom.txt.gz or {name}.sort.bag); there: {', '.join(logs) or 'none'}"
+            f"{name}.scans_odom.txt.gz or {name}.sort.bag); there: {', '.join(logs) or 'none'}."
+            " If the logs are elsewhere, set GPC_DATA_DIR to their folder"
         )
     raise DatasetError(
         f"{folder} not found: set GPC_DATA_DIR (now {cfg.data_dir}) to the folder that holds "

@@ -71,7 +71,7 @@ def data_path(cfg: GPCConfig, *parts: str) -> Path:
     there = sorted(p.name for p in parent.iterdir() if not p.name.startswith("."))
     raise DatasetError(
         f"{path} not found; {parent} holds: {', '.join(there) or 'nothing'} (is the name or"
-        " number right?)"
+        f" number right? GPC_DATA_DIR, now {cfg.data_dir}, names the data directory)"
     )
 
 

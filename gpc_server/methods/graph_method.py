@@ -101,11 +101,13 @@ def combine_two_way_ranges(
 ) -> list[tuple[str, str, float, float] | None]:
     """A stamp's ranges (agent, to_agent, range_m, sigma_m) in order, each pair's made one.
 
-    The first range of an unordered pair takes every later range of that pair that agrees with it
-    (within `TWO_WAY_AGREE_SIGMAS`): their inverse-variance mean sum(d_k / s_k^2) / sum(1 / s_k^2)
-    with sigma (sum(1 / s_k^2))^-1/2, the maximum-likelihood distance of independent Gaussian
-    ranges of one distance. Those later ranges read None. One that disagrees stays as it was
-    (the graph's thinning then drops it, as it dropped every second range before).
+    The first range of an unordered pair takes every later range of that pair that agrees with
+    the mean so far (within `TWO_WAY_AGREE_SIGMAS` of their difference's sigma): their
+    inverse-variance mean sum(d_k / s_k^2) / sum(1 / s_k^2) with sigma (sum(1 / s_k^2))^-1/2, the
+    maximum-likelihood distance of independent Gaussian ranges of one distance. Those later
+    ranges read None. One that disagrees stays as it was (the graph's thinning then drops it, as
+    it dropped every second range before), so where the first range is the outlier it is kept,
+    as under "first": nothing is averaged with an outlier, but the first is not judged.
     Eq. (3) is one range per pair and stamp; two-way ranging measures it twice."""
     out: list[tuple[str, str, float, float] | None] = list(ranges)
     first: dict[frozenset[str], int] = {}
@@ -118,8 +120,11 @@ def combine_two_way_ranges(
         a0, b0, mean_m, mean_sigma_m = out[j]  # type: ignore[misc]
         if abs(range_m - mean_m) > TWO_WAY_AGREE_SIGMAS * math.hypot(mean_sigma_m, sigma_m):
             continue
-        w0, w1 = mean_sigma_m**-2, sigma_m**-2
-        out[j] = (a0, b0, (w0 * mean_m + w1 * range_m) / (w0 + w1), (w0 + w1) ** -0.5)
+        # the weights 1 / s^2 as ratios of sigmas: no overflow or underflow for any sigma > 0
+        ratio = sigma_m / mean_sigma_m
+        to_new = 1.0 / (1.0 + ratio * ratio)  # a product overflows to inf, ** would raise
+        mean = mean_m + to_new * (range_m - mean_m)
+        out[j] = (a0, b0, mean, mean_sigma_m * (sigma_m / math.hypot(mean_sigma_m, sigma_m)))
         out[k] = None
     return out
 

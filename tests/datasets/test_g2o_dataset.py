@@ -46,8 +46,9 @@ def test_3d_graphs_are_batch_only(data_cfg: GPCConfig) -> None:
 def test_a_missing_name_lists_what_the_data_directory_holds(
     data_cfg: GPCConfig, tmp_path: Path
 ) -> None:
-    with pytest.raises(DatasetError, match="MRCLAM_Dataset1, MRCLAM_Dataset2"):
+    with pytest.raises(DatasetError) as missing:
         load_dataset("mrclam:99", data_cfg)
+    assert all(f"MRCLAM_Dataset{n}" in str(missing.value) for n in (1, 2, 6))
     with pytest.raises(DatasetError, match=r"there: carmen:intel"):
         load_dataset("carmen:nosuch", data_cfg)
     nowhere = GPCConfig(data_dir=tmp_path / "absent")  # no data directory at all: where to point

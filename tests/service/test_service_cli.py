@@ -18,7 +18,9 @@ GPC = [sys.executable, "-m", "gpc_server.cli"]
 
 
 def _gpc(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
-    clean = {k: v for k, v in os.environ.items() if k != "GPC_SERVER__ADMIN_TOKEN"}
+    clean = {
+        k: v for k, v in os.environ.items() if k not in ("GPC_SERVER__ADMIN_TOKEN", "GPC_TRACEBACK")
+    }
     return subprocess.run(
         [*GPC, *args], env={**clean, **(env or {})}, capture_output=True, text=True, timeout=300
     )
