@@ -50,7 +50,7 @@ import itertools
 import logging
 import math
 import time
-from collections.abc import Iterator
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -420,23 +420,8 @@ def ranged_pairs(packets: Any, min_interval_s: float, min_count: int) -> set[fro
     thinning), the least a range alignment of two frames is tried on
     (`graph.range_merge_min_count`). A count, not proof that the ranges fix the frames: see
     `thinned_ranges` and `range_linked`."""
-    count: dict[frozenset[str], int] = {}
-    for p, r in _kept_ranges(packets, min_interval_s):
-        key = frozenset((p.agent_id, r.to_agent))
-        count[key] = count.get(key, 0) + 1
+    count = Counter(r.pair for r in thinned_ranges(packets, min_interval_s))
     return {k for k, n in count.items() if n >= min_count}
-
-
-def _kept_ranges(packets: Any, min_interval_s: float) -> Iterator[tuple[Any, Any]]:
-    """(packet, range) of each range a merge fits: per unordered pair, `min_interval_s`
-    apart (`graph.range_merge_interval_s`)."""
-    last: dict[frozenset[str], float] = {}
-    for p in packets:
-        for r in p.ranges:
-            key = frozenset((p.agent_id, r.to_agent))
-            if p.stamp_s - last.get(key, -math.inf) >= min_interval_s:
-                last[key] = p.stamp_s
-                yield p, r
 
 
 @dataclass(frozen=True)
