@@ -213,7 +213,8 @@ def test_ranged_pairs_count_thinned_ranges_of_unordered_pairs():
     from gpc_server.frontend.bench import ranged_pairs
 
     def packet(agent: str, t: float, to: str) -> SimpleNamespace:
-        return SimpleNamespace(agent_id=agent, stamp_s=t, ranges=[SimpleNamespace(to_agent=to)])
+        r = SimpleNamespace(to_agent=to, range_m=3.0, sigma_m=None)  # a RangeMeasurement's fields
+        return SimpleNamespace(agent_id=agent, stamp_s=t, ranges=[r])
 
     # a-b ranges every 0.1 s for 1.5 s, both directions: 4 of them 0.5 s apart; a-c: 2
     packets = [packet("a", 0.1 * k, "b") for k in range(16)]
