@@ -17,6 +17,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from api.errors import GPCError, InputError, RunLogError
 from api.models import MeasurementsCreate
@@ -91,6 +92,18 @@ async def gpc_error_handler(request: Request, exc: Exception) -> JSONResponse:
     )
 
 
+async def http_error_handler(request: Request, exc: Exception) -> JSONResponse:
+    """Starlette's own refusals (no such route: 404, a method the route lacks: 405) in the one
+    error body, `error` naming the status."""
+    assert isinstance(exc, StarletteHTTPException)
+    names = {404: "NotFound", 405: "MethodNotAllowed"}
+    return JSONResponse(
+        {"detail": str(exc.detail), "error": names.get(exc.status_code, "HTTPException")},
+        status_code=exc.status_code,
+        headers=getattr(exc, "headers", None),
+    )
+
+
 def _where(problem: dict[str, Any]) -> str:
     """A problem's place: `body.agents.0.sensor`, or `body (char 12)` in a body that is not JSON."""
     loc = [str(part) for part in problem.get("loc", ())]
@@ -141,6 +154,7 @@ def create_app(config: GPCConfig | None = None, *, data_dir: str | Path | None =
     )
     app.add_exception_handler(GPCError, gpc_error_handler)
     app.add_exception_handler(RequestValidationError, validation_error_handler)
+    app.add_exception_handler(StarletteHTTPException, http_error_handler)
     for router in (
         fleets_router,
         agents_router,

@@ -134,3 +134,23 @@ def test_gpc_replay_merges_a_fleet_where_no_agent_knows_its_start(tmp_path: Path
     assert m["n_poses_own_frame"] == 0
     per_agent = {a: v["rmse_m"] for a, v in m["per_agent"].items()}
     assert all(v < 0.2 for v in per_agent.values()), per_agent
+
+
+def test_bad_option_values_name_the_option(tmp_path: Path, run_file: Path) -> None:
+    proc = gpc("bench", "fleet", "--seeds", "abc", "--json", cwd=tmp_path, ok=False)
+    assert proc.returncode == 2 and "--seeds 'abc'" in proc.stderr, proc.stderr
+    proc = gpc(
+        "push",
+        str(run_file),
+        "--server",
+        "http://127.0.0.1:9",
+        "--fleet",
+        "f",
+        "--token",
+        "t",
+        "--rate",
+        "-5",
+        cwd=tmp_path,
+        ok=False,
+    )
+    assert proc.returncode == 2 and "--rate" in proc.stderr, proc.stderr

@@ -102,10 +102,15 @@ def fleet(
 
     torch.set_num_threads(1)
     try:
+        try:
+            seed_list = tuple(int(s) for s in seeds.split(","))
+        except ValueError:
+            msg = f"--seeds {seeds!r}: comma-separated integers, e.g. 3001,3002"
+            raise ValueError(msg) from None
         rows = bench_fleet(
             load(config),
             spec,
-            tuple(int(s) for s in seeds.split(",")),
+            seed_list,
             tuple(m.strip() for m in methods.split(",")),
         )
     except (GPCError, ValueError) as exc:

@@ -125,7 +125,9 @@ def push(
     server: ServerOpt,
     fleet: Annotated[str, typer.Option(help="fleet id (gpc fleet create)")],
     token: Annotated[str, typer.Option(help="the fleet's bearer token", envvar="GPC_TOKEN")],
-    rate: Annotated[float | None, typer.Option(help="time steps per second; default: max")] = None,
+    rate: Annotated[
+        float | None, typer.Option(help="time steps per second; default: max", min=0.001)
+    ] = None,
     batch: Annotated[int, typer.Option(help="packets per request")] = 100,
     float16: Annotated[bool, typer.Option(help="send scans as float16 (half the bytes)")] = False,
 ) -> None:

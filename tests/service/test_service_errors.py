@@ -217,3 +217,13 @@ def test_fastapis_own_checks_answer_the_one_error_body(
     assert pose["responses"]["422"]["content"]["application/json"]["schema"] == {
         "$ref": "#/components/schemas/ErrorPublic"
     }
+
+
+def test_an_unknown_route_or_method_answers_the_one_error_body(
+    app_client: TestClient, fleet: Fleet
+) -> None:
+    r = app_client.get("/v1/nowhere")
+    assert r.status_code == 404 and r.json()["error"] == "NotFound" and r.json()["detail"]
+    r = app_client.delete(f"/v1/fleets/{fleet[0]}/poses", headers=fleet[1])
+    assert r.status_code == 405 and r.json()["error"] == "MethodNotAllowed"
+    assert "GET" in r.headers["allow"]
