@@ -118,6 +118,20 @@ async def validation_error_handler(request: Request, exc: Exception) -> JSONResp
     routes answer it), else 422; `detail` names each bad field and says what was wrong."""
     assert isinstance(exc, RequestValidationError)
     problems = exc.errors()
+    content_type = request.headers.get("content-type")
+    media = (content_type or "").split(";")[0].strip().lower()
+    if media != "application/json" and any(
+        p.get("loc", ())[:1] == ("body",) and p.get("type") != "missing" for p in problems
+    ):
+        # FastAPI reads a body it does not take for JSON as text, and then finds no object in
+        # it: say what the measurement routes say (415), not "Input should be a valid dictionary"
+        return await gpc_error_handler(
+            request,
+            UnsupportedMediaType(
+                f"Content-Type {content_type or '(none)'!r} is not read here: send "
+                "application/json (the request schema: /openapi.json)"
+            ),
+        )
     code = 400 if any(p.get("type") == "json_invalid" for p in problems) else 422
     detail = "; ".join(f"{_where(p)}: {p.get('msg', 'invalid')}" for p in problems)
     service = getattr(request.app.state, "service", None)

@@ -73,7 +73,7 @@ def truth_in_world_of(
     if agent not in truth:
         raise InputError(f"no ground truth for the world anchor {agent!r}: pass its trajectory")
     t = truth[agent]
-    k = int(np.argmin(np.abs(t.stamps_s - stamp_s)))
+    k = t.nearest_index(stamp_s)
     if abs(float(t.stamps_s[k]) - stamp_s) > MAX_STAMP_DIFF_S:
         raise InputError(
             f"ground truth of the world anchor {agent!r} has no pose at its start, {stamp_s} s"

@@ -73,6 +73,14 @@ class Trajectory:
     def __len__(self) -> int:
         return int(self.stamps_s.shape[0])
 
+    def nearest_index(self, stamp_s: float) -> int:
+        """Index of the pose whose stamp is nearest `stamp_s` (the earlier of two as near)."""
+        stamps = self.stamps_s
+        k = int(np.searchsorted(stamps, stamp_s))
+        if k == len(stamps) or (k > 0 and stamp_s - stamps[k - 1] <= stamps[k] - stamp_s):
+            return k - 1
+        return k
+
 
 def _frozen_float_array(value: object, name: str) -> np.ndarray:
     try:

@@ -154,3 +154,9 @@ def test_bad_option_values_name_the_option(tmp_path: Path, run_file: Path) -> No
         ok=False,
     )
     assert proc.returncode == 2 and "--rate" in proc.stderr, proc.stderr
+    # a real log that is not there, or not a CARMEN log, is refused before the simulated pairs
+    # run (they took minutes before the refusal came)
+    for real, said in (("nosuch", "nosuch/"), ("mrclam:1", "carmen:NAME")):
+        proc = gpc("bench", "frontend", "--real", real, "--json", cwd=tmp_path, ok=False)
+        assert proc.returncode == 2 and said in proc.stderr, proc.stderr
+        assert "simulated pairs done" not in proc.stderr

@@ -139,3 +139,17 @@ def test_bad_input_raises_input_error_saying_what_to_fix(kwargs: dict, message: 
 def test_bad_tum_raises_input_error_with_the_line(text: str, message: str) -> None:
     with pytest.raises(InputError, match=message):
         read_tum(io.StringIO(text))
+
+
+def test_nearest_index_is_the_argmin_of_the_stamp_distance() -> None:
+    """`nearest_index` (a binary search) picks what the linear scan picks, the earlier pose
+    where two are as near, on seeded stamps and queries before, between, on and after them."""
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        stamps = np.cumsum(rng.choice([0.1, 0.25, 0.5], size=rng.integers(1, 12)))
+        t = Trajectory(stamps, np.zeros((len(stamps), 3)))
+        queries = np.concatenate(
+            [rng.uniform(-1, stamps[-1] + 1, 20), stamps, (stamps[:-1] + stamps[1:]) / 2]
+        )
+        for q in queries:
+            assert t.nearest_index(float(q)) == int(np.argmin(np.abs(stamps - q))), (stamps, q)

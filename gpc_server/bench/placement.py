@@ -112,8 +112,7 @@ def placement_bound(
     spec = specs[agent]
 
     def truth_at(a: str, stamp_s: float) -> np.ndarray:
-        t = truth[a]
-        return np.asarray(t.xyt)[int(np.argmin(np.abs(np.asarray(t.stamps_s) - stamp_s)))]
+        return truth[a].xyt[truth[a].nearest_index(stamp_s)]
 
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     stamps: list[float] = []

@@ -57,6 +57,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from api.errors import DatasetError
 from api.schemas import Lidar2DParams, Lidar3DParams
 from frontend_model import scan_context as sc
 from frontend_model.calibrator import Calibrator, observe
@@ -223,6 +224,25 @@ def bench_lidar3d(cal: Calibrator, settings: BenchSettings) -> dict[str, Any]:
     return {**_gpc_poses(planar, pairs), "input": "planar", "rows": _gpc_poses(cal, pairs)}
 
 
+def real_log_name(name: str, cfg: GPCConfig) -> str:
+    """The CARMEN log that `--real` names (`carmen:NAME`, or NAME), checked: its folder and its
+    relations must be in the data directory (`DatasetError` says what is missing)."""
+    from gpc_server.datasets.carmen import log_dir
+
+    prefix, colon, log_name = name.partition(":")
+    if not colon:
+        prefix, log_name = "carmen", name
+    if prefix != "carmen" or not log_name:
+        raise DatasetError(
+            f"--real {name!r}: the real pairs come from a CARMEN log with Kummerle relations, "
+            "carmen:NAME (e.g. carmen:intel), or none"
+        )
+    relations = log_dir(log_name, cfg) / f"{log_name}.relations"
+    if not relations.is_file():
+        raise DatasetError(f"{relations} not found: the benchmark needs the relations of {name}")
+    return log_name
+
+
 def bench_real(
     cal: Calibrator, name: str, cfg: GPCConfig, settings: BenchSettings, after_index: int = 0
 ) -> dict:
@@ -231,7 +251,7 @@ def bench_real(
     `after_index` (the scans a fine-tune on the log never saw, `gpc train --adapt`)."""
     from gpc_server.datasets.carmen import load_carmen_log, load_carmen_relations
 
-    log_name = name.partition(":")[2] or name
+    log_name = real_log_name(name, cfg)
     data = load_carmen_log(log_name, cfg)
     rel = load_carmen_relations(log_name, cfg, data)
 
@@ -333,6 +353,8 @@ def bench_frontend(
     last scan the fine-tune used, when it used this log (else all of them)."""
     cal = Calibrator(model=model, seed=settings.seed)
     result = FrontendBench(settings=dict(settings.__dict__))
+    if settings.real:
+        real_log_name(settings.real, cfg)  # before the simulated pairs, not after them
     started = time.perf_counter()
     result.gpc, result.scancontext = bench_sim(cal, settings)
     log.info("simulated pairs done in %.0f s", time.perf_counter() - started)
@@ -649,8 +671,7 @@ def latest_nees(latest: dict[str, Any], truth: dict[str, Any]) -> dict[str, floa
         if e.frame != WORLD_FRAME or agent not in truth:
             continue
         t = truth[agent]
-        k = int(np.argmin(np.abs(np.asarray(t.stamps_s) - e.stamp_s)))
-        gt = np.asarray(t.xyt)[k]
+        gt = t.xyt[t.nearest_index(e.stamp_s)]
         out[agent] = float(nees_xyt(e.xyt[None], gt[None], np.asarray(e.cov_xyt)[None])[0])
     return out
 

@@ -201,6 +201,14 @@ def test_fastapis_own_checks_answer_the_one_error_body(
     r = app_client.post("/v1/fleets", json={"method": 7}, headers=admin_headers)
     assert r.status_code == 422 and r.json()["error"] == "RequestValidationError"
     assert "body.method" in r.json()["detail"]
+    # JSON sent as another type (or none) is refused for its type, as the measurement routes do
+    for content_type in ("text/plain", None):
+        sent = {**admin_headers, **({"Content-Type": content_type} if content_type else {})}
+        r = app_client.post("/v1/fleets", content=b'{"method": "gpc"}', headers=sent)
+        assert r.status_code == 415 and r.json()["error"] == "UnsupportedMediaType", r.text
+        assert "application/json" in r.json()["detail"]
+    r = app_client.post("/v1/fleets", headers=admin_headers)  # no body at all: the field named
+    assert r.status_code == 422 and r.json()["error"] == "RequestValidationError", r.text
     fid, token = fleet
     agent = app_client.get(f"/v1/fleets/{fid}/agents", headers=token).json()["agents"][0]
     agent_id = agent["agent_id"] if isinstance(agent, dict) else agent
