@@ -202,19 +202,25 @@ class FusionConfig(_Section):
         "out (drop) or enter as censored readings (censored)",
     )
     # Two-way ranging: each agent of a pair ranges the other, and the simulator's d_ij and d_ji
-    # (and two-way UWB) carry independent noise. The graph keeps the first of a stamp's pair and
-    # thins the second (one range per pair per interval), so half of every pair's range
-    # information is not used (`gpc bench placement`: radio mixed 10001's a4, a median sigma of
-    # 0.544 m with one, 0.481 m with both). "combine" makes them one range of the
-    # inverse-variance mean when they agree within `TWO_WAY_AGREE_SIGMAS` of their difference's
-    # sigma, and keeps the first alone when they do not (an outlier is not averaged in).
-    # Measured on 112 fleet runs (docs/frontend.md, session 27): the aligned RMSE better on 49,
-    # worse on 21, the RMSE better on 40, worse on 30, one agent more merged and one false merge
-    # more (radio indoor 17002's a4, 1.84 -> 2.23 m off). So "first" stays the default.
-    two_way_ranges: Literal["first", "combine"] = Field(
-        "first",
-        description="a stamp's ranges of one pair in both directions: the first only (first) or "
-        "one range of their inverse-variance mean when they agree (combine)",
+    # (and two-way UWB) carry independent noise. Until session 28 the graph kept the first of a
+    # stamp's pair and thinned the second (one range per pair per interval), so half of every
+    # pair's range information went unused (`gpc bench placement`: radio mixed 10001's a4, a
+    # median sigma of 0.544 m with one, 0.481 m with both). "combine" makes them one range of
+    # the inverse-variance mean when they agree within `TWO_WAY_AGREE_SIGMAS` of their
+    # difference's sigma, and keeps the first alone when they do not (an outlier is not
+    # averaged in). "combine_after_fit", the default since session 28, commits that mean but
+    # lets the range-merge fits read the first direction, the sigma their gates were tuned on
+    # (`FleetGraph.add_range`'s `fit`), so the merges stay those of "first".
+    # Measured on 112 fleet runs against "first" (docs/frontend.md, session 28): the aligned
+    # RMSE better on 48, worse on 19, the RMSE better on 42, worse on 26, the same 379 agents
+    # merged. One agent's world-frame error passes `FALSE_MERGE_M` (radio indoor 17002's a4,
+    # 1.84 -> 2.08 m); after the fleet's alignment it is 0.094 -> 0.086 m off: the anchor's
+    # heading. "combine" (session 27): 49 / 21 and 40 / 30, and it changes merges.
+    two_way_ranges: Literal["first", "combine", "combine_after_fit"] = Field(
+        "combine_after_fit",
+        description="a stamp's ranges of one pair in both directions: the first only (first), "
+        "one range of their inverse-variance mean when they agree (combine), or that mean as "
+        "the factor while the range-merge fits read the first (combine_after_fit)",
     )
     landmark_attach_s: float = Field(
         0.0,

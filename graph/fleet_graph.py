@@ -97,6 +97,16 @@ def _moved_frame_sigma_m(
     return gating.point_sigma_m(cov_xyt, p_b.mean(axis=0))
 
 
+def _checked_fit(fit: tuple[float, float]) -> tuple[float, float]:
+    """A range's (fit_range_m, fit_sigma_m) (`FleetGraph.add_range`), checked."""
+    range_m, sigma_m = (float(v) for v in fit)
+    if not (math.isfinite(range_m) and math.isfinite(sigma_m) and sigma_m > 0):
+        raise InputError(
+            f"a range's fit value {fit!r}: (range_m, sigma_m), finite, with sigma_m > 0"
+        )
+    return range_m, sigma_m
+
+
 def _journaled(method: _F) -> _F:
     """Append the call (name + arguments, by reference) to the graph's journal, outermost only.
 
@@ -176,12 +186,18 @@ class _Candidate:
 
 @dataclass
 class _PendingRange:
+    """A range whose two ends are in different frames. It becomes the factor (range_m,
+    sigma_m) once they share one; the range-merge fits read (fit_range_m, fit_sigma_m), the
+    same unless the caller gave another (`FleetGraph.add_range`)."""
+
     agent_a: str
     agent_b: str
     key_a: int
     key_b: int
     range_m: float
     sigma_m: float
+    fit_range_m: float
+    fit_sigma_m: float
 
 
 @dataclass
@@ -447,6 +463,8 @@ class FleetGraph:
         agents, closed, closed_cov = self._agent_list, self._state.closed, self._state.closed_cov
         first_range = len(packets.odometry)
         pairs, ranges, sigmas = packets.agents, packets.range_m, packets.range_sigma_m
+        fit_ranges, fit_sigmas = packets.fit_range_m, packets.fit_range_sigma_m  # set by now
+        assert fit_ranges is not None and fit_sigmas is not None
         m = 0
         for e in events:
             if e >= 0:
@@ -458,7 +476,15 @@ class FleetGraph:
             b = agents[pairs[first_range + 2 * r + 1]]
             # both have their latest keyframe at the stamp now (`_key_at` would return them)
             outcomes[r] = self._range_at(
-                a, b, stamp_us, a.latest_key, b.latest_key, float(ranges[r]), float(sigmas[r])
+                a,
+                b,
+                stamp_us,
+                a.latest_key,
+                b.latest_key,
+                float(ranges[r]),
+                float(sigmas[r]),
+                float(fit_ranges[r]),
+                float(fit_sigmas[r]),
             )
         kept = sum(1 for e in events if e < 0)
         if kept < len(outcomes):
@@ -469,9 +495,11 @@ class FleetGraph:
         stamp_s: float,
         odometry: Iterable[tuple[str, Any, Any]] = (),
         ranges: Iterable[tuple[str, str, float, float | None]] = (),
+        fits: Iterable[tuple[float, float] | None] | None = None,
     ) -> StepPackets:
         """`add_step`'s input from (agent, delta_xyt, cov_xyt) odometry and (agent, other,
-        range_m, sigma_m or None: the config's) ranges; agent ids checked, arrays converted."""
+        range_m, sigma_m or None: the config's) ranges; agent ids checked, arrays converted.
+        `fits`, one per range: what the range-merge fits read, as `add_range`'s `fit`."""
         odometry, ranges = list(odometry), list(ranges)
         rows = [self._agent(a).index for a, _, _ in odometry]
         for a, b, _, _ in ranges:
@@ -481,14 +509,25 @@ class FleetGraph:
             delta, cov = odometry_arrays(d, q)
             row[:3], row[3:] = delta, cov.reshape(9)
         default = self.config.range_sigma_m
+        range_m = np.array([r for _, _, r, _ in ranges], dtype=float)
+        sigma_m = np.array([default if s is None else s for _, _, _, s in ranges], dtype=float)
+        fit_m, fit_sigma_m = None, None
+        if fits is not None:
+            fits = list(fits)
+            if len(fits) != len(ranges):
+                raise InputError(f"{len(fits)} fits for {len(ranges)} ranges: one each (or None)")
+            fit_m, fit_sigma_m = range_m.copy(), sigma_m.copy()
+            for k, f in enumerate(fits):
+                if f is not None:
+                    fit_m[k], fit_sigma_m[k] = _checked_fit(f)
         return StepPackets(
             stamp_s=float(stamp_s),
             odometry=packed,
             agents=np.array(rows, dtype=np.int64),
-            range_m=np.array([r for _, _, r, _ in ranges], dtype=float),
-            range_sigma_m=np.array(
-                [default if s is None else s for _, _, _, s in ranges], dtype=float
-            ),
+            range_m=range_m,
+            range_sigma_m=sigma_m,
+            fit_range_m=fit_m,
+            fit_range_sigma_m=fit_sigma_m,
         )
 
     def _step_refusal(self, packets: StepPackets, status: int, where: int) -> str:
@@ -575,8 +614,14 @@ class FleetGraph:
         stamp_s: float,
         range_m: float,
         sigma_m: float | None = None,
+        fit: tuple[float, float] | None = None,
     ) -> str:
         """Range d_ab at a stamp both agents have reached; returns committed/buffered/thinned.
+
+        `fit` (range_m, sigma_m): what the range-merge fits read while the agents are in
+        different frames, where it is not the range committed (default: the range itself).
+        `fusion.two_way_ranges = "combine_after_fit"` commits a two-way pair's mean and fits its
+        first direction, the one the merge gates were tuned on (`_try_range_merge`).
 
         The per-packet path: most ranges are thinned (a pair's previous range is younger than
         `range_min_interval_s`, across frames `range_min_interval_across_frames_s`; after a
@@ -595,15 +640,21 @@ class FleetGraph:
             if last_us != NO_STAMP and stamp_us - last_us < st.range_interval_us[a.index, b.index]:
                 if not self._journal_depth:
                     self._journal.append(
-                        ("add_range", (agent_a, agent_b, stamp_s, range_m, sigma_m), None)
+                        ("add_range", (agent_a, agent_b, stamp_s, range_m, sigma_m, fit), None)
                     )
                 self._counts["ranges_thinned"] += 1
                 return "thinned"
-        return self._add_range(agent_a, agent_b, stamp_s, range_m, sigma_m)
+        return self._add_range(agent_a, agent_b, stamp_s, range_m, sigma_m, fit)
 
     @_journaled_as("add_range")
     def _add_range(
-        self, agent_a: str, agent_b: str, stamp_s: float, range_m: float, sigma_m: float | None
+        self,
+        agent_a: str,
+        agent_b: str,
+        stamp_s: float,
+        range_m: float,
+        sigma_m: float | None,
+        fit: tuple[float, float] | None = None,
     ) -> str:
         if agent_a == agent_b:
             raise InputError(f"range from {agent_a!r} to itself: ranges are between two agents")
@@ -620,7 +671,8 @@ class FleetGraph:
         last = self._state.last_range_us
         last[a.index, b.index] = last[b.index, a.index] = stamp_us
         sigma = sigma_m if sigma_m is not None else self.config.range_sigma_m
-        return self._range_at(a, b, stamp_us, key_a, key_b, range_m, sigma)
+        fit_m, fit_sigma = (range_m, sigma) if fit is None else _checked_fit(fit)
+        return self._range_at(a, b, stamp_us, key_a, key_b, range_m, sigma, fit_m, fit_sigma)
 
     def _range_at(
         self,
@@ -631,9 +683,11 @@ class FleetGraph:
         key_b: int,
         range_m: float,
         sigma_m: float,
+        fit_range_m: float,
+        fit_sigma_m: float,
     ) -> str:
         """A range that is not thinned, between two keyframes: committed, or buffered while the
-        agents are in different frames (then it may merge them).
+        agents are in different frames (then it may merge them; the fits read `fit_*`).
 
         Across frames the graph keeps a range every `range_min_interval_across_frames_s` (0.1
         s), but only those `range_merge_interval_s` (0.5 s) apart per pair go to the merge
@@ -648,7 +702,9 @@ class FleetGraph:
         if a.frame == b.frame:  # no _PendingRange for a range committed at once
             self._commit_range(key_a, key_b, range_m, sigma_m)
             return "committed"
-        pending = _PendingRange(a.agent_id, b.agent_id, key_a, key_b, range_m, sigma_m)
+        pending = _PendingRange(
+            a.agent_id, b.agent_id, key_a, key_b, range_m, sigma_m, fit_range_m, fit_sigma_m
+        )
         pair = (a.agent_id, b.agent_id) if a.agent_id < b.agent_id else (b.agent_id, a.agent_id)
         fitted_us = self._fitted_range_us.get(pair)
         if fitted_us is not None and stamp_us - fitted_us < self._range_merge_interval_us:
@@ -1263,8 +1319,8 @@ class FleetGraph:
             key_in_a, key_in_b = (r.key_a, r.key_b) if in_a else (r.key_b, r.key_a)
             p_a[k] = self._isam.calculateEstimatePose2(key_in_a).translation()
             p_b[k] = self._isam.calculateEstimatePose2(key_in_b).translation()
-        ranges_m = np.array([r.range_m for r in ranges])
-        sigmas_m = np.array([r.sigma_m for r in ranges])
+        ranges_m = np.array([r.fit_range_m for r in ranges])
+        sigmas_m = np.array([r.fit_sigma_m for r in ranges])
         # Fits on growing prefixes, each started also from the one before (`gating`'s heading
         # grid alone can miss the global minimum: radio outdoor 7001, session 8): the oldest
         # `range_merge_min_count`, all but the newest 4 (the previous attempt's), all.

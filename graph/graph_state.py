@@ -39,11 +39,12 @@ from graph.agent_state import NO_STAMP, AgentState
 from graph.odometry_chain import Increment
 
 if TYPE_CHECKING:  # pragma: no cover
-    from graph.fleet_graph import FleetGraph
+    from graph.fleet_graph import FleetGraph, _PendingRange
 
-# 2: custom factors as specs; 3: inter-agent range-bearings as gtsam rows (`_BEARING_RANGE`).
-# 1 and 2 are read too (their range-bearings are specs, rebuilt as gtsam's factor).
-STATE_VERSION = 3
+# 2: custom factors as specs; 3: inter-agent range-bearings as gtsam rows (`_BEARING_RANGE`);
+# 4: buffered ranges carry what the merge fits read (fit_range_m, fit_sigma_m). 1 to 3 are read
+# too (their range-bearings are specs, rebuilt as gtsam's factor; their fits read the range).
+STATE_VERSION = 4
 # every attribute of a FleetGraph, and how the state treats it: an attribute not listed here
 # (added to FleetGraph later) makes the export refuse, rather than silently drop it
 _DERIVED = frozenset(  # rebuilt from the config or by the rebase itself
@@ -326,7 +327,13 @@ def export_state(graph: FleetGraph) -> dict[str, Any]:
         for c in graph._candidates
     ]
     ranges, overflow, unfitted = (
-        [(r.agent_a, r.agent_b, r.key_a, r.key_b, float(r.range_m), float(r.sigma_m)) for r in rs]
+        [
+            (
+                *(r.agent_a, r.agent_b, r.key_a, r.key_b),
+                *(float(r.range_m), float(r.sigma_m), float(r.fit_range_m), float(r.fit_sigma_m)),
+            )
+            for r in rs
+        ]
         for rs in (graph._pending_ranges, graph._overflow_ranges, graph._unfitted_ranges)
     )
     range_bearings = [
@@ -382,14 +389,13 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
     from graph.fleet_graph import (
         _Agent,
         _Candidate,
-        _PendingRange,
         _PendingRangeBearing,
         _Record,
     )
 
-    if state.get("version") not in (1, 2, STATE_VERSION):
+    if state.get("version") not in (1, 2, 3, STATE_VERSION):
         raise GraphStateError(
-            f"graph state version {state.get('version')} (this code reads 1, 2 and 3)"
+            f"graph state version {state.get('version')} (this code reads 1 to 4)"
         )
     f_ints, f_floats = state["factor_ints"], state["factor_floats"]
     g_ints, g_floats = state["gaussian_ints"], state["gaussian_floats"]
@@ -481,7 +487,7 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
         for a, b, ka, kb, xyt, cov, kind, label, m in state["candidates"]
     ]
     pending_ranges, overflow_ranges, unfitted_ranges = (
-        [_PendingRange(a, b, int(ka), int(kb), float(r), float(s)) for a, b, ka, kb, r, s in rows]
+        [_pending_range(*row) for row in rows]
         # states written before 2026-12-14 have no overflow: their graphs dropped those ranges;
         # before 2026-12-22 none kept ranges between the merge buffer's (`_range_at`)
         for rows in (
@@ -538,6 +544,19 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
     graph._base = state
     graph._base_records = len(records)
     graph._journal = []
+
+
+def _pending_range(
+    a: str, b: str, key_a: Any, key_b: Any, range_m: Any, sigma_m: Any, *fit: Any
+) -> _PendingRange:
+    """A buffered range from its stored row; rows before version 4 have no fit values (the
+    fits read the range itself)."""
+    from graph.fleet_graph import _PendingRange
+
+    fit_m, fit_sigma = fit if fit else (range_m, sigma_m)
+    return _PendingRange(
+        a, b, int(key_a), int(key_b), float(range_m), float(sigma_m), float(fit_m), float(fit_sigma)
+    )
 
 
 def _pairs_with_stamps(last_range_us: np.ndarray) -> list[tuple[int, int, int]]:

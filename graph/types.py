@@ -42,6 +42,9 @@ class StepPackets:
     agents: np.ndarray  # (k + 2 r,) int64
     range_m: np.ndarray  # (r,) float64
     range_sigma_m: np.ndarray  # (r,) float64
+    # what the range-merge fits read (`FleetGraph.add_range`'s `fit`); None: the ranges' own
+    fit_range_m: np.ndarray | None = None  # (r,) float64
+    fit_range_sigma_m: np.ndarray | None = None  # (r,) float64
 
     def __post_init__(self) -> None:
         """Checks the shapes and keeps read-only C-ordered copies: `add_step` hands these
@@ -50,6 +53,8 @@ class StepPackets:
         agents = np.array(self.agents, dtype=np.int64, order="C")
         range_m = np.array(self.range_m, dtype=np.float64, order="C")
         sigma = np.array(self.range_sigma_m, dtype=np.float64, order="C")
+        fit_m = range_m if self.fit_range_m is None else np.array(self.fit_range_m, dtype=float)
+        fit_sigma = sigma if self.fit_range_sigma_m is None else np.array(self.fit_range_sigma_m)
         if odometry.size == 0:
             odometry = odometry.reshape(0, 12)
         k, r = len(odometry), len(range_m)
@@ -66,12 +71,18 @@ class StepPackets:
             raise ValueError("odometry and ranges must be finite numbers")
         if not (sigma > 0).all() or not np.isfinite(sigma).all():
             raise ValueError("range_sigma_m must be positive and finite")
+        if fit_m.shape != range_m.shape or fit_sigma.shape != range_m.shape:
+            raise ValueError(f"fit_range_m and fit_range_sigma_m must be ({r},) as range_m")
+        if not np.isfinite(fit_m).all() or not (fit_sigma > 0).all():
+            raise ValueError("fit ranges must be finite, their sigmas positive and finite")
         for name, value in (
             ("stamp_s", float(self.stamp_s)),
             ("odometry", odometry),
             ("agents", agents),
             ("range_m", range_m),
             ("range_sigma_m", sigma),
+            ("fit_range_m", np.array(fit_m, dtype=np.float64, order="C")),
+            ("fit_range_sigma_m", np.array(fit_sigma, dtype=np.float64, order="C")),
         ):
             if isinstance(value, np.ndarray):
                 value.flags.writeable = False

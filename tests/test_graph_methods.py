@@ -400,26 +400,31 @@ def test_two_way_ranges_become_their_inverse_variance_mean() -> None:
     assert out[0] == pytest.approx(("a", "b", 5.0, 0.1 / np.sqrt(3)))
 
 
-def test_the_per_packet_path_combines_two_way_ranges_as_the_stamp_path_does() -> None:
+@pytest.mark.parametrize("two_way", ["combine", "combine_after_fit"])
+def test_the_per_packet_path_combines_two_way_ranges_as_the_stamp_path_does(two_way: str) -> None:
     """`_apply_stamp` hands a stamp's ranges to the graph in one `add_step` unless something
     must come between them (a landmark range, here one to a landmark the run does not have, which
-    adds nothing); then one call per range. Both give the same graph, bit for bit."""
+    adds nothing); then one call per range. Both give the same graph, bit for bit, the ranges'
+    fit values (`combine_after_fit`) included: two agents start in unknown frames and merge on
+    ranges."""
     from api.schemas import LandmarkRange
 
-    run = simulate(SimConfig(agents=3, steps=120, seed=5, sensor="radio", threads=1))
+    sim = SimConfig(agents=3, steps=120, seed=5, sensor="radio", threads=1, known_start="first")
+    run = simulate(sim)
     nowhere = [LandmarkRange(landmark_id="nowhere", range_m=1.0)]
     forced = RunLog(
         run.header,
         [p.model_copy(update={"landmark_ranges": nowhere}) for p in run.packets],
         run.truth,
     )
-    combine = _with_fusion(two_way_ranges="combine")
+    combine = _with_fusion(two_way_ranges=two_way)
     stamp_path = run_method("odom-range", run, combine)
     packet_path = run_method("odom-range", forced, combine)
     counts, forced_counts = stamp_path.stats["counts"], packet_path.stats["counts"]
+    assert counts["merges"] == forced_counts["merges"] == 2
     assert forced_counts["landmark_ranges_unknown_landmark"] == len(run.packets)
     assert counts["ranges_two_way_combined"] == forced_counts["ranges_two_way_combined"] > 100
     for agent, est in stamp_path.estimates.items():
         np.testing.assert_array_equal(packet_path.estimates[agent].xyt, est.xyt)
-    first = run_method("odom-range", run, GPCConfig()).stats["counts"]  # the default, "first"
+    first = run_method("odom-range", run, _with_fusion(two_way_ranges="first")).stats["counts"]
     assert "ranges_two_way_combined" not in first or first["ranges_two_way_combined"] == 0

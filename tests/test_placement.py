@@ -24,7 +24,7 @@ def run():
 
 
 def test_more_ranges_place_an_agent_more_tightly(run) -> None:
-    cfg = GPCConfig()  # fusion.two_way_ranges "first": a stamp's second range is thinned
+    cfg = GPCConfig(fusion={"two_way_ranges": "first"})  # a stamp's second range is thinned
     every, graph_rate, merge_rate = (
         placement_bound(run, "a1", cfg, range_interval_s=s) for s in (0.0, None, 0.5)
     )
@@ -40,11 +40,14 @@ def test_more_ranges_place_an_agent_more_tightly(run) -> None:
     assert out["gate_sigma_m"] == cfg.graph.range_merge_max_sigma_m
     assert out["sigma_xy_m"]["median"] == pytest.approx(medians[1], abs=1e-4)
     assert out["median_sigma_within_gate"] == (medians[1] <= out["gate_sigma_m"])
-    # "combine" makes a stamp's two-way pair one range (`combine_two_way_ranges`): as many
-    # ranges as one direction at the graph's rate, the information of both
-    combined = placement_bound(run, "a1", GPCConfig(fusion={"two_way_ranges": "combine"}))
-    assert combined.ranges == graph_rate.ranges
-    assert float(np.median(combined.sigma_xy_m)) < medians[1]
+    # "combine" and the default "combine_after_fit" commit a stamp's two-way pair as one range
+    # (`combine_two_way_ranges`): as many ranges as one direction at the graph's rate, the
+    # information of both
+    for two_way in ("combine", "combine_after_fit"):
+        combined = placement_bound(run, "a1", GPCConfig(fusion={"two_way_ranges": two_way}))
+        assert combined.ranges == graph_rate.ranges
+        assert float(np.median(combined.sigma_xy_m)) < medians[1]
+    assert GPCConfig().fusion.two_way_ranges == "combine_after_fit"
 
 
 def test_bad_requests_say_what_to_name(run) -> None:

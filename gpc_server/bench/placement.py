@@ -6,7 +6,8 @@ exactly), the agent's poses at every odometry packet are unknowns in the world f
 prior (its frame is what the ranges must fix), its odometry enters as between factors with the
 covariance its `AgentSpec` declares (`odometry_increment`, the wheels), and its ranges to them
 as range factors, thinned as the graph keeps ranges across frames (one per pair per
-`range_interval_s`, default `graph.range_min_interval_across_frames_s`). Solved by
+`range_interval_s`, default `graph.range_min_interval_across_frames_s`; a stamp's two-way pair
+made one unless `fusion.two_way_ranges` is "first", as the graph commits them). Solved by
 Levenberg-Marquardt from the truth; the marginals are the Gaussian bound of that problem (the
 inverse Fisher information at the solution).
 
@@ -14,7 +15,8 @@ The graph's range merges gate on a translation sigma where the moved frame's age
 (`graph.range_merge_max_sigma_m`, 0.5 m). Its fits see less than this problem: estimated
 positions of the other agents, not true ones. So where this bound's sigmas are above that gate,
 no range merge that models the odometry could pass it on the run's data. Radio mixed 10001's a4
-(the README's "Not met") reads a median of 0.544 m over its 301 poses (0.481 m with every range).
+(the README's "Not met") reads a median of 0.481 m over its 301 poses with the two-way pairs
+combined (the default since session 28), 0.544 m with the first of each ("first").
 """
 
 from __future__ import annotations
@@ -139,7 +141,7 @@ def placement_bound(
                 for r in p.ranges
                 if r.to_agent == agent
             ]
-    if cfg.fusion.two_way_ranges == "combine":  # a stamp's pair made one, as the graph does
+    if cfg.fusion.two_way_ranges != "first":  # a stamp's pair made one, as the graph commits it
         by_stamp = itertools.groupby(ranges, key=lambda r: r[1])
         ranges = []
         for stamp_s, group in by_stamp:

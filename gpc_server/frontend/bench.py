@@ -22,7 +22,9 @@ seed: RMSE (eq. 20, over the agents in the world frame); `rmse_aligned_m`, the s
 SE(2) Umeyama fit of those agents to the truth (evo's `--align`; a fleet whose world is its first
 agent's start is scored in that agent's true start frame, so the anchor's early heading drift,
 which no data of such a fleet can see, turns the whole fleet: this says how right the fleet's
-shape is); agents merged into the world frame, the worst agent's RMSE, ms per packet of the
+shape is; `merge_error_aligned_m` is each agent's part of it, beside `merge_error_m` and
+`false_merges`, which are read without that fit); agents merged into the world frame, the worst
+agent's RMSE, ms per packet of the
 ingest loop (graph update included, estimator setup and model loading excluded) and, for `gpc`,
 the front-end's share. `reachable` is what the data can
 merge by this test (`range_linked`): the agents whose frames join the known-start agents' through
@@ -735,7 +737,8 @@ def bench_fleet(
                 reachable_from[tuple(known)] = _reachable(run, run_truth, known, cfg)
             reachable, reachable_scan, reachable_ranged = reachable_from[tuple(known)]
             rmse = rmse_m(trajectories, truth)
-            aligned = ape(trajectories, truth, alignment="fleet").fleet
+            aligned_ape = ape(trajectories, truth, alignment="fleet")
+            aligned, aligned_per_agent = aligned_ape.fleet, aligned_ape.per_agent
             per_agent = [v for v in rmse.per_agent_m.values() if v is not None]
             frontend = stats.get("frontend", {})
             errors = merge_errors(trajectories, truth)
@@ -758,6 +761,14 @@ def bench_fleet(
                     "worst_agent_rmse_m": max(per_agent, default=None),
                     # merges checked against the truth, unknown frames included (`merge_errors`)
                     "merge_error_m": {a: round(e, 3) for a, e in sorted(errors.items())},
+                    # the world-frame agents' RMSE after the fleet's one alignment (under
+                    # `rmse_aligned_m`): without a known start, the world is the first agent's
+                    # start, and its heading drift turns every agent (see the docstring)
+                    "merge_error_aligned_m": {
+                        a: round(v.rmse_m, 3)
+                        for a, v in sorted(aligned_per_agent.items())
+                        if v is not None
+                    },
                     "false_merges": sorted(a for a, e in errors.items() if e > FALSE_MERGE_M),
                     # is a merge as far off as its covariance says? (`latest_nees`)
                     "merged_nees": {a: round(v, 2) for a, v in sorted(nees.items())},

@@ -376,22 +376,37 @@ class GraphEstimator:
         here = {p.agent_id for p in ordered}
         moved = {a for a, log in self._agents.items() if log.last_applied_us == stamp_us}
         stamp_ranges, unsynchronised = self._stamp_ranges(ordered, here)
-        if self._fusion.two_way_ranges == "combine":
+        two_way = self._fusion.two_way_ranges
+        if two_way != "first":
             combined = combine_two_way_ranges(stamp_ranges)
             self._counts["ranges_two_way_combined"] += sum(r is None for r in combined)
         else:
             combined = list(stamp_ranges)
+        # "combine_after_fit": the merge fits read a combined range's first direction
+        fit_of = [
+            None if c is None or c is r or two_way != "combine_after_fit" else (r[2], r[3])
+            for c, r in zip(combined, stamp_ranges, strict=True)
+        ]
         ranges = [r for r in combined if r is not None]
+        fits = [f for c, f in zip(combined, fit_of, strict=True) if c is not None]
         together = (
             self._fusion.false_factor_fraction <= 0
             and not any(p.range_bearings or p.landmark_ranges for p in ordered)
             and all(a in moved and b in moved for a, b, _, _ in ranges)
         )
-        self._graph.add_step(self._graph.step_packets(stamp_s, rows, ranges if together else ()))
+        self._graph.add_step(
+            self._graph.step_packets(
+                stamp_s,
+                rows,
+                ranges if together else (),
+                fits if together and any(fits) else None,
+            )
+        )
         if together and unsynchronised:
             self._counts["ranges_unsynchronised"] += unsynchronised
         if not together:
-            kept = iter(combined)  # `_stamp_ranges`' order: packets, then each packet's ranges
+            # `_stamp_ranges`' order: packets, then each packet's ranges
+            kept = zip(combined, fit_of, strict=True)
             for p in ordered:
                 self._apply_inter_agent(p, stamp_s, here, kept)
         self._graph.update()
@@ -523,21 +538,23 @@ class GraphEstimator:
         p: MeasurementPacket,
         stamp_s: float,
         here: set[str],
-        kept: Iterator[tuple[str, str, float, float] | None],
+        kept: Iterator[tuple[tuple[str, str, float, float] | None, tuple[float, float] | None]],
     ) -> None:
         """One packet's inter-agent measurements, one call each; its ranges as `kept` (the
-        stamp's `_stamp_ranges`, two-way pairs combined) has them: None for a range combined into
-        an earlier one."""
+        stamp's `_stamp_ranges`, two-way pairs combined, each with what the merge fits read)
+        has them: None for a range combined into an earlier one."""
         if self._use_ranges:
             for r in p.ranges:
                 if r.to_agent not in here or r.to_agent not in self._agents:
                     self._counts["ranges_unsynchronised"] += 1
                     continue
-                one = next(kept)
+                one, fit = next(kept)
                 if one is None:
                     continue
                 _, _, range_m, sigma = one
-                outcome = self._graph.add_range(p.agent_id, r.to_agent, stamp_s, range_m, sigma)
+                outcome = self._graph.add_range(
+                    p.agent_id, r.to_agent, stamp_s, range_m, sigma, fit
+                )
                 if outcome != "thinned":
                     self._inject_false_factors(stamp_s, here)
         for rb in p.range_bearings:

@@ -98,6 +98,13 @@ def test_bench_fleet_reports_merges_and_ms_per_packet():
     assert 1 <= row["reachable"] <= 2
     # the identity is one of the fits: aligned to the truth the fleet is never farther off
     assert 0 <= row["rmse_aligned_m"] <= row["rmse_m"] + 1e-9
+    # each world agent's part of it: their root mean square is the fleet's aligned RMSE where
+    # the agents have as many poses (they do here: one odometry packet per step each)
+    parts = row["merge_error_aligned_m"]
+    assert set(parts) == {a for a in row["merge_error_m"]} and parts
+    assert np.sqrt(np.mean(np.square(list(parts.values())))) == pytest.approx(
+        row["rmse_aligned_m"], abs=2e-3
+    )
 
 
 @pytest.mark.parametrize("method", ["dead-reckoning", "uwb-cl"])

@@ -7,7 +7,7 @@ from scipy.stats import chi2
 from api.errors import GraphError, InputError
 from graph.config import GraphConfig
 from graph.fleet_graph import FleetGraph
-from graph.graph_state import export_state
+from graph.graph_state import _RANGE, export_state
 from graph.types import WORLD_FRAME, RelativePoseMeasurement
 
 TINY_COV = np.diag([1e-6, 1e-6, 1e-6])
@@ -312,6 +312,82 @@ def test_ranges_between_those_a_merge_fits_wait_and_are_committed_with_it() -> N
     assert restored.counts() == dense.counts()
     for agent in "ab":  # a restored iSAM2 is rebuilt from the factors: equal to rounding
         assert_poses_close(restored.trajectory(agent).xyt, dense.trajectory(agent).xyt, atol=1e-9)
+
+
+def test_the_range_merge_fits_read_a_range_s_fit_value_and_commit_the_range() -> None:
+    """`add_range(..., fit=(d, s))`: the merge fits read (d, s) while the frames differ, and the
+    factor is the range itself (`fusion.two_way_ranges = "combine_after_fit"`: a two-way pair's
+    mean committed, its first direction fitted). b's ranges to a carry noise of 0.1 m in each
+    direction. Fitting the first direction merges b on the ranges a graph of that direction
+    alone merges on, and it ends where a graph of the means alone ends, which merges sooner
+    (its sigma is 0.2 / sqrt 2). A state exported while the ranges wait keeps their fit values:
+    a graph restored from it ends the same."""
+    scenario = _b_drives_18_m_towards_a()
+    rng = np.random.default_rng(3)
+    stamps = scenario.stamps_s
+    true_m = np.hypot(*(scenario.truth["a"][:, :2] - scenario.truth["b"][:, :2]).T)
+    first_m = true_m + rng.normal(0.0, 0.2, len(stamps))
+    mean_m = 0.5 * (first_m + true_m + rng.normal(0.0, 0.2, len(stamps)))
+    sigma_mean_m = 0.2 / np.sqrt(2)
+
+    def new_graph() -> FleetGraph:
+        graph = FleetGraph(GraphConfig(**_one_range_every(0.3)))
+        graph.add_agent("a", scenario.truth["a"][0])
+        graph.add_agent("b")
+        return graph
+
+    def feed_steps(graph: FleetGraph, steps: range, kind: str) -> None:
+        for t in steps:
+            for agent in "ab":
+                graph.add_odometry(agent, float(stamps[t]), scenario.deltas[agent][t - 1], TINY_COV)
+            if true_m[t] >= 8.0:
+                continue
+            if kind == "first":
+                graph.add_range("a", "b", float(stamps[t]), first_m[t], 0.2)
+            elif kind == "mean":
+                graph.add_range("a", "b", float(stamps[t]), mean_m[t], sigma_mean_m)
+            else:
+                fit = (first_m[t], 0.2)
+                graph.add_range("a", "b", float(stamps[t]), mean_m[t], sigma_mean_m, fit)
+        graph.update()
+
+    graphs = {kind: new_graph() for kind in ("first", "mean", "fitted")}
+    everything = range(1, len(stamps))
+    for kind in ("first", "mean"):
+        feed_steps(graphs[kind], everything, kind)
+    half = 150  # in reach from step 121; the first direction merges later
+    feed_steps(graphs["fitted"], range(1, half), "fitted")
+    assert graphs["fitted"].merge_info("b").state == "unmerged"
+    state = export_state(graphs["fitted"])
+    graphs["restored"] = FleetGraph.from_state(state, config=graphs["fitted"].config)
+    assert state["version"] == 4 and len(state["pending_ranges"]) >= 5
+    # a version 3 state's rows have no fit values: its fits read the ranges themselves
+    old = {**state, "version": 3, "pending_ranges": [r[:6] for r in state["pending_ranges"]]}
+    waiting = FleetGraph.from_state(old, config=graphs["fitted"].config)._pending_ranges
+    assert [(r.fit_range_m, r.fit_sigma_m) for r in waiting] == [
+        (r[4], r[5]) for r in state["pending_ranges"]
+    ]
+    assert all(r[6] != r[4] for r in state["pending_ranges"])
+    for kind in ("fitted", "restored"):
+        feed_steps(graphs[kind], range(half, len(stamps)), "fitted")
+    merged_by = {kind: graph.merge_info("b").merged_by for kind, graph in graphs.items()}
+    assert merged_by["fitted"] == merged_by["restored"] == merged_by["first"]
+    assert merged_by["mean"] != merged_by["first"]  # the means alone merge on fewer
+    assert int(merged_by["mean"][0].split()[0]) < int(merged_by["first"][0].split()[0])
+    committed = {kind: _committed_ranges(graph) for kind, graph in graphs.items()}
+    assert len(committed["first"]) == len(committed["mean"]) > 60
+    np.testing.assert_array_equal(committed["fitted"], committed["mean"])  # the means
+    np.testing.assert_array_equal(committed["restored"], committed["mean"])
+    assert not np.isin(committed["fitted"], committed["first"]).any()
+    end = {kind: graph.latest_estimates()["b"].xyt for kind, graph in graphs.items()}
+    assert_poses_close(end["restored"], end["fitted"], atol=1e-9)
+
+
+def _committed_ranges(graph: FleetGraph) -> np.ndarray:
+    """The measured range_m of the graph's range factors, sorted."""
+    state = export_state(graph)
+    rows = zip(state["factor_ints"], state["factor_floats"], strict=True)
+    return np.sort([floats[0] for ints, floats in rows if ints[0] == _RANGE])
 
 
 @pytest.mark.parametrize("order", [("a", "b"), ("b", "a")])
