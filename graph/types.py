@@ -53,8 +53,11 @@ class StepPackets:
         agents = np.array(self.agents, dtype=np.int64, order="C")
         range_m = np.array(self.range_m, dtype=np.float64, order="C")
         sigma = np.array(self.range_sigma_m, dtype=np.float64, order="C")
-        fit_m = range_m if self.fit_range_m is None else np.array(self.fit_range_m, dtype=float)
-        fit_sigma = sigma if self.fit_range_sigma_m is None else np.array(self.fit_range_sigma_m)
+        # getattr: a snapshot written before the fit fields existed restores without them
+        # (`gpc_server.service.snapshot` sets the stored fields, then calls this)
+        fit_m, fit_sigma = (getattr(self, f, None) for f in ("fit_range_m", "fit_range_sigma_m"))
+        fit_m = range_m if fit_m is None else np.array(fit_m, dtype=np.float64)
+        fit_sigma = sigma if fit_sigma is None else np.array(fit_sigma, dtype=np.float64)
         if odometry.size == 0:
             odometry = odometry.reshape(0, 12)
         k, r = len(odometry), len(range_m)

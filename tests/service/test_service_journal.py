@@ -187,6 +187,33 @@ def test_a_snapshot_step_whose_arrays_do_not_fit_is_refused_before_it_reaches_co
         restore(fresh, msgpack.packb(doc, use_bin_type=True))
 
 
+def test_a_snapshot_written_before_the_steps_carried_fit_values_restores_the_same(
+    three_agent_fleet: RunLog,
+) -> None:
+    """Snapshots before session 28 store StepPackets without `fit_range_m` and
+    `fit_range_sigma_m`: such steps restore with the fits reading the ranges themselves, which
+    is what those graphs did, and the restored estimator is the captured one."""
+    est = fed("odom-range", three_agent_fleet, 30)
+    doc = msgpack.unpackb(capture(est))
+    steps = [
+        e["__tuple__"][1]["__tuple__"][0]
+        for e in doc["attrs"]["_graph"]["journal"]
+        if e["__tuple__"][0] == "add_step"
+    ]
+    ranged = [step for step in steps if step["fields"]["range_m"]["shape"][0] > 0]
+    assert ranged
+    for step in steps:
+        del step["fields"]["fit_range_m"], step["fields"]["fit_range_sigma_m"]
+    fresh = make_estimator("odom-range", three_agent_fleet.header.meta, GPCConfig())
+    restore(fresh, msgpack.packb(doc, use_bin_type=True))
+    restored = [e[1][0] for e in fresh._graph.journal() if e[0] == "add_step"]
+    assert sum(len(p.range_m) for p in restored) > 0
+    for packets in restored:
+        np.testing.assert_array_equal(packets.fit_range_m, packets.range_m)
+    for a, t in est.trajectories().items():
+        np.testing.assert_array_equal(fresh.trajectories()[a].xyt, t.xyt)
+
+
 @pytest.mark.parametrize("method", ["odom-range-icp"])
 def test_a_graph_fleet_restarts_from_its_snapshot_to_the_never_stopped_estimates(
     tmp_path: Path, three_agent_fleet: RunLog, method: str
