@@ -119,8 +119,9 @@ async def validation_error_handler(request: Request, exc: Exception) -> JSONResp
     assert isinstance(exc, RequestValidationError)
     problems = exc.errors()
     content_type = request.headers.get("content-type")
-    media = (content_type or "").split(";")[0].strip().lower()
-    if media != "application/json" and any(
+    main, _, sub = (content_type or "").split(";")[0].strip().lower().partition("/")
+    json_media = main == "application" and (sub == "json" or sub.endswith("+json"))  # FastAPI's
+    if not json_media and any(
         p.get("loc", ())[:1] == ("body",) and p.get("type") != "missing" for p in problems
     ):
         # FastAPI reads a body it does not take for JSON as text, and then finds no object in

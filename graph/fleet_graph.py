@@ -99,7 +99,10 @@ def _moved_frame_sigma_m(
 
 def _checked_fit(fit: tuple[float, float]) -> tuple[float, float]:
     """A range's (fit_range_m, fit_sigma_m) (`FleetGraph.add_range`), checked."""
-    range_m, sigma_m = (float(v) for v in fit)
+    try:
+        range_m, sigma_m = (float(v) for v in fit)
+    except (TypeError, ValueError):
+        range_m = sigma_m = math.nan
     if not (math.isfinite(range_m) and math.isfinite(sigma_m) and sigma_m > 0):
         raise InputError(
             f"a range's fit value {fit!r}: (range_m, sigma_m), finite, with sigma_m > 0"
@@ -629,6 +632,8 @@ class FleetGraph:
         is decided first and journaled inline (a pair has a previous range only if both agents
         exist and differ, so nothing below could raise).
         """
+        if fit is not None:
+            _checked_fit(fit)  # before anything changes, thinned or not
         agents = self._agents
         a, b = agents.get(agent_a), agents.get(agent_b)
         if a is not None and b is not None:
@@ -668,10 +673,10 @@ class FleetGraph:
                 f"range {agent_a!r}-{agent_b!r} at {stamp_s} s: both agents need odometry up to "
                 "that stamp first (add_odometry for every agent, then the ranges)"
             )
-        last = self._state.last_range_us
-        last[a.index, b.index] = last[b.index, a.index] = stamp_us
         sigma = sigma_m if sigma_m is not None else self.config.range_sigma_m
         fit_m, fit_sigma = (range_m, sigma) if fit is None else _checked_fit(fit)
+        last = self._state.last_range_us
+        last[a.index, b.index] = last[b.index, a.index] = stamp_us
         return self._range_at(a, b, stamp_us, key_a, key_b, range_m, sigma, fit_m, fit_sigma)
 
     def _range_at(

@@ -553,6 +553,8 @@ def _pending_range(
     fits read the range itself)."""
     from graph.fleet_graph import _PendingRange
 
+    if len(fit) not in (0, 2):
+        raise GraphStateError(f"a buffered range of {6 + len(fit)} values (6 or 8 expected)")
     fit_m, fit_sigma = fit if fit else (range_m, sigma_m)
     return _PendingRange(
         a, b, int(key_a), int(key_b), float(range_m), float(sigma_m), float(fit_m), float(fit_sigma)

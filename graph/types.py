@@ -76,7 +76,11 @@ class StepPackets:
             raise ValueError("range_sigma_m must be positive and finite")
         if fit_m.shape != range_m.shape or fit_sigma.shape != range_m.shape:
             raise ValueError(f"fit_range_m and fit_range_sigma_m must be ({r},) as range_m")
-        if not np.isfinite(fit_m).all() or not (fit_sigma > 0).all():
+        if (
+            not np.isfinite(fit_m).all()
+            or not (fit_sigma > 0).all()
+            or not np.isfinite(fit_sigma).all()
+        ):
             raise ValueError("fit ranges must be finite, their sigmas positive and finite")
         for name, value in (
             ("stamp_s", float(self.stamp_s)),

@@ -149,3 +149,21 @@ def test_laser_slam_on_the_first_2000_intel_scans_beats_its_wheels_and_scan_matc
     slam, dr = error("laser-slam"), error("dead-reckoning")
     assert inside.sum() > 200
     assert slam < 0.2 * dr and slam < 0.1
+
+
+def test_the_real_log_of_bench_frontend_is_checked_whole(tmp_path):
+    """`--real` names a CARMEN log whose folder holds its scans and its relations; each missing
+    part is named before the benchmark's minutes of simulated pairs."""
+    from gpc_server.frontend.bench import real_log_name
+
+    cfg = GPCConfig(data_dir=tmp_path)
+    (tmp_path / "lab").mkdir()
+    with pytest.raises(DatasetError, match="lab.relations not found"):
+        real_log_name("carmen:lab", cfg)
+    (tmp_path / "lab" / "lab.relations").write_text("")
+    with pytest.raises(DatasetError, match="neither lab.scans_odom.txt.gz nor lab.sort.bag"):
+        real_log_name("lab", cfg)
+    (tmp_path / "lab" / "lab.sort.bag").write_bytes(b"")
+    assert real_log_name("lab", cfg) == real_log_name("carmen:lab", cfg) == "lab"
+    with pytest.raises(DatasetError, match="carmen:NAME"):
+        real_log_name("mrclam:1", cfg)

@@ -23,7 +23,7 @@ def _public(fleet: FleetSession, agent_id: str) -> AgentPublic:
     "",
     status_code=status.HTTP_201_CREATED,
     response_model=AgentPublic,
-    responses=errors(400, 401, 403, 404, 409, 422),
+    responses=errors(400, 401, 403, 404, 409, 415, 422),
 )
 def register_agent(body: AgentCreate, fleet: FleetDep, response: Response) -> AgentPublic:
     """Register an agent before its first packet. Registering the same spec again answers 200;

@@ -16,7 +16,7 @@ router = APIRouter(prefix="/v1/fleets", tags=["fleets"])
     status_code=status.HTTP_201_CREATED,
     response_model=FleetCreated,
     responses={
-        **errors(400, 401, 403, 422),
+        **errors(400, 401, 403, 415, 422),
         200: {"model": FleetCreated, "description": "replayed"},
     },
 )

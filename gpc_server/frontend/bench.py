@@ -239,9 +239,16 @@ def real_log_name(name: str, cfg: GPCConfig) -> str:
             f"--real {name!r}: the real pairs come from a CARMEN log with Kummerle relations, "
             "carmen:NAME (e.g. carmen:intel), or none"
         )
-    relations = log_dir(log_name, cfg) / f"{log_name}.relations"
+    folder = log_dir(log_name, cfg)
+    relations, text, bag = (
+        folder / f"{log_name}{ext}" for ext in (".relations", ".scans_odom.txt.gz", ".sort.bag")
+    )
     if not relations.is_file():
         raise DatasetError(f"{relations} not found: the benchmark needs the relations of {name}")
+    if not (text.is_file() or bag.is_file()):
+        raise DatasetError(
+            f"{folder} holds neither {text.name} nor {bag.name}: the scans of {name}"
+        )
     return log_name
 
 
@@ -355,8 +362,9 @@ def bench_frontend(
     last scan the fine-tune used, when it used this log (else all of them)."""
     cal = Calibrator(model=model, seed=settings.seed)
     result = FrontendBench(settings=dict(settings.__dict__))
-    if settings.real:
-        real_log_name(settings.real, cfg)  # before the simulated pairs, not after them
+    # the real log, checked before the simulated pairs, not after them; named as a fine-tune
+    # names the log it used (`trainer.py`: carmen:NAME)
+    real = f"carmen:{real_log_name(settings.real, cfg)}" if settings.real else None
     started = time.perf_counter()
     result.gpc, result.scancontext = bench_sim(cal, settings)
     log.info("simulated pairs done in %.0f s", time.perf_counter() - started)
@@ -365,7 +373,7 @@ def bench_frontend(
         result.lidar3d = bench_lidar3d(cal, settings)
     if settings.real:
         after = 0
-        if adapted is not None and adapted[1].get("adapted_on") == settings.real:
+        if adapted is not None and adapted[1].get("adapted_on") in (settings.real, real):
             after = int(adapted[1]["until_index"])
         result.real = bench_real(cal, settings.real, cfg, settings, after_index=after)
         if adapted is not None:

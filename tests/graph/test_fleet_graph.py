@@ -383,6 +383,20 @@ def test_the_range_merge_fits_read_a_range_s_fit_value_and_commit_the_range() ->
     assert_poses_close(end["restored"], end["fitted"], atol=1e-9)
 
 
+def test_a_range_with_a_bad_fit_value_is_refused_before_anything_changes() -> None:
+    """A refused range leaves the pair's thinning as it was: the same range without the bad
+    fit value is then kept, not thinned."""
+    graph = FleetGraph()
+    graph.add_agent("a", np.zeros(3))
+    graph.add_agent("b")
+    for agent in "ab":
+        graph.add_odometry(agent, 0.1, np.array([0.1, 0.0, 0.0]), TINY_COV)
+    for bad in ((3.0, -1.0), (np.nan, 0.1), (3.0, np.inf), (3.0,)):
+        with pytest.raises(InputError, match="fit value"):
+            graph.add_range("a", "b", 0.1, 3.0, 0.1, bad)  # type: ignore[arg-type]
+    assert graph.add_range("a", "b", 0.1, 3.0, 0.1) == "buffered"
+
+
 def _committed_ranges(graph: FleetGraph) -> np.ndarray:
     """The measured range_m of the graph's range factors, sorted."""
     state = export_state(graph)

@@ -207,6 +207,10 @@ def test_fastapis_own_checks_answer_the_one_error_body(
         r = app_client.post("/v1/fleets", content=b'{"method": "gpc"}', headers=sent)
         assert r.status_code == 415 and r.json()["error"] == "UnsupportedMediaType", r.text
         assert "application/json" in r.json()["detail"]
+    for content_type in ("application/merge-patch+json", "application/json; charset=utf-8"):
+        sent = {**admin_headers, "Content-Type": content_type}  # JSON to FastAPI: 422, not 415
+        r = app_client.post("/v1/fleets", content=b'{"method": 7}', headers=sent)
+        assert r.status_code == 422 and r.json()["error"] == "RequestValidationError", r.text
     r = app_client.post("/v1/fleets", headers=admin_headers)  # no body at all: the field named
     assert r.status_code == 422 and r.json()["error"] == "RequestValidationError", r.text
     fid, token = fleet
