@@ -218,3 +218,74 @@ def align_frames_from_ranges(
     return RangeAlignment(
         T_A_B=T, cov_xyt=cov, rms_whitened=rms, runner_up_gap=runner_up_gap, n_ranges=len(ranges_m)
     )
+
+
+@dataclass(frozen=True)
+class DriftAwareAlignment:
+    """T_A_B from ranges whose endpoints are uncertain, and correlated: the positions of an
+    agent's path in its own frame share its dead-reckoning error. `cov_xyt` is T_A_B's
+    right-perturbation covariance at B's origin, `chi2` the ranges' residuals against their
+    whole covariance (expected: n_ranges - 3 where the model holds)."""
+
+    T_A_B: gtsam.Pose2
+    cov_xyt: np.ndarray
+    chi2: float
+    n_ranges: int
+
+    def point_sigma_m(self, p_b: np.ndarray) -> float:
+        return point_sigma_m(self.cov_xyt, p_b)
+
+
+def align_frames_from_ranges_gls(
+    p_a: np.ndarray,
+    cov_p_a: np.ndarray,
+    p_b: np.ndarray,
+    cov_p_b: np.ndarray,
+    ranges_m: np.ndarray,
+    sigmas_m: np.ndarray,
+    start: gtsam.Pose2,
+    iterations: int = 20,
+) -> DriftAwareAlignment:
+    """Generalised least squares of eq. (3) for T_A_B, from `start` (a rigid fit's answer).
+
+    `align_frames_from_ranges` takes p_a and p_b as exact. Here they carry their joint
+    covariances (2n, 2n), row pairs in the order of the ranges (x, y of range k at 2k, 2k + 1;
+    a position ranged twice appears twice, its rows equal): in the graph the marginals of the
+    two frames' keyframes, B's in its own frame, which hold its dead reckoning since its
+    origin. Linearised at T, residual r_k = |p_a_k - T p_b_k| - d_k has covariance
+    S = diag(sigma^2) + J_a C_a J_a^T + J_b C_b J_b^T, and Gauss-Newton minimises r^T S^-1 r.
+    With C_a = C_b = 0 it is the rigid fit. Radio mixed 10001's a4 at the run's end (`gpc
+    bench placement --graph-fit`, docs/frontend.md, session 28), all 301 ranges the graph holds:
+    the rigid fit is 3.13 m and 19.5 degrees off where a4 ranged at sigmas of 0.30 m and 0.036
+    rad, inside the merge gates; this one 0.18 m and 1.4 degrees off at 0.74 m and 0.089 rad,
+    chi2 / n 0.93."""
+    p_a, p_b = np.asarray(p_a, float), np.asarray(p_b, float)
+    ranges_m, sigmas_m = np.asarray(ranges_m, float), np.asarray(sigmas_m, float)
+    n = len(ranges_m)
+    ones = np.ones(n)
+    x = np.array([start.x(), start.y(), start.theta()])
+    for _ in range(iterations):
+        c, s = np.cos(x[2]), np.sin(x[2])
+        rot = np.array([[c, -s], [s, c]])
+        r = _range_residuals(x, p_a, p_b, ranges_m, ones)
+        J_T = _range_jacobian(x, p_a, p_b, ranges_m, ones)
+        unit = J_T[:, :2]  # (T p_b - p_a) / |.|: r grows with T p_b, shrinks with p_a
+        J_a = np.zeros((n, 2 * n))
+        J_b = np.zeros((n, 2 * n))
+        rows = np.arange(n)
+        J_a[rows, 2 * rows], J_a[rows, 2 * rows + 1] = -unit[:, 0], -unit[:, 1]
+        along_b = unit @ rot  # d r / d p_b = unit^T R
+        J_b[rows, 2 * rows], J_b[rows, 2 * rows + 1] = along_b[:, 0], along_b[:, 1]
+        S = np.diag(sigmas_m**2) + J_a @ cov_p_a @ J_a.T + J_b @ cov_p_b @ J_b.T
+        S_inv_J = np.linalg.solve(S, J_T)
+        information = J_T.T @ S_inv_J
+        step = -np.linalg.solve(information, S_inv_J.T @ r)
+        x = x + step
+        if np.abs(step).max() < 1e-10:
+            break
+    r = _range_residuals(x, p_a, p_b, ranges_m, ones)
+    T = gtsam.Pose2(x[0], x[1], x[2])
+    cov = right_cov_from_xyt_cov(T, np.linalg.inv(information))
+    return DriftAwareAlignment(
+        T_A_B=T, cov_xyt=cov, chi2=float(r @ np.linalg.solve(S, r)), n_ranges=n
+    )

@@ -96,3 +96,26 @@ def test_the_cli_prints_the_bound(tmp_path: Path) -> None:
         timeout=300,
     )
     assert bad.returncode != 0 and "agent 'zz'" in bad.stderr
+
+
+def test_the_graph_fit_of_an_unmerged_frame_reads_the_graphs_own_ranges() -> None:
+    """`graph_frame_fit` (`gpc bench placement --graph-fit`): after 10 s a2 is still in its own
+    frame with 101 ranges to the world. The drift-aware fit counts its dead reckoning, so it is
+    less sure than the rigid fit of the same ranges, and its residuals match their covariance."""
+    from gpc_server.bench.placement import graph_frame_fit
+
+    cfg = GPCConfig()
+    run = load_dataset(
+        "sim:world=indoor,sensor=radio,agents=3,steps=100,known_start=first,seed=1", cfg
+    )
+    fit = graph_frame_fit(run, "a2", cfg)
+    assert fit["frame"] == "start:a2" and fit["ranges"] == 101
+    rigid, gls = fit["rigid"], fit["drift_aware"]
+    assert gls["sigma_at_centroid_m"] > rigid["sigma_at_centroid_m"]
+    assert gls["sigma_theta_rad"] > rigid["sigma_theta_rad"]
+    assert 0.8 < gls["chi2_per_range"] < 1.25
+    assert gls["error_at_centroid_m"] < 3 * gls["sigma_at_centroid_m"]
+    with pytest.raises(InputError, match="merged into the world"):
+        graph_frame_fit(run, "a0", cfg)
+    with pytest.raises(InputError, match="no fleet graph"):
+        graph_frame_fit(run, "a2", cfg, method="dead-reckoning")

@@ -188,3 +188,99 @@ def placement_bound(
         sigma_theta_rad=np.array(sigma_theta),
         gate_sigma_m=cfg.graph.range_merge_max_sigma_m,
     )
+
+
+def graph_frame_fit(run: RunLog, agent: str, cfg: GPCConfig, method: str = "gpc") -> dict[str, Any]:
+    """What the graph's own data say of `agent`'s frame at the run's end, where it is still
+    unmerged: every range the graph holds between that frame and the world (the merge buffer,
+    the ranges between its fits and those pushed out of it, as committed), the positions at
+    their keyframes as the graph estimates them, and their joint marginals. Two fits of
+    T_world_frame: the rigid one (`gating.align_frames_from_ranges`, the positions exact) and
+    the drift-aware one (`gating.align_frames_from_ranges_gls`, from the rigid answer), each
+    against the truth (the frame's origin is the agent's first keyframe) at the frame's ranged
+    centroid, where the merge gates read the sigma."""
+    from gpc_server.methods import make_estimator
+    from graph import gating
+    from graph.types import WORLD_FRAME
+
+    est = make_estimator(method, run.header.meta, cfg)
+    for spec in run.header.agents:
+        est.add_agent(spec)
+    for p in run.packets:
+        est.ingest(p)
+    graph = getattr(est, "_graph", None)  # a bench reads the graph's buffers
+    if graph is None:
+        raise InputError(f"method {method!r} has no fleet graph: name a graph method (gpc)")
+    graph.update()
+    agents = graph._agents
+    if agent not in agents:
+        raise InputError(f"agent {agent!r}: the run has {', '.join(sorted(agents))}")
+    frame = agents[agent].frame
+    if frame == WORLD_FRAME:
+        raise InputError(f"{agent} merged into the world during the run: nothing left to fit")
+    held = graph._pending_ranges + graph._unfitted_ranges + graph._overflow_ranges
+    ranges = [
+        r
+        for r in held
+        if {agents[r.agent_a].frame, agents[r.agent_b].frame} == {WORLD_FRAME, frame}
+    ]
+    if len(ranges) < 3:
+        raise InputError(f"{agent}'s frame holds {len(ranges)} ranges with the world: too few")
+    isam = graph._isam
+
+    def sides(r: Any) -> tuple[int, int]:
+        return (r.key_a, r.key_b) if agents[r.agent_a].frame == WORLD_FRAME else (r.key_b, r.key_a)
+
+    def positions(keys: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 2) world-axis positions of the keys in order and their joint covariance (2n, 2n)."""
+        unique = list(dict.fromkeys(keys))
+        poses = [isam.calculateEstimatePose2(k) for k in unique]
+        joint = isam.jointMarginalCovariance(gtsam.KeyVector(unique)).fullMatrix()
+        rot = [p.rotation().matrix() for p in poses]  # body-frame marginals to the frame's axes
+        at = [unique.index(k) for k in keys]
+        cov = np.zeros((2 * len(keys), 2 * len(keys)))
+        for i, u in enumerate(at):
+            for j, v in enumerate(at):
+                block = joint[3 * u : 3 * u + 2, 3 * v : 3 * v + 2]
+                cov[2 * i : 2 * i + 2, 2 * j : 2 * j + 2] = rot[u] @ block @ rot[v].T
+        return np.array([[poses[u].x(), poses[u].y()] for u in at]), cov
+
+    p_a, cov_a = positions([sides(r)[0] for r in ranges])
+    p_b, cov_b = positions([sides(r)[1] for r in ranges])
+    ranges_m = np.array([r.range_m for r in ranges])
+    sigmas_m = np.array([r.sigma_m for r in ranges])
+    rigid = gating.align_frames_from_ranges(p_a, p_b, ranges_m, sigmas_m)
+    gls = gating.align_frames_from_ranges_gls(
+        p_a, cov_a, p_b, cov_b, ranges_m, sigmas_m, rigid.T_A_B
+    )
+    origin_s = agents[agent].keyframe_stamps_us[0] * 1e-6
+    truth = run.truth_trajectories()[agent]
+    T_true = gtsam.Pose2(*truth.xyt[truth.nearest_index(origin_s)])
+    centroid = p_b.mean(axis=0)
+
+    def scored(T: gtsam.Pose2, cov_xyt: np.ndarray) -> dict[str, float]:
+        off = T.transformFrom(gtsam.Point2(*centroid)) - T_true.transformFrom(
+            gtsam.Point2(*centroid)
+        )
+        return {
+            "error_at_centroid_m": round(float(np.hypot(*off)), 4),
+            "heading_error_deg": round(float(np.degrees(abs(T_true.between(T).theta()))), 3),
+            "sigma_at_centroid_m": round(gating.point_sigma_m(cov_xyt, centroid), 4),
+            "sigma_theta_rad": round(float(np.sqrt(cov_xyt[2, 2])), 4),
+        }
+
+    return {
+        "agent": agent,
+        "frame": frame,
+        "ranges": len(ranges),
+        "rigid": {
+            **scored(rigid.T_A_B, rigid.cov_xyt),
+            "rms_whitened": round(rigid.rms_whitened, 3),
+        },
+        "drift_aware": {
+            **scored(gls.T_A_B, gls.cov_xyt),
+            "chi2_per_range": round(gls.chi2 / len(ranges), 3),
+        },
+        "gate_sigma_m": cfg.graph.range_merge_max_sigma_m,
+        "gate_sigma_rad": cfg.graph.range_merge_max_sigma_rad,
+    }

@@ -132,21 +132,32 @@ def placement(
         typer.Option(help="keep one range per pair per this many s (default: the graph's)"),
     ] = None,
     until_s: Annotated[float | None, typer.Option(help="only packets up to this stamp")] = None,
+    graph_fit: Annotated[
+        bool,
+        typer.Option(
+            "--graph-fit",
+            help="also run gpc and fit the agent's frame, if unmerged at the end, on the "
+            "graph's own estimates: rigid and drift-aware (under graph_fit)",
+        ),
+    ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
     config: ConfigOpt = None,
 ) -> None:
     """The best an agent's ranges and odometry can place it (the others at their truth).
 
     Position error and sigma over the agent's poses, against the graph's range-merge gate
-    (`gpc_server/bench/placement.py`).
+    (`gpc_server/bench/placement.py`); with --graph-fit, what the graph's own data say of the
+    agent's frame at the run's end (`graph_frame_fit`).
 
     \b
     Examples:
       gpc bench placement --agent a4 --seed 10001 \\
         --spec world=mixed,sensor=radio,agents=6,steps=300,known_start=first --json
       gpc bench placement --agent a1 --to a0,a2 --range-interval-s 0.5 --json
+      gpc bench placement --agent a4 --seed 10001 --graph-fit \\
+        --spec world=mixed,sensor=radio,agents=6,steps=300,known_start=first --json
     """
-    from gpc_server.bench.placement import placement_bound
+    from gpc_server.bench.placement import graph_frame_fit, placement_bound
     from gpc_server.datasets import load_dataset
 
     try:
@@ -161,6 +172,8 @@ def placement(
             range_interval_s=range_interval_s,
             until_s=until_s,
         ).to_json()
+        if graph_fit:
+            result["graph_fit"] = graph_frame_fit(run, agent, cfg)
     except (GPCError, ValueError) as exc:
         fail(exc)
     out = {"spec": spec, "seed": seed, **result}

@@ -105,3 +105,61 @@ def test_variance_factor_reads_the_noise_the_sigmas_leave_out() -> None:
             out.append(gating.align_frames_from_ranges(p_a, p_b, noisy, sigmas).variance_factor)
     assert np.median(honest) < 1.3
     assert 6.0 < np.median(hidden) < 12.0
+
+
+def _drifting_pair(seed: int, n: int = 40, step_sigma_m: float = 0.03):
+    """A circles the origin (its positions exact); B walks a line in its own frame, its
+    positions off by a random walk of `step_sigma_m` per range (dead reckoning), whose
+    covariance is q^2 min(k, l) I; ranges with sigma 0.05 m. Returns the fit's inputs, the
+    true T_A_B and B's covariance."""
+    import gtsam
+
+    rng = np.random.default_rng(seed)
+    T = gtsam.Pose2(3.0, -2.0, 0.7)
+    k = np.arange(1, n + 1)
+    angle = k * 2 * np.pi / n
+    p_a = np.column_stack([8 * np.cos(angle), 8 * np.sin(angle)])
+    p_b_true = np.column_stack([0.3 * k, 0.1 * k])
+    world_b = np.array([T.transformFrom(gtsam.Point2(*p)) for p in p_b_true])
+    sigmas = np.full(n, 0.05)
+    ranges = np.linalg.norm(p_a - world_b, axis=1) + rng.normal(0, sigmas)
+    p_b = p_b_true + np.cumsum(rng.normal(0, step_sigma_m, (n, 2)), axis=0)
+    cov_b = np.kron(step_sigma_m**2 * np.minimum.outer(k, k), np.eye(2))
+    return p_a, p_b, ranges, sigmas, T, cov_b
+
+
+def test_the_drift_aware_fit_without_position_covariance_is_the_rigid_fit() -> None:
+    p_a, p_b, ranges, sigmas, _, _ = _drifting_pair(0)
+    rigid = gating.align_frames_from_ranges(p_a, p_b, ranges, sigmas)
+    zero = np.zeros((2 * len(ranges), 2 * len(ranges)))
+    gls = gating.align_frames_from_ranges_gls(p_a, zero, p_b, zero, ranges, sigmas, rigid.T_A_B)
+    np.testing.assert_allclose(
+        [gls.T_A_B.x(), gls.T_A_B.y(), gls.T_A_B.theta()],
+        [rigid.T_A_B.x(), rigid.T_A_B.y(), rigid.T_A_B.theta()],
+        atol=1e-7,
+    )
+    np.testing.assert_allclose(gls.cov_xyt, rigid.cov_xyt, rtol=1e-5, atol=1e-12)
+    assert gls.chi2 == pytest.approx(rigid.rms_whitened**2 * len(ranges), rel=1e-6)
+
+
+def test_the_drift_aware_fit_is_consistent_where_the_rigid_fit_is_overconfident() -> None:
+    """Over seeded drifting pairs the GLS fit's NEES of T_A_B averages 3 and its chi-square
+    n - 3; the rigid fit of the same ranges, which takes B's drifted path as exact, reads a
+    NEES many times 3 (the overconfidence that made dense rigid fits merge falsely, session 13)."""
+    import gtsam
+
+    nees_gls, nees_rigid, chi2s = [], [], []
+    for seed in range(200):
+        p_a, p_b, ranges, sigmas, T, cov_b = _drifting_pair(seed)
+        rigid = gating.align_frames_from_ranges(p_a, p_b, ranges, sigmas, starts=4)
+        zero = np.zeros_like(cov_b)
+        gls = gating.align_frames_from_ranges_gls(
+            p_a, zero, p_b, cov_b, ranges, sigmas, rigid.T_A_B
+        )
+        for fit, out in ((gls, nees_gls), (rigid, nees_rigid)):
+            e = gtsam.Pose2.Logmap(T.between(fit.T_A_B))
+            out.append(float(e @ np.linalg.solve(fit.cov_xyt, e)))
+        chi2s.append(gls.chi2)
+    assert 2.5 < np.mean(nees_gls) < 3.5, np.mean(nees_gls)
+    assert np.mean(chi2s) == pytest.approx(40 - 3, rel=0.1)
+    assert np.mean(nees_rigid) > 3 * 3.0, np.mean(nees_rigid)
