@@ -166,18 +166,25 @@ def test_a_journal_that_does_not_replay_falls_back_with_the_reason(
         restore(fresh, msgpack.packb(doc, use_bin_type=True))
 
 
-def test_a_snapshot_step_whose_arrays_do_not_fit_is_refused_before_it_reaches_compiled_code(
-    three_agent_fleet: RunLog,
-) -> None:
-    """`FleetGraph.add_step` hands its packets' arrays to compiled code unchecked: a snapshot
-    must not smuggle in arrays that StepPackets did not check (here odometry flattened)."""
-    est = fed("odom-range", three_agent_fleet, 30)
+def _snapshot_steps(run: RunLog) -> tuple[Any, dict[str, Any], list[dict[str, Any]]]:
+    """An odom-range estimator fed 30 packets, its snapshot as plain data, and the encoded
+    StepPackets of its graph's journal (each a `{"__dc__", "fields"}` node, edited in place)."""
+    est = fed("odom-range", run, 30)
     doc = msgpack.unpackb(capture(est))
     steps = [
         e["__tuple__"][1]["__tuple__"][0]
         for e in doc["attrs"]["_graph"]["journal"]
         if e["__tuple__"][0] == "add_step"
     ]
+    return est, doc, steps
+
+
+def test_a_snapshot_step_whose_arrays_do_not_fit_is_refused_before_it_reaches_compiled_code(
+    three_agent_fleet: RunLog,
+) -> None:
+    """`FleetGraph.add_step` hands its packets' arrays to compiled code unchecked: a snapshot
+    must not smuggle in arrays that StepPackets did not check (here odometry flattened)."""
+    est, doc, steps = _snapshot_steps(three_agent_fleet)
     steps = [step for step in steps if step["fields"]["odometry"]["shape"][0] > 0]
     assert steps and steps[0]["__dc__"] == "graph.types:StepPackets"
     odometry = steps[0]["fields"]["odometry"]
@@ -193,13 +200,7 @@ def test_a_snapshot_written_before_the_steps_carried_fit_values_restores_the_sam
     """Snapshots before session 28 store StepPackets without `fit_range_m` and
     `fit_range_sigma_m`: such steps restore with the fits reading the ranges themselves, which
     is what those graphs did, and the restored estimator is the captured one."""
-    est = fed("odom-range", three_agent_fleet, 30)
-    doc = msgpack.unpackb(capture(est))
-    steps = [
-        e["__tuple__"][1]["__tuple__"][0]
-        for e in doc["attrs"]["_graph"]["journal"]
-        if e["__tuple__"][0] == "add_step"
-    ]
+    est, doc, steps = _snapshot_steps(three_agent_fleet)
     ranged = [step for step in steps if step["fields"]["range_m"]["shape"][0] > 0]
     assert ranged
     for step in steps:
