@@ -231,6 +231,7 @@ class DriftAwareAlignment:
     cov_xyt: np.ndarray
     chi2: float
     n_ranges: int
+    converged: bool  # the Gauss-Newton steps fell below 1e-10 within the iterations
 
     def point_sigma_m(self, p_b: np.ndarray) -> float:
         return point_sigma_m(self.cov_xyt, p_b)
@@ -263,8 +264,10 @@ def align_frames_from_ranges_gls(
     ranges_m, sigmas_m = np.asarray(ranges_m, float), np.asarray(sigmas_m, float)
     n = len(ranges_m)
     ones = np.ones(n)
-    x = np.array([start.x(), start.y(), start.theta()])
-    for _ in range(iterations):
+    rows = np.arange(n)
+
+    def linearised(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(r, J_T, S) at x: the residuals, their Jacobian in (tx, ty, theta), their covariance."""
         c, s = np.cos(x[2]), np.sin(x[2])
         rot = np.array([[c, -s], [s, c]])
         r = _range_residuals(x, p_a, p_b, ranges_m, ones)
@@ -272,20 +275,29 @@ def align_frames_from_ranges_gls(
         unit = J_T[:, :2]  # (T p_b - p_a) / |.|: r grows with T p_b, shrinks with p_a
         J_a = np.zeros((n, 2 * n))
         J_b = np.zeros((n, 2 * n))
-        rows = np.arange(n)
         J_a[rows, 2 * rows], J_a[rows, 2 * rows + 1] = -unit[:, 0], -unit[:, 1]
         along_b = unit @ rot  # d r / d p_b = unit^T R
         J_b[rows, 2 * rows], J_b[rows, 2 * rows + 1] = along_b[:, 0], along_b[:, 1]
         S = np.diag(sigmas_m**2) + J_a @ cov_p_a @ J_a.T + J_b @ cov_p_b @ J_b.T
+        return r, J_T, S
+
+    x = np.array([start.x(), start.y(), start.theta()])
+    converged = False
+    for _ in range(iterations):
+        r, J_T, S = linearised(x)
         S_inv_J = np.linalg.solve(S, J_T)
-        information = J_T.T @ S_inv_J
-        step = -np.linalg.solve(information, S_inv_J.T @ r)
+        step = -np.linalg.solve(J_T.T @ S_inv_J, S_inv_J.T @ r)
         x = x + step
         if np.abs(step).max() < 1e-10:
+            converged = True
             break
-    r = _range_residuals(x, p_a, p_b, ranges_m, ones)
+    r, J_T, S = linearised(x)  # the covariance and chi-square at the answer
     T = gtsam.Pose2(x[0], x[1], x[2])
-    cov = right_cov_from_xyt_cov(T, np.linalg.inv(information))
+    cov = right_cov_from_xyt_cov(T, np.linalg.inv(J_T.T @ np.linalg.solve(S, J_T)))
     return DriftAwareAlignment(
-        T_A_B=T, cov_xyt=cov, chi2=float(r @ np.linalg.solve(S, r)), n_ranges=n
+        T_A_B=T,
+        cov_xyt=cov,
+        chi2=float(r @ np.linalg.solve(S, r)),
+        n_ranges=n,
+        converged=converged,
     )

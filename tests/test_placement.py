@@ -119,3 +119,28 @@ def test_the_graph_fit_of_an_unmerged_frame_reads_the_graphs_own_ranges() -> Non
         graph_frame_fit(run, "a0", cfg)
     with pytest.raises(InputError, match="no fleet graph"):
         graph_frame_fit(run, "a2", cfg, method="dead-reckoning")
+
+
+def test_position_cov_moves_each_body_frame_block_to_the_frames_axes() -> None:
+    """GTSAM's Pose2 marginals are right perturbations, T Exp(xi): a small xi moves the position
+    by R xi_xy (checked on gtsam itself), so two poses' joint position covariance is
+    R_i C_ij R_j^T, cross terms included."""
+    import gtsam
+
+    from gpc_server.bench.placement import position_cov
+
+    poses = np.array([[1.0, 2.0, 0.7], [-3.0, 0.5, -2.2]])
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(6, 6))
+    joint = A @ A.T
+    for xyt in poses:  # the convention, on gtsam: d position / d xi_xy = R
+        T, eps = gtsam.Pose2(*xyt), 1e-7
+        moved = [(T.retract(eps * e).translation() - T.translation()) / eps for e in np.eye(3)]
+        c, s = np.cos(xyt[2]), np.sin(xyt[2])
+        np.testing.assert_allclose(np.array(moved).T, [[c, -s, 0], [s, c, 0]], atol=1e-6)
+    cov = position_cov(poses, joint)
+    for i, j in ((0, 0), (0, 1), (1, 1)):
+        ci, si, cj, sj = (f(poses[k, 2]) for k in (i, j) for f in (np.cos, np.sin))
+        R_i, R_j = np.array([[ci, -si], [si, ci]]), np.array([[cj, -sj], [sj, cj]])
+        want = R_i @ joint[3 * i : 3 * i + 2, 3 * j : 3 * j + 2] @ R_j.T
+        np.testing.assert_allclose(cov[2 * i : 2 * i + 2, 2 * j : 2 * j + 2], want, atol=1e-12)

@@ -35,6 +35,7 @@ from gpc_server.methods.graph_method import combine_two_way_ranges
 from gpc_server.odometry import odometry_increment
 from gpc_server.runlog import RunLog
 from graph import factors
+from graph.lie import as_xyt
 
 _PCTS = (10, 50, 90)
 
@@ -190,6 +191,23 @@ def placement_bound(
     )
 
 
+def position_cov(poses_xyt: np.ndarray, joint_cov: np.ndarray) -> np.ndarray:
+    """Joint covariance (2n, 2n) of n poses' positions in their frame's axes, from the poses
+    (n, 3) and their joint marginal (3n, 3n) in GTSAM's convention: each pose's block is in
+    its body frame, T Exp(xi), so its position moves by R xi_xy, and the (i, j) block of the
+    positions is R_i C_ij R_j^T."""
+    n = len(poses_xyt)
+    c, s = np.cos(poses_xyt[:, 2]), np.sin(poses_xyt[:, 2])
+    big = np.zeros((2 * n, 3 * n))
+    for i in range(n):
+        big[2 * i : 2 * i + 2, 3 * i : 3 * i + 2] = [[c[i], -s[i]], [s[i], c[i]]]
+    return big @ joint_cov @ big.T
+
+
+def _xy_rows(at: list[int]) -> list[int]:
+    return [2 * u + d for u in at for d in (0, 1)]
+
+
 def graph_frame_fit(run: RunLog, agent: str, cfg: GPCConfig, method: str = "gpc") -> dict[str, Any]:
     """What the graph's own data say of `agent`'s frame at the run's end, where it is still
     unmerged: every range the graph holds between that frame and the world (the merge buffer,
@@ -201,7 +219,7 @@ def graph_frame_fit(run: RunLog, agent: str, cfg: GPCConfig, method: str = "gpc"
     centroid, where the merge gates read the sigma."""
     from gpc_server.methods import make_estimator
     from graph import gating
-    from graph.types import WORLD_FRAME
+    from graph.types import WORLD_FRAME, own_frame
 
     est = make_estimator(method, run.header.meta, cfg)
     for spec in run.header.agents:
@@ -232,18 +250,12 @@ def graph_frame_fit(run: RunLog, agent: str, cfg: GPCConfig, method: str = "gpc"
         return (r.key_a, r.key_b) if agents[r.agent_a].frame == WORLD_FRAME else (r.key_b, r.key_a)
 
     def positions(keys: list[int]) -> tuple[np.ndarray, np.ndarray]:
-        """(n, 2) world-axis positions of the keys in order and their joint covariance (2n, 2n)."""
+        """(n, 2) positions of the keys in order and their joint covariance (2n, 2n)."""
         unique = list(dict.fromkeys(keys))
-        poses = [isam.calculateEstimatePose2(k) for k in unique]
+        poses = np.array([as_xyt(isam.calculateEstimatePose2(k)) for k in unique])
         joint = isam.jointMarginalCovariance(gtsam.KeyVector(unique)).fullMatrix()
-        rot = [p.rotation().matrix() for p in poses]  # body-frame marginals to the frame's axes
         at = [unique.index(k) for k in keys]
-        cov = np.zeros((2 * len(keys), 2 * len(keys)))
-        for i, u in enumerate(at):
-            for j, v in enumerate(at):
-                block = joint[3 * u : 3 * u + 2, 3 * v : 3 * v + 2]
-                cov[2 * i : 2 * i + 2, 2 * j : 2 * j + 2] = rot[u] @ block @ rot[v].T
-        return np.array([[poses[u].x(), poses[u].y()] for u in at]), cov
+        return poses[at, :2], position_cov(poses, joint)[np.ix_(_xy_rows(at), _xy_rows(at))]
 
     p_a, cov_a = positions([sides(r)[0] for r in ranges])
     p_b, cov_b = positions([sides(r)[1] for r in ranges])
@@ -253,8 +265,11 @@ def graph_frame_fit(run: RunLog, agent: str, cfg: GPCConfig, method: str = "gpc"
     gls = gating.align_frames_from_ranges_gls(
         p_a, cov_a, p_b, cov_b, ranges_m, sigmas_m, rigid.T_A_B
     )
-    origin_s = agents[agent].keyframe_stamps_us[0] * 1e-6
-    truth = run.truth_trajectories()[agent]
+    # the frame's origin is its owner's first keyframe (`own_frame`): the agent's own, or the
+    # agent's whose frame it joined while both were unmerged
+    owner = next(a for a in agents if own_frame(a) == frame)
+    origin_s = agents[owner].keyframe_stamps_us[0] * 1e-6
+    truth = run.truth_trajectories()[owner]
     T_true = gtsam.Pose2(*truth.xyt[truth.nearest_index(origin_s)])
     centroid = p_b.mean(axis=0)
 
@@ -280,6 +295,7 @@ def graph_frame_fit(run: RunLog, agent: str, cfg: GPCConfig, method: str = "gpc"
         "drift_aware": {
             **scored(gls.T_A_B, gls.cov_xyt),
             "chi2_per_range": round(gls.chi2 / len(ranges), 3),
+            "converged": gls.converged,
         },
         "gate_sigma_m": cfg.graph.range_merge_max_sigma_m,
         "gate_sigma_rad": cfg.graph.range_merge_max_sigma_rad,

@@ -136,8 +136,9 @@ def placement(
         bool,
         typer.Option(
             "--graph-fit",
-            help="also run gpc and fit the agent's frame, if unmerged at the end, on the "
-            "graph's own estimates: rigid and drift-aware (under graph_fit)",
+            help="also run gpc and fit the agent's frame, if unmerged at the run's end, on "
+            "the graph's own ranges and estimates: rigid and drift-aware (under graph_fit; "
+            "--to, --range-interval-s and --until-s do not apply to it)",
         ),
     ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,

@@ -163,3 +163,75 @@ def test_the_drift_aware_fit_is_consistent_where_the_rigid_fit_is_overconfident(
     assert 2.5 < np.mean(nees_gls) < 3.5, np.mean(nees_gls)
     assert np.mean(chi2s) == pytest.approx(40 - 3, rel=0.1)
     assert np.mean(nees_rigid) > 3 * 3.0, np.mean(nees_rigid)
+
+
+def _anisotropic_pair(seed: int, n: int = 30):
+    """`_drifting_pair`'s geometry, with B's drift along B's x axis and A's along the world's y
+    (10x the other axis each), and T_A_B turning B by 1.2 rad."""
+    import gtsam
+
+    rng = np.random.default_rng(seed)
+    T = gtsam.Pose2(3.0, -2.0, 1.2)
+    k = np.arange(1, n + 1)
+    angle = k * 2 * np.pi / n
+    p_a = np.column_stack([8 * np.cos(angle), 8 * np.sin(angle)])
+    p_b = np.column_stack([0.3 * k, 0.1 * k])
+    world_b = np.array([T.transformFrom(gtsam.Point2(*p)) for p in p_b])
+    sigmas = np.full(n, 0.05)
+    ranges = np.linalg.norm(p_a - world_b, axis=1) + rng.normal(0, sigmas)
+    walk = np.minimum.outer(k, k) * 0.03**2
+    cov_a, cov_b = np.kron(walk, np.diag([0.01, 1.0])), np.kron(walk, np.diag([1.0, 0.01]))
+    p_a = p_a + rng.multivariate_normal(np.zeros(2 * n), cov_a).reshape(n, 2)
+    p_b = p_b + rng.multivariate_normal(np.zeros(2 * n), cov_b).reshape(n, 2)
+    return p_a, cov_a, p_b, cov_b, ranges, sigmas, T
+
+
+def _turned(points: np.ndarray, cov: np.ndarray, phi: float) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and their joint covariance seen from axes turned by -phi (R_phi applied)."""
+    c, s = np.cos(phi), np.sin(phi)
+    R = np.array([[c, -s], [s, c]])
+    big = np.kron(np.eye(len(points)), R)
+    return points @ R.T, big @ cov @ big.T
+
+
+def test_the_drift_aware_fit_does_not_depend_on_either_frames_axes() -> None:
+    """Identities of the fit, each side's covariance anisotropic: turning A's axes by phi
+    turns the answer, T'_A_B = Rot(phi) T_A_B; turning B's by psi gives T_A_B Rot(-psi); and
+    fitting B against A gives T_B_A = T_A_B^-1. Each holds with the same chi-square, and each
+    fails where a side's covariance is not taken through the rotation to the ranges' axes."""
+    import gtsam
+
+    p_a, cov_a, p_b, cov_b, ranges, sigmas, T = _anisotropic_pair(3)
+    start = gating.align_frames_from_ranges(p_a, p_b, ranges, sigmas).T_A_B
+    base = gating.align_frames_from_ranges_gls(p_a, cov_a, p_b, cov_b, ranges, sigmas, start)
+    assert base.converged
+
+    def same(a: gtsam.Pose2, b: gtsam.Pose2) -> None:
+        np.testing.assert_allclose(gtsam.Pose2.Logmap(a.between(b)), 0, atol=1e-8)
+
+    phi, psi = 0.9, -2.1
+    pa2, ca2 = _turned(p_a, cov_a, phi)
+    turned_a = gating.align_frames_from_ranges_gls(
+        pa2, ca2, p_b, cov_b, ranges, sigmas, gtsam.Pose2(0, 0, phi).compose(start)
+    )
+    same(turned_a.T_A_B, gtsam.Pose2(0, 0, phi).compose(base.T_A_B))
+    pb2, cb2 = _turned(p_b, cov_b, psi)
+    turned_b = gating.align_frames_from_ranges_gls(
+        p_a, cov_a, pb2, cb2, ranges, sigmas, start.compose(gtsam.Pose2(0, 0, -psi))
+    )
+    same(turned_b.T_A_B, base.T_A_B.compose(gtsam.Pose2(0, 0, -psi)))
+    swapped = gating.align_frames_from_ranges_gls(
+        p_b, cov_b, p_a, cov_a, ranges, sigmas, start.inverse()
+    )
+    same(swapped.T_A_B, base.T_A_B.inverse())
+    for other in (turned_a, turned_b, swapped):
+        assert other.chi2 == pytest.approx(base.chi2, rel=1e-8)
+    # and the covariance is that of the answer: 200 seeded pairs, NEES 3 on average
+    nees = []
+    for seed in range(200):
+        p_a, cov_a, p_b, cov_b, ranges, sigmas, T = _anisotropic_pair(seed)
+        start = gating.align_frames_from_ranges(p_a, p_b, ranges, sigmas, starts=4).T_A_B
+        fit = gating.align_frames_from_ranges_gls(p_a, cov_a, p_b, cov_b, ranges, sigmas, start)
+        e = gtsam.Pose2.Logmap(T.between(fit.T_A_B))
+        nees.append(float(e @ np.linalg.solve(fit.cov_xyt, e)))
+    assert 2.5 < np.mean(nees) < 3.5, np.mean(nees)
