@@ -107,22 +107,30 @@ def test_variance_factor_reads_the_noise_the_sigmas_leave_out() -> None:
     assert 6.0 < np.median(hidden) < 12.0
 
 
+def _ranging_pair(rng: np.random.Generator, n: int, heading_rad: float):
+    """A circles the origin at 8 m; B walks a line in its own frame, which T_A_B = (3, -2,
+    heading) places; n ranges between them with sigma 0.05 m. Returns p_a, B's true p_b, the
+    ranges, their sigmas, T_A_B and the range numbers 1..n."""
+    import gtsam
+
+    T = gtsam.Pose2(3.0, -2.0, heading_rad)
+    k = np.arange(1, n + 1)
+    angle = k * 2 * np.pi / n
+    p_a = np.column_stack([8 * np.cos(angle), 8 * np.sin(angle)])
+    p_b = np.column_stack([0.3 * k, 0.1 * k])
+    world_b = np.array([T.transformFrom(gtsam.Point2(*p)) for p in p_b])
+    sigmas = np.full(n, 0.05)
+    ranges = np.linalg.norm(p_a - world_b, axis=1) + rng.normal(0, sigmas)
+    return p_a, p_b, ranges, sigmas, T, k
+
+
 def _drifting_pair(seed: int, n: int = 40, step_sigma_m: float = 0.03):
     """A circles the origin (its positions exact); B walks a line in its own frame, its
     positions off by a random walk of `step_sigma_m` per range (dead reckoning), whose
     covariance is q^2 min(k, l) I; ranges with sigma 0.05 m. Returns the fit's inputs, the
     true T_A_B and B's covariance."""
-    import gtsam
-
     rng = np.random.default_rng(seed)
-    T = gtsam.Pose2(3.0, -2.0, 0.7)
-    k = np.arange(1, n + 1)
-    angle = k * 2 * np.pi / n
-    p_a = np.column_stack([8 * np.cos(angle), 8 * np.sin(angle)])
-    p_b_true = np.column_stack([0.3 * k, 0.1 * k])
-    world_b = np.array([T.transformFrom(gtsam.Point2(*p)) for p in p_b_true])
-    sigmas = np.full(n, 0.05)
-    ranges = np.linalg.norm(p_a - world_b, axis=1) + rng.normal(0, sigmas)
+    p_a, p_b_true, ranges, sigmas, T, k = _ranging_pair(rng, n, 0.7)
     p_b = p_b_true + np.cumsum(rng.normal(0, step_sigma_m, (n, 2)), axis=0)
     cov_b = np.kron(step_sigma_m**2 * np.minimum.outer(k, k), np.eye(2))
     return p_a, p_b, ranges, sigmas, T, cov_b
@@ -168,17 +176,8 @@ def test_the_drift_aware_fit_is_consistent_where_the_rigid_fit_is_overconfident(
 def _anisotropic_pair(seed: int, n: int = 30):
     """`_drifting_pair`'s geometry, with B's drift along B's x axis and A's along the world's y
     (10x the other axis each), and T_A_B turning B by 1.2 rad."""
-    import gtsam
-
     rng = np.random.default_rng(seed)
-    T = gtsam.Pose2(3.0, -2.0, 1.2)
-    k = np.arange(1, n + 1)
-    angle = k * 2 * np.pi / n
-    p_a = np.column_stack([8 * np.cos(angle), 8 * np.sin(angle)])
-    p_b = np.column_stack([0.3 * k, 0.1 * k])
-    world_b = np.array([T.transformFrom(gtsam.Point2(*p)) for p in p_b])
-    sigmas = np.full(n, 0.05)
-    ranges = np.linalg.norm(p_a - world_b, axis=1) + rng.normal(0, sigmas)
+    p_a, p_b, ranges, sigmas, T, k = _ranging_pair(rng, n, 1.2)
     walk = np.minimum.outer(k, k) * 0.03**2
     cov_a, cov_b = np.kron(walk, np.diag([0.01, 1.0])), np.kron(walk, np.diag([1.0, 0.01]))
     p_a = p_a + rng.multivariate_normal(np.zeros(2 * n), cov_a).reshape(n, 2)
