@@ -56,8 +56,9 @@ class StepPackets:
         # getattr: a snapshot written before the fit fields existed restores without them
         # (`gpc_server.service.snapshot` sets the stored fields, then calls this)
         fit_m, fit_sigma = (getattr(self, f, None) for f in ("fit_range_m", "fit_range_sigma_m"))
-        fit_m = range_m if fit_m is None else np.array(fit_m, dtype=np.float64)
-        fit_sigma = sigma if fit_sigma is None else np.array(fit_sigma, dtype=np.float64)
+        # without fit values the fits read the ranges: the same arrays, not copies
+        fit_m = range_m if fit_m is None else np.array(fit_m, dtype=np.float64, order="C")
+        fit_sigma = sigma if fit_sigma is None else np.array(fit_sigma, dtype=np.float64, order="C")
         if odometry.size == 0:
             odometry = odometry.reshape(0, 12)
         k, r = len(odometry), len(range_m)
@@ -88,8 +89,8 @@ class StepPackets:
             ("agents", agents),
             ("range_m", range_m),
             ("range_sigma_m", sigma),
-            ("fit_range_m", np.array(fit_m, dtype=np.float64, order="C")),
-            ("fit_range_sigma_m", np.array(fit_sigma, dtype=np.float64, order="C")),
+            ("fit_range_m", fit_m),
+            ("fit_range_sigma_m", fit_sigma),
         ):
             if isinstance(value, np.ndarray):
                 value.flags.writeable = False
