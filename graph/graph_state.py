@@ -393,10 +393,9 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
         _Record,
     )
 
-    if state.get("version") not in (1, 2, 3, STATE_VERSION):
-        raise GraphStateError(
-            f"graph state version {state.get('version')} (this code reads 1 to 4)"
-        )
+    version = state.get("version")
+    if version not in (1, 2, 3, STATE_VERSION):
+        raise GraphStateError(f"graph state version {version} (this code reads 1 to 4)")
     f_ints, f_floats = state["factor_ints"], state["factor_floats"]
     g_ints, g_floats = state["gaussian_ints"], state["gaussian_floats"]
     kinds, gauges, removed = state["kinds"], state["gauge_of"], state["removed"]
@@ -487,7 +486,7 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
         for a, b, ka, kb, xyt, cov, kind, label, m in state["candidates"]
     ]
     pending_ranges, overflow_ranges, unfitted_ranges = (
-        [_pending_range(*row) for row in rows]
+        [_pending_range(version, *row) for row in rows]
         # states written before 2026-12-14 have no overflow: their graphs dropped those ranges;
         # before 2026-12-22 none kept ranges between the merge buffer's (`_range_at`)
         for rows in (
@@ -546,15 +545,18 @@ def import_state(graph: FleetGraph, state: dict[str, Any], *, reuse: int = 0) ->
     graph._journal = []
 
 
-def _pending_range(
-    a: str, b: str, key_a: Any, key_b: Any, range_m: Any, sigma_m: Any, *fit: Any
-) -> _PendingRange:
-    """A buffered range from its stored row; rows before version 4 have no fit values (the
-    fits read the range itself)."""
+def _pending_range(version: int, *row: Any) -> _PendingRange:
+    """A buffered range from its stored row: (a, b, key_a, key_b, range_m, sigma_m), then from
+    version 4 on (fit_range_m, fit_sigma_m); before it the fits read the range itself."""
     from graph.fleet_graph import _PendingRange
 
-    if len(fit) not in (0, 2):
-        raise GraphStateError(f"a buffered range of {6 + len(fit)} values (6 or 8 expected)")
+    expected = 8 if version >= 4 else 6
+    if len(row) != expected:
+        raise GraphStateError(
+            f"a buffered range of {len(row)} values in a version {version} graph state "
+            f"({expected} expected)"
+        )
+    a, b, key_a, key_b, range_m, sigma_m, *fit = row
     fit_m, fit_sigma = fit if fit else (range_m, sigma_m)
     return _PendingRange(
         a, b, int(key_a), int(key_b), float(range_m), float(sigma_m), float(fit_m), float(fit_sigma)

@@ -115,6 +115,10 @@ def test_the_graph_fit_of_an_unmerged_frame_reads_the_graphs_own_ranges() -> Non
     assert gls["sigma_theta_rad"] > rigid["sigma_theta_rad"]
     assert 0.8 < gls["chi2_per_range"] < 1.25
     assert gls["error_at_centroid_m"] < 3 * gls["sigma_at_centroid_m"]
+    # after 5 s (--until-s) the graph holds half the ranges and knows the frame far less
+    early = graph_frame_fit(run, "a2", cfg, until_s=5.0)
+    assert early["ranges"] == 51
+    assert early["drift_aware"]["sigma_at_centroid_m"] > 2 * gls["sigma_at_centroid_m"]
     with pytest.raises(InputError, match="merged into the world"):
         graph_frame_fit(run, "a0", cfg)
     with pytest.raises(InputError, match="no fleet graph"):

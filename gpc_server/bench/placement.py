@@ -208,15 +208,23 @@ def _xy_rows(at: list[int]) -> list[int]:
     return [2 * u + d for u in at for d in (0, 1)]
 
 
-def graph_frame_fit(run: RunLog, agent: str, cfg: GPCConfig, method: str = "gpc") -> dict[str, Any]:
-    """What the graph's own data say of `agent`'s frame at the run's end, where it is still
-    unmerged: every range the graph holds between that frame and the world (the merge buffer,
-    the ranges between its fits and those pushed out of it, as committed), the positions at
-    their keyframes as the graph estimates them, and their joint marginals. Two fits of
-    T_world_frame: the rigid one (`gating.align_frames_from_ranges`, the positions exact) and
-    the drift-aware one (`gating.align_frames_from_ranges_gls`, from the rigid answer), each
-    against the truth (the frame's origin is the agent's first keyframe) at the frame's ranged
-    centroid, where the merge gates read the sigma."""
+def graph_frame_fit(
+    run: RunLog,
+    agent: str,
+    cfg: GPCConfig,
+    method: str = "gpc",
+    *,
+    until_s: float | None = None,
+) -> dict[str, Any]:
+    """What the graph's own data say of `agent`'s frame at the run's end (or after the packets
+    up to `until_s`), where it is still unmerged: every range the graph holds between that
+    frame and the world (the merge buffer, the ranges between its fits and those pushed out of
+    it, as committed), the positions at their keyframes as the graph estimates them, and their
+    joint marginals. Two fits of T_world_frame: the rigid one
+    (`gating.align_frames_from_ranges`, the positions exact) and the drift-aware one
+    (`gating.align_frames_from_ranges_gls`, from the rigid answer), each against the truth (the
+    frame's origin is the agent's first keyframe) at the frame's ranged centroid, where the
+    merge gates read the sigma."""
     from gpc_server.methods import make_estimator
     from graph import gating
     from graph.types import WORLD_FRAME, own_frame
@@ -225,6 +233,8 @@ def graph_frame_fit(run: RunLog, agent: str, cfg: GPCConfig, method: str = "gpc"
     for spec in run.header.agents:
         est.add_agent(spec)
     for p in run.packets:
+        if until_s is not None and p.stamp_s > until_s + 1e-9:
+            break
         est.ingest(p)
     graph = getattr(est, "_graph", None)  # a bench reads the graph's buffers
     if graph is None:

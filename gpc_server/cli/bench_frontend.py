@@ -136,9 +136,9 @@ def placement(
         bool,
         typer.Option(
             "--graph-fit",
-            help="also run gpc and fit the agent's frame, if unmerged at the run's end, on "
-            "the graph's own ranges and estimates: rigid and drift-aware (under graph_fit; "
-            "--to, --range-interval-s and --until-s do not apply to it)",
+            help="also run gpc (up to --until-s) and fit the agent's frame, if still unmerged, "
+            "on the graph's own ranges and estimates: rigid and drift-aware (under graph_fit; "
+            "--to and --range-interval-s do not apply to it: the graph's ranges are its own)",
         ),
     ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
@@ -174,7 +174,7 @@ def placement(
             until_s=until_s,
         ).to_json()
         if graph_fit:
-            result["graph_fit"] = graph_frame_fit(run, agent, cfg)
+            result["graph_fit"] = graph_frame_fit(run, agent, cfg, until_s=until_s)
     except (GPCError, ValueError) as exc:
         fail(exc)
     out = {"spec": spec, "seed": seed, **result}

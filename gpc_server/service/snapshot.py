@@ -216,9 +216,18 @@ def _encode(obj: Any, path: str) -> Any:
             if hasattr(obj, "__dict__")
             else {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
         )
+        if isinstance(obj, StepPackets):  # fits that read the ranges share their arrays:
+            values = {k: v for k, v in values.items() if not _shared_fit(obj, k, v)}  # kept once
         fields = {k: _encode(v, f"{path}.{k}") for k, v in values.items()}
         return {"__dc__": _qualname(cls), "id": number, "fields": fields}
     raise NotSnapshotable(f"{path} is a {_qualname(type(obj))}, which is not plain data")
+
+
+def _shared_fit(packets: StepPackets, name: str, value: Any) -> bool:
+    """A fit field that is its range field's own array: not stored, and restored as the same
+    array again (`StepPackets.__post_init__` shares the range arrays when the field is unset)."""
+    own = {"fit_range_m": packets.range_m, "fit_range_sigma_m": packets.range_sigma_m}
+    return name in own and value is own[name]
 
 
 def _encode_array(obj: np.ndarray | np.generic, path: str) -> dict[str, Any]:

@@ -7,7 +7,7 @@ from scipy.stats import chi2
 from api.errors import GraphError, InputError
 from graph.config import GraphConfig
 from graph.fleet_graph import FleetGraph
-from graph.graph_state import _RANGE, export_state
+from graph.graph_state import _RANGE, GraphStateError, export_state
 from graph.types import WORLD_FRAME, RelativePoseMeasurement
 
 TINY_COV = np.diag([1e-6, 1e-6, 1e-6])
@@ -368,6 +368,14 @@ def test_the_range_merge_fits_read_a_range_s_fit_value_and_commit_the_range() ->
         (r[4], r[5]) for r in state["pending_ranges"]
     ]
     assert all(r[6] != r[4] for r in state["pending_ranges"])
+    # a row's length is its version's: 8 values from version 4 on, 6 before
+    rows = state["pending_ranges"]
+    for version, bad in ((4, [r[:6] for r in rows]), (3, rows), (4, [r[:7] for r in rows])):
+        with pytest.raises(GraphStateError, match=f"of {len(bad[0])} values in a version"):
+            FleetGraph.from_state(
+                {**state, "version": version, "pending_ranges": bad},
+                config=graphs["fitted"].config,
+            )
     for kind in ("fitted", "restored"):
         feed_steps(graphs[kind], range(half, len(stamps)), "fitted")
     merged_by = {kind: graph.merge_info("b").merged_by for kind, graph in graphs.items()}

@@ -166,10 +166,12 @@ def test_a_journal_that_does_not_replay_falls_back_with_the_reason(
         restore(fresh, msgpack.packb(doc, use_bin_type=True))
 
 
-def _snapshot_steps(run: RunLog) -> tuple[Any, dict[str, Any], list[dict[str, Any]]]:
+def _snapshot_steps(
+    run: RunLog, cfg: GPCConfig | None = None
+) -> tuple[Any, dict[str, Any], list[dict[str, Any]]]:
     """An odom-range estimator fed 30 packets, its snapshot as plain data, and the encoded
     StepPackets of its graph's journal (each a `{"__dc__", "fields"}` node, edited in place)."""
-    est = fed("odom-range", run, 30)
+    est = fed("odom-range", run, 30, cfg)
     doc = msgpack.unpackb(capture(est))
     steps = [
         e["__tuple__"][1]["__tuple__"][0]
@@ -203,14 +205,41 @@ def test_a_snapshot_written_before_the_steps_carried_fit_values_restores_the_sam
     est, doc, steps = _snapshot_steps(three_agent_fleet)
     ranged = [step for step in steps if step["fields"]["range_m"]["shape"][0] > 0]
     assert ranged
+    assert any("fit_range_m" in step["fields"] for step in steps)  # combined two-way ranges
     for step in steps:
-        del step["fields"]["fit_range_m"], step["fields"]["fit_range_sigma_m"]
+        step["fields"].pop("fit_range_m", None), step["fields"].pop("fit_range_sigma_m", None)
     fresh = make_estimator("odom-range", three_agent_fleet.header.meta, GPCConfig())
     restore(fresh, msgpack.packb(doc, use_bin_type=True))
     restored = [e[1][0] for e in fresh._graph.journal() if e[0] == "add_step"]
     assert sum(len(p.range_m) for p in restored) > 0
     for packets in restored:
         np.testing.assert_array_equal(packets.fit_range_m, packets.range_m)
+    for a, t in est.trajectories().items():
+        np.testing.assert_array_equal(fresh.trajectories()[a].xyt, t.xyt)
+
+
+def test_steps_whose_fits_read_their_ranges_store_the_range_arrays_once(
+    three_agent_fleet: RunLog,
+) -> None:
+    """With `fusion.two_way_ranges=first` the fits read the committed ranges: the StepPackets
+    share the arrays, the snapshot stores them once, and the restored steps share them again."""
+    cfg = GPCConfig.model_validate({"fusion": {"two_way_ranges": "first"}})
+    est, doc, steps = _snapshot_steps(three_agent_fleet, cfg)
+    live = [e[1][0] for e in est._graph.journal() if e[0] == "add_step"]
+    assert sum(len(p.range_m) for p in live) > 0
+    assert all(p.fit_range_m is p.range_m for p in live)
+    assert steps and all("fit_range_m" not in s["fields"] for s in steps)
+    assert all("fit_range_sigma_m" not in s["fields"] and "range_m" in s["fields"] for s in steps)
+    fresh = make_estimator("odom-range", three_agent_fleet.header.meta, cfg)
+    restore(fresh, msgpack.packb(doc, use_bin_type=True))
+    restored = [e[1][0] for e in fresh._graph.journal() if e[0] == "add_step"]
+    assert len(restored) == len(live)
+    for packets in restored:
+        assert packets.fit_range_m is packets.range_m
+        assert packets.fit_range_sigma_m is packets.range_sigma_m
+    # combined two-way ranges keep their own fit values (the first direction's)
+    _, _, combined = _snapshot_steps(three_agent_fleet)
+    assert any("fit_range_m" in s["fields"] for s in combined)
     for a, t in est.trajectories().items():
         np.testing.assert_array_equal(fresh.trajectories()[a].xyt, t.xyt)
 
