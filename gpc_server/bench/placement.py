@@ -204,6 +204,28 @@ def position_cov(poses_xyt: np.ndarray, joint_cov: np.ndarray) -> np.ndarray:
     return big @ joint_cov @ big.T
 
 
+def positions_in_frame_of(
+    poses_xyt: np.ndarray, joint_cov: np.ndarray, ref: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """n poses' positions (n, 2) in the body frame of pose `ref`, q_i = T_ref^-1 t_i, and their
+    joint covariance (2n, 2n), from the poses (n, 3) and their joint marginal (3n, 3n) in
+    GTSAM's convention (T Exp(xi)). Linearised: a pose's own xi moves q_i by R_ref^T R_i xi_xy;
+    the reference's xi_xy moves every q_i by -xi_xy and its xi_theta by (q_y, -q_x). What the
+    poses share (the whole group moved or turned together) drops out; q_ref is 0, exactly."""
+    n = len(poses_xyt)
+    T_ref = gtsam.Pose2(*poses_xyt[ref])
+    R_ref_T = T_ref.rotation().matrix().T
+    q = np.array([T_ref.transformTo(gtsam.Point2(x, y)) for x, y, _ in poses_xyt])
+    jac = np.zeros((2 * n, 3 * n))
+    for i, (_, _, theta) in enumerate(poses_xyt):
+        c, s = np.cos(theta), np.sin(theta)
+        rows = slice(2 * i, 2 * i + 2)
+        jac[rows, 3 * i : 3 * i + 2] += R_ref_T @ np.array([[c, -s], [s, c]])
+        jac[rows, 3 * ref : 3 * ref + 2] -= np.eye(2)
+        jac[rows, 3 * ref + 2] += [q[i, 1], -q[i, 0]]
+    return q, jac @ joint_cov @ jac.T
+
+
 def _xy_rows(at: list[int]) -> list[int]:
     return [2 * u + d for u in at for d in (0, 1)]
 
@@ -224,7 +246,11 @@ def graph_frame_fit(
     (`gating.align_frames_from_ranges`, the positions exact) and the drift-aware one
     (`gating.align_frames_from_ranges_gls`, from the rigid answer), each against the truth (the
     frame's origin is the agent's first keyframe) at the frame's ranged centroid, where the
-    merge gates read the sigma."""
+    merge gates read the sigma. A third, `drift_aware_relative`, fits the frame against the
+    world side's positions in the body frame of its keyframe at their median stamp
+    (`positions_in_frame_of`), against that keyframe's truth: what the world side's poses
+    share, their group's own place in the world, drops out of the sigma. Radio mixed 10001's
+    a4: 0.64 m there against 0.74 m in the world (docs/frontend.md, session 29)."""
     from gpc_server.methods import make_estimator
     from graph import gating
     from graph.types import WORLD_FRAME, own_frame
@@ -267,7 +293,8 @@ def graph_frame_fit(
         at = [unique.index(k) for k in keys]
         return poses[at, :2], position_cov(poses, joint)[np.ix_(_xy_rows(at), _xy_rows(at))]
 
-    p_a, cov_a = positions([sides(r)[0] for r in ranges])
+    keys_a = [sides(r)[0] for r in ranges]
+    p_a, cov_a = positions(keys_a)
     p_b, cov_b = positions([sides(r)[1] for r in ranges])
     ranges_m = np.array([r.range_m for r in ranges])
     sigmas_m = np.array([r.sigma_m for r in ranges])
@@ -283,7 +310,39 @@ def graph_frame_fit(
     T_true = gtsam.Pose2(*truth.xyt[truth.nearest_index(origin_s)])
     centroid = p_b.mean(axis=0)
 
-    def scored(T: gtsam.Pose2, cov_xyt: np.ndarray) -> dict[str, float]:
+    # the world side in the frame of its keyframe at the median stamp, and that keyframe's truth
+    stamp_of = {
+        k: (a, agents[a].keyframe_stamps_us[i] * 1e-6)
+        for a in agents
+        if agents[a].frame == WORLD_FRAME
+        for i, k in enumerate(graph.keyframe_keys(a))
+    }
+    by_stamp = sorted(dict.fromkeys(keys_a), key=lambda k: stamp_of[k][1])
+    ref_key = by_stamp[len(by_stamp) // 2]
+    ref_agent, ref_s = stamp_of[ref_key]
+    unique = list(dict.fromkeys([*keys_a, ref_key]))
+    q_all, cov_q = positions_in_frame_of(
+        np.array([as_xyt(isam.calculateEstimatePose2(k)) for k in unique]),
+        isam.jointMarginalCovariance(gtsam.KeyVector(unique)).fullMatrix(),
+        unique.index(ref_key),
+    )
+    at = [unique.index(k) for k in keys_a]
+    T_ref = isam.calculateEstimatePose2(ref_key)
+    relative = gating.align_frames_from_ranges_gls(
+        q_all[at],
+        cov_q[np.ix_(_xy_rows(at), _xy_rows(at))],
+        p_b,
+        cov_b,
+        ranges_m,
+        sigmas_m,
+        T_ref.between(gls.T_A_B),
+    )
+    ref_truth = run.truth_trajectories()[ref_agent]
+    T_ref_true = gtsam.Pose2(*ref_truth.xyt[ref_truth.nearest_index(ref_s)])
+
+    def scored(
+        T: gtsam.Pose2, cov_xyt: np.ndarray, T_true: gtsam.Pose2 = T_true
+    ) -> dict[str, float]:
         off = T.transformFrom(gtsam.Point2(*centroid)) - T_true.transformFrom(
             gtsam.Point2(*centroid)
         )
@@ -306,6 +365,12 @@ def graph_frame_fit(
             **scored(gls.T_A_B, gls.cov_xyt),
             "chi2_per_range": round(gls.chi2 / len(ranges), 3),
             "converged": gls.converged,
+        },
+        "drift_aware_relative": {
+            **scored(relative.T_A_B, relative.cov_xyt, T_ref_true.between(T_true)),
+            "chi2_per_range": round(relative.chi2 / len(ranges), 3),
+            "converged": relative.converged,
+            "reference": f"{ref_agent} at {ref_s:.3f} s",
         },
         "gate_sigma_m": cfg.graph.range_merge_max_sigma_m,
         "gate_sigma_rad": cfg.graph.range_merge_max_sigma_rad,

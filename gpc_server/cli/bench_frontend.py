@@ -137,7 +137,8 @@ def placement(
         typer.Option(
             "--graph-fit",
             help="also run gpc (up to --until-s) and fit the agent's frame, if still unmerged, "
-            "on the graph's own ranges and estimates: rigid and drift-aware (under graph_fit; "
+            "on the graph's own ranges and estimates: rigid, drift-aware, and drift-aware "
+            "relative to the world side's median keyframe (under graph_fit; "
             "--to and --range-interval-s do not apply to it: the graph's ranges are its own)",
         ),
     ] = False,
