@@ -150,3 +150,31 @@ def sim(
         },
         as_json,
     )
+
+
+@bench_app.command("map-check")
+def map_check(
+    dataset: Annotated[str, typer.Option(help="a registered dataset, e.g. sim:...,seed=N")],
+    method: Annotated[str, typer.Option(help="a graph method")] = "gpc",
+    as_json: JsonOpt = False,
+    config: ConfigOpt = None,
+) -> None:
+    """Is the run's estimate its graph's minimum (iSAM2 against batch LM from it and from the
+    truth), and are the factors consistent at the truth (chi-square per dimension by kind)?
+
+    \b
+    Example:
+      gpc bench map-check --json \\
+        --dataset sim:world=mixed,sensor=radio,agents=6,steps=300,known_start=none,seed=25002
+    """
+    from api.errors import GPCError
+    from gpc_server.bench.map_check import map_check as check
+    from gpc_server.cli import fail
+    from gpc_server.datasets import load_dataset
+
+    try:
+        cfg = load(config)
+        result = {"dataset": dataset, **check(load_dataset(dataset, cfg), cfg, method)}
+    except (GPCError, ValueError) as exc:
+        fail(exc)
+    _emit(result, as_json)
