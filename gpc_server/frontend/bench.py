@@ -23,10 +23,10 @@ SE(2) Umeyama fit of those agents to the truth (evo's `--align`; a fleet whose w
 agent's start is scored in that agent's true start frame, so the anchor's early heading drift,
 which no data of such a fleet can see, turns the whole fleet: this says how right the fleet's
 shape is; `merge_error_aligned_m` is each agent's part of it, beside `merge_error_m` and
-`false_merges`, which are read without that fit); agents merged into the world frame, the worst
-agent's RMSE, ms per packet of the
-ingest loop (graph update included, estimator setup and model loading excluded) and, for `gpc`,
-the front-end's share. `reachable` is what the data can
+`false_merges`, which are read without that fit; `false_merges_aligned` reads it); agents
+merged into the world frame, the worst agent's RMSE, ms per packet of the ingest loop (graph
+update included, estimator setup and model loading excluded) and, for `gpc`, the front-end's
+share. `reachable` is what the data can
 merge by this test (`range_linked`): the agents whose frames join the known-start agents' through
 agent pairs that saw the same place from near enough (`scan_linked_pairs`: keyframes, one per 2 s,
 within `OVERLAP_M` of each other in truth, in line of sight) or through UWB ranges that fix the
@@ -634,6 +634,23 @@ def range_linked(
 FALSE_MERGE_M = 2.0  # a merged agent this far off (after its frame's alignment) was merged falsely
 
 
+def false_merges_of(
+    merge_error_m: dict[str, float], merge_error_aligned_m: dict[str, float]
+) -> tuple[list[str], list[str]]:
+    """(false_merges, false_merges_aligned): the agents more than `FALSE_MERGE_M` off, read as
+    `merge_error_m` does (the world-frame agents without the fleet's alignment), and read with
+    each world-frame agent's part of the fleet's one alignment instead (the agents in shared
+    unknown frames as before). In a fleet whose world is its first agent's start the anchor's
+    heading, which no data of the fleet can see, turns every world agent: radio indoor 17002's
+    a4 is 2.08 m off in the world frame and 0.086 m after the alignment (docs/frontend.md,
+    session 28). The first list is the one the README's tables count."""
+    world = [a for a, e in merge_error_m.items() if e > FALSE_MERGE_M]
+    aligned = [
+        a for a, e in merge_error_m.items() if merge_error_aligned_m.get(a, e) > FALSE_MERGE_M
+    ]
+    return sorted(world), sorted(aligned)
+
+
 def merge_errors(trajectories: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
     """Per merged agent, how far off its frame put it: in the world frame its RMSE against the
     truth (eq. 20); in a shared unknown frame (two or more agents merged with each other, not
@@ -750,6 +767,10 @@ def bench_fleet(
             per_agent = [v for v in rmse.per_agent_m.values() if v is not None]
             frontend = stats.get("frontend", {})
             errors = merge_errors(trajectories, truth)
+            merge_aligned = {
+                a: round(v.rmse_m, 3) for a, v in sorted(aligned_per_agent.items()) if v is not None
+            }
+            false_merges, false_aligned = false_merges_of(errors, merge_aligned)
             latest = est.latest()
             nees = latest_nees(latest, truth)
             # the graph methods say which agents are in the world frame in their stats; the
@@ -772,12 +793,9 @@ def bench_fleet(
                     # the world-frame agents' RMSE after the fleet's one alignment (under
                     # `rmse_aligned_m`): without a known start, the world is the first agent's
                     # start, and its heading drift turns every agent (see the docstring)
-                    "merge_error_aligned_m": {
-                        a: round(v.rmse_m, 3)
-                        for a, v in sorted(aligned_per_agent.items())
-                        if v is not None
-                    },
-                    "false_merges": sorted(a for a, e in errors.items() if e > FALSE_MERGE_M),
+                    "merge_error_aligned_m": merge_aligned,
+                    "false_merges": false_merges,
+                    "false_merges_aligned": false_aligned,
                     # is a merge as far off as its covariance says? (`latest_nees`)
                     "merged_nees": {a: round(v, 2) for a, v in sorted(nees.items())},
                     "ms_per_packet": 1000 * wall_s / len(run.packets),

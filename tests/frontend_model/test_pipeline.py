@@ -117,6 +117,20 @@ def test_bench_fleet_rows_methods_whose_stats_carry_no_merge_state(method):
     assert row["method"] == method and row["agents"] == 2
     assert row["merged"] == 1  # a0 knows its start; nothing of these merges a1
     assert set(row["merge_error_m"]) == {"a0"} and row["false_merges"] == []
+    assert row["false_merges_aligned"] == []
+
+
+def test_false_merges_after_the_alignment_read_each_world_agents_aligned_error():
+    """A world agent 2.5 m off in the world frame but 0.1 m after the fleet's alignment (the
+    anchor's heading) is a false merge only without it; an agent of a shared unknown frame has
+    no aligned part and keeps its own error; the threshold itself is not passed."""
+    from gpc_server.frontend.bench import FALSE_MERGE_M, false_merges_of
+
+    errors = {"a0": 0.2, "a1": 2.5, "a2": 3.0, "a3": 2.4, "a4": FALSE_MERGE_M}
+    aligned = {"a0": 0.05, "a1": 0.1, "a2": 2.2, "a4": 0.3}  # a3 in a shared unknown frame
+    world, after = false_merges_of(errors, aligned)
+    assert world == ["a1", "a2", "a3"]
+    assert after == ["a2", "a3"]
 
 
 def test_latest_nees_is_the_whitened_squared_error_of_world_agents_only():
