@@ -15,10 +15,10 @@ SPEC = "sim:world=indoor,sensor=radio,agents=3,steps=200,known_start=first,seed=
 
 
 def test_a_converged_graph_is_its_factors_one_minimum_and_its_noise_models_hold() -> None:
-    """odom-range on a seeded radio run: batch LM from iSAM2's estimate and from the truth land
-    on one minimum, below the truth's chi-square; the simulator's range noise is the declared
-    one (about 1 per dimension at the truth) and a one-packet wheel factor reads about 2, the
-    rank of its twist covariance."""
+    """odom-range on a seeded radio run: batch LM from iSAM2's estimate and from the truth (in
+    the run's world frame) land on one minimum, below the truth's chi-square; the simulator's
+    range noise is the declared one (about 1 per dimension at the truth) and a one-packet wheel
+    factor reads about 2, the rank of its twist covariance."""
     cfg = GPCConfig()
     out = map_check(load_dataset(SPEC, cfg), cfg, "odom-range")
     assert out["merged"] == ["a0", "a1", "a2"] and out["keyframes"] > 400
@@ -28,8 +28,10 @@ def test_a_converged_graph_is_its_factors_one_minimum_and_its_noise_models_hold(
     assert lm_truth["aligned_keyframe_rmse_m"] == pytest.approx(
         lm["aligned_keyframe_rmse_m"], abs=1e-4
     )
-    assert out["chi2_at_truth"] > 2 * lm["chi2"]
+    assert out["chi2_at_truth"] > lm["chi2"]  # the minimum is at or below any point
     kinds = out["chi2_per_dim_at_truth"]
+    # the truth sits in the estimate's world frame: a0's registered start prior holds there
+    assert kinds["prior"]["factors"] == 1 and kinds["prior"]["per_dim"] < 1.0
     assert kinds["range"]["dims"] > 400 and 0.8 < kinds["range"]["per_dim"] < 1.3
     one_packet = out["odometry_chi2_by_packets"]["1"]
     assert one_packet["factors"] > 400 and 1.7 < one_packet["per_factor"] < 2.3

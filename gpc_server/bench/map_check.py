@@ -7,17 +7,17 @@ minimum, or the minimum itself moved away from the truth. This runs a graph meth
 takes its committed factors (`FleetGraph.batch_problem`), and over the keyframes of the agents
 merged into the world frame reports:
 
-- the aligned keyframe RMSE (one SE(2) fit of the positions to the truth, `metrics.align_xy`)
-  and the chi-square (twice GTSAM's error) at the iSAM2 estimate, at batch Levenberg-Marquardt
-  from it, and at batch LM from the truth (carried into the estimate's frame by that fit). The
-  three agree when iSAM2 found the one minimum there is;
+- the aligned keyframe RMSE (one SE(2) fit of the positions to the truth, `metrics.align_xy`),
+  what LM minimises (`objective`, twice GTSAM's error, robust kernels in) and the chi-square
+  without the kernels (`chi2`), at the iSAM2 estimate, at batch Levenberg-Marquardt from it,
+  and at batch LM from the truth (in the estimate's world frame, `metrics.truth_in_world_of`;
+  the unmerged agents' keyframes as estimated). The three agree when iSAM2 found the one
+  minimum there is;
 - the chi-square per residual dimension at the truth for each kind of factor among those
-  merged keyframes, with their dimensions and count: about 1 for a kind whose noise model is
-  right. Two caveats. A `prior` row is a start pose (the anchor's at the origin, or a
-  registered one) with a sigma of 1 cm, which the truth carried by a fitted alignment does not
-  meet exactly. The wheels' twist covariance has rank 2 plus a small floor,
-  so a one-packet odometry factor reads about 2 of its 3 dimensions (`odometry_chi2_by_packets`
-  splits them by the packets they span).
+  merged keyframes (robust kernels stripped), with their dimensions and count: about 1 for a
+  kind whose noise model is right. The wheels' twist covariance has rank 2 plus a small floor,
+  so a one-packet odometry factor reads about 2 of its 3 dimensions
+  (`odometry_chi2_by_packets` splits them by the packets they span).
 
 Radio mixed 25002 (`known_start=none`), worse with the combined two-way ranges: iSAM2, LM from
 it and LM from the truth reach one minimum under either setting, ranges read 1.01 and 1.06 per
@@ -34,7 +34,7 @@ import numpy as np
 
 from api.errors import InputError
 from gpc_server.config import GPCConfig
-from gpc_server.metrics import align_xy
+from gpc_server.metrics import align_xy, truth_in_world_of, world_anchor_of
 from gpc_server.runlog import RunLog
 from graph.batch import BatchProblem, solve_lm
 from graph.types import WORLD_FRAME
@@ -65,32 +65,24 @@ def map_check(
     if graph is None:
         raise InputError(f"method {method!r} has no fleet graph: name a graph method (gpc)")
     problem = graph.batch_problem()
-    truth = run.truth_trajectories()
+    # the truth in the estimate's world frame (a fleet with no known start: its anchor's start)
+    truth = truth_in_world_of(run.truth_trajectories(), world_anchor_of(est.stats()))
     merged = sorted(a for a, ag in graph._agents.items() if ag.frame == WORLD_FRAME)
     keys: list[int] = []
     truth_xyt: list[np.ndarray] = []
-    spans_us: dict[int, int] = {}
+    stamp_us_of: dict[int, int] = {}
     for a in merged:
         stamps_us = graph._agents[a].keyframe_stamps_us
         for k, stamp_us in zip(graph.keyframe_keys(a), stamps_us, strict=True):
             keys.append(k)
-            spans_us[k] = stamp_us
+            stamp_us_of[k] = stamp_us
             truth_xyt.append(truth[a].xyt[truth[a].nearest_index(stamp_us * 1e-6)])
     if len(keys) < 2:
         raise InputError(f"{len(keys)} merged keyframes: the run merged too little to check")
     gt = np.array(truth_xyt)
-
-    # the truth in the estimate's frame: T_est_world, the inverse of the estimate's alignment
-    est_xy = np.array(
-        [[problem.initial.atPose2(k).x(), problem.initial.atPose2(k).y()] for k in keys]
-    )
-    T_est_truth = align_xy(gt[:, :2], est_xy)
-    if T_est_truth is None:
-        raise InputError("the merged agents' keyframes are degenerate: nothing to align")
-    T = gtsam.Pose2(*T_est_truth)
-    at_truth = gtsam.Values(problem.initial)
+    at_truth = gtsam.Values(problem.initial)  # the unmerged agents' keyframes as estimated
     for k, xyt in zip(keys, gt, strict=True):
-        at_truth.update(k, T.compose(gtsam.Pose2(*xyt)))
+        at_truth.update(k, gtsam.Pose2(*xyt))
 
     lm = solve_lm(problem, max_iterations=max_iterations, relative_error_tol=1e-8)
     lm_truth = solve_lm(
@@ -99,10 +91,14 @@ def map_check(
         relative_error_tol=1e-8,
     )
 
+    gaussian = problem.gaussian_graph if problem.gaussian_graph is not None else problem.graph
+
     def row(values: gtsam.Values) -> dict[str, float]:
         return {
             "aligned_keyframe_rmse_m": round(_aligned_rmse_m(values, keys, gt[:, :2]), 5),
-            "chi2": round(2.0 * problem.graph.error(values), 2),
+            # what LM minimises (robust kernels in), and the chi-square without them
+            "objective": round(2.0 * problem.graph.error(values), 2),
+            "chi2": round(2.0 * gaussian.error(values), 2),
         }
 
     merged_keys = set(keys)
@@ -114,14 +110,15 @@ def map_check(
         factor_keys = list(record.factor.keys())  # gtsam's KeyVector
         if record.removed or not all(k in merged_keys for k in factor_keys):
             continue
-        chi2 = 2.0 * record.factor.error(at_truth)
+        factor = record.gaussian if record.gaussian is not None else record.factor
+        chi2 = 2.0 * factor.error(at_truth)
         acc = kinds[record.kind]
         acc[0] += chi2
         acc[1] += record.factor.dim()
         acc[2] += 1
         if record.kind == "odometry" and dt_us:
             k0, k1 = factor_keys[0], factor_keys[-1]
-            n = min(round((spans_us[k1] - spans_us[k0]) / dt_us), 5)
+            n = min(round((stamp_us_of[k1] - stamp_us_of[k0]) / dt_us), 5)
             by_packets[n][0] += chi2
             by_packets[n][1] += 1
     return {

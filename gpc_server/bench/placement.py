@@ -32,10 +32,11 @@ import numpy as np
 from api.errors import InputError
 from gpc_server.config import GPCConfig
 from gpc_server.methods.graph_method import combine_two_way_ranges
+from gpc_server.metrics import truth_in_world_of, world_anchor_of
 from gpc_server.odometry import odometry_increment
 from gpc_server.runlog import RunLog
 from graph import factors
-from graph.lie import as_xyt
+from graph.lie import as_xyt, position_cov, positions_in_frame_of
 
 _PCTS = (10, 50, 90)
 
@@ -191,43 +192,12 @@ def placement_bound(
     )
 
 
-def position_cov(poses_xyt: np.ndarray, joint_cov: np.ndarray) -> np.ndarray:
-    """Joint covariance (2n, 2n) of n poses' positions in their frame's axes, from the poses
-    (n, 3) and their joint marginal (3n, 3n) in GTSAM's convention: each pose's block is in
-    its body frame, T Exp(xi), so its position moves by R xi_xy, and the (i, j) block of the
-    positions is R_i C_ij R_j^T."""
-    n = len(poses_xyt)
-    c, s = np.cos(poses_xyt[:, 2]), np.sin(poses_xyt[:, 2])
-    big = np.zeros((2 * n, 3 * n))
-    for i in range(n):
-        big[2 * i : 2 * i + 2, 3 * i : 3 * i + 2] = [[c[i], -s[i]], [s[i], c[i]]]
-    return big @ joint_cov @ big.T
-
-
-def positions_in_frame_of(
-    poses_xyt: np.ndarray, joint_cov: np.ndarray, ref: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """n poses' positions (n, 2) in the body frame of pose `ref`, q_i = T_ref^-1 t_i, and their
-    joint covariance (2n, 2n), from the poses (n, 3) and their joint marginal (3n, 3n) in
-    GTSAM's convention (T Exp(xi)). Linearised: a pose's own xi moves q_i by R_ref^T R_i xi_xy;
-    the reference's xi_xy moves every q_i by -xi_xy and its xi_theta by (q_y, -q_x). What the
-    poses share (the whole group moved or turned together) drops out; q_ref is 0, exactly."""
-    n = len(poses_xyt)
-    T_ref = gtsam.Pose2(*poses_xyt[ref])
-    R_ref_T = T_ref.rotation().matrix().T
-    q = np.array([T_ref.transformTo(gtsam.Point2(x, y)) for x, y, _ in poses_xyt])
-    jac = np.zeros((2 * n, 3 * n))
-    for i, (_, _, theta) in enumerate(poses_xyt):
-        c, s = np.cos(theta), np.sin(theta)
-        rows = slice(2 * i, 2 * i + 2)
-        jac[rows, 3 * i : 3 * i + 2] += R_ref_T @ np.array([[c, -s], [s, c]])
-        jac[rows, 3 * ref : 3 * ref + 2] -= np.eye(2)
-        jac[rows, 3 * ref + 2] += [q[i, 1], -q[i, 0]]
-    return q, jac @ joint_cov @ jac.T
-
-
 def _xy_rows(at: list[int]) -> list[int]:
     return [2 * u + d for u in at for d in (0, 1)]
+
+
+def _truth_at(truth: Any, stamp_us: int) -> gtsam.Pose2:
+    return gtsam.Pose2(*truth.xyt[truth.nearest_index(stamp_us * 1e-6)])
 
 
 def graph_frame_fit(
@@ -285,60 +255,56 @@ def graph_frame_fit(
     def sides(r: Any) -> tuple[int, int]:
         return (r.key_a, r.key_b) if agents[r.agent_a].frame == WORLD_FRAME else (r.key_b, r.key_a)
 
-    def positions(keys: list[int]) -> tuple[np.ndarray, np.ndarray]:
-        """(n, 2) positions of the keys in order and their joint covariance (2n, 2n)."""
+    def marginals(keys: list[int]) -> tuple[list[int], np.ndarray, np.ndarray, list[int]]:
+        """The distinct keys, their poses (n, 3) and joint marginal (3n, 3n), and where each
+        of `keys` is among them."""
         unique = list(dict.fromkeys(keys))
         poses = np.array([as_xyt(isam.calculateEstimatePose2(k)) for k in unique])
         joint = isam.jointMarginalCovariance(gtsam.KeyVector(unique)).fullMatrix()
-        at = [unique.index(k) for k in keys]
-        return poses[at, :2], position_cov(poses, joint)[np.ix_(_xy_rows(at), _xy_rows(at))]
+        return unique, poses, joint, [unique.index(k) for k in keys]
 
     keys_a = [sides(r)[0] for r in ranges]
-    p_a, cov_a = positions(keys_a)
-    p_b, cov_b = positions([sides(r)[1] for r in ranges])
+    unique_a, poses_a, joint_a, at_a = marginals(keys_a)
+    p_a = poses_a[at_a, :2]
+    cov_a = position_cov(poses_a, joint_a)[np.ix_(_xy_rows(at_a), _xy_rows(at_a))]
+    _, poses_b, joint_b, at_b = marginals([sides(r)[1] for r in ranges])
+    p_b = poses_b[at_b, :2]
+    cov_b = position_cov(poses_b, joint_b)[np.ix_(_xy_rows(at_b), _xy_rows(at_b))]
     ranges_m = np.array([r.range_m for r in ranges])
     sigmas_m = np.array([r.sigma_m for r in ranges])
     rigid = gating.align_frames_from_ranges(p_a, p_b, ranges_m, sigmas_m)
     gls = gating.align_frames_from_ranges_gls(
         p_a, cov_a, p_b, cov_b, ranges_m, sigmas_m, rigid.T_A_B
     )
+    # the truth in the estimate's world frame (a fleet with no known start: its anchor's);
     # the frame's origin is its owner's first keyframe (`own_frame`): the agent's own, or the
     # agent's whose frame it joined while both were unmerged
+    truth = truth_in_world_of(run.truth_trajectories(), world_anchor_of(est.stats()))
     owner = next(a for a in agents if own_frame(a) == frame)
-    origin_s = agents[owner].keyframe_stamps_us[0] * 1e-6
-    truth = run.truth_trajectories()[owner]
-    T_true = gtsam.Pose2(*truth.xyt[truth.nearest_index(origin_s)])
+    T_true = _truth_at(truth[owner], agents[owner].keyframe_stamps_us[0])
     centroid = p_b.mean(axis=0)
 
-    # the world side in the frame of its keyframe at the median stamp, and that keyframe's truth
+    # the world side seen from its ranged keyframe at their median stamp
     stamp_of = {
-        k: (a, agents[a].keyframe_stamps_us[i] * 1e-6)
+        k: (a, stamp_us)
         for a in agents
         if agents[a].frame == WORLD_FRAME
-        for i, k in enumerate(graph.keyframe_keys(a))
+        for k, stamp_us in zip(graph.keyframe_keys(a), agents[a].keyframe_stamps_us, strict=True)
     }
-    by_stamp = sorted(dict.fromkeys(keys_a), key=lambda k: stamp_of[k][1])
+    by_stamp = sorted(unique_a, key=lambda k: stamp_of[k][1])
     ref_key = by_stamp[len(by_stamp) // 2]
-    ref_agent, ref_s = stamp_of[ref_key]
-    unique = list(dict.fromkeys([*keys_a, ref_key]))
-    q_all, cov_q = positions_in_frame_of(
-        np.array([as_xyt(isam.calculateEstimatePose2(k)) for k in unique]),
-        isam.jointMarginalCovariance(gtsam.KeyVector(unique)).fullMatrix(),
-        unique.index(ref_key),
-    )
-    at = [unique.index(k) for k in keys_a]
-    T_ref = isam.calculateEstimatePose2(ref_key)
+    ref_agent, ref_us = stamp_of[ref_key]
+    q, cov_q = positions_in_frame_of(poses_a, joint_a, unique_a.index(ref_key))
     relative = gating.align_frames_from_ranges_gls(
-        q_all[at],
-        cov_q[np.ix_(_xy_rows(at), _xy_rows(at))],
+        q[at_a],
+        cov_q[np.ix_(_xy_rows(at_a), _xy_rows(at_a))],
         p_b,
         cov_b,
         ranges_m,
         sigmas_m,
-        T_ref.between(gls.T_A_B),
+        isam.calculateEstimatePose2(ref_key).between(gls.T_A_B),
     )
-    ref_truth = run.truth_trajectories()[ref_agent]
-    T_ref_true = gtsam.Pose2(*ref_truth.xyt[ref_truth.nearest_index(ref_s)])
+    T_ref_true = _truth_at(truth[ref_agent], ref_us)
 
     def scored(
         T: gtsam.Pose2, cov_xyt: np.ndarray, T_true: gtsam.Pose2 = T_true
@@ -370,7 +336,7 @@ def graph_frame_fit(
             **scored(relative.T_A_B, relative.cov_xyt, T_ref_true.between(T_true)),
             "chi2_per_range": round(relative.chi2 / len(ranges), 3),
             "converged": relative.converged,
-            "reference": f"{ref_agent} at {ref_s:.3f} s",
+            "reference": f"{ref_agent} at {ref_us * 1e-6:.3f} s",
         },
         "gate_sigma_m": cfg.graph.range_merge_max_sigma_m,
         "gate_sigma_rad": cfg.graph.range_merge_max_sigma_rad,

@@ -768,9 +768,9 @@ def bench_fleet(
             frontend = stats.get("frontend", {})
             errors = merge_errors(trajectories, truth)
             merge_aligned = {
-                a: round(v.rmse_m, 3) for a, v in sorted(aligned_per_agent.items()) if v is not None
+                a: v.rmse_m for a, v in sorted(aligned_per_agent.items()) if v is not None
             }
-            false_merges, false_aligned = false_merges_of(errors, merge_aligned)
+            false_merges, false_aligned = false_merges_of(errors, merge_aligned)  # unrounded
             latest = est.latest()
             nees = latest_nees(latest, truth)
             # the graph methods say which agents are in the world frame in their stats; the
@@ -793,7 +793,7 @@ def bench_fleet(
                     # the world-frame agents' RMSE after the fleet's one alignment (under
                     # `rmse_aligned_m`): without a known start, the world is the first agent's
                     # start, and its heading drift turns every agent (see the docstring)
-                    "merge_error_aligned_m": merge_aligned,
+                    "merge_error_aligned_m": {a: round(e, 3) for a, e in merge_aligned.items()},
                     "false_merges": false_merges,
                     "false_merges_aligned": false_aligned,
                     # is a merge as far off as its covariance says? (`latest_nees`)

@@ -207,7 +207,8 @@ def test_a_snapshot_written_before_the_steps_carried_fit_values_restores_the_sam
     assert ranged
     assert any("fit_range_m" in step["fields"] for step in steps)  # combined two-way ranges
     for step in steps:
-        step["fields"].pop("fit_range_m", None), step["fields"].pop("fit_range_sigma_m", None)
+        for name in ("fit_range_m", "fit_range_sigma_m"):
+            step["fields"].pop(name, None)
     fresh = make_estimator("odom-range", three_agent_fleet.header.meta, GPCConfig())
     restore(fresh, msgpack.packb(doc, use_bin_type=True))
     restored = [e[1][0] for e in fresh._graph.journal() if e[0] == "add_step"]
