@@ -23,12 +23,14 @@ def test_a_converged_graph_is_its_factors_one_minimum_and_its_noise_models_hold(
     out = map_check(load_dataset(SPEC, cfg), cfg, "odom-range")
     assert out["merged"] == ["a0", "a1", "a2"] and out["keyframes"] > 400
     isam, lm, lm_truth = out["isam2"], out["lm_from_isam2"], out["lm_from_truth"]
-    assert lm["chi2"] <= isam["chi2"] + 0.01
-    assert lm_truth["chi2"] == pytest.approx(lm["chi2"], rel=1e-4)
+    # what LM minimises is the objective (robust kernels in; this run has none: chi2 equal)
+    assert lm["objective"] <= isam["objective"] + 0.01
+    assert lm_truth["objective"] == pytest.approx(lm["objective"], rel=1e-4)
+    assert lm["chi2"] == pytest.approx(lm["objective"], rel=1e-9)
     assert lm_truth["aligned_keyframe_rmse_m"] == pytest.approx(
         lm["aligned_keyframe_rmse_m"], abs=1e-4
     )
-    assert out["chi2_at_truth"] > lm["chi2"]  # the minimum is at or below any point
+    assert out["objective_at_truth"] > lm["objective"]  # the minimum is below any other point
     kinds = out["chi2_per_dim_at_truth"]
     # the truth sits in the estimate's world frame: a0's registered start prior holds there
     assert kinds["prior"]["factors"] == 1 and kinds["prior"]["per_dim"] < 1.0

@@ -130,6 +130,7 @@ def map_check(
         "lm_from_isam2": {**row(lm.values), "iterations": lm.iterations},
         "lm_from_truth": {**row(lm_truth.values), "iterations": lm_truth.iterations},
         "chi2_at_truth": row(at_truth)["chi2"],
+        "objective_at_truth": row(at_truth)["objective"],
         "chi2_per_dim_at_truth": {
             kind: {"per_dim": round(c / d, 3), "dims": int(d), "factors": int(n)}
             for kind, (c, d, n) in sorted(kinds.items())

@@ -214,13 +214,15 @@ def graph_frame_fit(
     it, as committed), the positions at their keyframes as the graph estimates them, and their
     joint marginals. Two fits of T_world_frame: the rigid one
     (`gating.align_frames_from_ranges`, the positions exact) and the drift-aware one
-    (`gating.align_frames_from_ranges_gls`, from the rigid answer), each against the truth (the
-    frame's origin is the agent's first keyframe) at the frame's ranged centroid, where the
-    merge gates read the sigma. A third, `drift_aware_relative`, fits the frame against the
-    world side's positions in the body frame of its keyframe at their median stamp
-    (`positions_in_frame_of`), against that keyframe's truth: what the world side's poses
-    share, their group's own place in the world, drops out of the sigma. Radio mixed 10001's
-    a4: 0.64 m there against 0.74 m in the world (docs/frontend.md, session 29)."""
+    (`gating.align_frames_from_ranges_gls`, from the rigid answer), each against the truth in
+    the estimate's world frame (with no known start, the anchor's: `truth_in_world_of`; the
+    frame's origin is its owner's first keyframe, the agent's own or that of the agent whose
+    frame it joined) at the frame's ranged centroid, where the merge gates read the sigma. A
+    third, `drift_aware_relative`, fits the frame against the world side's positions in the
+    body frame of the median (by stamp) of its ranged keyframes (`positions_in_frame_of`),
+    against that keyframe's truth: what the world side's poses share, their group's own place
+    in the world, drops out of the sigma. Radio mixed 10001's a4: 0.64 m there against 0.74 m
+    in the world (docs/frontend.md, session 29)."""
     from gpc_server.methods import make_estimator
     from graph import gating
     from graph.types import WORLD_FRAME, own_frame
