@@ -27,6 +27,7 @@ dimension at the truth, so that run's minimum moved (docs/frontend.md, session 2
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Mapping
 from typing import Any
 
 import gtsam
@@ -36,7 +37,9 @@ from api.errors import InputError
 from gpc_server.config import GPCConfig
 from gpc_server.metrics import align_xy, truth_in_world_of, world_anchor_of
 from gpc_server.runlog import RunLog
+from gpc_server.trajectory import Trajectory
 from graph.batch import BatchProblem, solve_lm
+from graph.fleet_graph import FleetGraph
 from graph.types import WORLD_FRAME
 
 
@@ -64,9 +67,24 @@ def map_check(
     graph = getattr(est, "_graph", None)  # a bench reads the graph's factors
     if graph is None:
         raise InputError(f"method {method!r} has no fleet graph: name a graph method (gpc)")
-    problem = graph.batch_problem()
     # the truth in the estimate's world frame (a fleet with no known start: its anchor's start)
     truth = truth_in_world_of(run.truth_trajectories(), world_anchor_of(est.stats()))
+    return {
+        "method": method,
+        **check_graph(graph, truth, run.header.meta.dt_s, max_iterations=max_iterations),
+    }
+
+
+def check_graph(
+    graph: FleetGraph,
+    truth: Mapping[str, Trajectory],
+    dt_s: float | None,
+    *,
+    max_iterations: int = 200,
+) -> dict[str, Any]:
+    """`map_check` on a graph and the truth in its world frame (`dt_s`: the packets' period,
+    for `odometry_chi2_by_packets`; None leaves that split out)."""
+    problem = graph.batch_problem()
     merged = sorted(a for a, ag in graph._agents.items() if ag.frame == WORLD_FRAME)
     keys: list[int] = []
     truth_xyt: list[np.ndarray] = []
@@ -104,7 +122,6 @@ def map_check(
     merged_keys = set(keys)
     kinds: dict[str, list[float]] = defaultdict(lambda: [0.0, 0, 0])
     by_packets: dict[int, list[float]] = defaultdict(lambda: [0.0, 0])
-    dt_s = run.header.meta.dt_s  # the packets' period; None: the odometry split is left out
     dt_us = round(dt_s * 1e6) if dt_s else None
     for record in graph._records:
         factor_keys = list(record.factor.keys())  # gtsam's KeyVector
@@ -122,7 +139,6 @@ def map_check(
             by_packets[n][0] += chi2
             by_packets[n][1] += 1
     return {
-        "method": method,
         "merged": merged,
         "keyframes": len(keys),
         "factors": int(problem.graph.size()),
