@@ -119,6 +119,7 @@ def check_graph(
             "chi2": round(2.0 * gaussian.error(values), 2),
         }
 
+    at_truth_row = row(at_truth)
     merged_keys = set(keys)
     kinds: dict[str, list[float]] = defaultdict(lambda: [0.0, 0, 0])
     by_packets: dict[int, list[float]] = defaultdict(lambda: [0.0, 0])
@@ -145,8 +146,8 @@ def check_graph(
         "isam2": row(problem.initial),
         "lm_from_isam2": {**row(lm.values), "iterations": lm.iterations},
         "lm_from_truth": {**row(lm_truth.values), "iterations": lm_truth.iterations},
-        "chi2_at_truth": row(at_truth)["chi2"],
-        "objective_at_truth": row(at_truth)["objective"],
+        "chi2_at_truth": at_truth_row["chi2"],
+        "objective_at_truth": at_truth_row["objective"],
         "chi2_per_dim_at_truth": {
             kind: {"per_dim": round(c / d, 3), "dims": int(d), "factors": int(n)}
             for kind, (c, d, n) in sorted(kinds.items())
